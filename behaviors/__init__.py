@@ -1,0 +1,1 @@
+"""Leaf behaviours, registered with cell.behavior.behavior."""

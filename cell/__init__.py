@@ -1,0 +1,1 @@
+"""Cell executive: YAML behaviour trees on py_trees."""

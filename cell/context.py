@@ -1,0 +1,63 @@
+"""RunContext: everything a behaviour may touch during a run, and nothing else.
+
+Behaviours get devices by name (interfaces only), the clock, the cell's stations, a seeded RNG,
+named services (algorithm objects such as the segmenter, shared across nodes), and two sinks:
+`emit()` for journal events and `recorder` for Rerun logging (a no-op when not recording).
+"""
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+
+from drivers.errors import DriverError
+from drivers.interfaces import Device
+
+
+class NullRecorder:
+    """Stands in for the Rerun recorder when a run is not recorded."""
+
+    enabled = False
+
+    def __getattr__(self, name: str) -> Callable[..., None]:
+        return lambda *args, **kwargs: None
+
+
+class RunContext:
+    def __init__(self, devices: dict[str, Device], clock: Any, stations: dict | None = None,
+                 config: Any = None, seed: int = 0,
+                 event_sink: Callable[[str, dict], None] | None = None,
+                 recorder: Any = None):
+        self.devices = devices
+        self.clock = clock
+        self.stations = stations or {}
+        self.config = config
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        self.services: dict[str, Any] = {}
+        self._event_sink = event_sink
+        self.recorder = recorder or NullRecorder()
+        self.events: list[tuple[str, dict]] = []  # kept when no sink is attached (tests)
+
+    def device(self, name: str) -> Device:
+        try:
+            return self.devices[name]
+        except KeyError:
+            raise DriverError(f"no device named {name!r} in this cell "
+                              f"(have: {', '.join(sorted(self.devices)) or 'none'})") from None
+
+    def service(self, name: str, factory: Callable[[], Any]) -> Any:
+        """A shared algorithm object, created on first use (e.g. the segmenter)."""
+        if name not in self.services:
+            self.services[name] = factory()
+        return self.services[name]
+
+    def emit(self, kind: str, **data: Any) -> None:
+        data.setdefault("t", self.clock.now())
+        if self._event_sink is not None:
+            self._event_sink(kind, data)
+        else:
+            self.events.append((kind, data))
+
+    def fault(self, node: str, error: DriverError) -> None:
+        self.emit("fault", node=node, **error.to_dict())

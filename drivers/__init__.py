@@ -1,0 +1,1 @@
+"""Device interfaces, typed data and errors, and the real adapters."""

@@ -1,0 +1,1 @@
+"""The simulated cell: one pybullet world, simulated devices and protocol emulators."""
