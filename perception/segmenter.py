@@ -1,0 +1,92 @@
+"""The instance-segmentation interface used by the decaking Localize behaviour.
+
+Any segmenter (the learned Mask R-CNN, the classical depth-based one, a test double) implements
+`Segmenter.segment(grey, depth) -> list[Instance]`. Inputs come straight from a `DepthFrame`:
+`grey` is HxW uint8, `depth` is HxW float32 in metres with NaN where the camera has no return.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+@dataclass
+class Instance:
+    """One detected object.
+
+    mask:  HxW bool, True on the object's pixels.
+    score: confidence in [0, 1].
+    label: class name (e.g. "insole", "pump_housing").
+    box:   (x0, y0, x1, y1) pixel bounds, x1/y1 exclusive.
+    """
+
+    mask: np.ndarray
+    score: float
+    label: str
+    box: tuple[int, int, int, int]
+
+    @staticmethod
+    def from_mask(mask: np.ndarray, score: float, label: str) -> "Instance":
+        """Build an Instance whose box is the mask's tight bounding box."""
+        mask = np.asarray(mask, dtype=bool)
+        ys, xs = np.nonzero(mask)
+        if len(xs) == 0:
+            box = (0, 0, 0, 0)
+        else:
+            box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+        return Instance(mask=mask, score=float(score), label=str(label), box=box)
+
+    @property
+    def area(self) -> int:
+        return int(self.mask.sum())
+
+
+@runtime_checkable
+class Segmenter(Protocol):
+    """Instance segmentation of a bin scene."""
+
+    def segment(self, grey: np.ndarray, depth: np.ndarray) -> list[Instance]:
+        """Return the instances found in the image, highest score first."""
+        ...
+
+
+def check_inputs(grey: np.ndarray, depth: np.ndarray) -> None:
+    """Raise ValueError with a clear message if the images do not follow the interface."""
+    if grey.ndim != 2 or grey.dtype != np.uint8:
+        raise ValueError(f"grey must be HxW uint8, got shape {grey.shape} dtype {grey.dtype}")
+    if depth.shape != grey.shape:
+        raise ValueError(f"depth shape {depth.shape} differs from grey shape {grey.shape}")
+    if not np.issubdtype(depth.dtype, np.floating):
+        raise ValueError(f"depth must be float metres, got dtype {depth.dtype}")
+
+
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "maskrcnn_default.pt"
+
+
+class MaskRCNNSegmenter:
+    """Segmenter backed by the trained Mask R-CNN (see perception/models/ and docs/perception.md).
+
+    The network and its weights are loaded lazily on the first call so that importing this module
+    stays cheap for code that only needs the interface.
+    """
+
+    def __init__(self, model_path: str | Path = DEFAULT_MODEL, score_threshold: float = 0.5,
+                 device: str | None = None) -> None:
+        self.model_path = Path(model_path)
+        self.score_threshold = float(score_threshold)
+        self.device = device
+        self._predictor = None
+
+    def _load(self):
+        if self._predictor is None:
+            from perception.models.maskrcnn import Predictor
+
+            self._predictor = Predictor.load(self.model_path, device=self.device)
+        return self._predictor
+
+    def segment(self, grey: np.ndarray, depth: np.ndarray) -> list[Instance]:
+        check_inputs(grey, depth)
+        return self._load().predict(grey, depth, score_threshold=self.score_threshold)
