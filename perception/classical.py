@@ -1,0 +1,164 @@
+"""Classical depth-based instance segmentation of parts lying in a bin (the baseline segmenter).
+
+No learning: the bin floor is found as a plane in inverse depth (for a pinhole camera a plane's 1/z is
+affine in the pixel coordinates, so the floor is fitted without intrinsics), everything standing
+clear of the floor is foreground, and the foreground is cut into instances along
+
+1. depth discontinuities (an overlapping part's rim is a step in depth),
+2. grey-level edges (two touching parts at the same height still show a seam),
+3. narrow necks between blobs (watershed on the distance transform),
+
+then small fragments are dropped and cut pixels are given back to the nearest instance.
+
+Limitations (stated, measured in bench/perception.py against the Mask R-CNN): parts stacked flat on
+top of each other with no visible rim merge; a strongly curved part can be split in two.
+
+Callers should blank (NaN) the depth outside the region of interest (the bin's inner area).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .segmenter import Instance, check_inputs
+
+
+@dataclass
+class ClassicalParams:
+    min_height_m: float = 0.002  # pixels this far above the floor plane are foreground
+    depth_step_m: float = 0.004  # a depth jump this large between neighbours is an edge
+    canny_low: int = 25
+    canny_high: int = 70
+    use_grey_edges: bool = True
+    min_area_px: int = 150
+    neck_ratio: float = 0.45  # watershed markers: distance transform above this share of the max
+    ransac_iters: int = 200
+    floor_tolerance_m: float = 0.0015
+    seed: int = 0
+
+
+class ClassicalSegmenter:
+    """Depth-and-edge based segmenter implementing `perception.segmenter.Segmenter`."""
+
+    label = "part"
+
+    def __init__(self, params: ClassicalParams | None = None) -> None:
+        self.params = params or ClassicalParams()
+
+    # --- floor ------------------------------------------------------------------------------------
+    def fit_floor(self, depth: np.ndarray) -> np.ndarray | None:
+        """Per-pixel depth (m) of the dominant far plane, or None if it cannot be fitted."""
+        p = self.params
+        h, w = depth.shape
+        valid = np.isfinite(depth) & (depth > 0)
+        if valid.sum() < 50:
+            return None
+        v, u = np.nonzero(valid)
+        z = depth[v, u]
+        far = z >= np.quantile(z, 0.6)  # the floor is the far part of the scene
+        uf, vf, inv = u[far].astype(float), v[far].astype(float), 1.0 / z[far]
+        rng = np.random.default_rng(p.seed)
+        a_full = np.stack([uf, vf, np.ones_like(uf)], axis=1)
+        best, best_count = None, -1
+        for _ in range(p.ransac_iters):
+            idx = rng.choice(len(uf), 3, replace=False)
+            try:
+                coef = np.linalg.solve(a_full[idx], inv[idx])
+            except np.linalg.LinAlgError:
+                continue
+            zf = 1.0 / np.maximum(a_full @ coef, 1e-6)
+            count = int((np.abs(zf - 1.0 / inv) < p.floor_tolerance_m).sum())
+            if count > best_count:
+                best, best_count = coef, count
+        if best is None:
+            return None
+        zf = 1.0 / np.maximum(a_full @ best, 1e-6)
+        inliers = np.abs(zf - 1.0 / inv) < p.floor_tolerance_m
+        coef, *_ = np.linalg.lstsq(a_full[inliers], inv[inliers], rcond=None)
+        uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+        return 1.0 / np.maximum(coef[0] * uu + coef[1] * vv + coef[2], 1e-6)
+
+    # --- segmentation -----------------------------------------------------------------------------
+    def segment(self, grey: np.ndarray, depth: np.ndarray) -> list[Instance]:
+        check_inputs(grey, depth)
+        p = self.params
+        floor = self.fit_floor(depth)
+        if floor is None:
+            return []
+        valid = np.isfinite(depth)
+        d = np.where(valid, depth, floor)
+        foreground = valid & (floor - d > p.min_height_m)
+
+        # depth-step edges: max absolute difference to the 4 neighbours
+        step = np.zeros_like(d)
+        step[:, 1:] = np.maximum(step[:, 1:], np.abs(np.diff(d, axis=1)))
+        step[1:, :] = np.maximum(step[1:, :], np.abs(np.diff(d, axis=0)))
+        edges = step > p.depth_step_m
+        if p.use_grey_edges:
+            g = cv2.GaussianBlur(grey, (5, 5), 0)
+            edges |= cv2.Canny(g, p.canny_low, p.canny_high) > 0
+        edges |= ~valid
+        edges = cv2.dilate(edges.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+
+        core = (foreground & ~edges).astype(np.uint8)
+        core = cv2.morphologyEx(core, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        labels = self._split_necks(core)
+
+        # give cut pixels back to the nearest instance (within the foreground only)
+        labels = self._grow(labels, foreground)
+        instances = []
+        for lab in range(1, labels.max() + 1):
+            mask = labels == lab
+            area = int(mask.sum())
+            if area < p.min_area_px:
+                continue
+            contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL,
+                                           cv2.CHAIN_APPROX_SIMPLE)
+            hull_area = max(cv2.contourArea(cv2.convexHull(max(contours, key=cv2.contourArea))), 1.0)
+            solidity = min(1.0, area / hull_area)
+            instances.append(Instance.from_mask(mask, score=0.5 + 0.5 * solidity, label=self.label))
+        instances.sort(key=lambda i: (-i.score, -i.area))
+        return instances
+
+    def _split_necks(self, core: np.ndarray) -> np.ndarray:
+        """Label connected blobs; split a blob with a narrow neck by watershed on its distance map."""
+        p = self.params
+        n, labels = cv2.connectedComponents(core, connectivity=4)
+        out = np.zeros_like(labels)
+        next_label = 1
+        for lab in range(1, n):
+            blob = (labels == lab).astype(np.uint8)
+            if blob.sum() < p.min_area_px:
+                continue
+            dist = cv2.distanceTransform(blob, cv2.DIST_L2, 5)
+            peaks = (dist > p.neck_ratio * dist.max()).astype(np.uint8)
+            m, markers = cv2.connectedComponents(peaks, connectivity=8)
+            if m <= 2:
+                out[blob > 0] = next_label
+                next_label += 1
+                continue
+            ws_markers = markers.astype(np.int32)
+            ws_markers[blob == 0] = 0
+            img = cv2.cvtColor((255 - np.clip(dist / dist.max() * 255, 0, 255)).astype(np.uint8),
+                               cv2.COLOR_GRAY2BGR)
+            cv2.watershed(img, ws_markers)
+            for k in range(1, m):
+                part = (ws_markers == k) & (blob > 0)
+                if part.sum() >= p.min_area_px // 2:
+                    out[part] = next_label
+                    next_label += 1
+        return out
+
+    @staticmethod
+    def _grow(labels: np.ndarray, allowed: np.ndarray, iterations: int = 6) -> np.ndarray:
+        out = labels.copy()
+        kernel = np.ones((3, 3), np.uint8)
+        for _ in range(iterations):
+            unassigned = (out == 0) & allowed
+            if not unassigned.any():
+                break
+            grown = cv2.dilate(out.astype(np.float32), kernel).astype(out.dtype)
+            out = np.where(unassigned & (grown > 0), grown, out)
+        return out

@@ -1,0 +1,172 @@
+"""From instance masks to pickable part candidates (thesis 3.4.1, second stage).
+
+For each mask: the part's 3D points from the depth image, statistical outlier removal and normal
+estimation (open3d), the centroid and the top-surface normal; physical checks (inside the bin walls,
+not floating above the pile); the suction check (a flat exposed patch at the pick point at least the
+size of the cup); candidates ordered by exposed area, largest first.
+
+Pure algorithm: arrays and dataclasses in, dataclasses out; no drivers.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.types import DepthFrame, Pose
+
+
+@dataclass(frozen=True)
+class Region:
+    """An axis-aligned box in the world frame (a bin's inner volume, a station's pick-up area)."""
+
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+
+    def contains(self, p: np.ndarray, margin: float = 0.0) -> bool:
+        return bool(np.all(p >= np.asarray(self.lo) + margin) and np.all(p <= np.asarray(self.hi) - margin))
+
+
+@dataclass
+class LocalizeParams:
+    cup_radius_m: float = 0.015
+    min_points: int = 60
+    outlier_neighbors: int = 20
+    outlier_std_ratio: float = 2.0
+    normal_radius_m: float = 0.01
+    flatness_tol_m: float = 0.003  # RMS plane residual over the cup footprint
+    max_tilt_rad: float = 0.6  # normals steeper than this are not picked along the normal
+    wall_margin_m: float = 0.01
+    max_height_above_floor_m: float = 0.12
+    min_area_factor: float = 2.0  # exposed area must exceed this many cup areas
+
+
+@dataclass
+class PartCandidate:
+    index: int  # index of the instance it came from
+    centroid: np.ndarray  # world (m)
+    normal: np.ndarray  # unit, world, pointing up out of the top surface
+    pick_point: np.ndarray  # centre of the flattest cup-sized patch near the centroid
+    exposed_area_m2: float
+    n_points: int
+    label: str
+    score: float
+    pickable: bool
+    reasons: list[str] = field(default_factory=list)  # why it is not pickable
+
+    @property
+    def pick_pose(self) -> Pose:
+        """Tool pose at the pick point: tool +Z along -normal (the cup pushes into the surface)."""
+        z = -self.normal / np.linalg.norm(self.normal)
+        x = np.cross([0.0, 1.0, 0.0], z)
+        if np.linalg.norm(x) < 1e-6:
+            x = np.cross([1.0, 0.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, z, self.pick_point
+        return Pose.from_matrix(m)
+
+    def to_dict(self) -> dict:
+        return {"index": self.index, "centroid": self.centroid.round(4).tolist(),
+                "normal": self.normal.round(3).tolist(), "pick_point": self.pick_point.round(4).tolist(),
+                "exposed_area_cm2": round(self.exposed_area_m2 * 1e4, 1), "n_points": self.n_points,
+                "label": self.label, "score": round(self.score, 3), "pickable": self.pickable,
+                "reasons": self.reasons}
+
+
+def _clean_points(points: np.ndarray, params: LocalizeParams):
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=params.outlier_neighbors,
+                                            std_ratio=params.outlier_std_ratio)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=params.normal_radius_m, max_nn=30))
+    pcd.orient_normals_to_align_with_direction(np.array([0.0, 0.0, 1.0]))
+    return np.asarray(pcd.points), np.asarray(pcd.normals)
+
+
+def pixel_area_m2(frame: DepthFrame, mask: np.ndarray) -> float:
+    """Projected area of the masked pixels on planes facing the camera: sum of (z/fx)(z/fy)."""
+    z = frame.depth[mask & np.isfinite(frame.depth)]
+    k = frame.intrinsics
+    return float(np.sum((z / k.fx) * (z / k.fy)))
+
+
+def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str] | None = None,
+                   scores: list[float] | None = None, bin_region: Region | None = None,
+                   floor_z: float | None = None, params: LocalizeParams | None = None
+                   ) -> list[PartCandidate]:
+    """Candidates for every mask, pickable ones first, each group by exposed area (largest first)."""
+    params = params or LocalizeParams()
+    labels = labels or ["part"] * len(masks)
+    scores = scores or [1.0] * len(masks)
+    cup_area = np.pi * params.cup_radius_m ** 2
+    out: list[PartCandidate] = []
+    for i, mask in enumerate(masks):
+        pts = frame.points_world(mask)
+        reasons: list[str] = []
+        if len(pts) < params.min_points:
+            continue  # too little of it visible to say anything
+        pts, normals = _clean_points(pts, params)
+        if len(pts) < params.min_points:
+            continue
+        centroid = pts.mean(axis=0)
+        # top-surface normal: dominant normal of the visible surface (area-weighted mean)
+        n = normals.mean(axis=0)
+        n = n / max(np.linalg.norm(n), 1e-9)
+        # flattest cup-sized patch near the centroid (the centroid of a curved part can lie on a slope)
+        pick, flat_rms = _best_patch(pts, centroid, params)
+        patch = np.linalg.norm(pts[:, :2] - pick[:2], axis=1) < params.cup_radius_m
+        if patch.sum() >= 10:
+            pn = _plane_normal(pts[patch])
+            n = pn if pn @ np.array([0, 0, 1.0]) > 0 else -pn
+        area = pixel_area_m2(frame, mask) / max(float(n[2]), 0.2)
+        if bin_region is not None and not bin_region.contains(centroid, params.wall_margin_m):
+            reasons.append("outside the bin walls")
+        if floor_z is not None and centroid[2] - floor_z > params.max_height_above_floor_m:
+            reasons.append("floating above the pile (implausible height)")
+        if flat_rms > params.flatness_tol_m:
+            reasons.append(f"no flat patch for the cup (rms {flat_rms * 1000:.1f} mm)")
+        if area < params.min_area_factor * cup_area:
+            reasons.append(f"exposed area {area * 1e4:.1f} cm2 below {params.min_area_factor:.0f} cups")
+        if np.arccos(np.clip(n[2], -1, 1)) > params.max_tilt_rad:
+            reasons.append("top surface too steep")
+        out.append(PartCandidate(i, centroid, n, pick, area, len(pts), labels[i], float(scores[i]),
+                                 not reasons, reasons))
+    out.sort(key=lambda c: (not c.pickable, -c.exposed_area_m2))
+    return out
+
+
+def _plane_normal(pts: np.ndarray) -> np.ndarray:
+    c = pts - pts.mean(axis=0)
+    _, _, vt = np.linalg.svd(c, full_matrices=False)
+    return vt[2]
+
+
+def _plane_rms(pts: np.ndarray) -> float:
+    c = pts - pts.mean(axis=0)
+    return float(np.sqrt(np.mean((c @ _plane_normal(pts)) ** 2)))
+
+
+def _best_patch(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams
+                ) -> tuple[np.ndarray, float]:
+    """Among patch centres on a small grid around the centroid, the flattest one with full support."""
+    r = params.cup_radius_m
+    best, best_rms = centroid, np.inf
+    xy = pts[:, :2]
+    for dx in (-1.5 * r, 0.0, 1.5 * r):
+        for dy in (-1.5 * r, 0.0, 1.5 * r):
+            c = centroid[:2] + (dx, dy)
+            sel = np.linalg.norm(xy - c, axis=1) < r
+            if sel.sum() < 15:
+                continue
+            # the patch must be covered all round (not hanging over an edge)
+            ang = np.arctan2(*(xy[sel] - c).T[::-1])
+            if len(np.unique(np.floor((ang + np.pi) / (np.pi / 4)))) < 7:
+                continue
+            rms = _plane_rms(pts[sel]) + 0.1 * np.hypot(dx, dy) * 0.01  # prefer the centre on ties
+            if rms < best_rms:
+                best_rms = rms
+                best = np.array([c[0], c[1], float(np.median(pts[sel, 2]))])
+    return best, best_rms

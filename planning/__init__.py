@@ -1,0 +1,1 @@
+"""Motion: collision model, planner, time parametrisation, cleaning paths."""

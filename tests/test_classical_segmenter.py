@@ -1,0 +1,92 @@
+"""The classical segmenter on synthetic depth scenes with known ground truth."""
+import numpy as np
+
+from drivers.types import CameraIntrinsics, DepthFrame, Pose
+from perception.classical import ClassicalSegmenter
+from perception.localize import Region, localize_parts
+
+K = CameraIntrinsics(320, 256, 400.0, 400.0, 160.0, 128.0)
+CAM = Pose.from_xyz_rpy(0, 0, 1.0, np.pi, 0, 0)  # looking straight down from 1 m
+
+
+def scene(boxes, noise=0.0, seed=0):
+    """Depth image of a floor at z=0 seen from 1 m, with axis-aligned slabs (x0,y0,x1,y1,top_z)."""
+    h, w = K.height, K.width
+    uu, vv = np.meshgrid(np.arange(w), np.arange(h))
+    # camera looks down: world x = (u-cx)*z/fx, world y = -(v-cy)*z/fy (rpy pi about x flips y)
+    depth = np.ones((h, w), np.float32)
+    grey = np.full((h, w), 90, np.uint8)
+    truth = []
+    for i, (x0, y0, x1, y1, top) in enumerate(boxes):
+        z = 1.0 - top
+        x = (uu - K.cx) * z / K.fx
+        y = -(vv - K.cy) * z / K.fy
+        m = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1) & (z < depth)
+        depth[m] = z
+        grey[m] = 150 + 20 * i
+        truth.append(m)
+    # visible ground truth: later boxes occlude earlier ones
+    vis = []
+    for i, m in enumerate(truth):
+        v = m.copy()
+        for m2 in truth[i + 1:]:
+            v &= ~m2
+        vis.append(v)
+    rng = np.random.default_rng(seed)
+    depth = depth + rng.normal(0, noise, depth.shape).astype(np.float32)
+    return grey, depth, vis
+
+
+def iou(a, b):
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+def best_ious(instances, truth):
+    return [max((iou(inst.mask, t) for inst in instances), default=0.0) for t in truth]
+
+
+def test_separate_parts_found():
+    grey, depth, truth = scene([(-0.2, -0.1, -0.05, 0.05, 0.01), (0.05, -0.1, 0.2, 0.05, 0.01)])
+    inst = ClassicalSegmenter().segment(grey, depth)
+    assert len(inst) == 2
+    assert min(best_ious(inst, truth)) > 0.85
+
+
+def test_overlapping_parts_split_by_depth_step():
+    # second slab lies on top of the first, overlapping it
+    grey, depth, truth = scene([(-0.15, -0.1, 0.05, 0.05, 0.01), (0.0, -0.05, 0.15, 0.1, 0.02)], noise=0.0005)
+    inst = ClassicalSegmenter().segment(grey, depth)
+    assert len(inst) == 2
+    assert min(best_ious(inst, truth)) > 0.8
+
+
+def test_touching_parts_same_height_split():
+    grey, depth, truth = scene([(-0.15, -0.08, 0.0, 0.08, 0.01), (0.0, -0.03, 0.15, 0.03, 0.01)])
+    inst = ClassicalSegmenter().segment(grey, depth)
+    assert len(inst) == 2
+    assert min(best_ious(inst, truth)) > 0.75
+
+
+def test_empty_bin_gives_nothing():
+    grey, depth, _ = scene([], noise=0.0005)
+    assert ClassicalSegmenter().segment(grey, depth) == []
+
+
+def test_localize_orders_by_area_and_flags_outside_bin():
+    grey, depth, truth = scene([(-0.2, -0.1, -0.1, 0.0, 0.01), (0.0, -0.1, 0.2, 0.08, 0.01)])
+    frame = DepthFrame(grey, depth, K, CAM)
+    inst = ClassicalSegmenter().segment(grey, depth)
+    cands = localize_parts(frame, [i.mask for i in inst], bin_region=Region((-0.25, -0.15, -0.01), (0.25, 0.15, 0.2)),
+                           floor_z=0.0)
+    assert len(cands) == 2 and all(c.pickable for c in cands)
+    assert cands[0].exposed_area_m2 > cands[1].exposed_area_m2
+    # the large slab is 0.2 x 0.18 m
+    assert abs(cands[0].exposed_area_m2 - 0.036) < 0.004
+    assert abs(cands[0].centroid[2] - 0.01) < 0.003
+    assert cands[0].normal[2] > 0.99
+    # a bin region that excludes the big one
+    cands = localize_parts(frame, [i.mask for i in inst], bin_region=Region((-0.25, -0.15, -0.01), (0.0, 0.15, 0.2)))
+    by_x = sorted(cands, key=lambda c: c.centroid[0])
+    assert by_x[0].pickable and not by_x[1].pickable
+    assert "outside the bin walls" in by_x[1].reasons
+    assert not cands[-1].pickable  # unpickable ones sort last
