@@ -1,0 +1,120 @@
+"""Simulated wrist force/torque sensor (ATI Gamma-like) on the arm's `ft_joint`.
+
+The physical signal is pybullet's joint reaction at the fixed joint between flange and sensor
+body (`enableJointForceTorqueSensor`). Nothing is subtracted: the tool's weight, a held part's
+weight (with its powder) and inertial loads are in the reading, as on a real sensor.
+
+Sign convention (tool frame, +z out of the flange): the reading is the load the tool puts on the
+sensor, i.e. minus pybullet's reaction on the child. A hanging tool reads +m*g along the axis
+that points down; pressing the cup onto a surface makes Fz go negative.
+
+Signal chain per physics step: reaction -> first-order low-pass (the sensor's own filter) ->
++ slow bias drift (Gaussian random walk) + white Gaussian noise -> buffered with its stamp.
+`tare()` stores the current mean as the zero. Faults (world.faults): `ft_dropout` (True: no new
+samples; `wrench()` raises DeviceTimeout once the latest sample is older than 50 ms),
+`ft_offset` (6-vector added, e.g. a knocked sensor).
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+import pybullet as p
+from pydantic import Field
+
+from drivers.errors import DeviceTimeout
+from drivers.interfaces import DeviceOptions, ForceTorque
+from drivers.types import Wrench
+
+from ..world import SimWorld, world_from_resources
+
+
+class WristSensor:
+    """The sensor model, shared by the F/T adapter and the arm's force loops (one per world)."""
+
+    BUFFER_S = 2.0
+
+    def __init__(self, world: SimWorld):
+        self.world = world
+        n = world.config.noise
+        self.rng = world.child_rng("ft")
+        self.sigma = np.array([n.ft_force_sigma] * 3 + [n.ft_torque_sigma] * 3)
+        self.walk = np.array([n.ft_bias_walk_force] * 3 + [n.ft_bias_walk_torque] * 3)
+        self.alpha = 1.0 - math.exp(-2 * math.pi * n.ft_filter_hz * world.dt_phys)
+        self.bias = np.zeros(6)
+        self.filtered: np.ndarray | None = None
+        self.latest = np.zeros(6)  # noisy sample, untared
+        self.latest_stamp = -1.0
+        self.buffer: deque[tuple[float, np.ndarray]] = deque(
+            maxlen=int(self.BUFFER_S * world.physics_hz))
+        world.add_monitor(self._sample)
+
+    def true_wrench(self) -> np.ndarray:
+        """Noise-free load on the sensor, tool frame (ground truth, for tests and the arm's
+        safety monitor)."""
+        raw = p.getJointState(self.world.arm_body, self.world.ft_joint,
+                              physicsClientId=self.world.client)[2]
+        return -np.asarray(raw, dtype=float)
+
+    def _sample(self, world: SimWorld, dt: float) -> None:
+        x = self.true_wrench()
+        self.filtered = x if self.filtered is None else self.filtered + self.alpha * (x - self.filtered)
+        self.bias += self.walk * math.sqrt(dt) * self.rng.standard_normal(6)
+        noisy = self.filtered + self.bias + self.sigma * self.rng.standard_normal(6)
+        offset = world.faults.get("ft_offset")
+        if offset is not None:
+            noisy = noisy + np.asarray(offset, dtype=float)
+        if world.faults.get("ft_dropout"):
+            return
+        self.latest = noisy
+        self.latest_stamp = world.time
+        self.buffer.append((world.time, noisy))
+
+    def world_force(self, sample: np.ndarray) -> np.ndarray:
+        """A sample's force rotated into the world frame (using the measured flange pose)."""
+        R = self.world.tcp_pose()[:3, :3]
+        return R @ sample[:3]
+
+
+def wrist_sensor(world: SimWorld) -> WristSensor:
+    sensor = getattr(world, "_wrist_sensor", None)
+    if sensor is None:
+        sensor = WristSensor(world)
+        world._wrist_sensor = sensor
+    return sensor
+
+
+class SimForceTorque(ForceTorque):
+    """`sim.ft`: the wrist sensor as the ForceTorque interface (tared samples, tool frame)."""
+
+    class Options(DeviceOptions):
+        tare_samples: int = Field(25, ge=1, le=1000)  # samples averaged by tare()
+        max_age_s: float = Field(0.05, gt=0)  # older latest sample = sensor timeout
+
+    def __init__(self, name: str, options: "SimForceTorque.Options", resources):
+        super().__init__(name)
+        self.options = options
+        self.world = world_from_resources(resources)
+        self.sensor = wrist_sensor(self.world)
+        self.zero = np.zeros(6)
+
+    def connect(self) -> None:
+        self.connected = True
+
+    def _check(self) -> None:
+        if self.world.time - self.sensor.latest_stamp > self.options.max_age_s:
+            raise DeviceTimeout(f"no F/T sample for {self.world.time - self.sensor.latest_stamp:.3f} s",
+                                device=self.name)
+
+    def wrench(self) -> Wrench:
+        self._check()
+        return Wrench.from_array(self.sensor.latest - self.zero, stamp=self.sensor.latest_stamp)
+
+    def samples_since(self, t: float) -> list[Wrench]:
+        return [Wrench.from_array(s - self.zero, stamp=ts) for ts, s in self.sensor.buffer if ts > t]
+
+    def tare(self) -> None:
+        self._check()
+        recent = list(self.sensor.buffer)[-self.options.tare_samples:]
+        self.zero = np.mean([s for _, s in recent], axis=0)

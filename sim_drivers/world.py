@@ -1,0 +1,269 @@
+"""The one pybullet world every simulated device of a cell lives on.
+
+- One `p.DIRECT` client (never GUI), gravity, a fixed physics step of 1/physics_hz.
+- Registered with the `SimClock` (`clock.add_stepper(world.step)`): each executive tick advances
+  physics by the tick period. Sub-steps are counted against simulated time, so a tick period that
+  is not a multiple of the physics step (50 Hz ticks on 240 Hz physics) does not drift.
+- Per-substep controllers (`add_controller(fn)`, fn(world, dt_phys)) run BEFORE every
+  `p.stepSimulation`: guarded moves, force control, bellows spring, suction hold checks, powder
+  removal. Monitors (`add_monitor`) run AFTER it: sensor sampling (F/T), safety checks.
+- `world.rng` is the only source of randomness; devices take child generators from it
+  (`world.child_rng(name)`) so a seed repeats a run exactly.
+- `world.faults` is a plain dict tests and fault campaigns write to; devices read their keys
+  (documented in docs/simcell.md).
+
+Adapters obtain the world with `world_from_resources(resources)`, which is
+`resources.shared("sim_world", lambda: SimWorld(...))` on the cell config's `world` section.
+The scene (table, bins, stations, parts) is built by `sim_drivers.scene.build_scene(world, scene)`
+when that module exists; its return value is `world.scene`.
+"""
+from __future__ import annotations
+
+import importlib
+import math
+import zlib
+from typing import Any, Callable
+
+import numpy as np
+import pybullet as p
+
+from .robots import Kinematics, chain, transform
+from .robots.urdf import (GripperToolGeometry, SuctionToolGeometry, gripper_tcp_offset,
+                          suction_tcp_offset, urdf_path)
+from .world_config import GripperTool, SuctionTool, WorldConfig
+
+Controller = Callable[["SimWorld", float], None]
+
+
+def tool_geometry(tool: SuctionTool | GripperTool) -> SuctionToolGeometry | GripperToolGeometry:
+    if isinstance(tool, SuctionTool):
+        return SuctionToolGeometry(tube_length=tool.tube_length_mm / 1000.0,
+                                   cup_radius=tool.cup_diameter_mm / 2000.0,
+                                   bellows_stroke=tool.bellows_stroke_mm / 1000.0)
+    return GripperToolGeometry(stroke=tool.stroke_mm / 1000.0,
+                               finger_friction=tool.finger_friction)
+
+
+class SimWorld:
+    """pybullet world with one arm (+ tool) and whatever the scene adds."""
+
+    def __init__(self, config: WorldConfig | dict | None, clock: Any, seed: int = 0):
+        if not isinstance(config, WorldConfig):
+            config = WorldConfig.model_validate(config or {})
+        self.config = config
+        self.clock = clock
+        self.seed = int(seed)
+        self.rng = np.random.default_rng(self.seed)
+        self.physics_hz = float(config.physics_hz)
+        self.dt_phys = 1.0 / self.physics_hz
+        self.time = 0.0
+        self.substeps = 0
+        self.faults: dict[str, Any] = {}
+        self.bodies: dict[str, int] = {}
+        self.attached: dict[int, int] = {}  # held body id -> constraint id (suction/gripper)
+        self.safety: Any = None  # the cell's safety section, set by the arm adapter
+        self._controllers: list[Controller] = []
+        self._monitors: list[Controller] = []
+        self._closed = False
+
+        self.client = p.connect(p.DIRECT)
+        cid = self.client
+        p.resetSimulation(physicsClientId=cid)
+        p.setGravity(0, 0, config.gravity, physicsClientId=cid)
+        p.setPhysicsEngineParameter(fixedTimeStep=self.dt_phys, numSubSteps=0,
+                                    numSolverIterations=config.solver_iterations,
+                                    deterministicOverlappingPairs=1, physicsClientId=cid)
+        floor = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid)
+        self.bodies["floor"] = p.createMultiBody(0, floor, basePosition=(0, 0, config.floor_z),
+                                                 physicsClientId=cid)
+        self._load_arm()
+        self.scene = self._build_scene()
+        if clock is not None:
+            clock.add_stepper(self.step)
+
+    # --- construction -------------------------------------------------------------------------
+    def _load_arm(self) -> None:
+        arm = self.config.arm
+        self.arm_model = arm.model
+        self.spec = chain(arm.model)
+        self.tool_config = arm.tool
+        self.tool_geometry = tool_geometry(arm.tool)
+        path = urdf_path(arm.model, self.tool_geometry)
+        base_q = p.getQuaternionFromEuler([math.radians(a) for a in arm.base.rpy_deg])
+        self.base_matrix = transform(arm.base.position,
+                                     [math.radians(a) for a in arm.base.rpy_deg])
+        self.arm_body = p.loadURDF(str(path), basePosition=arm.base.position,
+                                   baseOrientation=base_q, useFixedBase=True,
+                                   flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=self.client)
+        self.bodies["arm"] = self.arm_body
+        self.joint_ids: dict[str, int] = {}
+        self.link_ids: dict[str, int] = {}
+        for j in range(p.getNumJoints(self.arm_body, physicsClientId=self.client)):
+            info = p.getJointInfo(self.arm_body, j, physicsClientId=self.client)
+            self.joint_ids[info[1].decode()] = j
+            self.link_ids[info[12].decode()] = j
+        self.arm_joints = [self.joint_ids[j.name] for j in self.spec.joints]
+        self.tool_link = self.link_ids["tcp"]
+        self.ft_joint = self.joint_ids["ft_joint"]
+        p.enableJointForceTorqueSensor(self.arm_body, self.ft_joint, True,
+                                       physicsClientId=self.client)
+        if isinstance(self.tool_geometry, SuctionToolGeometry):
+            tcp_offset = suction_tcp_offset(self.tool_geometry)
+            self.cup_joint = self.joint_ids["cup_joint"]
+            self.cup_link = self.link_ids["cup"]
+            # the bellows is a spring applied by torque each step: free the default motor
+            p.setJointMotorControl2(self.arm_body, self.cup_joint, p.VELOCITY_CONTROL, force=0,
+                                    physicsClientId=self.client)
+            self.add_controller(self._bellows)
+        else:
+            tcp_offset = gripper_tcp_offset(self.tool_geometry)
+            self.cup_joint = None
+            self.cup_link = None
+        self.tool_matrix = transform((0.0, 0.0, tcp_offset))
+        self.kinematics = Kinematics(arm.model, tool=self.tool_matrix, base=self.base_matrix)
+        home = (np.radians(arm.home_deg) if arm.home_deg is not None
+                else np.asarray(self.spec.home, dtype=float))
+        self.home = home
+        for jid, q in zip(self.arm_joints, home):
+            p.resetJointState(self.arm_body, jid, float(q), physicsClientId=self.client)
+        # hold the home pose until an arm adapter takes over
+        self.set_joint_targets(home, np.zeros(6))
+
+    def _bellows(self, world: "SimWorld", dt: float) -> None:
+        """Suction-cup bellows: a linear spring-damper along the cup axis (rest = extended)."""
+        tool = self.tool_config
+        q, qd = p.getJointState(self.arm_body, self.cup_joint, physicsClientId=self.client)[:2]
+        force = -tool.bellows_stiffness * q - tool.bellows_damping * qd
+        p.setJointMotorControl2(self.arm_body, self.cup_joint, p.TORQUE_CONTROL, force=force,
+                                physicsClientId=self.client)
+
+    def bellows_compression(self) -> float:
+        """How far (m) the cup is pushed in (0 = free)."""
+        if self.cup_joint is None:
+            return 0.0
+        return -p.getJointState(self.arm_body, self.cup_joint, physicsClientId=self.client)[0]
+
+    def set_joint_targets(self, q: np.ndarray, qd: np.ndarray) -> None:
+        arm = self.config.arm
+        p.setJointMotorControlArray(
+            self.arm_body, self.arm_joints, p.POSITION_CONTROL,
+            targetPositions=[float(v) for v in q], targetVelocities=[float(v) for v in qd],
+            forces=[j.effort for j in self.spec.joints],
+            positionGains=[arm.position_gain] * 6, velocityGains=[arm.velocity_gain] * 6,
+            physicsClientId=self.client)
+
+    def _build_scene(self) -> Any:
+        try:
+            scene_mod = importlib.import_module("sim_drivers.scene")
+        except ModuleNotFoundError as e:
+            if e.name not in ("sim_drivers.scene",):
+                raise  # the scene exists but one of its own imports is missing: say so
+            return None
+        return scene_mod.build_scene(self, dict(self.config.scene))
+
+    # --- randomness ---------------------------------------------------------------------------
+    def child_rng(self, name: str) -> np.random.Generator:
+        """A generator for one device, derived from the world seed and the device name only, so
+        adding a device does not shift the random streams of the others."""
+        return np.random.default_rng([self.seed, zlib.crc32(name.encode())])
+
+    # --- stepping -----------------------------------------------------------------------------
+    def add_controller(self, fn: Controller) -> None:
+        """fn(world, dt_phys) runs before every physics sub-step."""
+        self._controllers.append(fn)
+
+    def add_monitor(self, fn: Controller) -> None:
+        """fn(world, dt_phys) runs after every physics sub-step (sensor sampling, safety)."""
+        self._monitors.append(fn)
+
+    def remove_controller(self, fn: Controller) -> None:
+        if fn in self._controllers:
+            self._controllers.remove(fn)
+        if fn in self._monitors:
+            self._monitors.remove(fn)
+
+    def step(self, dt: float) -> None:
+        """Advance by dt (s): as many physics sub-steps as keep world.time on the clock."""
+        target = self.time + dt if self.clock is None else self.clock.now() + dt
+        n = int(round((target - self.time) * self.physics_hz))
+        for _ in range(max(n, 0)):
+            self.substep()
+
+    def substep(self) -> None:
+        dt = self.dt_phys
+        for fn in list(self._controllers):
+            fn(self, dt)
+        p.stepSimulation(physicsClientId=self.client)
+        self.substeps += 1
+        self.time = self.substeps * dt
+        for fn in list(self._monitors):
+            fn(self, dt)
+
+    # --- queries ------------------------------------------------------------------------------
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
+        states = p.getJointStates(self.arm_body, self.arm_joints, physicsClientId=self.client)
+        return (np.array([s[0] for s in states]), np.array([s[1] for s in states]))
+
+    def link_pose(self, link: int) -> np.ndarray:
+        ls = p.getLinkState(self.arm_body, link, computeForwardKinematics=True,
+                            physicsClientId=self.client)
+        m = np.eye(4)
+        m[:3, :3] = np.array(p.getMatrixFromQuaternion(ls[5])).reshape(3, 3)
+        m[:3, 3] = ls[4]
+        return m
+
+    def tcp_pose(self) -> np.ndarray:
+        """Measured TCP (4x4, world) from the actual joint positions (rigid tool)."""
+        q, _ = self.joint_state()
+        return self.kinematics.fk(q)
+
+    def contact_force(self) -> float:
+        """Total normal contact force (N) on the arm + tool and on anything it holds, from
+        bodies other than those (what a robot's collision detection would feel)."""
+        total = 0.0
+        for c in p.getContactPoints(bodyA=self.arm_body, physicsClientId=self.client):
+            if c[2] != self.arm_body and c[2] not in self.attached:
+                total += c[9]
+        for held in self.attached:
+            for c in p.getContactPoints(bodyA=held, physicsClientId=self.client):
+                if c[2] != self.arm_body and c[2] not in self.attached:
+                    total += c[9]
+        return total
+
+    def body_mass(self, body: int) -> float:
+        """Total mass (kg) of a body, all links (includes powder mass the scene sets)."""
+        m = p.getDynamicsInfo(body, -1, physicsClientId=self.client)[0]
+        for j in range(p.getNumJoints(body, physicsClientId=self.client)):
+            m += p.getDynamicsInfo(body, j, physicsClientId=self.client)[0]
+        return m
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            try:
+                p.disconnect(self.client)
+            except p.error:
+                pass
+
+
+def _section(obj: Any, key: str) -> Any:
+    if obj is None:
+        return None
+    if isinstance(obj, dict):
+        return obj.get(key)
+    return getattr(obj, key, None)
+
+
+def world_from_resources(resources: Any) -> SimWorld:
+    """The cell's shared world (created on first use from the cell config's `world` section)."""
+    def make() -> SimWorld:
+        cfg = resources.config
+        world_cfg = _section(cfg, "world")
+        if hasattr(world_cfg, "model_dump"):
+            world_cfg = world_cfg.model_dump()
+        seed = _section(cfg, "seed")
+        world = SimWorld(world_cfg or {}, resources.clock,
+                         seed=int(seed if seed is not None else getattr(resources, "seed", 0)))
+        world.safety = _section(cfg, "safety")
+        return world
+    return resources.shared("sim_world", make)
