@@ -27,6 +27,15 @@ ADAPTERS: dict[str, str] = {
     "sim.gripper": "sim_drivers.devices.gripper:SimGripper",
     "sim.tactile": "sim_drivers.devices.tactile:SimTactileSensor",
     "sim.io": "sim_drivers.devices.io:SimDigitalIO",
+    # real devices other than arms (protocols: docs/drivers_devices.md)
+    "modbus.vacuum": "drivers.modbus_vacuum:ModbusVacuum",
+    "robotiq.hande": "drivers.robotiq_hande:RobotiqHandE",
+    "ati.netft": "drivers.ati_ft:NetFTSensor",
+    "ati.can": "drivers.ati_ft:AtiCanSensor",
+    "gelsight.uvc": "drivers.gelsight:GelSightMini",
+    "replay.camera": "drivers.depth_replay:ReplayDepthCamera",
+    "ensenso.nxlib": "drivers.ensenso:EnsensoCamera",
+    "realsense.rs2": "drivers.realsense:RealSenseCamera",
 }
 
 

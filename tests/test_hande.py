@@ -1,0 +1,206 @@
+"""Robotiq Hand-E adapter (Modbus RTU over TCP) against its emulator and a hostile device."""
+from __future__ import annotations
+
+import signal
+import socket
+import threading
+import time
+
+import pytest
+
+from drivers.errors import DeviceFault, DeviceTimeout, InvalidCommand, ProtocolError
+from drivers.robotiq_hande import HandEOptions, RobotiqHandE
+from drivers.types import JobState
+from sim_drivers.emulators.hande_emulator import SimpleGripperBackend, hande_emulator
+
+
+@pytest.fixture(autouse=True)
+def _bounded():
+    def boom(*_):
+        raise TimeoutError("test exceeded its 20 s bound")
+    old = signal.signal(signal.SIGALRM, boom)
+    signal.alarm(20)
+    yield
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, old)
+
+
+def _run(job, timeout=3.0):
+    end = time.monotonic() + timeout
+    while job.poll() is JobState.RUNNING and time.monotonic() < end:
+        time.sleep(0.01)
+    return job.state
+
+
+@pytest.fixture
+def rig():
+    backend = SimpleGripperBackend(object_width=None)
+    emu = hande_emulator(backend, activation_s=0.1).start()
+    g = RobotiqHandE("gripper", HandEOptions(transport="rtu_over_tcp", port=emu.port,
+                                             timeout_s=0.2))
+    g.connect()
+    yield emu, g, backend
+    g.close()
+    emu.stop()
+
+
+def test_activation_and_free_close(rig):
+    emu, g, backend = rig
+    assert g.read_status().gSTA == 3
+    job = g.move_to(0.010, speed=0.15, force=40)
+    assert _run(job) is JobState.SUCCEEDED
+    r = job.result
+    assert not r.object_detected and abs(r.width - 0.010) < 0.0005  # 0-255 counts ~0.2 mm
+    assert abs(backend.state().width - 0.010) < 0.0005
+
+
+def test_grasp_detects_object_and_reports_its_width(rig):
+    emu, g, backend = rig
+    backend.object_width = 0.022
+    job = g.close(speed=0.1, force=80)  # Gripper.close(speed, force) -> Job
+    assert _run(job) is JobState.SUCCEEDED
+    assert job.result.object_detected and abs(job.result.width - 0.022) < 0.0005
+    assert g.read_status().gOBJ == 2  # contact while closing
+    job = g.open()
+    assert _run(job) is JobState.SUCCEEDED and not job.result.object_detected
+
+
+def test_commanded_speed_reaches_the_device(rig):
+    emu, g, backend = rig
+    t0 = time.monotonic()
+    assert _run(g.move_to(0.0, speed=0.02)) is JobState.SUCCEEDED  # slowest: 50 mm / 20 mm/s
+    slow = time.monotonic() - t0
+    assert 2.0 < slow < 3.0
+
+
+def test_cancel_stops_the_fingers(rig):
+    emu, g, backend = rig
+    job = g.move_to(0.0, speed=0.05)
+    time.sleep(0.2)
+    job.cancel()
+    assert job.state is JobState.CANCELLED
+    w = backend.state().width
+    time.sleep(0.1)
+    assert abs(backend.state().width - w) < 1e-6 and 0.02 < w < 0.05
+
+
+def test_status_readable_with_fc03_too(rig):
+    emu, g, backend = rig
+    g.opts.status_function = 3
+    assert g.read_status().gSTA == 3
+
+
+def test_invalid_width_is_refused(rig):
+    _, g, _ = rig
+    with pytest.raises(InvalidCommand):
+        g.move_to(0.07)
+    with pytest.raises(InvalidCommand):
+        g.move_to(0.01, force=500)
+
+
+@pytest.mark.parametrize("code", [8, 14])
+def test_device_fault_code_fails_the_job_and_reactivation_clears_high_faults(rig, code):
+    emu, g, backend = rig
+    emu.faults.fault_code = code
+    job = g.move_to(0.02)
+    assert _run(job) is JobState.FAILED
+    assert isinstance(job.error, DeviceFault) and job.error.code == code
+    assert g.state().fault
+    if code >= 10:
+        g.activate()  # rising edge on rACT clears faults >= 10
+        assert g.read_status().gFLT == 0
+        assert _run(g.move_to(0.02)) is JobState.SUCCEEDED
+
+
+@pytest.mark.parametrize("fault,error", [("silent", DeviceTimeout), ("corrupt", ProtocolError),
+                                         ("delay", DeviceTimeout)])
+def test_link_faults_fail_the_job_within_deadline(rig, fault, error):
+    emu, g, _ = rig
+    job = g.move_to(0.03)
+    if fault == "silent":
+        emu.faults.silent = True
+    elif fault == "corrupt":
+        emu.faults.corrupt = -1
+    else:
+        emu.faults.delay_s = 0.5
+    t0 = time.monotonic()
+    _run(job)
+    assert job.state is JobState.FAILED and isinstance(job.error, error)
+    assert time.monotonic() - t0 < 0.6
+    emu.faults.clear()
+    time.sleep(0.5)
+    assert g.state().width >= 0.0  # reconnected
+
+
+def test_wrong_slave_address_times_out(rig):
+    emu, _, _ = rig
+    g2 = RobotiqHandE("g2", HandEOptions(transport="rtu_over_tcp", port=emu.port, device_id=3,
+                                         timeout_s=0.2, activate_on_connect=False))
+    with pytest.raises(DeviceTimeout):
+        g2.connect()
+    g2.close()
+
+
+def test_activation_timeout_is_typed():
+    emu = hande_emulator(activation_s=10.0).start()
+    try:
+        g = RobotiqHandE("g", HandEOptions(transport="rtu_over_tcp", port=emu.port,
+                                           activation_timeout_s=0.3))
+        with pytest.raises(DeviceTimeout):
+            g.connect()
+        g.close()
+    finally:
+        emu.stop()
+
+
+def test_hostile_rtu_replies():
+    """A 'device' answering with a CRC-less short frame, a wrong byte count or an unknown
+    function code: typed errors, no hang."""
+    replies = iter([b"\x09\x04", b"\x09\x04\x10\x00\x00", b"\x09\x44\x00\x00\x00",
+                    b"\x09\x84\x03"])  # last: exception frame with a broken CRC
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    sock.listen(1)
+    port = sock.getsockname()[1]
+    stop = threading.Event()
+
+    def serve():
+        sock.settimeout(2)
+        try:
+            conn, _ = sock.accept()
+        except OSError:
+            return
+        conn.settimeout(0.1)
+        while not stop.is_set():
+            try:
+                data = conn.recv(256)
+                if data:
+                    conn.sendall(next(replies, b"\x00"))
+                    continue
+            except socket.timeout:
+                continue
+            except OSError:
+                pass
+            conn.close()  # the adapter hung up after an error: take its reconnect
+            try:
+                conn, _ = sock.accept()
+                conn.settimeout(0.1)
+            except OSError:
+                return
+        conn.close()
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    try:
+        g = RobotiqHandE("g", HandEOptions(transport="rtu_over_tcp", port=port, timeout_s=0.15,
+                                           activate_on_connect=False))
+        g.link.connect()
+        for _ in range(4):
+            t0 = time.monotonic()
+            with pytest.raises((ProtocolError, DeviceTimeout)):
+                g.read_status()
+            assert time.monotonic() - t0 < 0.5
+    finally:
+        stop.set()
+        sock.close()
+        th.join(3)
