@@ -1,0 +1,397 @@
+"""`DensoArm(Arm)`: a Denso RC8 arm (VS060 in chapter 3) over our own b-CAP client.
+
+Session as in DENSO's samples (ShoheiKobata/orin_bcap_python_samples `04_00_Move.py`):
+Service_Start, Controller_Connect("", provider, machine, ""), Controller_GetRobot(h, "Arm"),
+Robot_Execute TakeArm, Motor [1, 0], ExtSpeed; Robot_Move comp 1 (PTP) / 2 (linear); CurPos and
+CurJnt for state; Motor [0, 0], GiveArm, Robot_Release, Controller_Disconnect, Service_Stop.
+
+Design:
+- Discrete moves use Robot_Move with option "NEXT" so the call returns at once, and the job polls
+  Robot_Execute "MotionComplete" [-1, 1] (0 moving, 1 stopped; taken from a third-party ROS
+  script, UNVERIFIED against DENSO's manual: `motion_complete_cmd`/`motion_complete_arg`).
+  With `move_next: false` the Move call blocks and the controller's S_EXECUTING keep-alives are
+  read until the final reply (in a worker thread, so `poll()` still never blocks).
+- Trajectories stream through slave mode (slvChangeMode 0x202 = mode 2 J-type, slvMove every
+  8 ms, slvChangeMode 0), per `05_00_slvMove.py` and denso_robot_ros.
+- Guarded moves also stream in slave mode, stepping the set-point along the direction each cycle
+  and stopping on the force read from an attached `ForceTorque` device (`attach_force_sensor`):
+  the RC8 has no force input of its own in our cell. `force_path` is not offered on this arm
+  (InvalidCommand): the decaking brushing in chapter 3 is position-controlled.
+- IK/FK are asked of the controller (Robot_Execute "P2J"/"J2P"; command names UNVERIFIED,
+  configurable), so the adapter carries no kinematic model that could disagree with the robot.
+- Errors: negative HRESULT -> DeviceFault/InvalidCommand carrying the code; timeouts ->
+  DeviceTimeout; malformed replies -> ProtocolError; after either the link is reopened on the
+  next call (`reconnect: true`): a fresh TCP session, TakeArm and Motor again.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from typing import Sequence
+
+import numpy as np
+
+from drivers.errors import (DeviceFault, DeviceTimeout, Disconnected, DriverError,
+                            InvalidCommand, ProtectiveStop)
+from drivers.interfaces import Arm, DeviceOptions, ForceTorque
+from drivers.job import FailedJob, Job
+from drivers.types import ArmState, ContactResult, JointTrajectory, Pose
+
+from . import bcap
+from .poses import deg_to_joints, format_pose, joints_to_deg, p_to_pose, pose_to_p
+
+
+class DensoOptions(DeviceOptions):
+    host: str = "192.168.0.1"
+    port: int = bcap.DEFAULT_PORT
+    timeout_s: float = 1.0            # per reply
+    exec_timeout_s: float = 120.0     # whole call incl. S_EXECUTING (blocking moves)
+    provider: str = "CaoProv.DENSO.VRC"   # "CaoProv.DENSO.VRC9" on an RC9
+    machine: str = "localhost"
+    robot_name: str = "Arm"
+    take_arm: list[int] = [0, 0]      # samples send [0, 0]; the ROS driver [arm_group, 1]
+    handle_vt: str = "I4"             # "UI4" as the ROS driver does (unverified which is needed)
+    euler: str = "xyz"
+    base_position: list[float] = [0.0, 0.0, 0.0]   # robot base in the world (m)
+    base_rpy_deg: list[float] = [0.0, 0.0, 0.0]
+    max_joint_speed: float = 3.0      # rad/s at ExtSpeed 100 % (VS060 datasheet not checked)
+    max_linear_speed: float = 1.0     # m/s at ExtSpeed 100 %
+    accel_percent: float = 50.0
+    move_next: bool = True
+    motion_complete_cmd: str = "MotionComplete"
+    motion_complete_arg: list[int] = [-1, 1]
+    p2j_cmd: str = "P2J"
+    j2p_cmd: str = "J2P"
+    slave_mode: int = 0x202
+    slave_cycle_s: float = 0.008
+    joint_lower_deg: list[float] = [-170, -120, 19, -270, -120, -360]   # placeholders for VS060,
+    joint_upper_deg: list[float] = [170, 120, 160, 270, 120, 360]        # check the datasheet
+    reconnect: bool = True
+    max_contact_force: float = 150.0
+
+
+def _rpy_pose(xyz: Sequence[float], rpy_deg: Sequence[float]) -> Pose:
+    return Pose.from_xyz_rpy(*xyz, *(math.radians(a) for a in rpy_deg))
+
+
+class DensoArm(Arm):
+    Options = DensoOptions
+
+    def __init__(self, name: str, options: DensoOptions | None = None, resources=None):
+        super().__init__(name)
+        self.opt = options or DensoOptions()
+        self.resources = resources
+        self.base = _rpy_pose(self.opt.base_position, self.opt.base_rpy_deg)
+        self.client: bcap.BCAPClient | None = None
+        self._h_ctrl = None
+        self._h_robot = None
+        self._io = threading.RLock()   # one b-CAP request at a time, across threads
+        self._job: Job | None = None
+        self._streaming = threading.Event()
+        self._force: ForceTorque | None = None
+        self._last_q = np.zeros(6)
+        self._last_stamp = 0.0
+
+    # --- lifecycle -------------------------------------------------------------------------
+    def _handle(self, h):
+        if self.opt.handle_vt.upper() == "UI4" and isinstance(h, int):
+            return bcap.Variant(bcap.VT_UI4, h & 0xFFFFFFFF)
+        return h
+
+    def connect(self) -> None:
+        with self._io:
+            self.client = bcap.BCAPClient(self.opt.host, self.opt.port, self.opt.timeout_s,
+                                          self.opt.exec_timeout_s, device=self.name)
+            self.client.connect()
+            c = self.client
+            c.service_start("")
+            self._h_ctrl = self._handle(c.controller_connect("", self.opt.provider,
+                                                             self.opt.machine, ""))
+            self._h_robot = self._handle(c.controller_getrobot(self._h_ctrl,
+                                                               self.opt.robot_name, ""))
+            c.robot_execute(self._h_robot, "TakeArm", list(self.opt.take_arm))
+            c.robot_execute(self._h_robot, "Motor", [1, 0])
+            self.connected = True
+
+    def _ensure(self) -> bcap.BCAPClient:
+        if self.client is None or not self.client.connected:
+            if not self.opt.reconnect or self.client is None:
+                raise Disconnected("b-CAP link is closed", device=self.name)
+            self.connect()
+        return self.client  # type: ignore[return-value]
+
+    def _exec(self, command: str, param=None, timeout: float | None = None):
+        with self._io:
+            return self._ensure().robot_execute(self._h_robot, command, param, timeout)
+
+    def close(self) -> None:
+        self._streaming.clear()
+        if self.client is not None and self.client.connected:
+            for fn in (lambda: self.client.robot_halt(self._h_robot, ""),
+                       lambda: self.client.robot_execute(self._h_robot, "Motor", [0, 0]),
+                       lambda: self.client.robot_execute(self._h_robot, "GiveArm", None),
+                       lambda: self.client.robot_release(self._h_robot),
+                       lambda: self.client.controller_disconnect(self._h_ctrl),
+                       lambda: self.client.service_stop()):
+                try:
+                    with self._io:
+                        fn()
+                except DriverError:
+                    break  # the link is gone; the controller releases the arm on disconnect
+        if self.client is not None:
+            self.client.close()
+        self.connected = False
+
+    # --- state and kinematics ----------------------------------------------------------------
+    def state(self) -> ArmState:
+        p = self._exec("CurPos")
+        j = self._exec("CurJnt")
+        if not isinstance(p, list) or len(p) < 6 or not isinstance(j, list) or len(j) < 6:
+            raise bcap.ProtocolError("CurPos/CurJnt reply is not a list of 6+ values",
+                                     device=self.name)
+        now = time.monotonic()
+        q = deg_to_joints(j)
+        dt = now - self._last_stamp
+        qd = (q - self._last_q) / dt if 0 < dt < 1.0 else np.zeros(6)
+        self._last_q, self._last_stamp = q, now
+        pose = self.base @ p_to_pose(p, self.opt.euler)
+        return ArmState(pose, tuple(q), tuple(qd), 0.0, False, now)
+
+    def forward_kinematics(self, q: Sequence[float]) -> Pose:
+        p = self._exec(self.opt.j2p_cmd, joints_to_deg(q))
+        return self.base @ p_to_pose(p, self.opt.euler)
+
+    def inverse_kinematics(self, pose: Pose, seed: Sequence[float] | None = None
+                           ) -> np.ndarray | None:
+        p = pose_to_p(self.base.inverse() @ pose, self.opt.euler) + [-1.0]
+        try:
+            j = self._exec(self.opt.p2j_cmd, p)
+        except DeviceFault:
+            return None
+        return deg_to_joints(j)
+
+    def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        return (np.radians(self.opt.joint_lower_deg), np.radians(self.opt.joint_upper_deg))
+
+    def joint_speed_limits(self) -> np.ndarray:
+        return np.full(6, self.opt.max_joint_speed)
+
+    # --- motions ---------------------------------------------------------------------------
+    def _percent(self, speed: float, vmax: float) -> float:
+        return float(min(100.0, max(1.0, 100.0 * speed / vmax)))
+
+    def _move(self, description: str, comp: int, pose_str: str, percent: float) -> Job:
+        if self._job is not None and not self._job.done:
+            self._job.cancel()
+        job = _DensoMoveJob(self, description)
+        try:
+            self._exec("ExtSpeed", [percent, self.opt.accel_percent, self.opt.accel_percent])
+            if self.opt.move_next:
+                with self._io:
+                    self._ensure().robot_move(self._h_robot, comp, pose_str, "NEXT")
+            else:
+                job.start_blocking(comp, pose_str)
+        except DriverError as e:
+            job.fail(e)
+        self._job = job
+        return job
+
+    def move_joints(self, q: Sequence[float], speed: float, accel: float) -> Job:
+        lo, hi = self.joint_limits()
+        qa = np.asarray(q, dtype=float)
+        if np.any(qa < lo) or np.any(qa > hi):
+            return FailedJob("move_joints", InvalidCommand(
+                f"joint target {np.round(qa, 3).tolist()} outside the limits"), self.name)
+        return self._move("move_joints", 1, format_pose("J", joints_to_deg(qa)),
+                          self._percent(speed, self.opt.max_joint_speed))
+
+    def move_linear(self, pose: Pose, speed: float, accel: float) -> Job:
+        p = pose_to_p(self.base.inverse() @ pose, self.opt.euler)
+        return self._move("move_linear", 2, format_pose("P", p, -1),
+                          self._percent(speed, self.opt.max_linear_speed))
+
+    def execute_trajectory(self, trajectory: JointTrajectory) -> Job:
+        lo, hi = self.joint_limits()
+        pos = np.asarray(trajectory.positions, dtype=float)
+        if np.any(pos < lo) or np.any(pos > hi):
+            return FailedJob("execute_trajectory", InvalidCommand(
+                "trajectory breaks a joint limit"), self.name)
+
+        def setpoints():
+            t = 0.0
+            while t < trajectory.duration:
+                t += self.opt.slave_cycle_s
+                yield joints_to_deg(trajectory.sample(t)), None
+
+        return self._stream("execute_trajectory", setpoints(), joint_mode=True)
+
+    def attach_force_sensor(self, ft: ForceTorque) -> None:
+        """The F/T device whose readings stop a guarded move (world-frame force expected)."""
+        self._force = ft
+
+    def guarded_move(self, direction: Sequence[float], speed: float, max_distance: float,
+                     force_threshold: float) -> Job:
+        if self._force is None:
+            return FailedJob("guarded_move", InvalidCommand(
+                "guarded_move on the Denso arm needs a force sensor: call "
+                "attach_force_sensor(ft) (the RC8 has no force input in this cell)"), self.name)
+        d = np.asarray(direction, dtype=float)
+        if np.linalg.norm(d) < 1e-9:
+            return FailedJob("guarded_move", InvalidCommand("zero direction"), self.name)
+        d = d / np.linalg.norm(d)
+        start = self.state().tcp_pose
+        ft = self._force
+        result: dict = {}
+
+        def setpoints():
+            s = 0.0
+            while s < max_distance:
+                w = ft.wrench()
+                f_along = -float(np.dot(w.force, d))
+                if f_along > self.opt.max_contact_force:
+                    raise ProtectiveStop(f"contact force {f_along:.0f} N above the limit")
+                if f_along >= force_threshold:
+                    result["contact"] = (True, w, s)
+                    return
+                s = min(max_distance, s + speed * self.opt.slave_cycle_s)
+                target = self.base.inverse() @ start.translated(*(d * s))
+                yield pose_to_p(target, self.opt.euler) + [-1.0], s
+            result["contact"] = (False, ft.wrench(), s)
+
+        def finish() -> ContactResult:
+            contact, w, s = result.get("contact", (False, ft.wrench(), 0.0))
+            return ContactResult(contact, self.state().tcp_pose, w, s)
+
+        return self._stream("guarded_move", setpoints(), joint_mode=False, finish=finish)
+
+    def force_path(self, waypoints_xy: np.ndarray, normal_force: float, speed: float,
+                   time_limit: float, max_depth: float = 0.02) -> Job:
+        return FailedJob("force_path", InvalidCommand(
+            "force_path is not available on the Denso adapter (no force control on the RC8 "
+            "in this cell); use the UR arm for force-controlled brushing"), self.name)
+
+    def _stream(self, description: str, setpoints, joint_mode: bool, finish=None) -> Job:
+        if self._job is not None and not self._job.done:
+            self._job.cancel()
+        job = _SlaveStreamJob(self, description, setpoints, joint_mode, finish)
+        self._job = job
+        job.start()
+        return job
+
+    def stop(self) -> None:
+        job = self._job
+        if job is not None and not job.done:
+            job.cancel()
+        else:
+            self._halt()
+
+    def _halt(self) -> None:
+        self._streaming.clear()
+        with self._io:
+            c = self._ensure()
+            c.robot_halt(self._h_robot, "")
+
+    def reset_protective_stop(self) -> None:
+        """Re-take the arm and switch the motor on again (after a controller error)."""
+        self._exec("TakeArm", list(self.opt.take_arm))
+        self._exec("Motor", [1, 0])
+
+    def motion_complete(self) -> bool:
+        r = self._exec(self.opt.motion_complete_cmd, list(self.opt.motion_complete_arg))
+        return bool(r)
+
+
+class _DensoMoveJob(Job):
+    """A Robot_Move in progress: polled with MotionComplete (NEXT) or a blocking worker."""
+
+    def __init__(self, arm: DensoArm, description: str):
+        super().__init__(description, on_cancel=self._stop, device=arm.name)
+        self.arm = arm
+        self._worker: threading.Thread | None = None
+
+    def start_blocking(self, comp: int, pose_str: str) -> None:
+        def run():
+            try:
+                with self.arm._io:
+                    self.arm._ensure().robot_move(self.arm._h_robot, comp, pose_str, "")
+                self.succeed(self.arm.state())
+            except DriverError as e:
+                self.fail(e)
+
+        # a blocking Move owns the connection until it ends; cancel uses a second connection
+        self._worker = threading.Thread(target=run, daemon=True, name="denso-move")
+        self._worker.start()
+
+    def update(self) -> None:
+        if self._worker is not None:
+            return  # the worker finishes the job
+        if self.arm.motion_complete():
+            self.succeed(self.arm.state())
+
+    def _stop(self) -> None:
+        if self._worker is not None:
+            # the Move call holds the link; open a short second session to halt the arm
+            o = self.arm.opt
+            c = bcap.BCAPClient(o.host, o.port, o.timeout_s, device=self.arm.name)
+            c.connect()
+            try:
+                c.service_start("")
+                h = c.controller_connect("", o.provider, o.machine, "")
+                r = c.controller_getrobot(h, o.robot_name, "")
+                c.robot_halt(r, "")
+            finally:
+                c.close()
+            self._worker.join(timeout=o.timeout_s * 3)
+            return
+        self.arm._halt()
+        deadline = time.monotonic() + 5.0
+        while not self.arm.motion_complete():
+            if time.monotonic() > deadline:
+                raise DeviceTimeout("arm did not report standstill after halt",
+                                    device=self.arm.name)
+            time.sleep(0.01)
+
+
+class _SlaveStreamJob(Job):
+    """Streams slvMove set-points at the slave cycle from a worker thread."""
+
+    def __init__(self, arm: DensoArm, description: str, setpoints, joint_mode: bool, finish):
+        super().__init__(description, on_cancel=self._stop, device=arm.name)
+        self.arm, self.setpoints, self.joint_mode, self.finish = arm, setpoints, joint_mode, finish
+        self._cancel = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="denso-slave")
+        self.cycles = 0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        a = self.arm
+        mode = a.opt.slave_mode
+        mode = (mode & ~0xF) | (2 if self.joint_mode else 1)
+        try:
+            a._exec("slvChangeMode", mode)
+            try:
+                nxt = time.monotonic()
+                for values, _ in self.setpoints:
+                    if self._cancel.is_set():
+                        return
+                    a._exec("slvMove", list(values))
+                    self.cycles += 1
+                    nxt += a.opt.slave_cycle_s  # mode 2 paces itself; this covers modes 0/1
+                    delay = nxt - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+            finally:
+                a._exec("slvChangeMode", 0)
+            self.succeed(self.finish() if self.finish else a.state())
+        except DriverError as e:
+            self.fail(e)
+
+    def _stop(self) -> None:
+        self._cancel.set()
+        self._thread.join(timeout=2.0)
+        if self._thread.is_alive():
+            raise DeviceTimeout("slave-mode stream did not stop", device=self.arm.name)
+        self.arm._halt()

@@ -1,0 +1,90 @@
+"""Driver of time for hardware-in-the-loop runs.
+
+With real adapters over TCP the executive runs on a `WallClock`; the simulated world behind the
+protocol emulators must then advance in real time on its own. `RealTimeDriver` owns a `SimClock`
+and steps it at `rate_hz` from a thread with an absolute schedule (period errors do not accumulate;
+after an overrun longer than `max_catch_up` periods it drops the missed steps instead of bursting,
+and counts them in `overruns`). Every access to the simulated devices from an emulator thread goes
+through `driver.lock`, which is held while the world steps, so pybullet is never entered twice.
+
+`sim_side_resources(resources)` gives the backing sim devices a `CellResources` whose clock is this
+`SimClock` but whose shared objects (the one pybullet world) are the cell's, so every emulator in a
+HIL cell is backed by the same world advancing in real time.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable
+
+from cell.clock import SimClock
+from drivers.registry import CellResources
+
+SHARED_KEY = "emulators.realtime_driver"
+
+
+class RealTimeDriver:
+    def __init__(self, rate_hz: float = 500.0, clock: SimClock | None = None,
+                 max_catch_up: int = 5):
+        self.period = 1.0 / float(rate_hz)
+        self.clock = clock or SimClock()
+        self.lock = threading.RLock()
+        self.max_catch_up = max_catch_up
+        self.steps = 0
+        self.overruns = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def add_stepper(self, stepper: Callable[[float], None]) -> None:
+        self.clock.add_stepper(stepper)
+
+    def start(self) -> "RealTimeDriver":
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="realtime-driver",
+                                            daemon=True)
+            self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        nxt = time.monotonic()
+        while not self._stop.is_set():
+            nxt += self.period
+            with self.lock:
+                self.clock.advance(self.period)
+                self.steps += 1
+            delay = nxt - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            elif -delay > self.max_catch_up * self.period:
+                self.overruns += 1
+                nxt = time.monotonic()  # drop the missed steps: simulated time lags, no burst
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+
+    def now(self) -> float:
+        return self.clock.now()
+
+
+class SimSideResources(CellResources):
+    """`CellResources` for devices behind emulators: own clock, the parent's shared objects."""
+
+    def __init__(self, parent: CellResources, clock: SimClock):
+        super().__init__(clock, parent.config, parent.seed)
+        self._shared = parent._shared      # one world for the whole cell
+        self._closers = parent._closers    # closed with the cell
+        self.parent = parent
+
+
+def realtime_driver(resources: CellResources, rate_hz: float = 500.0) -> RealTimeDriver:
+    """The cell's one real-time driver (created and started on first use, closed with the cell)."""
+    return resources.shared(SHARED_KEY, lambda: RealTimeDriver(rate_hz).start())
+
+
+def sim_side_resources(resources: CellResources, rate_hz: float = 500.0) -> SimSideResources:
+    drv = realtime_driver(resources, rate_hz)
+    return SimSideResources(resources, drv.clock)
