@@ -44,7 +44,7 @@ class SuctionTool(_Strict):
     tube_length_mm: float = Field(90.0, gt=0)
     bellows_stroke_mm: float = Field(12.0, gt=0)
     bellows_stiffness: float = Field(1500.0, gt=0)  # N/m along the cup axis
-    bellows_damping: float = Field(30.0, ge=0)  # N s/m
+    bellows_damping: float = Field(8.0, ge=0)  # N s/m (explicit per step: keep c*dt/m_cup < 1)
     vacuum: VacuumConfig = VacuumConfig()
 
 

@@ -144,12 +144,31 @@ def transform(xyz: Sequence[float], rpy: Sequence[float] = (0, 0, 0)) -> np.ndar
 
 
 def _axis_rotation(axis: np.ndarray, q: float) -> np.ndarray:
+    c, s = math.cos(q), math.sin(q)
+    if axis[2] == 1.0:
+        return np.array(((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0)))
+    if axis[1] == 1.0:
+        return np.array(((c, 0.0, s), (0.0, 1.0, 0.0), (-s, 0.0, c)))
     x, y, z = axis
     c, s = math.cos(q), math.sin(q)
     C = 1.0 - c
     return np.array([[c + x * x * C, x * y * C - z * s, x * z * C + y * s],
                      [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
                      [z * x * C - y * s, z * y * C + x * s, c + z * z * C]])
+
+
+def rotvec(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle) of a 3x3 rotation matrix (log map), robust near 0 and pi."""
+    c = max(-1.0, min(1.0, (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) / 2.0))
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    angle = math.acos(c)
+    if angle < 1e-6:
+        return 0.5 * w
+    if angle > math.pi - 1e-4:  # near pi: axis from the symmetric part
+        from scipy.spatial.transform import Rotation
+
+        return Rotation.from_matrix(R).as_rotvec()
+    return w * (angle / (2.0 * math.sin(angle)))
 
 
 class Kinematics:
@@ -164,6 +183,11 @@ class Kinematics:
         self._axes = [np.asarray(j.axis, dtype=float) for j in self.spec.joints]
         self._flange = transform(self.spec.flange_xyz, self.spec.flange_rpy)
         self.lower, self.upper = self.spec.lower, self.spec.upper
+        self._R0, self._t0 = self.base[:3, :3].copy(), self.base[:3, 3].copy()
+        self._oR = [o[:3, :3].copy() for o in self._origins]
+        self._ot = [o[:3, 3].copy() for o in self._origins]
+        end = self._flange @ self.tool
+        self._eR, self._et = end[:3, :3].copy(), end[:3, 3].copy()
 
     def frames(self, q: Sequence[float]) -> tuple[list[np.ndarray], np.ndarray]:
         """Joint frames (after each joint's origin, before its rotation) and the TCP, in world."""
@@ -177,28 +201,45 @@ class Kinematics:
             T = T @ R
         return frames, T @ self._flange @ self.tool
 
+    def _chain(self, q: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Fast path: joint positions (6x3), joint axes (6x3) and the TCP 4x4, in world.
+        3x3 products only: this runs several times per physics step."""
+        R = self._R0.copy()
+        t = self._t0.copy()
+        P = np.empty((len(self._axes), 3))
+        Z = np.empty((len(self._axes), 3))
+        for i, (Ro, to, axis, qi) in enumerate(zip(self._oR, self._ot, self._axes, q)):
+            t = t + R @ to
+            R = R @ Ro
+            P[i] = t
+            Z[i] = R @ axis
+            R = R @ _axis_rotation(axis, float(qi))
+        T = np.empty((4, 4))
+        T[3] = (0.0, 0.0, 0.0, 1.0)
+        T[:3, :3] = R @ self._eR
+        T[:3, 3] = t + R @ self._et
+        return P, Z, T
+
     def fk(self, q: Sequence[float]) -> np.ndarray:
-        return self.frames(q)[1]
+        return self._chain(q)[2]
 
     def jacobian(self, q: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
         """Geometric Jacobian (6x6: linear rows then angular) at the TCP, and the TCP pose."""
-        frames, tcp = self.frames(q)
-        p_e = tcp[:3, 3]
-        J = np.zeros((6, len(frames)))
-        for i, (F, axis) in enumerate(zip(frames, self._axes)):
-            z = F[:3, :3] @ axis
-            J[:3, i] = np.cross(z, p_e - F[:3, 3])
-            J[3:, i] = z
+        P, Z, tcp = self._chain(q)
+        J = np.empty((6, len(P)))
+        D = tcp[:3, 3] - P  # cross(Z, D) written out: np.cross is slow on small arrays
+        J[0] = Z[:, 1] * D[:, 2] - Z[:, 2] * D[:, 1]
+        J[1] = Z[:, 2] * D[:, 0] - Z[:, 0] * D[:, 2]
+        J[2] = Z[:, 0] * D[:, 1] - Z[:, 1] * D[:, 0]
+        J[3:] = Z.T
         return J, tcp
 
     @staticmethod
     def pose_error(current: np.ndarray, target: np.ndarray) -> np.ndarray:
         """6-vector (position error, rotation-vector error) taking `current` to `target`."""
-        from scipy.spatial.transform import Rotation
-
         dp = target[:3, 3] - current[:3, 3]
         dR = target[:3, :3] @ current[:3, :3].T
-        return np.concatenate([dp, Rotation.from_matrix(dR).as_rotvec()])
+        return np.concatenate([dp, rotvec(dR)])
 
     def ik(self, target: np.ndarray, seed: Sequence[float] | None = None, *,
            tol_pos: float = 1e-5, tol_rot: float = 1e-4, max_iter: int = 200,

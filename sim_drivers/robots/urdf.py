@@ -31,7 +31,7 @@ class SuctionToolGeometry:
     tube_radius: float = 0.015
     cup_radius: float = 0.020
     cup_height: float = 0.015
-    cup_mass: float = 0.05
+    cup_mass: float = 0.10
     bellows_stroke: float = 0.012  # m of travel before the hard stop
     kind: str = "suction"
 
