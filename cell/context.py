@@ -38,6 +38,8 @@ class RunContext:
         self._event_sink = event_sink
         self.recorder = recorder or NullRecorder()
         self.events: list[tuple[str, dict]] = []  # kept when no sink is attached (tests)
+        self.event_counts: dict[str, int] = {}   # kind -> how many emitted so far (WaitForEvent)
+        self.stop_reason: str | None = None       # set by request_stop(); the runner ends the run
 
     def device(self, name: str) -> Device:
         try:
@@ -52,12 +54,20 @@ class RunContext:
             self.services[name] = factory()
         return self.services[name]
 
+    def request_stop(self, reason: str = "done") -> None:
+        """Ask the runner to end the run after this tick (behaviour StopRun, operator, hooks)."""
+        if self.stop_reason is None:
+            self.stop_reason = reason
+
     def emit(self, kind: str, **data: Any) -> None:
         data.setdefault("t", self.clock.now())
+        self.event_counts[kind] = self.event_counts.get(kind, 0) + 1
         if self._event_sink is not None:
             self._event_sink(kind, data)
         else:
             self.events.append((kind, data))
 
     def fault(self, node: str, error: DriverError) -> None:
-        self.emit("fault", node=node, **error.to_dict())
+        data = error.to_dict()
+        data["error_kind"] = data.pop("kind")  # 'kind' is emit()'s own argument (the event kind)
+        self.emit("fault", node=node, **data)
