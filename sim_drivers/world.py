@@ -62,6 +62,8 @@ class SimWorld:
         self.bodies: dict[str, int] = {}
         self.attached: dict[int, int] = {}  # held body id -> constraint id (suction/gripper)
         self.safety: Any = None  # the cell's safety section, set by the arm adapter
+        self.io_inputs: dict[str, bool] = {}  # sim.io inputs (simulator side drives them)
+        self.io_outputs: dict[str, bool] = {}
         self._controllers: list[Controller] = []
         self._monitors: list[Controller] = []
         self._closed = False
@@ -111,6 +113,7 @@ class SimWorld:
             tcp_offset = suction_tcp_offset(self.tool_geometry)
             self.cup_joint = self.joint_ids["cup_joint"]
             self.cup_link = self.link_ids["cup"]
+            self.finger_links: set[int] = set()
             # the bellows is a spring applied by torque each step: free the default motor
             p.setJointMotorControl2(self.arm_body, self.cup_joint, p.VELOCITY_CONTROL, force=0,
                                     physicsClientId=self.client)
@@ -119,6 +122,7 @@ class SimWorld:
             tcp_offset = gripper_tcp_offset(self.tool_geometry)
             self.cup_joint = None
             self.cup_link = None
+            self.finger_links = {self.link_ids["finger_left"], self.link_ids["finger_right"]}
         self.tool_matrix = transform((0.0, 0.0, tcp_offset))
         self.kinematics = Kinematics(arm.model, tool=self.tool_matrix, base=self.base_matrix)
         home = (np.radians(arm.home_deg) if arm.home_deg is not None
@@ -219,14 +223,25 @@ class SimWorld:
 
     def contact_force(self) -> float:
         """Total normal contact force (N) on the arm + tool and on anything it holds, from
-        bodies other than those (what a robot's collision detection would feel)."""
+        bodies other than those (what a robot's collision detection would feel). A body held
+        by suction (world.attached) or squeezed between two gripper fingers is part of the tool:
+        its contacts with the tool do not count, its contacts with the rest of the world do."""
+        cid = self.client
+        arm_contacts = p.getContactPoints(bodyA=self.arm_body, physicsClientId=cid)
+        held = set(self.attached)
+        if self.finger_links:
+            touching: dict[int, set[int]] = {}
+            for c in arm_contacts:
+                if c[3] in self.finger_links:
+                    touching.setdefault(c[2], set()).add(c[3])
+            held |= {b for b, links in touching.items() if len(links) >= 2}
         total = 0.0
-        for c in p.getContactPoints(bodyA=self.arm_body, physicsClientId=self.client):
-            if c[2] != self.arm_body and c[2] not in self.attached:
+        for c in arm_contacts:
+            if c[2] != self.arm_body and c[2] not in held:
                 total += c[9]
-        for held in self.attached:
-            for c in p.getContactPoints(bodyA=held, physicsClientId=self.client):
-                if c[2] != self.arm_body and c[2] not in self.attached:
+        for body in held:
+            for c in p.getContactPoints(bodyA=body, physicsClientId=cid):
+                if c[2] != self.arm_body and c[2] not in held:
                     total += c[9]
         return total
 

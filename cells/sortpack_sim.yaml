@@ -1,0 +1,35 @@
+# Sort-and-pack cell, simulated (thesis chapters 5-6): UR5e-like arm with a Robotiq Hand-E-like
+# gripper (tactile GelSight Mini-like sensor in one finger), table with shadow boxes.
+name: sortpack-sim
+tick_hz: 50
+clock: sim
+seed: 1
+
+world:
+  physics_hz: 250
+  arm:
+    model: ur5e
+    base: {position: [0.0, 0.0, 0.0], rpy_deg: [0, 0, 0]}
+    tool:
+      type: gripper
+      stroke_mm: 50
+      max_force: 185
+      finger_friction: 1.0
+
+stations:
+  pick_area:  {position: [-0.45, -0.15, 0.05], rpy_deg: [180, 0, 0]}
+  shadow_box: {position: [-0.45, 0.20, 0.05], rpy_deg: [180, 0, 0]}
+  home:       {position: [-0.40, 0.00, 0.30], rpy_deg: [180, 0, 0]}
+
+safety:
+  workspace_min: [-0.85, -0.85, -0.02]
+  workspace_max: [0.85, 0.85, 1.00]
+  max_tcp_speed: 1.0
+  max_contact_force: 150
+
+devices:
+  arm:     {driver: sim.arm}
+  gripper: {driver: sim.gripper}
+  ft:      {driver: sim.ft}
+  tactile: {driver: sim.tactile}
+  io:      {driver: sim.io}
