@@ -110,7 +110,17 @@ class DensoArm(Arm):
                                                              self.opt.machine, ""))
             self._h_robot = self._handle(c.controller_getrobot(self._h_ctrl,
                                                                self.opt.robot_name, ""))
-            c.robot_execute(self._h_robot, "TakeArm", list(self.opt.take_arm))
+            # after a reconnect the controller may not have noticed our old session is gone and
+            # still hold the arm for it: retry TakeArm for up to one reply timeout
+            deadline = time.monotonic() + self.opt.timeout_s
+            while True:
+                try:
+                    c.robot_execute(self._h_robot, "TakeArm", list(self.opt.take_arm))
+                    break
+                except DeviceFault:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.02)
             c.robot_execute(self._h_robot, "Motor", [1, 0])
             self.connected = True
 

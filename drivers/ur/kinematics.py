@@ -27,6 +27,8 @@ UR_DH: dict[str, tuple[float, float, float, float, float, float]] = {
     "ur10e": (0.1807, -0.6127, -0.57155, 0.17415, 0.11985, 0.11655),
 }
 _ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
+_CA = tuple(math.cos(a) for a in _ALPHA)
+_SA = tuple(math.sin(a) for a in _ALPHA)
 
 
 def pose_to_rotvec6(p: Pose) -> np.ndarray:
@@ -62,18 +64,36 @@ class URKinematics:
         self._base_m = self.base.as_matrix()
         self._tcp_m = self.tcp.as_matrix()
 
-    def flange_in_base(self, q: Sequence[float]) -> np.ndarray:
+    def frames(self, q: Sequence[float]) -> list[np.ndarray]:
+        """Base->joint-i frames (7 matrices: base, after joint 1, ..., flange)."""
+        out = [np.eye(4)]
         m = np.eye(4)
         for i in range(6):
             th = float(q[i])
             ct, st = math.cos(th), math.sin(th)
-            ca, sa = math.cos(_ALPHA[i]), math.sin(_ALPHA[i])
+            ca, sa = _CA[i], _SA[i]
             a, d = self._a[i], self._d[i]
             m = m @ np.array([[ct, -st * ca, st * sa, a * ct],
                               [st, ct * ca, -ct * sa, a * st],
                               [0.0, sa, ca, d],
                               [0.0, 0.0, 0.0, 1.0]])
-        return m
+            out.append(m)
+        return out
+
+    def flange_in_base(self, q: Sequence[float]) -> np.ndarray:
+        return self.frames(q)[-1]
+
+    def jacobian(self, q: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """Geometric Jacobian (6x6, base frame, linear rows first) at the TCP, and the TCP matrix."""
+        fr = self.frames(q)
+        tcp = fr[-1] @ self._tcp_m
+        p = tcp[:3, 3]
+        J = np.empty((6, 6))
+        for i in range(6):
+            z = fr[i][:3, 2]
+            J[:3, i] = np.cross(z, p - fr[i][:3, 3])
+            J[3:, i] = z
+        return J, tcp
 
     def tcp_in_base_matrix(self, q: Sequence[float]) -> np.ndarray:
         return self.flange_in_base(q) @ self._tcp_m
@@ -106,26 +126,27 @@ class URKinematics:
                 return q
         return None
 
-    def _err(self, target: np.ndarray, q: np.ndarray) -> np.ndarray:
-        m = self.tcp_in_base_matrix(q)
-        dp = target[:3, 3] - m[:3, 3]
-        dr = Rotation.from_matrix(target[:3, :3] @ m[:3, :3].T).as_rotvec()
-        return np.concatenate([dp, dr])
+    @staticmethod
+    def _log(Rm: np.ndarray) -> np.ndarray:
+        """Rotation vector of a rotation matrix (cheap; near pi it falls back to scipy)."""
+        c = (np.trace(Rm) - 1.0) / 2.0
+        c = min(1.0, max(-1.0, c))
+        th = math.acos(c)
+        if th < 1e-9:
+            return np.zeros(3)
+        if th > math.pi - 1e-4:
+            return Rotation.from_matrix(Rm).as_rotvec()
+        w = np.array([Rm[2, 1] - Rm[1, 2], Rm[0, 2] - Rm[2, 0], Rm[1, 0] - Rm[0, 1]])
+        return w * (th / (2.0 * math.sin(th)))
 
     def _dls(self, target: np.ndarray, q: np.ndarray, tol: float, max_iter: int
              ) -> np.ndarray | None:
-        lam = 1e-3
-        h = 1e-6
+        lam = 1e-4
         for _ in range(max_iter):
-            e = self._err(target, q)
-            if np.linalg.norm(e) < tol:
-                # wrap into (-pi, pi] around the seed-free canonical range when inside limits
+            J, m = self.jacobian(q)
+            e = np.concatenate([target[:3, 3] - m[:3, 3], self._log(target[:3, :3] @ m[:3, :3].T)])
+            if float(e @ e) < tol * tol:
                 return q
-            J = np.zeros((6, 6))
-            for j in range(6):
-                dq = np.zeros(6)
-                dq[j] = h
-                J[:, j] = (e - self._err(target, q + dq)) / h
             step = J.T @ np.linalg.solve(J @ J.T + lam * np.eye(6), e)
             n = np.linalg.norm(step)
             if n > 0.5:  # trust region: no wild jumps near singularities

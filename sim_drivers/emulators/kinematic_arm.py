@@ -48,6 +48,9 @@ class KinematicArm(Arm):
         self.max_joint_speed = max_joint_speed
         self.t = 0.0
         self._motion: _Motion | None = None
+        self._fk_key: bytes | None = None
+        self._fk_pose = Pose()
+        self._v = 0.0
         self._pstop = False
         self._lock = threading.RLock()
         self.connected = True
@@ -66,6 +69,8 @@ class KinematicArm(Arm):
                     m.job.fail(e)
                     self._motion = None
             self.qd = (self.q - q_prev) / dt if dt > 0 else np.zeros(6)
+            self._v = float(np.linalg.norm(self._jac_pos(self.q) @ self.qd)) if self.qd.any() \
+                else 0.0
             f = self.contact_force()
             if f > self.max_contact_force and not self._pstop:
                 self._pstop = True
@@ -77,7 +82,27 @@ class KinematicArm(Arm):
 
     # --- contact model ----------------------------------------------------------------------
     def tcp_pose(self) -> Pose:
-        return self.kin.fk(self.q)
+        key = self.q.tobytes()
+        if self._fk_key != key:
+            self._fk_key, self._fk_pose = key, self.kin.fk(self.q)
+        return self._fk_pose
+
+    def _track(self, target: Pose) -> np.ndarray:
+        """One damped-least-squares step from the current joints toward `target` (the
+        differential IK a controller runs every cycle), or a full solve if it is far off."""
+        m_t = target.as_matrix()
+        J, m = self.kin.jacobian(self.q)
+        base = self.kin._base_m
+        m = base @ m
+        Rb = base[:3, :3]
+        Jw = np.vstack([Rb @ J[:3], Rb @ J[3:]])
+        e = np.concatenate([m_t[:3, 3] - m[:3, 3], self.kin._log(m_t[:3, :3] @ m[:3, :3].T)])
+        if np.linalg.norm(e) > 0.05:
+            q = self.kin.ik(target, self.q, max_iter=30)
+            if q is None:
+                raise InvalidCommand("path leaves the workspace", device=self.name)
+            return q
+        return self.q + Jw.T @ np.linalg.solve(Jw @ Jw.T + 1e-6 * np.eye(6), e)
 
     def penetration(self) -> float:
         if self.surface_z is None:
@@ -94,19 +119,12 @@ class KinematicArm(Arm):
     # --- Arm interface ----------------------------------------------------------------------
     def state(self) -> ArmState:
         with self._lock:
-            J = self._jac_pos(self.q)
-            v = float(np.linalg.norm(J @ self.qd))
-            return ArmState(self.tcp_pose(), tuple(self.q), tuple(self.qd), v, self._pstop,
-                            self.t)
+            return ArmState(self.tcp_pose(), tuple(self.q), tuple(self.qd), self._v,
+                            self._pstop, self.t)
 
     def _jac_pos(self, q: np.ndarray) -> np.ndarray:
-        p0 = np.array(self.kin.fk(q).position)
-        J = np.zeros((3, 6))
-        for j in range(6):
-            dq = np.zeros(6)
-            dq[j] = 1e-6
-            J[:, j] = (np.array(self.kin.fk(q + dq).position) - p0) / 1e-6
-        return J
+        J, _ = self.kin.jacobian(q)
+        return self.kin.base.rotation_matrix() @ J[:3]
 
     def _start(self, description: str, advance: Callable[[float], bool]) -> Job:
         job = Job(description, on_cancel=self._halt, device=self.name)
@@ -175,11 +193,10 @@ class KinematicArm(Arm):
             holder["s"] = min(1.0, holder["s"] + dt / duration)
             s = holder["s"]
             target = Pose(tuple(p0 + s * (p1 - p0)), tuple(slerp([s]).as_quat()[0]))
-            q = self.kin.ik(target, self.q, max_iter=50)
-            if q is None:
-                raise InvalidCommand("linear path leaves the workspace", device=self.name)
-            self.q = q
+            self.q = self._track(target)
             if s >= 1.0:
+                self.q = q_end if self.kin.fk(q_end).distance_to(pose) < 1e-6 else \
+                    self._track(pose)
                 holder["job"].succeed(self.state_nolock())
                 return True
             return False
@@ -243,11 +260,7 @@ class KinematicArm(Arm):
 
         def advance(dt: float) -> bool:
             holder["s"] = min(max_distance, holder["s"] + speed * dt)
-            target = start.translated(*(d * holder["s"]))
-            q = self.kin.ik(target, self.q, max_iter=50)
-            if q is None:
-                raise InvalidCommand("guarded move leaves the workspace", device=self.name)
-            self.q = q
+            self.q = self._track(start.translated(*(d * holder["s"])))
             w = self.tcp_wrench()
             f_along = -float(np.dot(w.force, d))  # the surface pushes against the motion
             if f_along >= force_threshold or holder["s"] >= max_distance:
@@ -287,10 +300,7 @@ class KinematicArm(Arm):
             if z0 - st["z"] > max_depth:
                 raise InvalidCommand(f"force path went {z0 - st['z']:.3f} m below its start "
                                      f"(max_depth {max_depth})", device=self.name)
-            q = self.kin.ik(Pose((xy[0], xy[1], st["z"]), start.quaternion), self.q, max_iter=50)
-            if q is None:
-                raise InvalidCommand("force path leaves the workspace", device=self.name)
-            self.q = q
+            self.q = self._track(Pose((xy[0], xy[1], st["z"]), start.quaternion))
             st["n"] += 1
             st["f"].append(f)
             st["contact"] += int(f > 0.1 * normal_force)

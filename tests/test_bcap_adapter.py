@@ -1,0 +1,210 @@
+"""DensoArm against the b-CAP emulator over loopback: motions, slave mode, S_EXECUTING, faults and
+hostile replies. Every test is bounded (pytest-timeout is not installed: each wait has a deadline
+and `run()` raises if a job does not finish)."""
+import struct
+import time
+
+import numpy as np
+import pytest
+
+from drivers.denso import bcap
+from drivers.denso.adapter import DensoArm, DensoOptions
+from drivers.errors import DeviceFault, DeviceTimeout, Disconnected, InvalidCommand, ProtocolError
+from drivers.types import JobState, JointTrajectory
+from sim_drivers.emulators.bcap_emulator import BCAPEmulator
+from sim_drivers.emulators.kinematic_arm import KinematicArm
+from sim_drivers.emulators.realtime import RealTimeDriver
+
+
+class Rig:
+    def __init__(self, **opts):
+        self.arm = KinematicArm(surface_z=0.10)
+        self.drv = RealTimeDriver(250)
+        self.drv.add_stepper(self.arm.step)
+        self.drv.start()
+        self.emu = BCAPEmulator(self.arm, self.drv.lock, executing_interval=0.05)
+        o = dict(host=self.emu.host, port=self.emu.port, timeout_s=0.3,
+                 joint_lower_deg=[-360] * 6, joint_upper_deg=[360] * 6)
+        o.update(opts)
+        self.denso = DensoArm("denso", DensoOptions(**o))
+        self.denso.connect()
+
+    def close(self):
+        self.emu.faults.clear()
+        self.emu.reply_filter = None
+        try:
+            self.denso.close()
+        finally:
+            self.emu.close()
+            self.drv.close()
+
+
+@pytest.fixture
+def rig():
+    r = Rig()
+    yield r
+    r.close()
+
+
+def run(job, limit=5.0):
+    t = time.monotonic()
+    while job.poll() is JobState.RUNNING:
+        assert time.monotonic() - t < limit, f"{job} still running after {limit} s"
+        time.sleep(0.005)
+    return job
+
+
+def test_session_and_state(rig):
+    s = rig.denso.state()
+    assert np.allclose(s.joint_positions, rig.arm.q, atol=1e-9)
+    assert s.tcp_pose.distance_to(rig.arm.tcp_pose()) < 1e-6
+    assert rig.emu.taken_by is not None and rig.emu.motor_on
+
+
+def test_move_joints_and_linear(rig):
+    q0 = np.array(rig.denso.state().joint_positions)
+    job = run(rig.denso.move_joints(q0 + 0.1, 1.0, 1.0))
+    assert job.state is JobState.SUCCEEDED, job.error
+    assert np.allclose(rig.arm.q, q0 + 0.1, atol=1e-6)
+    target = rig.denso.state().tcp_pose.translated(0.03, 0.0, -0.02)
+    job = run(rig.denso.move_linear(target, 0.2, 1.0))
+    assert job.state is JobState.SUCCEEDED, job.error
+    assert rig.arm.tcp_pose().distance_to(target) < 1e-4
+
+
+def test_blocking_move_reads_s_executing():
+    r = Rig(move_next=False)
+    try:
+        q0 = np.array(r.denso.state().joint_positions)
+        sent = []
+        r.emu.reply_filter = lambda b: (sent.append(struct.unpack_from("<i", b, 9)[0]) or b)
+        job = run(r.denso.move_joints(q0 + 0.15, 0.5, 1.0))  # 0.3 s: several keep-alives
+        assert job.state is JobState.SUCCEEDED, job.error
+        assert sent.count(bcap.S_EXECUTING) >= 2
+    finally:
+        r.close()
+
+
+def test_slave_mode_trajectory(rig):
+    q0 = np.array(rig.denso.state().joint_positions)
+    traj = JointTrajectory(np.array([0.0, 0.3]), np.vstack([q0, q0 - 0.05]))
+    job = run(rig.denso.execute_trajectory(traj))
+    assert job.state is JobState.SUCCEEDED, job.error
+    assert job.cycles >= int(0.3 / 0.008) - 1
+    assert np.allclose(rig.arm.q, q0 - 0.05, atol=1e-3)
+    assert rig.emu.slave_mode == 0  # left slave mode
+
+
+def test_cancel_halts_the_arm(rig):
+    q0 = np.array(rig.denso.state().joint_positions)
+    job = rig.denso.move_joints(q0 + 1.0, 0.2, 1.0)
+    time.sleep(0.15)
+    job.cancel()
+    assert job.state is JobState.CANCELLED
+    q1 = rig.arm.q.copy()
+    time.sleep(0.1)
+    assert np.allclose(rig.arm.q, q1) and not np.allclose(q1, q0 + 1.0)
+
+
+def test_kinematics_round_trip_through_controller(rig):
+    q = np.array(rig.denso.state().joint_positions) + 0.05
+    p = rig.denso.forward_kinematics(q)
+    q2 = rig.denso.inverse_kinematics(p, q)
+    assert np.allclose(q2, q, atol=1e-4)
+
+
+def test_guarded_move_needs_a_force_sensor(rig):
+    job = rig.denso.guarded_move([0, 0, -1], 0.05, 0.1, 10.0)
+    assert job.state is JobState.FAILED and isinstance(job.error, InvalidCommand)
+
+
+def test_guarded_move_with_force_sensor(rig):
+    class FT:
+        def wrench(self):
+            with rig.drv.lock:
+                return rig.arm.tcp_wrench()
+    rig.denso.attach_force_sensor(FT())
+    job = run(rig.denso.guarded_move([0, 0, -1], 0.2, 0.6, 15.0), limit=10)
+    assert job.state is JobState.SUCCEEDED, job.error
+    assert job.result.contact and job.result.wrench.force[2] >= 15.0
+    assert rig.arm.tcp_pose().position[2] < 0.10
+
+
+def test_device_fault_code_is_typed(rig):
+    rig.emu.faults.fault_code = 0x83204071
+    with pytest.raises(DeviceFault) as e:
+        rig.denso.state()
+    assert e.value.code == "0x83204071" and e.value.device == "denso"
+
+
+def test_delay_becomes_timeout_within_deadline(rig):
+    rig.emu.faults.delay_s = 1.0
+    t = time.monotonic()
+    with pytest.raises(DeviceTimeout):
+        rig.denso.state()
+    assert time.monotonic() - t < 0.3 * 2 + 0.2
+    rig.emu.faults.delay_s = 0.0
+    time.sleep(1.0)  # let the late reply go out, then a fresh session works
+    assert rig.denso.state() is not None  # reconnect: new TCP session, TakeArm, Motor
+
+
+def test_silent_device_times_out(rig):
+    rig.emu.faults.silent = True
+    with pytest.raises(DeviceTimeout):
+        rig.denso.state()
+
+
+def test_corrupt_reply_is_protocol_error(rig):
+    rig.emu.faults.corrupt = 1
+    with pytest.raises((ProtocolError, DeviceTimeout)):
+        rig.denso.state()
+    assert rig.denso.state() is not None  # next call reconnects
+
+
+def test_drop_connection_then_reconnect(rig):
+    rig.emu.faults.drop()
+    time.sleep(0.05)
+    with pytest.raises(Disconnected):
+        rig.denso.state()
+    assert rig.denso.state() is not None
+
+
+def _set_len(b, n):
+    return b[:1] + struct.pack("<I", n) + b[5:]
+
+
+@pytest.mark.parametrize("filt, err", [
+    (lambda b: b[:12], DeviceTimeout),                          # short packet: the rest never comes
+    (lambda b: _set_len(b, 7), ProtocolError),                  # length below the minimum
+    (lambda b: _set_len(b, 1 << 30), ProtocolError),            # absurd length
+    (lambda b: b[:-1] + b"\x00", ProtocolError),                # no EOT
+    (lambda b: b"\x7f" + b[1:], ProtocolError),                 # no SOH
+    (lambda b: b[:19] + struct.pack("<H", 0x99) + b[21:] if len(b) > 21 else b[:19] + b"\x99\x00",
+     (ProtocolError, DeviceTimeout)),                           # unknown VARIANT type
+    (lambda b: b[:5] + struct.pack("<H", 999) + b[7:], ProtocolError),  # never our serial
+])
+def test_hostile_replies_give_typed_errors(rig, filt, err):
+    if filt.__code__.co_consts and 999 in filt.__code__.co_consts:
+        rig.denso.client.max_stale = 0
+    rig.emu.reply_filter = filt
+    t = time.monotonic()
+    with pytest.raises(err):
+        rig.denso.state()
+    assert time.monotonic() - t < 1.0
+    rig.emu.reply_filter = None
+    assert rig.denso.state() is not None  # and the adapter recovers
+
+
+def test_arm_taken_by_another_client_is_a_fault(rig):
+    other = bcap.BCAPClient(rig.emu.host, rig.emu.port, 0.3)
+    other.connect()
+    try:
+        other.service_start()
+        h = other.controller_connect("", "CaoProv.DENSO.VRC", "localhost", "")
+        r = other.controller_getrobot(h, "Arm")
+        with pytest.raises(DeviceFault):
+            other.robot_execute(r, "TakeArm", [0, 0])
+        with pytest.raises(DeviceFault):
+            other.robot_move(r, 1, "@P J(0, 0, 0, 0, 0, 0)", "NEXT")
+    finally:
+        other.close()
