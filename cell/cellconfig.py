@@ -32,6 +32,9 @@ class Station(_Strict):
 
     position: Vec3
     rpy_deg: Vec3 = (0.0, 0.0, 0.0)
+    size: Optional[Vec3] = Field(
+        None, description="extent (x, y, z) of the station's volume (m); `position` is then the "
+                          "centre of its floor (bins, brush area, flipper exit)")
 
     def pose(self) -> Pose:
         r, p, y = (math.radians(a) for a in self.rpy_deg)
@@ -83,8 +86,29 @@ class CellConfig(_Strict):
         return dict(self._kinds)
 
 
+def _fields_at(model: Any, loc: tuple) -> list[str]:
+    """Field names of the (nested) pydantic model at `loc`, for 'did you mean' hints."""
+    import typing
+    cur = model
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        f = getattr(cur, "model_fields", {}).get(part) if isinstance(cur, type) else None
+        if f is None:
+            return []
+        ann = f.annotation
+        cands = [a for a in (ann, *typing.get_args(ann)) if isinstance(a, type) and issubclass(a, BaseModel)]
+        if not cands:
+            args = typing.get_args(ann)  # dict[str, Station]: the value model
+            cands = [a for a in args if isinstance(a, type) and issubclass(a, BaseModel)]
+            if not cands:
+                return []
+        cur = cands[0]
+    return list(getattr(cur, "model_fields", {}))
+
+
 def _pydantic(problems: Problems, e: ValidationError, data: Any, base: Src, prefix: tuple,
-              what: str, fields: list[str] | None = None) -> None:
+              what: str, fields: list[str] | None = None, model: Any = None) -> None:
     for err in e.errors():
         loc = tuple(err["loc"])
         full = prefix + loc
@@ -96,9 +120,14 @@ def _pydantic(problems: Problems, e: ValidationError, data: Any, base: Src, pref
                 container = container.get(part) if isinstance(container, dict) else None
             src = container.kloc(loc[-1]) if isinstance(container, LMap) else parent
             cands = fields if fields is not None and len(loc) == 1 else []
+            if model is not None and len(loc) > 1:
+                cands = _fields_at(model, tuple(x for x in loc[:-1] if not isinstance(x, int)))
             problems.add(src, f"unknown key {loc[-1]!r} in {what}{closest(str(loc[-1]), cands)}", path)
         elif err["type"] == "missing":
-            problems.add(locate(data, prefix + loc[:-1], base), f"{what}: missing {loc[-1]!r}", path)
+            where = ".".join(str(x) for x in loc[:-1])
+            item = f"item {loc[-1]}" if isinstance(loc[-1], int) else repr(loc[-1])
+            problems.add(locate(data, prefix + loc[:-1], base),
+                         f"{what}{' ' + where if where else ''}: missing {item}", path)
         else:
             got = err.get("input")
             problems.add(locate(data, full, base),
@@ -140,7 +169,7 @@ def check_cell_config(path: str | Path, *, check_adapters: bool = True
     try:
         cfg = CellConfig.model_validate(data)
     except ValidationError as e:
-        _pydantic(problems, e, doc, doc.src, (), "cell config", top_fields)
+        _pydantic(problems, e, doc, doc.src, (), "cell config", top_fields, CellConfig)
     world = doc.get("world")
     clock = data.get("clock", "sim")
     if world is not None and clock == "sim":
@@ -149,7 +178,7 @@ def check_cell_config(path: str | Path, *, check_adapters: bool = True
             try:
                 model.model_validate(plain(world))
             except ValidationError as e:
-                _pydantic(problems, e, doc, doc.src, ("world",), "world", list(model.model_fields))
+                _pydantic(problems, e, doc, doc.src, ("world",), "world", list(model.model_fields), model)
     kinds: dict[str, str] = {}
     devices = doc.get("devices")
     if isinstance(devices, LMap) and check_adapters:
@@ -176,7 +205,7 @@ def check_cell_config(path: str | Path, *, check_adapters: bool = True
                     opts_model.model_validate(plain(options))
                 except ValidationError as e:
                     _pydantic(problems, e, doc, doc.src, ("devices", dname, "options"),
-                              f"{adapter} options", list(opts_model.model_fields))
+                              f"{adapter} options", list(opts_model.model_fields), opts_model)
             if clock == "wall" and adapter.startswith("sim."):
                 problems.add(entry.loc("driver"), f"device {dname!r} uses simulated adapter {adapter!r} "
                              "but the cell's clock is 'wall' (simulated devices need clock: sim)",

@@ -1,0 +1,429 @@
+"""Decaking behaviours (thesis chapter 3): Localize, Pick, Brush, DropInFlipper, Place.
+
+They use only driver interfaces (arm, vacuum, ft, camera) and pure algorithms (perception/,
+planning/brush_paths.py). Every tunable is a validated parameter; station geometry comes from the
+cell config's `stations:` section (see behaviors/common.py for the expected keys).
+
+Part accounting: each behaviour that changes where a part is emits a `part_state` event
+(part tag, state, place), so the journal can say where every part is at every moment.
+"""
+from __future__ import annotations
+
+import itertools
+import time
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+from py_trees.common import Status
+
+from cell.behavior import BehaviorParams, Port, behavior, param
+from drivers.interfaces import Arm, DepthCamera, ForceTorque, Vacuum
+from drivers.types import ContactResult, DepthFrame, Pose
+from perception.localize import LocalizeParams, PartCandidate, Region, localize_parts
+from planning.brush_paths import clip_to_area, rectangle_path, spiral_path
+
+from .common import Failed, ProcessBehaviour, station, station_pose, station_region, tool_down
+
+
+# --- shared motion parameters and moves ---------------------------------------------------------
+
+class MotionParams(BehaviorParams):
+    transit_z: float = param(0.35, unit="m", ge=0.05, le=1.5,
+                             doc="height (world z) at which the tool crosses between stations")
+    transit_speed: float = param(1.0, unit="m/s", gt=0, le=2.0, doc="linear TCP speed in transit")
+    transit_accel: float = param(2.5, unit="m/s^2", gt=0, le=10.0, doc="linear TCP acceleration")
+    joint_speed: float = param(2.0, unit="rad/s", gt=0, le=6.0, doc="joint speed of transit moves")
+    joint_accel: float = param(6.0, unit="rad/s^2", gt=0, le=30.0, doc="joint acceleration")
+    near_speed: float = param(0.25, unit="m/s", gt=0, le=1.0,
+                              doc="linear speed for the last approach near a station")
+
+
+class MovesMixin:
+    """Transit between stations: up to transit height, joint move over the target, down linear.
+    (The planning package replaces the middle segment with a collision-free planned path.)"""
+
+    params: Any
+
+    def transit_to(self, arm: Arm, target: Pose, approach: float = 0.0):
+        p = self.params
+        state = arm.state()
+        x, y, z = state.tcp_pose.position
+        if z < p.transit_z - 0.005:
+            up = Pose((x, y, p.transit_z), state.tcp_pose.quaternion)
+            yield from self.wait(arm.move_linear(up, p.transit_speed, p.transit_accel))
+        tx, ty, tz = target.position
+        over = Pose((tx, ty, max(p.transit_z, tz + approach)), target.quaternion)
+        q = arm.inverse_kinematics(over, seed=arm.state().joint_positions)
+        if q is None:
+            raise Failed(f"no IK solution above the target at {np.round(target.position, 3).tolist()}")
+        yield from self.wait(arm.move_joints(q, p.joint_speed, p.joint_accel))
+        if over.position[2] - tz > 1e-3:
+            yield from self.wait(arm.move_linear(target.translated(0, 0, approach) if approach else target,
+                                                 p.transit_speed, p.transit_accel))
+
+    def lift_to_transit(self, arm: Arm, watch=None):
+        p = self.params
+        st = arm.state()
+        x, y, z = st.tcp_pose.position
+        if z < p.transit_z:
+            yield from self.wait(arm.move_linear(Pose((x, y, p.transit_z), st.tcp_pose.quaternion),
+                                                 p.transit_speed, p.transit_accel), watch=watch)
+
+
+def _next_part_tag(context: Any) -> str:
+    counter = context.service("decaking.part_counter", lambda: itertools.count(1))
+    return f"part-{next(counter)}"
+
+
+# --- Localize -----------------------------------------------------------------------------------
+
+class LocalizeParamsModel(BehaviorParams):
+    region: str = param("origin_bin", doc="station whose volume to look into")
+    segmenter: Literal["classical", "maskrcnn"] = param("classical", doc="instance segmenter")
+    settle_time: float = param(0.0, unit="s", ge=0, le=10, doc="wait before the capture")
+    wait_for_part: float = param(0.0, unit="s", ge=0, le=30,
+                                 doc="keep capturing until a pickable part appears (0: one capture)")
+    retry_period: float = param(0.5, unit="s", gt=0, le=5, doc="time between captures when waiting")
+    processing_time: float = param(0.35, unit="s", ge=0, le=5,
+                                   doc="modelled perception compute time (simulation only)")
+    cup_radius: float = param(0.015, unit="m", gt=0, le=0.1, doc="suction cup radius")
+    min_area_factor: float = param(2.0, ge=1.0, le=50, doc="exposed area must exceed this many cups")
+
+
+@behavior("Localize")
+class Localize(ProcessBehaviour):
+    """Capture the depth camera, segment parts inside a station's volume, estimate each part's
+    centroid and top-surface normal from the depth points (outlier removal, normals), apply physical
+    and suction checks, and write the best pickable part (largest exposed area). FAILS with
+    'empty' when no part is seen at all, or 'no pickable part' when parts are seen but none passes."""
+
+    Params = LocalizeParamsModel
+    ports = {"target": Port.output(PartCandidate, "best pickable part"),
+             "candidates": Port.output(list, "all candidates, pickable first"),
+             "empty": Port.output(bool, "True when the region holds no part at all")}
+    devices = {"camera": DepthCamera}
+
+    def _segmenter(self):
+        if self.params.segmenter == "maskrcnn":
+            from perception.segmenter import MaskRCNNSegmenter
+            return self.context.service("segmenter:maskrcnn", MaskRCNNSegmenter)
+        from perception.classical import ClassicalSegmenter
+        return self.context.service("segmenter:classical", ClassicalSegmenter)
+
+    def process(self):
+        p = self.params
+        region = station_region(self.context, p.region)
+        if p.settle_time:
+            yield from self.sleep(p.settle_time)
+        deadline = self.now + p.wait_for_part
+        while True:
+            frame: DepthFrame = yield from self.wait(self.device("camera").capture())
+            started = time.perf_counter()
+            candidates, n_instances = self.analyse(frame, region)
+            compute = time.perf_counter() - started
+            if self.context.clock.simulated and p.processing_time > 0:
+                yield from self.sleep(p.processing_time)
+            pickable = [c for c in candidates if c.pickable]
+            self.write("candidates", candidates)
+            self.write("empty", n_instances == 0)
+            self.emit("localized", region=p.region, instances=n_instances, pickable=len(pickable),
+                      compute_s=round(compute, 4),
+                      best=pickable[0].to_dict() if pickable else None)
+            if pickable:
+                self.write("target", pickable[0])
+                return Status.SUCCESS
+            if self.now + p.retry_period > deadline:
+                break
+            yield from self.sleep(p.retry_period)
+        if n_instances == 0:
+            raise Failed(f"empty: no part seen in {p.region}")
+        reasons = sorted({r for c in candidates for r in c.reasons})
+        raise Failed(f"no pickable part in {p.region} ({n_instances} seen: {'; '.join(reasons)})")
+
+    def analyse(self, frame: DepthFrame, region: Region) -> tuple[list[PartCandidate], int]:
+        p = self.params
+        roi = roi_mask(frame, region, margin=0.01)
+        depth = np.where(roi, frame.depth, np.nan).astype(np.float32)
+        grey = frame.image if frame.image.ndim == 2 else cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
+        instances = self._segmenter().segment(grey, depth)
+        lp = LocalizeParams(cup_radius_m=p.cup_radius, min_area_factor=p.min_area_factor)
+        candidates = localize_parts(frame, [i.mask for i in instances], [i.label for i in instances],
+                                    [i.score for i in instances], bin_region=region,
+                                    floor_z=region.lo[2], params=lp)
+        rec = self.context.recorder
+        if getattr(rec, "enabled", False):
+            rec.log_image(f"camera/{p.region}/grey", grey)
+            rec.log_depth(f"camera/{p.region}/depth", frame.depth)
+            for c in candidates:
+                rec.log_points(f"parts/{p.region}/{c.index}", c.centroid[None, :])
+        return candidates, len(instances)
+
+
+def roi_mask(frame: DepthFrame, region: Region, margin: float = 0.0) -> np.ndarray:
+    """Pixels whose line of sight passes through the region's box (shrunk by margin in XY)."""
+    lo = np.asarray(region.lo) + [margin, margin, 0]
+    hi = np.asarray(region.hi) - [margin, margin, 0]
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                        for z in (lo[2], hi[2])])
+    cam_inv = frame.camera_pose.inverse().as_matrix()
+    pc = corners @ cam_inv[:3, :3].T + cam_inv[:3, 3]
+    k = frame.intrinsics
+    uv = np.stack([k.fx * pc[:, 0] / pc[:, 2] + k.cx, k.fy * pc[:, 1] / pc[:, 2] + k.cy], axis=1)
+    # the floor rectangle is what we want; the top rectangle would add the inner walls
+    floor_uv = uv[corners[:, 2] == lo[2]]
+    hull = cv2.convexHull(np.round(floor_uv).astype(np.int32))
+    mask = np.zeros(frame.depth.shape, np.uint8)
+    cv2.fillConvexPoly(mask, hull, 1)
+    return mask.astype(bool)
+
+
+# --- Pick ---------------------------------------------------------------------------------------
+
+class PickParams(MotionParams):
+    approach_height: float = param(0.06, unit="m", ge=0.01, le=0.3,
+                                   doc="start of the guarded descent, along the normal")
+    approach_speed: float = param(0.08, unit="m/s", gt=0, le=0.3, doc="guarded descent speed")
+    contact_force: float = param(10.0, unit="N", gt=0.5, le=80, doc="force that means 'in contact'")
+    max_descent: float = param(0.10, unit="m", gt=0, le=0.3, doc="give up the descent after this")
+    seal_timeout: float = param(0.6, unit="s", gt=0, le=5, doc="time allowed for the seal to form")
+    height_tolerance: float = param(0.015, unit="m", gt=0, le=0.1,
+                                    doc="contact height must match the expected part height")
+    collision_force: float = param(60.0, unit="N", gt=1, le=300,
+                                   doc="force jump while lifting that means a collision")
+    new_part: bool = param(True, doc="picking a new part from the bin (assigns a new part tag)")
+
+
+@behavior("Pick")
+class Pick(MovesMixin, ProcessBehaviour):
+    """Pick the target part with the suction cup (thesis 3.4.2): move above the pick point, descend
+    along the surface normal under a force guard until contact, vacuum on, check the seal and that
+    the contact height matches the part's expected height, then lift while watching the F/T sensor
+    (a sudden large force is a collision: stop) and the seal (a drop is reported)."""
+
+    Params = PickParams
+    ports = {"target": Port.input(PartCandidate, "part to pick (from Localize)"),
+             "part_tag": Port.input(str, "tag of the part when re-picking it", required=False),
+             "held": Port.output(str, "tag of the part now in the cup")}
+    devices = {"arm": Arm, "vacuum": Vacuum, "ft": ForceTorque}
+
+    def process(self):
+        p = self.params
+        target: PartCandidate | None = self.read("target")
+        if target is None:
+            raise Failed("no target part on the blackboard")
+        arm, vac, ft = self.device("arm"), self.device("vacuum"), self.device("ft")
+        n = target.normal / np.linalg.norm(target.normal)
+        pick_pose = target.pick_pose
+        above = Pose(tuple(np.asarray(target.pick_point) + n * p.approach_height), pick_pose.quaternion)
+        yield from self.transit_to(arm, above)
+        ft.tare()
+        contact: ContactResult = yield from self.wait(
+            arm.guarded_move(tuple(-n), p.approach_speed, p.max_descent, p.contact_force))
+        if not contact.contact:
+            raise Failed("no contact with the part within the descent limit",
+                         travelled=contact.travelled)
+        reached = np.asarray(contact.tcp_pose.position)
+        height_error = float((reached - np.asarray(target.pick_point)) @ n)
+        vac.set_vacuum(True)
+        try:
+            yield from self.wait_until(lambda: vac.state().seal_ok, p.seal_timeout, "vacuum seal")
+        except Exception:
+            vac.set_vacuum(False)
+            raise Failed("no vacuum seal on the part", level_kpa=vac.state().vacuum_level)
+        if abs(height_error) > p.height_tolerance:
+            vac.set_vacuum(False)
+            raise Failed(f"contact {height_error * 1000:+.1f} mm from the expected part height",
+                         height_error_m=height_error)
+        tag = self.read("part_tag") if not p.new_part else None
+        tag = tag or _next_part_tag(self.context)
+        self.write("held", tag)
+        self.emit("part_state", part=tag, state="in_cup", place="cup")
+        baseline = ft.wrench().force_norm()
+
+        def watch_lift():
+            if not vac.state().seal_ok:
+                raise Failed("part dropped while lifting", part=tag)
+            if ft.wrench().force_norm() - baseline > p.collision_force:
+                arm.stop()
+                raise Failed("collision while lifting (force jump)", part=tag)
+
+        st = arm.state()
+        retreat = Pose(tuple(np.asarray(st.tcp_pose.position) + n * p.approach_height),
+                       st.tcp_pose.quaternion)
+        yield from self.wait(arm.move_linear(retreat, p.near_speed, p.transit_accel), watch=watch_lift)
+        yield from self.lift_to_transit(arm, watch=watch_lift)
+        return Status.SUCCESS
+
+
+# --- Brush --------------------------------------------------------------------------------------
+
+class BrushParams(MotionParams):
+    station: str = param("brush", doc="brush station (its `size` is the brush area)")
+    side: int = param(1, ge=1, le=2, doc="which side is being brushed (for the report)")
+    pattern: Literal["spiral", "rectangle", "spiral+rectangle"] = param(
+        "spiral+rectangle", doc="cleaning path (thesis Fig 3.8)")
+    time_limit: float = param(20.0, unit="s", gt=0, le=300, doc="brushing time for this side")
+    normal_force: float = param(15.0, unit="N", gt=0.5, le=100, doc="regulated brushing force")
+    brush_speed: float = param(0.08, unit="m/s", gt=0, le=0.5, doc="sliding speed along the path")
+    max_radius: float = param(0.04, unit="m", gt=0, le=0.2, doc="spiral's outer radius")
+    pitch: float = param(0.01, unit="m", gt=0, le=0.1, doc="spiral's radial step per turn")
+    rect_width: float = param(0.08, unit="m", gt=0, le=0.4, doc="rectangle along its direction")
+    rect_height: float = param(0.04, unit="m", gt=0, le=0.4, doc="rectangle across")
+    rect_direction_deg: float = param(0.0, unit="deg", ge=-180, le=180, doc="rectangle direction")
+    spiral_share: float = param(0.6, ge=0, le=1, doc="share of the time on the spiral")
+    hover: float = param(0.10, unit="m", gt=0, le=0.4, doc="start of the descent above the bristles")
+    contact_force: float = param(6.0, unit="N", gt=0.5, le=60, doc="force that means 'on the brush'")
+    approach_speed: float = param(0.10, unit="m/s", gt=0, le=0.3, doc="descent speed onto the brush")
+    area_margin: float = param(0.01, unit="m", ge=0, le=0.1, doc="keep the path this far inside")
+
+
+@behavior("Brush")
+class Brush(MovesMixin, ProcessBehaviour):
+    """Brush the underside of the held part (thesis 3.4.2): over the brush rack, lower until contact,
+    then hybrid force/position control along a spiral and/or rectangular path inside the brush area,
+    for the side's time limit. The seal is watched throughout: a part lost from the cup ends the
+    brushing at once with FAILURE ('part lost'), so the tree can recover instead of brushing air."""
+
+    Params = BrushParams
+    ports = {"held": Port.input(str, "tag of the part in the cup"),
+             "lost": Port.output(bool, "True when the part was lost from the cup while brushing")}
+    devices = {"arm": Arm, "vacuum": Vacuum, "ft": ForceTorque}
+
+    def process(self):
+        p = self.params
+        arm, vac, ft = self.device("arm"), self.device("vacuum"), self.device("ft")
+        tag = self.read("held")
+        self.write("lost", False)
+        area = station_region(self.context, p.station)
+        centre = ((area.lo[0] + area.hi[0]) / 2, (area.lo[1] + area.hi[1]) / 2)
+        top = area.hi[2] if area.hi[2] > area.lo[2] else area.lo[2]
+        yaw = arm.state().tcp_pose.rpy()[2]
+        start = tool_down((centre[0], centre[1], top + p.hover), yaw)
+
+        def watch_seal():
+            if not vac.state().seal_ok:
+                arm.stop()
+                vac.set_vacuum(False)
+                self.write("lost", True)
+                self.emit("part_state", part=tag, state="lost", place=p.station)
+                raise Failed("part lost from the cup during brushing", part=tag)
+
+        yield from self.transit_to(arm, start)
+        watch_seal()
+        ft.tare()
+        contact = yield from self.wait(arm.guarded_move((0, 0, -1), p.approach_speed,
+                                                        p.hover + 0.05, p.contact_force),
+                                       watch=watch_seal)
+        if not contact.contact:
+            raise Failed("no contact with the brush within the descent limit")
+        self.emit("part_state", part=tag, state="on_brush", place=p.station, side=p.side)
+        began = self.now
+        here = tuple(contact.tcp_pose.position[:2])
+        lo, hi = area.lo[:2], area.hi[:2]
+        segments = []
+        if p.pattern in ("spiral", "spiral+rectangle"):
+            t = p.time_limit * (p.spiral_share if p.pattern == "spiral+rectangle" else 1.0)
+            segments.append((spiral_path(here, p.max_radius, p.pitch, p.brush_speed, t), t))
+        if p.pattern in ("rectangle", "spiral+rectangle"):
+            t = p.time_limit - sum(s[1] for s in segments)
+            segments.append((rectangle_path(here, p.rect_width, p.rect_height,
+                                            np.radians(p.rect_direction_deg), p.brush_speed, t), t))
+        stats = []
+        for path, t in segments:
+            remaining = p.time_limit - (self.now - began)
+            if remaining <= 0.05:
+                break
+            path = clip_to_area(path, lo, hi, p.area_margin)
+            s = yield from self.wait(arm.force_path(path, p.normal_force, p.brush_speed,
+                                                    min(t, remaining)), watch=watch_seal)
+            stats.append(s)
+        self.emit("brushed", part=tag, side=p.side, duration_s=round(self.now - began, 3),
+                  segments=stats)
+        yield from self.lift_to_transit(arm, watch=watch_seal)
+        return Status.SUCCESS
+
+
+# --- DropInFlipper ------------------------------------------------------------------------------
+
+class DropParams(MotionParams):
+    station: str = param("flipper_entrance", doc="where the part is released")
+    release_timeout: float = param(0.8, unit="s", gt=0, le=5, doc="time for the vacuum to fall")
+    release_level: float = param(5.0, unit="kPa", ge=0, le=80,
+                                 doc="vacuum level under which the part counts as released")
+
+
+@behavior("DropInFlipper")
+class DropInFlipper(MovesMixin, ProcessBehaviour):
+    """Carry the held part to the passive flipping station's entrance (thesis Fig 3.6) and release
+    it; the station flips it by gravity and impact. Verifies the release (vacuum level falls)."""
+
+    Params = DropParams
+    ports = {"held": Port.input(str, "tag of the part in the cup"),
+             "in_flipper": Port.output(str, "tag of the part now in the flipping station")}
+    devices = {"arm": Arm, "vacuum": Vacuum}
+
+    def process(self):
+        p = self.params
+        arm, vac = self.device("arm"), self.device("vacuum")
+        tag = self.read("held")
+        target = station_pose(self.context, p.station)
+        yield from self.transit_to(arm, target)
+        vac.set_vacuum(False)
+        yield from self.wait_until(lambda: vac.state().vacuum_level < p.release_level,
+                                   p.release_timeout, "vacuum release")
+        self.write("in_flipper", tag)
+        self.emit("part_state", part=tag, state="in_flipper", place=p.station)
+        yield from self.lift_to_transit(arm)
+        return Status.SUCCESS
+
+
+# --- Place (stow / reject) -----------------------------------------------------------------------
+
+class PlaceParams(MotionParams):
+    station: str = param("destination_bin", doc="bin to place the part in")
+    final_state: Literal["stowed", "rejected"] = param("stowed", doc="part state after placing")
+    drop_height: float = param(0.03, unit="m", ge=0, le=0.3,
+                               doc="release this far above the pile / bin floor")
+    approach_speed: float = param(0.15, unit="m/s", gt=0, le=0.5, doc="guarded descent speed")
+    contact_force: float = param(8.0, unit="N", gt=0.5, le=80, doc="force that means 'on the pile'")
+    release_timeout: float = param(0.8, unit="s", gt=0, le=5, doc="time for the vacuum to fall")
+    release_level: float = param(5.0, unit="kPa", ge=0, le=80, doc="vacuum level for 'released'")
+    spread: float = param(0.05, unit="m", ge=0, le=0.3,
+                          doc="successive parts are placed on a small grid this far apart")
+
+
+@behavior("Place")
+class Place(MovesMixin, ProcessBehaviour):
+    """Place the held part in a bin (destination: stow; reject bin: reject): transit above the bin,
+    descend under a force guard onto the pile or to the drop height, vacuum off, verify the release,
+    retreat."""
+
+    Params = PlaceParams
+    ports = {"held": Port.inout(str, "tag of the part in the cup (cleared once placed)")}
+    devices = {"arm": Arm, "vacuum": Vacuum}
+
+    def process(self):
+        p = self.params
+        arm, vac = self.device("arm"), self.device("vacuum")
+        tag = self.read("held")
+        region = station_region(self.context, p.station)
+        count = self.context.service(f"place_count:{p.station}", lambda: itertools.count())
+        k = next(count)
+        offset = np.array([((k % 3) - 1) * p.spread, (((k // 3) % 3) - 1) * p.spread])
+        cx = (region.lo[0] + region.hi[0]) / 2 + offset[0]
+        cy = (region.lo[1] + region.hi[1]) / 2 + offset[1]
+        yaw = arm.state().tcp_pose.rpy()[2]
+        over = tool_down((cx, cy, region.hi[2] + 0.05), yaw)
+        yield from self.transit_to(arm, over)
+        descent = max(0.0, over.position[2] - (region.lo[2] + p.drop_height))
+        if descent > 0.005:
+            yield from self.wait(arm.guarded_move((0, 0, -1), p.approach_speed, descent,
+                                                  p.contact_force))
+        vac.set_vacuum(False)
+        yield from self.wait_until(lambda: vac.state().vacuum_level < p.release_level,
+                                   p.release_timeout, "vacuum release")
+        self.write("held", None)
+        self.emit("part_state", part=tag, state=p.final_state, place=p.station)
+        yield from self.lift_to_transit(arm)
+        return Status.SUCCESS

@@ -1,0 +1,40 @@
+# One brushed side (thesis 3.4.2), included twice by decaking.yaml. If the part is lost from the
+# cup while brushing, it lies on the bristles: find it there, pick it again and brush the side again.
+tree: brush_side
+params:
+  side: {type: int, doc: "1 = first (under)side, 2 = the other side after flipping"}
+  brush_time_s: {type: float, default: 20.0, doc: "brushing time for this side (s)"}
+  normal_force_n: {type: float, default: 15.0, doc: "regulated brushing force (N)"}
+  brush_speed: {type: float, default: 0.08, doc: "sliding speed along the cleaning path (m/s)"}
+  transit_speed: {type: float, default: 1.0, doc: "linear TCP speed between stations (m/s)"}
+  joint_speed: {type: float, default: 2.0, doc: "joint speed between stations (rad/s)"}
+  segmenter: {type: str, default: classical, doc: "classical | maskrcnn"}
+root:
+  retry:
+    name: brush_attempts
+    attempts: 2
+    child:
+      selector:
+        name: brush_or_recover
+        memory: true
+        children:
+          - timeout:
+              seconds: 120
+              child:
+                Brush:
+                  name: brush
+                  side: "${side}"
+                  time_limit: "${brush_time_s}"
+                  normal_force: "${normal_force_n}"
+                  brush_speed: "${brush_speed}"
+                  transit_speed: "${transit_speed}"
+                  joint_speed: "${joint_speed}"
+          - sequence:
+              name: recover_lost_part
+              children:
+                - CheckBlackboard: {name: was_lost, key: /lost, op: "true"}
+                - Localize: {name: find_lost_part, region: brush, segmenter: "${segmenter}", settle_time: 0.5,
+                             wait_for_part: 2.0, ports: {target: /lost_target, empty: /brush_empty}}
+                - Pick: {name: repick, new_part: false, transit_speed: "${transit_speed}",
+                         joint_speed: "${joint_speed}", ports: {target: /lost_target, part_tag: /held}}
+                - Fail: {name: brush_again, reason: "part re-picked from the brush: brushing this side again"}

@@ -1,0 +1,108 @@
+# Decaking of powdered parts, thesis chapter 3 (Fig 3.4):
+#   localize -> pick -> brush side 1 -> flip -> relocalize -> pick -> brush side 2 -> stow,
+# one part per cycle, until the origin bin is empty. Unlike the thesis, the next part is localized
+# while the current one is brushed on its second side (the camera sees the bin meanwhile).
+# Recovery: re-localize and re-pick on a failed pick; a part lost while brushing is found on the
+# brush and picked again (brush_side.yaml); a part that cannot be finished goes to the reject bin;
+# after `max_failed_cycles` failed parts in a row the cell stops for the operator.
+tree: decaking
+params:
+  brush_time_s: {type: float, default: 20.0, doc: "brushing time per side (s); the thesis used 20"}
+  normal_force_n: {type: float, default: 15.0, doc: "regulated brushing force (N)"}
+  brush_speed: {type: float, default: 0.08, doc: "sliding speed along the cleaning path (m/s)"}
+  transit_speed: {type: float, default: 1.0, doc: "linear TCP speed between stations (m/s)"}
+  joint_speed: {type: float, default: 2.0, doc: "joint speed between stations (rad/s)"}
+  segmenter: {type: str, default: classical, doc: "classical | maskrcnn"}
+  pick_attempts: {type: int, default: 3, doc: "localize+pick attempts per part"}
+  max_failed_cycles: {type: int, default: 3, doc: "failed parts in a row before the cell stops"}
+blackboard:
+  /prelocalized: false
+  /bin_empty: false
+  /held: null
+  /failed_cycles: 0
+root:
+  selector:
+    name: cycle
+    children:
+      - sequence:
+          name: decake_part
+          children:
+            - retry:
+                name: pick_attempts
+                attempts: "${pick_attempts}"
+                child:
+                  sequence:
+                    name: localize_and_pick
+                    children:
+                      - selector:
+                          name: get_target
+                          children:
+                            - sequence:
+                                name: use_prelocalized
+                                children:
+                                  - CheckBlackboard: {name: have_prelocalized, key: /prelocalized, op: "true"}
+                                  - SetBlackboard: {name: consume_prelocalized, key: /prelocalized, value: false}
+                            - Localize: {name: localize, region: origin_bin, segmenter: "${segmenter}",
+                                         ports: {empty: /bin_empty}}
+                      - Pick: {name: pick, transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
+            - include:
+                file: brush_side.yaml
+                name: brush_1
+                params: {side: 1, brush_time_s: "${brush_time_s}", normal_force_n: "${normal_force_n}",
+                         brush_speed: "${brush_speed}", transit_speed: "${transit_speed}",
+                         joint_speed: "${joint_speed}", segmenter: "${segmenter}"}
+            - DropInFlipper: {name: flip, transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
+            - retry:
+                name: repick_attempts
+                attempts: 2
+                child:
+                  sequence:
+                    name: relocalize_and_pick
+                    children:
+                      - Localize: {name: relocalize, region: flipper_exit, segmenter: "${segmenter}",
+                                   settle_time: 0.3, wait_for_part: 4.0,
+                                   ports: {target: /flipped_target, empty: /flipper_empty}}
+                      - Pick: {name: pick_2, new_part: false, transit_speed: "${transit_speed}",
+                               joint_speed: "${joint_speed}",
+                               ports: {target: /flipped_target, part_tag: /in_flipper}}
+            - parallel:
+                name: brush_2_and_look_ahead
+                success: all
+                children:
+                  - include:
+                      file: brush_side.yaml
+                      name: brush_2
+                      params: {side: 2, brush_time_s: "${brush_time_s}", normal_force_n: "${normal_force_n}",
+                               brush_speed: "${brush_speed}", transit_speed: "${transit_speed}",
+                               joint_speed: "${joint_speed}", segmenter: "${segmenter}"}
+                  - force_success:
+                      child:
+                        sequence:
+                          name: look_ahead
+                          children:
+                            - Localize: {name: localize_next, region: origin_bin, segmenter: "${segmenter}",
+                                         ports: {empty: /bin_empty}}
+                            - SetBlackboard: {name: mark_prelocalized, key: /prelocalized, value: true}
+            - Place: {name: stow, station: destination_bin, transit_speed: "${transit_speed}",
+                      joint_speed: "${joint_speed}"}
+            - SetBlackboard: {name: reset_failures, key: /failed_cycles, value: 0}
+      - sequence:
+          name: bin_empty
+          children:
+            - CheckBlackboard: {name: is_bin_empty, key: /bin_empty, op: "true"}
+            - StopRun: {name: done, reason: "origin bin empty"}
+      - sequence:
+          name: handle_failed_part
+          children:
+            - selector:
+                name: reject_if_held
+                children:
+                  - CheckBlackboard: {name: nothing_held, key: /held, op: "==", value: null}
+                  - Place: {name: reject, station: reject_bin, final_state: rejected,
+                            transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
+            - selector:
+                name: stop_after_repeated_failures
+                children:
+                  - Counter: {name: count_failure, fail_at: "${max_failed_cycles}", ports: {count: /failed_cycles}}
+                  - StopRun: {name: operator_needed, reason: "too many failed parts in a row: operator needed"}
+            - Fail: {name: part_failed, reason: "this part could not be decaked"}
