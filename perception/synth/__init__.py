@@ -1,0 +1,1 @@
+"""Synthetic training data: bin scenes in pybullet, COCO export, parallel generation."""

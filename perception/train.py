@@ -1,0 +1,169 @@
+"""Train the slim Mask R-CNN on synthetic scenes, resumable across runs.
+
+    python -m perception.cli train --data data/perception/train_enhanced --out runs/perception/default \
+        --max-iters 700 --budget-min 45 --export models/maskrcnn_default.pt
+
+Each run trains until the schedule (`--max-iters`) is complete or this run's wall budget
+(`--budget-min`) is spent, saving `last.pt` (model + optimiser + schedule state + cumulative
+training seconds) so that the next run with the same `--out` carries on where it stopped. Snapshots
+`snap_XXXXX.pt` are kept every `--snapshot-min` minutes of training for the learning curve.
+Uses CUDA when present; on the CPU it uses `--threads` threads (2 by default: the machine is shared).
+Schedule: AdamW, linear warm-up then cosine decay to 5 % over `--max-iters`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from perception.dataset import CocoScenes
+from perception.models.maskrcnn import ModelConfig, build_model, config_from_dict, n_parameters, save_export, to_input
+
+
+def _targets(masks: np.ndarray, labels: np.ndarray) -> dict:
+    boxes, keep = [], []
+    for k, m in enumerate(masks):
+        ys, xs = np.nonzero(m)
+        if len(xs) == 0:
+            continue
+        x0, y0, x1, y1 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            continue
+        boxes.append([x0, y0, x1, y1]); keep.append(k)
+    return {"boxes": torch.tensor(boxes, dtype=torch.float32).reshape(-1, 4),
+            "labels": torch.from_numpy(labels[keep]) if keep else torch.zeros(0, dtype=torch.int64),
+            "masks": torch.from_numpy(masks[keep].astype(np.uint8)) if keep
+            else torch.zeros((0, *masks.shape[1:]), dtype=torch.uint8)}
+
+
+def _augment(grey, depth, masks, rng: np.random.Generator):
+    if rng.random() < 0.5:
+        grey, depth, masks = grey[:, ::-1], depth[:, ::-1], masks[:, :, ::-1]
+    if rng.random() < 0.5:
+        grey, depth, masks = grey[::-1], depth[::-1], masks[:, ::-1]
+    # Photometric: gain / offset / gamma on grey (lighting and exposure differ between cells).
+    g = grey.astype(np.float32) / 255.0
+    g = np.clip(g ** rng.uniform(0.7, 1.4) * rng.uniform(0.8, 1.2) + rng.uniform(-0.08, 0.08), 0, 1)
+    return (g * 255).astype(np.uint8), np.ascontiguousarray(depth), np.ascontiguousarray(masks)
+
+
+def lr_at(it: int, max_iters: int, base: float, warmup: int) -> float:
+    if it < warmup:
+        return base * (0.1 + 0.9 * it / warmup)
+    t = (it - warmup) / max(1, max_iters - warmup)
+    return base * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
+
+
+def train(data: list[str], out: str, input_mode: str = "grey+depth", max_iters: int = 700,
+          budget_min: float = 45.0, batch: int = 4, lr: float = 2e-3, seed: int = 0, threads: int = 2,
+          snapshot_min: float = 5.0, export: str | None = None, log_every: int = 10) -> dict:
+    """Train (or resume) and return a summary dict; exports fp16 weights when the schedule ends."""
+    torch.set_num_threads(threads)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    outd = Path(out); outd.mkdir(parents=True, exist_ok=True)
+    sets = [CocoScenes(d) for d in data]
+    index = [(s, i) for s in sets for i in range(len(s))]
+    n_images = len(index)
+    last = outd / "last.pt"
+    if last.exists():
+        st = torch.load(last, map_location="cpu", weights_only=False)
+        cfg = config_from_dict(st["config"])
+        model = build_model(cfg); model.load_state_dict(st["model"])
+        it, train_s, next_snap = st["iter"], st["train_s"], st["next_snap_s"]
+        rng = np.random.default_rng([seed, it])
+        print(f"resuming {last} at iteration {it}, {train_s / 60:.1f} min trained")
+    else:
+        cfg = ModelConfig(input=input_mode)
+        torch.manual_seed(seed)
+        model = build_model(cfg)
+        it, train_s, next_snap, st = 0, 0.0, snapshot_min * 60, None
+        rng = np.random.default_rng(seed)
+    model.to(device).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    if st is not None:
+        opt.load_state_dict(st["opt"])
+    print(f"model {n_parameters(model) / 1e6:.2f} M parameters, input {cfg.input}, {n_images} images, "
+          f"device {device}, schedule {max_iters} iterations x {batch}")
+    log = open(outd / "log.jsonl", "a")
+    run_start = time.time()
+    losses: list[float] = []
+
+    def checkpoint(path: Path) -> None:
+        torch.save({"config": asdict(cfg), "model": model.state_dict(), "opt": opt.state_dict(),
+                    "iter": it, "train_s": train_s, "next_snap_s": next_snap, "data": data,
+                    "n_images": n_images}, path)
+
+    while it < max_iters and time.time() - run_start < budget_min * 60:
+        t0 = time.time()
+        for g in opt.param_groups:
+            g["lr"] = lr_at(it, max_iters, lr, warmup=min(100, max_iters // 10))
+        xs, ts = [], []
+        for j in rng.integers(n_images, size=batch):
+            s, i = index[int(j)]
+            grey, depth, masks, labels, _ = s.load(i)
+            grey, depth, masks = _augment(grey, depth, masks, rng)
+            xs.append(to_input(grey, depth, cfg).to(device))
+            ts.append({k: v.to(device) for k, v in _targets(masks, labels).items()})
+        loss_dict = model(xs, ts)
+        loss = sum(loss_dict.values())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        opt.step()
+        it += 1
+        train_s += time.time() - t0
+        losses.append(float(loss))
+        if it % log_every == 0 or it == max_iters:
+            rec = {"iter": it, "train_s": round(train_s, 1), "loss": float(np.mean(losses[-log_every:])),
+                   **{k: round(float(v), 4) for k, v in loss_dict.items()}}
+            log.write(json.dumps(rec) + "\n"); log.flush()
+            print(rec, flush=True)
+        if train_s >= next_snap:
+            checkpoint(outd / f"snap_{it:05d}.pt")
+            next_snap += snapshot_min * 60
+        if it % 50 == 0:
+            checkpoint(last)
+    checkpoint(last)
+    done = it >= max_iters
+    summary = {"iter": it, "max_iters": max_iters, "train_s": train_s, "train_images": n_images,
+               "batch": batch, "input": cfg.input, "done": done, "device": device}
+    if done and export:
+        size = save_export(model, cfg, export, meta=summary | {"data": data, "seed": seed, "lr": lr})
+        summary["export"] = export
+        summary["model_size_mb"] = size / 1e6
+        print(f"exported {export} ({size / 1e6:.2f} MB fp16)")
+    (outd / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def add_subcommand(subparsers) -> None:
+    p = subparsers.add_parser("train", help="train (or resume) the Mask R-CNN on synthetic data")
+    p.add_argument("--data", nargs="+", required=True, help="data set directories (synth output)")
+    p.add_argument("--out", required=True, help="run directory (checkpoints, log)")
+    p.add_argument("--input", default="grey+depth", choices=["grey", "grey+depth"])
+    p.add_argument("--max-iters", type=int, default=700, help="schedule length (iterations)")
+    p.add_argument("--budget-min", type=float, default=45.0, help="wall budget of this run (min)")
+    p.add_argument("--batch", type=int, default=4)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--snapshot-min", type=float, default=5.0)
+    p.add_argument("--export", default=None, help="fp16 model file written when the schedule ends")
+    p.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    try:
+        s = train(args.data, args.out, args.input, args.max_iters, args.budget_min, args.batch, args.lr,
+                  args.seed, args.threads, args.snapshot_min, args.export)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}")
+        return 2
+    print(json.dumps(s))
+    return 0
