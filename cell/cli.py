@@ -17,6 +17,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "behaviors": ("cell.palette:add_subcommand", "list registered behaviours (the palette)"),
     "report": ("cell.report:add_subcommand", "durations, outcomes and failures of a journaled run"),
     "demo": ("cell.demo:add_subcommand", "run the simulated decaking demo"),
+    "powder": ("perception.powder_sim:add_subcommand", "add artificial powder to an STL (naive/enhanced)"),
+    "synth": ("perception.synth.generate:add_subcommand", "generate synthetic bin scenes + COCO masks"),
+    "train": ("perception.train:add_subcommand", "train/resume the Mask R-CNN on synthetic data"),
+    "evaluate": ("perception.evaluate:add_subcommand", "mask mAP@0.5 of a segmenter on a test set"),
 }
 
 
