@@ -555,7 +555,7 @@ class _Loader:
                               f"(looked in {base})", parent_path)
             return None
         pbody = body.get("params")
-        given_src = {k: pbody.loc(k) for k in pbody} if isinstance(pbody, LMap) else {}
+        given_src = {k: pbody.kloc(k) for k in pbody} if isinstance(pbody, LMap) else {}
         name = fields.name or target.stem
         # reserve the include's name among siblings/explicit names like any other node
         name, _ = self._name(body, name, parent_path, names, None, sibling_names)
