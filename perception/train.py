@@ -118,7 +118,7 @@ def train(data: list[str], out: str, input_mode: str = "grey+depth", max_iters: 
         opt.step()
         it += 1
         train_s += time.time() - t0
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
         if it % log_every == 0 or it == max_iters:
             rec = {"iter": it, "train_s": round(train_s, 1), "loss": float(np.mean(losses[-log_every:])),
                    **{k: round(float(v), 4) for k, v in loss_dict.items()}}
