@@ -165,7 +165,8 @@ class SuctionCup:
         self._hold(world, dt)
 
     def _hold(self, world, dt: float) -> None:
-        F = self.holding_force()
+        # a leaking seal holds nothing: the vacuum left in the hose does not act on the part
+        F = self.holding_force() if self.sealed else 0.0
         if self.held is None:
             if (self.relay and self.sealed and self.seal_body is not None
                     and p.getDynamicsInfo(self.seal_body, -1, physicsClientId=world.client)[0] > 0):
@@ -181,7 +182,7 @@ class SuctionCup:
             self.overload_for += dt
         else:
             self.overload_for = 0.0
-        if self.overload_for > self.cfg.overload_time_s or (not self.relay and F < 0.05):
+        if self.overload_for > self.cfg.overload_time_s or F < 0.05:
             self.release()
             self.drops += 1 if self.relay else 0
         else:

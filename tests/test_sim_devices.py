@@ -1,0 +1,243 @@
+"""sim.vacuum (suction physics), sim.ft, sim.gripper and sim.io against their interface contracts."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pybullet as p
+import pytest
+
+from cell.clock import SimClock
+from drivers.errors import DeviceTimeout, InvalidCommand
+from drivers.registry import CellResources, create_device
+from drivers.types import JobState, Pose
+
+DOWN = (1.0, 0.0, 0.0, 0.0)
+SAFETY = {"max_tcp_speed": 1.0, "max_contact_force": 150.0}
+
+
+def make_cell(world: dict | None = None, seed: int = 5, devices=("vacuum", "ft")):
+    cfg = {"tick_hz": 50, "seed": seed, "world": {"physics_hz": 250, **(world or {})},
+           "safety": SAFETY}
+    clock = SimClock()
+    res = CellResources(clock, cfg, seed)
+    arm = create_device("arm", "sim.arm", {}, res)
+    devs = {d: create_device(d, f"sim.{d}", {}, res) for d in devices}
+    return clock, res, arm, res.get("sim_world"), devs
+
+
+def run(clock, job, t_max=10.0):
+    t0 = clock.now()
+    while job.poll() is JobState.RUNNING and clock.now() - t0 < t_max:
+        clock.wait_tick(0.02)
+    return job
+
+
+def ticks(clock, n):
+    for _ in range(n):
+        clock.wait_tick(0.02)
+
+
+def body(world, shape, mass, pos, rpy=(0, 0, 0), **kw):
+    col = p.createCollisionShape(shape, physicsClientId=world.client, **kw)
+    return p.createMultiBody(mass, col, basePosition=pos,
+                             baseOrientation=p.getQuaternionFromEuler(rpy), physicsClientId=world.client)
+
+
+def part_z(world, b):
+    return p.getBasePositionAndOrientation(b, physicsClientId=world.client)[0][2]
+
+
+@pytest.fixture
+def suction():
+    clock, res, arm, world, devs = make_cell()
+    body(world, p.GEOM_BOX, 0, [0.35, 0.05, -0.01], halfExtents=[0.2, 0.2, 0.01])  # table, top z=0
+    ticks(clock, 2)
+    yield clock, arm, world, devs["vacuum"], devs["ft"]
+    res.close()
+
+
+def press_on(clock, arm, x, y, z_above=0.10, threshold=6.0):
+    run(clock, arm.move_joints(arm.inverse_kinematics(Pose((x, y, z_above), DOWN)), 2.0, 5.0))
+    job = run(clock, arm.guarded_move([0, 0, -1], 0.02, z_above + 0.02, threshold))
+    assert job.state is JobState.SUCCEEDED, job.error
+    return job.result
+
+
+def test_suction_seals_holds_and_lifts_a_flat_box(suction):
+    clock, arm, world, vac, ft = suction
+    box = body(world, p.GEOM_BOX, 0.05, [0.35, 0.05, 0.005], halfExtents=[0.04, 0.03, 0.005])
+    ticks(clock, 5)
+    assert press_on(clock, arm, 0.35, 0.05).contact
+    assert vac.state().vacuum_level < 1.0 and not vac.state().seal_ok
+    vac.set_vacuum(True)
+    levels = []
+    for _ in range(30):
+        clock.wait_tick(0.02)
+        levels.append(vac.state().vacuum_level)
+    assert levels[0] < levels[5] < levels[-1]  # rises with a time constant, not a step
+    s = vac.state()
+    assert s.on and s.seal_ok and s.vacuum_level > 15.0
+    run(clock, arm.move_linear(Pose((0.35, 0.05, 0.15), DOWN), 0.2, 1.0))
+    ticks(clock, 10)
+    assert part_z(world, box) > 0.12  # came up with the cup
+    assert vac.state().seal_ok
+    vac.set_vacuum(False)
+    ticks(clock, 25)
+    assert part_z(world, box) < 0.02  # released, fell back on the table
+    assert vac.state().vacuum_level < 2.0 and not vac.state().seal_ok
+
+
+@pytest.mark.parametrize("case", ["tilted", "curved", "small"])
+def test_suction_refuses_surfaces_that_cannot_seal(suction, case):
+    clock, arm, world, vac, ft = suction
+    if case == "tilted":  # 30 deg slope, well above the 15 deg tolerance
+        b = body(world, p.GEOM_BOX, 0, [0.35, 0.05, 0.02], rpy=(math.radians(30), 0, 0),
+                 halfExtents=[0.05, 0.05, 0.01])
+    elif case == "curved":  # lying cylinder, radius 12 mm: the cup footprint spans 40 mm
+        b = body(world, p.GEOM_CYLINDER, 0.05, [0.35, 0.05, 0.012], rpy=(0, math.pi / 2, 0),
+                 radius=0.012, height=0.08)
+    else:  # 15 x 15 mm top, smaller than the 40 mm cup
+        b = body(world, p.GEOM_BOX, 0.02, [0.35, 0.05, 0.0075], halfExtents=[0.0075, 0.0075, 0.0075])
+    ticks(clock, 10)
+    press_on(clock, arm, 0.35, 0.05, threshold=4.0)
+    vac.set_vacuum(True)
+    ticks(clock, 30)
+    s = vac.state()
+    assert not s.seal_ok and s.vacuum_level < 5.0
+    assert vac.cup.held is None
+    z0 = part_z(world, b)
+    run(clock, arm.move_linear(Pose((0.35, 0.05, 0.15), DOWN), 0.2, 1.0))
+    assert part_z(world, b) < z0 + 0.01
+
+
+def test_suction_drops_an_overloaded_part(suction):
+    clock, arm, world, vac, ft = suction
+    box = body(world, p.GEOM_BOX, 0.05, [0.35, 0.05, 0.005], halfExtents=[0.04, 0.03, 0.005])
+    ticks(clock, 5)
+    press_on(clock, arm, 0.35, 0.05)
+    vac.set_vacuum(True)
+    ticks(clock, 30)
+    run(clock, arm.move_linear(Pose((0.35, 0.05, 0.15), DOWN), 0.2, 1.0))
+    F = vac.cup.holding_force()
+    assert 15.0 < F < 25.0  # 20 kPa * 1257 mm^2 * 0.8
+    assert vac.cup.held == box
+    # the part takes on powder/weight: 1.5 kg (14.7 N) still holds, 2.5 kg (24.5 N) does not
+    p.changeDynamics(box, -1, mass=1.5, physicsClientId=world.client)
+    ticks(clock, 20)
+    assert vac.cup.held == box and part_z(world, box) > 0.12
+    p.changeDynamics(box, -1, mass=2.5, physicsClientId=world.client)
+    ticks(clock, 20)
+    assert vac.cup.held is None
+    ticks(clock, 30)
+    assert part_z(world, box) < 0.05  # fell by physics
+    assert not vac.state().seal_ok
+
+
+def test_seal_loss_fault(suction):
+    clock, arm, world, vac, ft = suction
+    box = body(world, p.GEOM_BOX, 0.05, [0.35, 0.05, 0.005], halfExtents=[0.04, 0.03, 0.005])
+    ticks(clock, 5)
+    press_on(clock, arm, 0.35, 0.05)
+    vac.set_vacuum(True)
+    ticks(clock, 30)
+    run(clock, arm.move_linear(Pose((0.35, 0.05, 0.15), DOWN), 0.2, 1.0))
+    world.faults["seal_loss"] = True
+    ticks(clock, 30)
+    assert vac.cup.held is None and not vac.state().seal_ok
+    assert part_z(world, box) < 0.05
+
+
+def test_ft_tare_noise_and_payload(suction):
+    clock, arm, world, vac, ft = suction
+    run(clock, arm.move_joints(arm.inverse_kinematics(Pose((0.35, 0.05, 0.2), DOWN)), 2.0, 5.0))
+    ticks(clock, 10)
+    raw = ft.wrench()
+    tool_weight = raw.force[2]  # hanging tool loads the sensor along tool +z (down)
+    assert 3.0 < tool_weight < 6.0  # sensor-side tool + cup ~ 0.43 kg
+    ft.tare()
+    t0 = clock.now()
+    ticks(clock, 50)  # 1 s at 250 Hz
+    f = np.array([w.as_array() for w in ft.samples_since(t0)])
+    assert len(f) == 250
+    assert np.all(np.diff([w.stamp for w in ft.samples_since(t0)]) > 0)
+    assert np.all(np.abs(f[:, :3].mean(axis=0)) < 0.1)
+    sigma = f[:, :3].std(axis=0)
+    # white noise 0.06 N through nothing but the drift: between 0.04 and 0.1 N per axis
+    assert np.all((sigma > 0.04) & (sigma < 0.1))
+
+
+def test_ft_reads_contact_force(suction):
+    clock, arm, world, vac, ft = suction
+    run(clock, arm.move_joints(arm.inverse_kinematics(Pose((0.35, 0.05, 0.05), DOWN)), 2.0, 5.0))
+    ticks(clock, 5)
+    ft.tare()
+    run(clock, arm.guarded_move([0, 0, -1], 0.02, 0.07, 10.0))
+    ticks(clock, 10)
+    fz = np.mean([w.force[2] for w in ft.samples_since(clock.now() - 0.1)])
+    assert fz == pytest.approx(-world.contact_force(), abs=1.0)  # pressing -> negative Fz
+
+
+def test_ft_dropout_times_out(suction):
+    clock, arm, world, vac, ft = suction
+    ticks(clock, 2)
+    ft.wrench()
+    world.faults["ft_dropout"] = True
+    ticks(clock, 5)
+    with pytest.raises(DeviceTimeout):
+        ft.wrench()
+
+
+@pytest.fixture
+def gripper_cell():
+    clock, res, arm, world, devs = make_cell(
+        world={"arm": {"model": "ur5e", "tool": {"type": "gripper"}}}, devices=("gripper", "io"))
+    yield clock, arm, world, devs["gripper"], devs["io"]
+    res.close()
+
+
+def test_gripper_widths_speed_and_limits(gripper_cell):
+    clock, arm, world, g, io = gripper_cell
+    for width in (0.05, 0.02, 0.035, 0.0):
+        job = run(clock, g.move_to(width, speed=0.1, force=50))
+        assert job.state is JobState.SUCCEEDED, job.error
+        assert g.state().width == pytest.approx(width, abs=1e-3)
+        assert not g.state().object_detected
+    t0 = clock.now()
+    run(clock, g.move_to(0.05, speed=0.5, force=50))  # speed clamps to 150 mm/s
+    assert clock.now() - t0 >= 0.05 / 0.15 - 0.02
+    bad = g.move_to(0.08)
+    assert bad.state is JobState.FAILED and isinstance(bad.error, InvalidCommand)
+
+
+def test_gripper_detects_an_object(gripper_cell):
+    clock, arm, world, g, io = gripper_cell
+    run(clock, g.move_to(0.05, 0.15, 50))
+    tcp = arm.state().tcp_pose.position
+    half = 0.0151  # the 30.2 mm cube
+    body(world, p.GEOM_BOX, 0, [tcp[0], tcp[1], tcp[2] - half - 0.0101], halfExtents=[0.1, 0.1, 0.01])
+    cube = body(world, p.GEOM_BOX, 0.05, [tcp[0], tcp[1], tcp[2]], halfExtents=[half] * 3)
+    ticks(clock, 5)
+    job = run(clock, g.move_to(0.0, 0.05, 100))
+    assert job.state is JobState.SUCCEEDED
+    s = job.result
+    assert s.object_detected and s.width == pytest.approx(0.0302, abs=1.5e-3)
+    q = arm.state().tcp_pose
+    run(clock, arm.move_linear(q.translated(dz=0.1), 0.2, 1.0))
+    assert part_z(world, cube) > tcp[2] + 0.08  # friction holds it
+    assert not arm.state().protective_stop  # the squeeze is not a collision
+
+
+def test_io_read_write_and_names(gripper_cell):
+    clock, arm, world, g, io = gripper_cell
+    assert io.read("door_closed") and not io.read("estop")
+    io.write("light_green", True)
+    assert io.read("light_green") and world.io_outputs["light_green"]
+    with pytest.raises(InvalidCommand):
+        io.write("light_gren", True)
+    with pytest.raises(InvalidCommand):
+        io.read("nope")
+    io.simulate_input("part_present", True)
+    assert not io.read("part_present")  # the input filter delays it
+    clock.wait_tick(0.02)
+    assert io.read("part_present")
