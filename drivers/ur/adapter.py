@@ -110,6 +110,7 @@ class URArm(Arm):
         self._reg = {k: f"output_int_register_{R + v}" for k, v in
                      (("ack", us.OUT_ACK_SEQ), ("status", us.OUT_STATUS), ("error", us.OUT_ERROR),
                       ("cycle", us.OUT_CYCLE), ("magic", us.OUT_MAGIC))}
+        self._reg["in_seq"] = f"input_int_register_{R + us.IN_SEQ}"  # echo of what we sent
         self._out_d = [f"output_double_register_{R + i}" for i in range(us.N_OUT_DOUBLES)]
         self._in_names = us.input_register_names(R)
 
@@ -123,7 +124,8 @@ class URArm(Arm):
             c.negotiate(rtde.PROTOCOL_VERSION)
             major = c.get_controller_version()[0]
             freq = o.frequency_hz or (500.0 if major >= 5 else 125.0)
-            c.setup_outputs(OUTPUT_FIELDS + us.output_register_names(o.register_offset), freq)
+            c.setup_outputs(OUTPUT_FIELDS + us.output_register_names(o.register_offset)
+                            + [self._reg["in_seq"]], freq)
             self._in_recipe = c.setup_inputs(self._in_names)
             c.on_data = self._on_data
             c.start()
@@ -156,6 +158,16 @@ class URArm(Arm):
         import socket
         o = self.opt
         text = us.control_program(o.register_offset, o.watchdog_s)
+        # Sequence numbers only grow: start above every seq the controller has seen (its ack and
+        # the echo of our seq input register), park "no command" there, and only then start the
+        # program, so that its first real command is always new to it.
+        d = self._latest()
+        with self._lock:
+            self._seq = max(self._seq, int(d[self._reg["ack"]]), int(d[self._reg["in_seq"]])) + 1
+            self._cmd = (us.CMD_NONE, self._seq, [0.0] * us.N_IN_DOUBLES)
+            seq = self._seq
+        self._wait(lambda: int(self._latest()[self._reg["in_seq"]]) == seq, o.timeout_s,
+                   "the controller to echo our sequence register")
         try:
             with socket.create_connection((o.host, o.script_port), timeout=o.timeout_s) as s:
                 s.sendall(text.encode("utf-8"))
@@ -165,8 +177,6 @@ class URArm(Arm):
                                device=self.name) from None
         self._wait(lambda: self._latest()[self._reg["magic"]] == us.MAGIC, o.program_timeout_s,
                    "control program to start (magic word in the output register)")
-        with self._lock:
-            self._seq = int(self._latest()[self._reg["ack"]])  # continue after its last ack
 
     def reconnect(self) -> None:
         self.close()
