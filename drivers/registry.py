@@ -36,6 +36,12 @@ ADAPTERS: dict[str, str] = {
     "replay.camera": "drivers.depth_replay:ReplayDepthCamera",
     "ensenso.nxlib": "drivers.ensenso:EnsensoCamera",
     "realsense.rs2": "drivers.realsense:RealSenseCamera",
+    # arms on their real protocols (docs/drivers_arm.md)
+    "ur.rtde": "drivers.ur.adapter:URArm",
+    "denso.bcap": "drivers.denso.adapter:DensoArm",
+    # hardware-in-the-loop: the real arm adapters against their emulators on the sim world
+    "hil.ur": "sim_drivers.emulators.hil:HilURArm",
+    "hil.denso": "sim_drivers.emulators.hil:HilDensoArm",
 }
 
 

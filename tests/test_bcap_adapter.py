@@ -208,3 +208,21 @@ def test_arm_taken_by_another_client_is_a_fault(rig):
             other.robot_move(r, 1, "@P J(0, 0, 0, 0, 0, 0)", "NEXT")
     finally:
         other.close()
+
+
+def test_force_path_in_slave_mode(rig):
+    class FT:
+        def wrench(self):
+            with rig.drv.lock:
+                return rig.arm.tcp_wrench()
+    rig.denso.attach_force_sensor(FT())
+    job = run(rig.denso.guarded_move([0, 0, -1], 0.2, 0.6, 3.0), limit=10)
+    assert job.state is JobState.SUCCEEDED and job.result.contact, job.error
+    x, y, _ = rig.denso.state().tcp_pose.position
+    wp = np.array([[x + 0.02, y], [x + 0.02, y + 0.02]])
+    job = run(rig.denso.force_path(wp, 10.0, 0.05, 3.0), limit=10)
+    assert job.state is JobState.SUCCEEDED, job.error
+    st = job.result
+    assert st["path_length_m"] == pytest.approx(0.04, abs=2e-3)
+    assert 5.0 < st["mean_force_n"] < 15.0 and st["contact_fraction"] > 0.8
+    assert not rig.denso.force_path(wp, 500.0, 0.05, 3.0).error is None

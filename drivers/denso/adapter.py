@@ -13,10 +13,10 @@ Design:
   read until the final reply (in a worker thread, so `poll()` still never blocks).
 - Trajectories stream through slave mode (slvChangeMode 0x202 = mode 2 J-type, slvMove every
   8 ms, slvChangeMode 0), per `05_00_slvMove.py` and denso_robot_ros.
-- Guarded moves also stream in slave mode, stepping the set-point along the direction each cycle
-  and stopping on the force read from an attached `ForceTorque` device (`attach_force_sensor`):
-  the RC8 has no force input of its own in our cell. `force_path` is not offered on this arm
-  (InvalidCommand): the decaking brushing in chapter 3 is position-controlled.
+- Guarded moves and force paths also stream in slave mode (P-type), stepping the set-point each
+  cycle and closing the force loop on an attached `ForceTorque` device (`attach_force_sensor`, or
+  `force_sensor: <device name>` looked up in `resources.get("devices")`): the RC8 has no force
+  input of its own in our cell. The loop is as SimArm's (tare at the start, Z admittance).
 - IK/FK are asked of the controller (Robot_Execute "P2J"/"J2P"; command names UNVERIFIED,
   configurable), so the adapter carries no kinematic model that could disagree with the robot.
 - Errors: negative HRESULT -> DeviceFault/InvalidCommand carrying the code; timeouts ->
@@ -33,7 +33,7 @@ from typing import Sequence
 import numpy as np
 
 from drivers.errors import (DeviceFault, DeviceTimeout, Disconnected, DriverError,
-                            InvalidCommand, ProtectiveStop)
+                            InvalidCommand, ProtectiveStop, SafetyLimit)
 from drivers.interfaces import Arm, DeviceOptions, ForceTorque
 from drivers.job import FailedJob, Job
 from drivers.types import ArmState, ContactResult, JointTrajectory, Pose
@@ -69,6 +69,12 @@ class DensoOptions(DeviceOptions):
     joint_upper_deg: list[float] = [170, 120, 160, 270, 120, 360]        # check the datasheet
     reconnect: bool = True
     max_contact_force: float = 150.0
+    force_sensor: str | None = None   # F/T device name (resources.get("devices")[name])
+    force_kp: float = 0.004           # m/s per N, Z admittance of force_path
+    force_max_speed: float = 0.05     # m/s along Z
+    force_contact_fraction: float = 0.2
+    force_contact_lost_s: float = 0.3
+    force_settle_s: float = 0.2
 
 
 def _rpy_pose(xyz: Sequence[float], rpy_deg: Sequence[float]) -> Pose:
@@ -242,23 +248,25 @@ class DensoArm(Arm):
 
     def guarded_move(self, direction: Sequence[float], speed: float, max_distance: float,
                      force_threshold: float) -> Job:
-        if self._force is None:
+        if self._force_source() is None:
             return FailedJob("guarded_move", InvalidCommand(
-                "guarded_move on the Denso arm needs a force sensor: call "
-                "attach_force_sensor(ft) (the RC8 has no force input in this cell)"), self.name)
+                "guarded_move on the Denso arm needs a force sensor: set options.force_sensor "
+                "or call attach_force_sensor(ft) (the RC8 has no force input in this cell)"),
+                self.name)
         d = np.asarray(direction, dtype=float)
         if np.linalg.norm(d) < 1e-9:
             return FailedJob("guarded_move", InvalidCommand("zero direction"), self.name)
         d = d / np.linalg.norm(d)
         start = self.state().tcp_pose
         ft = self._force
+        bias = np.asarray(ft.wrench().force, dtype=float)  # tare at the start, as SimArm does
         result: dict = {}
 
         def setpoints():
             s = 0.0
             while s < max_distance:
                 w = ft.wrench()
-                f_along = -float(np.dot(w.force, d))
+                f_along = -float(np.dot(np.asarray(w.force) - bias, d))
                 if f_along > self.opt.max_contact_force:
                     raise ProtectiveStop(f"contact force {f_along:.0f} N above the limit")
                 if f_along >= force_threshold:
@@ -277,9 +285,73 @@ class DensoArm(Arm):
 
     def force_path(self, waypoints_xy: np.ndarray, normal_force: float, speed: float,
                    time_limit: float, max_depth: float = 0.02) -> Job:
-        return FailedJob("force_path", InvalidCommand(
-            "force_path is not available on the Denso adapter (no force control on the RC8 "
-            "in this cell); use the UR arm for force-controlled brushing"), self.name)
+        """Hybrid force/position brushing in slave mode: XY set-points follow the path at
+        `speed`, Z is an admittance on the F/T reading (the RC8 has no force control of its
+        own in this cell), one slvMove per 8 ms cycle."""
+        ft = self._force_source()
+        wp = np.asarray(waypoints_xy, dtype=float).reshape(-1, 2)
+        if ft is None:
+            return FailedJob("force_path", InvalidCommand(
+                "force_path on the Denso arm needs a force sensor: set options.force_sensor "
+                "or call attach_force_sensor(ft)"), self.name)
+        if len(wp) == 0:
+            return FailedJob("force_path", InvalidCommand("force path without waypoints"),
+                             self.name)
+        if normal_force > self.opt.max_contact_force:
+            return FailedJob("force_path", SafetyLimit(
+                f"normal force {normal_force} N above the limit {self.opt.max_contact_force} N"),
+                self.name)
+        start = self.state().tcp_pose
+        pts = np.vstack([start.position[:2], wp])
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        bias = np.asarray(ft.wrench().force, dtype=float)
+        dt, o = self.opt.slave_cycle_s, self.opt
+        stats = {"f": [], "contact": 0, "n": 0, "s": 0.0, "t": 0.0}
+
+        def setpoints():
+            z0 = z = start.position[2]
+            s = t = 0.0
+            lost = 0.0
+            while s < cum[-1] and t < time_limit:
+                # pressing force: the surface pushes the tool up (+Z), i.e. -F . (0, 0, -1)
+                f = float((np.asarray(ft.wrench().force) - bias)[2])
+                if f > o.max_contact_force:
+                    raise ProtectiveStop(f"contact force {f:.0f} N above the limit")
+                in_contact = f > o.force_contact_fraction * normal_force
+                lost = 0.0 if in_contact or t < o.force_settle_s else lost + dt
+                if lost > o.force_contact_lost_s:
+                    raise DeviceFault(f"force path lost contact for {lost:.2f} s")
+                vz = float(np.clip(o.force_kp * (normal_force - f), -o.force_max_speed,
+                                   o.force_max_speed))
+                z -= vz * dt
+                if z0 - z > max_depth:
+                    raise InvalidCommand(f"force path went {z0 - z:.3f} m below its start "
+                                         f"(max_depth {max_depth})")
+                if t >= o.force_settle_s:  # press first, then travel
+                    s = min(cum[-1], s + speed * dt)
+                i = min(int(np.searchsorted(cum, s, side="right") - 1), len(pts) - 2)
+                a = (s - cum[i]) / max(cum[i + 1] - cum[i], 1e-12)
+                xy = pts[i] + a * (pts[i + 1] - pts[i])
+                t += dt
+                stats["f"].append(f)
+                stats["n"] += 1
+                stats["contact"] += int(in_contact)
+                stats["s"], stats["t"] = s, t
+                target = self.base.inverse() @ Pose((xy[0], xy[1], z), start.quaternion)
+                yield pose_to_p(target, o.euler) + [-1.0], s
+
+        def finish() -> dict:
+            n = max(stats["n"], 1)
+            return {"duration_s": stats["t"], "mean_force_n": float(np.mean(stats["f"] or [0.0])),
+                    "path_length_m": float(stats["s"]), "contact_fraction": stats["contact"] / n}
+
+        return self._stream("force_path", setpoints(), joint_mode=False, finish=finish)
+
+    def _force_source(self) -> ForceTorque | None:
+        if self._force is None and self.opt.force_sensor and self.resources is not None:
+            devices = self.resources.get("devices") or {}
+            self._force = devices.get(self.opt.force_sensor)
+        return self._force
 
     def _stream(self, description: str, setpoints, joint_mode: bool, finish=None) -> Job:
         if self._job is not None and not self._job.done:
