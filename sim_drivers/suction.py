@@ -56,6 +56,13 @@ class SuctionCup:
         self.drops = 0
         self.rng = world.child_rng("vacuum")
         self._rays = self._footprint()
+        self._xy = np.array([(x, y, 0.0) for x, y, _ in self._rays])
+        self._w = np.array([wt for _, _, wt in self._rays])
+        self._w_total = float(self._w.sum())
+        # the seal geometry is re-checked at a sensor-like rate, not every physics step: a free
+        # cup at `seal_check_hz`, a cup holding a part (fixed to it) 5x less often
+        self._check_every = max(1, int(round(world.physics_hz / self.cfg.seal_check_hz)))
+        self._count = 0
         world.add_controller(self._step)
 
     # --- geometry -----------------------------------------------------------------------------
@@ -79,54 +86,52 @@ class SuctionCup:
         n = R[:, 2]
         reach = self.cfg.attach_distance_mm / 1000.0 + self.cfg.flatness_mm / 1000.0
         back = 0.003  # start inside the cup: rays ignore the shape they start in
-        starts, ends = [], []
-        for x, y, _ in self._rays:
-            s = o + R @ np.array([x, y, 0.0]) - back * n
-            starts.append(s.tolist())
-            ends.append((s + (back + reach) * n).tolist())
-        hits = list(p.rayTestBatch(starts, ends, physicsClientId=w.client))
+        starts = o + self._xy @ R.T - back * n
+        ends = starts + (back + reach) * n
+        hits = list(p.rayTestBatch(starts.tolist(), ends.tolist(), physicsClientId=w.client))
         # a ray may still report the cup itself (e.g. exactly on its axis): recast past it
         again = [i for i, h in enumerate(hits) if h[0] == w.arm_body]
         if again:
-            s2 = [(np.asarray(starts[i]) + (back - 2e-4) * n).tolist() for i in again]
-            for i, h in zip(again, p.rayTestBatch(s2, [ends[i] for i in again],
-                                                  physicsClientId=w.client)):
+            s2 = (starts[again] + (back - 2e-4) * n).tolist()
+            for i, h in zip(again, p.rayTestBatch(s2, ends[again].tolist(), physicsClientId=w.client)):
                 hits[i] = h
-        weights = np.array([r[2] for r in self._rays])
-        bodies = np.array([h[0] for h in hits])
+        weights = self._w
+        bodies = np.fromiter((h[0] for h in hits), dtype=int, count=len(hits))
         valid = (bodies >= 0) & (bodies != w.arm_body)
         diag: dict = {"coverage": 0.0}
-        if not np.any(valid):
+        if not valid.any():
             return None, 0.0, diag
-        cand, counts = np.unique(bodies[valid], return_counts=True)
-        body = int(cand[np.argmax([weights[valid & (bodies == c)].sum() for c in cand])])
-        on = valid & (bodies == body)
-        coverage = float(weights[on].sum() / weights.sum())
+        cand = set(bodies[valid].tolist())
+        body = max(cand, key=lambda c: weights[bodies == c].sum()) if len(cand) > 1 else cand.pop()
+        on = bodies == body
+        coverage = float(weights[on].sum() / self._w_total)
         diag["coverage"] = coverage
-        pts = np.array([hits[i][3] for i in range(len(hits)) if on[i]])
-        normals = np.array([hits[i][4] for i in range(len(hits)) if on[i]])
+        idx = np.nonzero(on)[0]
+        pts = np.array([hits[i][3] for i in idx])
+        normals = np.array([hits[i][4] for i in idx])
         cos_tol = math.cos(math.radians(self.cfg.normal_tolerance_deg))
         align = normals @ (-n)
         diag["min_alignment_deg"] = float(math.degrees(math.acos(min(1.0, max(-1.0, align.min())))))
-        dist = (pts - o) @ n  # distance from the lip along the axis
-        diag["distance_mm"] = float(dist.mean() * 1000)
-        # best-fit plane through the hit points in cup coordinates: z = a x + b y + c
-        local = (pts - o) @ R
-        if len(local) >= 3:
+        local = (pts - o) @ R  # cup coordinates; z = distance from the lip along the axis
+        diag["distance_mm"] = float(local[:, 2].mean() * 1000)
+        if len(local) >= 3:  # best-fit plane z = a x + b y + c (normal equations, 3x3)
             A = np.column_stack([local[:, 0], local[:, 1], np.ones(len(local))])
-            coef, *_ = np.linalg.lstsq(A, local[:, 2], rcond=None)
-            resid = float(np.max(np.abs(A @ coef - local[:, 2])))
-            tilt = math.degrees(math.atan(math.hypot(coef[0], coef[1])))
+            AtA = A.T @ A
+            if abs(np.linalg.det(AtA)) > 1e-18:
+                coef = np.linalg.solve(AtA, A.T @ local[:, 2])
+                resid = float(np.max(np.abs(A @ coef - local[:, 2])))
+                tilt = math.degrees(math.atan(math.hypot(coef[0], coef[1])))
+            else:  # all hits on a line: no support for a seal
+                resid, tilt = float("inf"), 90.0
         else:
             resid, tilt = float("inf"), 90.0
         diag["flatness_mm"], diag["tilt_deg"] = resid * 1000, tilt
         ok = (coverage >= self.cfg.min_coverage and bool(np.all(align >= cos_tol))
               and resid * 1000 <= self.cfg.flatness_mm and tilt <= self.cfg.normal_tolerance_deg
-              and float(dist.max()) * 1000 <= self.cfg.attach_distance_mm)
+              and float(local[:, 2].max()) * 1000 <= self.cfg.attach_distance_mm)
         if not ok:
             return None, 0.0, diag
-        quality = max(0.0, 1.0 - 0.4 * resid * 1000 / self.cfg.flatness_mm
-                      - 0.3 * (1.0 - coverage) / max(1e-6, 1.0 - self.cfg.min_coverage + 1e-6) * 0.1)
+        quality = max(0.0, 1.0 - 0.4 * resid * 1000 / self.cfg.flatness_mm)
         scene = getattr(w, "scene", None)
         factor = getattr(scene, "seal_factor", None)  # e.g. a loose powder layer leaks
         if callable(factor):
@@ -146,7 +151,12 @@ class SuctionCup:
         cfg = self.cfg
         supply = float(world.faults.get("vacuum_supply_kpa", cfg.supply_kpa))
         if self.relay:
-            body, quality, _ = self.check_seal()
+            every = self._check_every * (5 if self.held is not None else 1)
+            if self._count % every == 0:
+                body, quality, _ = self.check_seal()
+            else:
+                body, quality = self.seal_body, self.quality
+            self._count += 1
             if world.faults.get("seal_loss"):
                 body, quality = None, 0.0
             if self.held is not None and body != self.held:
@@ -158,6 +168,7 @@ class SuctionCup:
             target = supply * quality if self.sealed else cfg.open_leak_kpa
         else:
             self.sealed, self.seal_body, self.quality = False, None, 0.0
+            self._count = 0
             target = 0.0
         tau = cfg.rise_time_constant_s if target > self.level else cfg.fall_time_constant_s
         self.level += (target - self.level) * (1.0 - math.exp(-dt / tau))

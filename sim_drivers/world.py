@@ -157,6 +157,8 @@ class SimWorld:
             physicsClientId=self.client)
 
     def _build_scene(self) -> Any:
+        if self.config.scene is None:
+            return None
         try:
             scene_mod = importlib.import_module("sim_drivers.scene")
         except ModuleNotFoundError as e:

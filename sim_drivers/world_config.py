@@ -5,7 +5,7 @@ The `scene:` sub-dict is opaque here: it is handed to `sim_drivers.scene.build_s
 """
 from __future__ import annotations
 
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -36,6 +36,7 @@ class VacuumConfig(_Strict):
     min_coverage: float = Field(0.92, gt=0, le=1)  # fraction of footprint rays on the part
     attach_distance_mm: float = Field(2.5, gt=0)  # lip must be this close to the surface
     overload_time_s: float = Field(0.03, ge=0)  # overload must last this long to break the seal
+    seal_check_hz: float = Field(50.0, gt=0)  # ray-cast seal check rate (holding: 1/5 of it)
 
 
 class SuctionTool(_Strict):
@@ -100,4 +101,6 @@ class WorldConfig(_Strict):
     arm: ArmConfig = ArmConfig()
     limits: LimitsConfig = LimitsConfig()
     noise: NoiseConfig = NoiseConfig()
-    scene: dict = Field(default_factory=dict)  # owned by sim_drivers.scene
+    # owned by sim_drivers.scene (built with build_scene(world, scene)); null = no scene at all
+    # (an empty world: unit tests of the arm and tool devices, the planner's collision world)
+    scene: Optional[dict] = Field(default_factory=dict)

@@ -19,7 +19,7 @@ SAFETY = {"max_tcp_speed": 1.0, "max_contact_force": 150.0,
 
 
 def make_cell(world: dict | None = None, safety: dict | None = None, seed: int = 3):
-    cfg = {"tick_hz": 50, "seed": seed, "world": {"physics_hz": 250, **(world or {})},
+    cfg = {"tick_hz": 50, "seed": seed, "world": {"physics_hz": 250, "scene": None, **(world or {})},
            "safety": SAFETY if safety is None else safety}
     clock = SimClock()
     res = CellResources(clock, cfg, seed)

@@ -17,7 +17,7 @@ SAFETY = {"max_tcp_speed": 1.0, "max_contact_force": 150.0}
 
 
 def make_cell(world: dict | None = None, seed: int = 5, devices=("vacuum", "ft")):
-    cfg = {"tick_hz": 50, "seed": seed, "world": {"physics_hz": 250, **(world or {})},
+    cfg = {"tick_hz": 50, "seed": seed, "world": {"physics_hz": 250, "scene": None, **(world or {})},
            "safety": SAFETY}
     clock = SimClock()
     res = CellResources(clock, cfg, seed)
