@@ -52,6 +52,7 @@ def build(spec: NodeSpec, context: Any) -> Behaviour:
     if t != "leaf":
         node.cell_type = t
     node.cell_path = spec.path
+    node._jstat = py_trees.common.Status.INVALID  # last journaled status (runner hot path)
     return node
 
 

@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import difflib
 from dataclasses import dataclass, field
-from typing import Iterable
+from typing import Iterable, NamedTuple
 
 
-@dataclass(frozen=True)
-class Src:
-    """A position in a source file (1-based line and column, like editors show)."""
+class Src(NamedTuple):
+    """A position in a source file (1-based line and column, like editors show). A NamedTuple
+    because a 500-node tree creates tens of thousands of them while loading."""
 
     file: str
     line: int = 0

@@ -139,9 +139,10 @@ class Journal:
         return len(self._status) + len(self._events) + len(self._cycles)
 
     def maybe_flush(self) -> None:
+        """Commit if the buffer is big or old enough (called every tick: keep it cheap)."""
         if self._status or self._events or self._cycles:
             if (len(self._status) + len(self._events) >= self.max_rows
-                    or time.monotonic() - self._last_flush >= self.flush_s):
+                    or time.monotonic() >= self._last_flush + self.flush_s):
                 self.flush()
 
     def flush(self) -> None:

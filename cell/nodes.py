@@ -116,6 +116,7 @@ class RunOnce(_Reflecting):
 
 
 _MISSING = object()
+_STORAGE = py_trees.blackboard.Blackboard.storage  # one dict per process; cleared, never replaced
 _OPS = {"==": operator.eq, "!=": operator.ne, "<": operator.lt, "<=": operator.le,
         ">": operator.gt, ">=": operator.ge}
 
@@ -153,10 +154,9 @@ class Guard(_Reflecting):
         self.bb.register_key(key=key, access=Access.READ)
 
     def holds(self) -> bool:
-        try:
-            value = self.bb.get(self.key)
-        except KeyError:
-            value = _MISSING
+        # read the storage directly: the client's get() (access checks, remaps) costs more than
+        # the rest of this decorator's tick, and the key was registered READ above
+        value = _STORAGE.get(self.key, _MISSING)
         return guard_holds(value, self.op, self.ref)
 
     def tick(self) -> Iterator[Behaviour]:

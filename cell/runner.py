@@ -41,6 +41,7 @@ from .journal import Journal
 from .treeload import TreeSpec, load_tree
 
 RUNNING, SUCCESS, FAILURE, INVALID = Status.RUNNING, Status.SUCCESS, Status.FAILURE, Status.INVALID
+_NAME = {s: s.name for s in Status}
 
 # exit codes of `cell run` (and RunResult.exit_code); documented in docs/executive.md
 EXIT_OK = 0            # the requested cycles all succeeded, or the tree said it is done (StopRun)
@@ -104,7 +105,8 @@ class Run:
         self.swaps = 0
         self.stop_signal: int | None = None
         self.root = build(spec.root, context)
-        self._running: list[Any] = []
+        self._running: list[Any] = []   # nodes RUNNING after the last tick
+        self._steady = False            # last tick: every ticked node was RUNNING
         self._cycle_start_sim = clock.now()
         self._cycle_start_wall = time.time()
         self._mtimes = self._file_mtimes(spec.files)
@@ -114,39 +116,61 @@ class Run:
     def _record(self, n: Any, old: Status, new: Status, sim_t: float, wall: float) -> None:
         if self.journal is not None:
             self.journal.status(self.tick_count, sim_t, wall, n.cell_path, n.cell_type,
-                                old.name, new.name)
+                                _NAME[old], _NAME[new])
         if self.recorder.enabled:
             self.recorder.log_status(n.cell_path, new.name, sim_t)
 
     def tick(self) -> Status:
-        """Tick the tree once and journal what changed. Does not advance the clock."""
-        for hook in self.pre_tick_hooks:
-            hook(self)
-        if self.journal is not None:
-            self.journal.tick = self.tick_count
+        """Tick the tree once and journal what changed. Does not advance the clock.
+
+        Hot path (see bench/executive.py): only nodes ticked this tick, plus those RUNNING after
+        the previous tick, are looked at; rows are buffered and committed in batches."""
+        if self.pre_tick_hooks:
+            for hook in self.pre_tick_hooks:
+                hook(self)
+        journal = self.journal
+        if journal is not None:
+            journal.tick = self.tick_count
         ticked = list(self.root.tick())
-        sim_t, wall = self.clock.now(), time.time()
-        record = self._record
+        # steady state (a motion in progress): the same nodes as last tick, all RUNNING then and
+        # now -> nothing changed and nothing was halted. Checked with C-level list operations.
+        if self._steady and ticked == self._running:
+            statuses = [n.status for n in ticked]
+            if statuses.count(RUNNING) == len(statuses):
+                return self._end_tick(journal)
+        changes = None
         running = []
         for n in ticked:
-            old = getattr(n, "_jstat", INVALID)
             new = n.status
-            if old is not RUNNING:  # (re)entered this tick: a new activation
-                record(n, INVALID, new, sim_t, wall)
-            elif new is not RUNNING:
-                record(n, RUNNING, new, sim_t, wall)
-            n._jstat = new
+            old = n._jstat
+            if old is not RUNNING or new is not RUNNING:
+                # entry (old not RUNNING: a new activation, logged from INVALID) or exit
+                if changes is None:
+                    changes = []
+                changes.append((n, INVALID if old is not RUNNING else RUNNING, new))
+                n._jstat = new
             if new is RUNNING:
                 running.append(n)
         for n in self._running:  # RUNNING last tick, not ticked now: halted from above
             if n._jstat is RUNNING and n.status is not RUNNING:
-                record(n, RUNNING, n.status, sim_t, wall)
+                if changes is None:
+                    changes = []
+                changes.append((n, RUNNING, n.status))
                 n._jstat = n.status
+        self._steady = len(running) == len(ticked)
         self._running = running
-        for hook in self.tick_hooks:
-            hook(self)
-        if self.journal is not None:
-            self.journal.maybe_flush()
+        if changes is not None:
+            sim_t, wall = self.clock.now(), time.time()
+            for n, old, new in changes:
+                self._record(n, old, new, sim_t, wall)
+        return self._end_tick(journal)
+
+    def _end_tick(self, journal: Journal | None) -> Status:
+        if self.tick_hooks:
+            for hook in self.tick_hooks:
+                hook(self)
+        if journal is not None and (journal._status or journal._events):
+            journal.maybe_flush()
         self.tick_count += 1
         return self.root.status
 
@@ -158,11 +182,12 @@ class Run:
         sim_t, wall = self.clock.now(), time.time()
         halted = 0
         for n in self.root.iterate():
-            if getattr(n, "_jstat", INVALID) is RUNNING and n.status is not RUNNING:
+            if n._jstat is RUNNING and n.status is not RUNNING:
                 self._record(n, RUNNING, n.status, sim_t, wall)
                 n._jstat = n.status
                 halted += 1
         self._running = []
+        self._steady = False
         self.context.emit("halt", nodes=halted)
         return halted
 
@@ -174,7 +199,7 @@ class Run:
         if self.journal is not None:
             self.journal.cycle(len(self.outcomes), self._cycle_start_sim, sim_t,
                                self._cycle_start_wall, wall, outcome)
-            self.journal.flush()
+            self.journal.maybe_flush()  # batched: a fast simulated cycle takes milliseconds
         self.log(f"cycle {len(self.outcomes)}: {outcome} in {sim_t - self._cycle_start_sim:.2f} s "
                  f"({'sim' if self.clock.simulated else 'wall'})")
         self._cycle_start_sim, self._cycle_start_wall = sim_t, wall
@@ -215,6 +240,7 @@ class Run:
                 py_trees.blackboard.Blackboard.set(key, value)
         self.root, self.spec = root, new
         self._running = []
+        self._steady = False
         self.swaps += 1
         self.context.emit("tree_swap", tree_hash=new.content_hash(), cycle=len(self.outcomes))
         self.log(f"--watch: tree reloaded at cycle boundary {len(self.outcomes)}")

@@ -50,9 +50,13 @@ class _Builder:
         self.file = file
         self.problems = problems
         self.constructor = SafeConstructor()
+        self.scalar = dict(SafeConstructor.yaml_constructors)
 
     def build(self, node: Node) -> Any:
         if isinstance(node, ScalarNode):
+            make = self.scalar.get(node.tag)
+            if make is not None:  # direct call: skips construct_object's bookkeeping
+                return make(self.constructor, node)
             return self.constructor.construct_object(node, deep=True)
         if isinstance(node, SequenceNode):
             out = LList(self.build(n) for n in node.value)
@@ -83,10 +87,15 @@ class _Builder:
         raise TypeError(node)
 
 
+# libyaml's parser when PyYAML was built with it (about 10x faster than the pure-Python one; the
+# node graph and its marks are the same)
+_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def load_text(text: str, file: str, problems: Problems) -> Any:
     """Parse YAML text; syntax errors go to `problems` (with their line) and return None."""
     try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        node = yaml.compose(text, Loader=_LOADER)
     except yaml.MarkedYAMLError as e:
         mark = e.problem_mark or e.context_mark
         src = Src(file, mark.line + 1, mark.column + 1) if mark else Src(file)
