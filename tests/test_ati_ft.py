@@ -380,3 +380,49 @@ def test_can_over_linux_vcan():
         s.close()
     finally:
         emu.stop()
+
+
+def test_hil_netft_over_the_pybullet_wrist_sensor():
+    """NetFTSensor -> RDT/UDP -> emulator -> the sim wrist sensor on a world stepped in real
+    time: the adapter reads what the sim sensor reads (tool weight), and the sim's F/T dropout
+    fault reaches the adapter as a silent stream."""
+    pytest.importorskip("pybullet")
+    from cell.clock import WallClock
+    from drivers.registry import CellResources, create_device
+    from sim_drivers.emulators.realtime import realtime_driver, sim_side_resources
+
+    cfg = {"tick_hz": 50, "seed": 4, "world": {"physics_hz": 250, "scene": None},
+           "safety": {"max_tcp_speed": 1.0, "max_contact_force": 150.0}}
+    res = CellResources(WallClock(), cfg, 4)
+    try:
+        side = sim_side_resources(res, rate_hz=100.0)
+        lock = realtime_driver(res).lock
+        with lock:
+            create_device("arm", "sim.arm", {}, side).connect()
+            sim_ft = create_device("ft", "sim.ft", {}, side)
+            sim_ft.connect()
+            world = side.get("sim_world")
+        time.sleep(0.3)
+        emu = NetFTEmulator(sim_ft, lock=lock, rate_hz=500.0).start()
+        s = NetFTSensor("ft", NetFTOptions(host="127.0.0.1", port=emu.port, rate_hz=500.0,
+                                           stale_after_s=0.1))
+        try:
+            s.connect()
+            time.sleep(0.3)
+            got = np.mean([w.as_array() for w in s.samples_since(s.wrench().stamp - 0.2)],
+                          axis=0)
+            with lock:
+                ref = np.mean([w.as_array() for w in sim_ft.samples_since(world.time - 0.2)],
+                              axis=0)
+            assert np.linalg.norm(ref[:3]) > 1.0  # the tool hangs on the sensor
+            assert np.allclose(got, ref, atol=[0.3] * 3 + [0.03] * 3)
+            with lock:
+                world.faults["ft_dropout"] = True
+            time.sleep(0.3)
+            with pytest.raises(DeviceTimeout):
+                s.wrench()
+        finally:
+            s.close()
+            emu.stop()
+    finally:
+        res.close()

@@ -204,3 +204,54 @@ def test_hostile_rtu_replies():
         stop.set()
         sock.close()
         th.join(3)
+
+
+def test_hil_adapter_emulator_and_pybullet_gripper_grasp_a_cube():
+    """The whole hardware path: RobotiqHandE -> Modbus RTU over TCP -> Hand-E emulator -> the
+    pybullet sim gripper on a world stepped in real time, closing on a 30.2 mm cube."""
+    pb = pytest.importorskip("pybullet")
+    from cell.clock import WallClock
+    from drivers.registry import CellResources, create_device
+    from sim_drivers.emulators.realtime import realtime_driver, sim_side_resources
+
+    cfg = {"tick_hz": 50, "seed": 3, "world": {"physics_hz": 250, "scene": None, "arm": {
+        "model": "ur5e", "tool": {"type": "gripper"}}},
+        "safety": {"max_tcp_speed": 1.0, "max_contact_force": 150.0}}
+    res = CellResources(WallClock(), cfg, 3)
+    try:
+        side = sim_side_resources(res, rate_hz=100.0)
+        lock = realtime_driver(res).lock
+        with lock:
+            arm = create_device("arm", "sim.arm", {}, side)
+            sim_g = create_device("gripper", "sim.gripper", {}, side)
+            arm.connect()
+            sim_g.connect()
+        emu = hande_emulator(sim_g, lock=lock, activation_s=0.05).start()
+        g = RobotiqHandE("gripper", HandEOptions(transport="rtu_over_tcp", port=emu.port,
+                                                 closed_mm=0.0, open_mm=50.0))
+        try:
+            g.connect()
+            assert _run(g.move_to(0.05, speed=0.15)) is JobState.SUCCEEDED
+            with lock:
+                world = side.get("sim_world")
+                tcp = arm.state().tcp_pose.position
+                half = 0.0151
+                table = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[0.1, 0.1, 0.01],
+                                                physicsClientId=world.client)
+                pb.createMultiBody(0, table, basePosition=[tcp[0], tcp[1], tcp[2] - half - 0.0101],
+                                   physicsClientId=world.client)
+                cube = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[half] * 3,
+                                               physicsClientId=world.client)
+                pb.createMultiBody(0.05, cube, basePosition=list(tcp),
+                                   physicsClientId=world.client)
+            time.sleep(0.1)
+            job = g.move_to(0.0, speed=0.05, force=100)
+            assert _run(job, timeout=8.0) is JobState.SUCCEEDED, job.error
+            assert job.result.object_detected
+            assert job.result.width == pytest.approx(0.0302, abs=2e-3)  # 0-255 counts: 0.2 mm
+            assert g.read_status().gOBJ == 2
+        finally:
+            g.close()
+            emu.stop()
+    finally:
+        res.close()

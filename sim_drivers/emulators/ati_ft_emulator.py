@@ -16,6 +16,7 @@ import socket
 import struct
 import threading
 import time
+from contextlib import nullcontext
 from typing import Any
 
 import numpy as np
@@ -52,8 +53,10 @@ class NetFTEmulator:
     def __init__(self, backend: Any | None = None, host: str = "127.0.0.1", port: int = 0,
                  calinfo_port: int = 0, rate_hz: float = 1000.0, cpf: int = 1_000_000,
                  cpt: int = 1_000_000, force_unit: int = 2, torque_unit: int = 3,
-                 records_per_datagram: int = 4, faults: FaultHooks | None = None):
+                 records_per_datagram: int = 4, faults: FaultHooks | None = None,
+                 lock: Any = None):
         self.backend = backend if backend is not None else SimpleFTBackend()
+        self.lock = lock if lock is not None else nullcontext()
         self.rate_hz, self.cpf, self.cpt = rate_hz, cpf, cpt
         self.units = (force_unit, torque_unit)
         self.records_per_datagram = records_per_datagram
@@ -109,7 +112,8 @@ class NetFTEmulator:
 
     def counts(self) -> np.ndarray:
         """Raw counts in the box's configured units (cpf counts per force unit)."""
-        a = self.backend.wrench().as_array()
+        with self.lock:
+            a = self.backend.wrench().as_array()
         fu, tu = FORCE_UNITS[self.units[0]], TORQUE_UNITS[self.units[1]]
         raw = np.concatenate([a[:3] / fu * self.cpf, a[3:] / tu * self.cpt])
         return np.clip(np.rint(raw), -2**31, 2**31 - 1).astype(np.int64)
@@ -135,11 +139,14 @@ class NetFTEmulator:
         else:
             self.bad_requests += 1
 
-    def _record(self) -> bytes:
+    def _record(self) -> bytes | None:
+        try:
+            c = self.counts() - self.bias
+        except Exception:  # the backing sensor has no sample (e.g. sim dropout): send nothing
+            return None
         self.rdt_seq += 1
         ft_seq = int((time.monotonic() - self._t0) * 7000) & 0xFFFFFFFF  # internal 7 kHz count
         status = self.faults.fault_code if self.faults.fault_code is not None else 0
-        c = self.counts() - self.bias
         return RECORD.pack(self.rdt_seq & 0xFFFFFFFF, ft_seq, status & 0xFFFFFFFF,
                            *[int(np.clip(v, -2**31, 2**31 - 1)) for v in c])
 
@@ -171,7 +178,9 @@ class NetFTEmulator:
                 due = int((now - self._t0) / period) + 1 - self._due0
                 per = 1 if self.mode == CMD_START_REALTIME else self.records_per_datagram
                 while due >= per:
-                    self._emit(b"".join(self._record() for _ in range(per)))
+                    recs = [self._record() for _ in range(per)]
+                    if all(r is not None for r in recs):
+                        self._emit(b"".join(recs))
                     self._due0 += per
                     due -= per
                     if self.remaining:
@@ -240,9 +249,11 @@ class AtiCanEmulator:
     def __init__(self, backend: Any | None = None, channel: str = "ati-emu",
                  interface: str = "virtual", base_id: int = 0x20, cpf: int = 1_000_000,
                  cpt: int = 1_000_000, matrix: np.ndarray | None = None,
-                 serial: str = "FT-EMU01", drop_s: float = 0.3, faults: FaultHooks | None = None):
+                 serial: str = "FT-EMU01", drop_s: float = 0.3, faults: FaultHooks | None = None,
+                 lock: Any = None):
         import can
 
+        self.lock = lock if lock is not None else nullcontext()
         self.backend = backend if backend is not None else SimpleFTBackend()
         self.base, self.cpf, self.cpt, self.serial = base_id, cpf, cpt, serial
         self.matrix = (matrix if matrix is not None else default_calibration(cpf=cpf, cpt=cpt)
@@ -278,7 +289,8 @@ class AtiCanEmulator:
         self.stop()
 
     def gauges(self) -> tuple[np.ndarray, bool]:
-        a = self.backend.wrench().as_array()
+        with self.lock:
+            a = self.backend.wrench().as_array()
         counts = np.concatenate([a[:3] * self.cpf, a[3:] * self.cpt])
         sg = self._inv @ counts
         saturated = bool(np.any(np.abs(sg) > 32767))
@@ -294,7 +306,10 @@ class AtiCanEmulator:
 
     def _reply(self, opcode: int, data: bytes) -> None:
         if opcode == OP_READ_SG:
-            sg, sat = self.gauges()
+            try:
+                sg, sat = self.gauges()
+            except Exception:  # the backing sensor has no sample: the board does not answer
+                return
             status = self.faults.fault_code if self.faults.fault_code is not None else 0
             status |= 0x0001 if sat else 0  # emulator choice: bit 0 = gauge saturated
             self._send(0, struct.pack(">Hhhh", status & 0xFFFF, sg[0], sg[2], sg[4]))

@@ -35,11 +35,14 @@ class GelSightSourceEmulator:
     def __init__(self, name: str = "gelsight-emu", backend: Any | None = None,
                  native_size: tuple[int, int] = (640, 480), border_fraction: float = 0.15,
                  fps: float = 25.0, seed: int = 0, silent_block_s: float = 2.0,
-                 faults: FaultHooks | None = None):
+                 faults: FaultHooks | None = None, lock: Any = None):
+        from contextlib import nullcontext
+
         from tactile import gelsight_sim as gs
 
         self._gs = gs
         self.name, self.backend = name, backend
+        self.lock = lock if lock is not None else nullcontext()
         self.native_size, self.border_fraction = native_size, border_fraction
         self.period = 1.0 / fps
         self.rng = np.random.default_rng(seed)
@@ -69,9 +72,14 @@ class GelSightSourceEmulator:
     # --- what the camera sees --------------------------------------------------------------
     def view_rgb(self) -> np.ndarray:
         if self.backend is not None:
-            job = self.backend.capture()
+            with self.lock:
+                job = self.backend.capture()
             end = time.monotonic() + 1.0
-            while job.poll().value == "running" and time.monotonic() < end:
+            while True:
+                with self.lock:
+                    state = job.poll()
+                if state.value != "running" or time.monotonic() > end:
+                    break
                 time.sleep(0.001)
             if job.result is not None:
                 return job.result.image

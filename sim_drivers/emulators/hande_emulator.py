@@ -109,14 +109,23 @@ class HandEModel(ModbusModel):
         ract, rgto = act & 1, (act >> 3) & 1
         gsta = self._gsta()
         st = self.backend.state()
+        job = self._job
+        # the device's own job says whether the motion is over (a sim gripper reports
+        # moving=False during its command latency, before the fingers start)
+        running = job is not None and not job.done
+        if job is not None and job.done and job.error is not None \
+                and getattr(job.error, "kind", "") == "device_fault":
+            self._minor_fault = 12  # emulator's choice: the backing device failed -> internal
         if gsta != 3 or not rgto:
             gobj = 3 if gsta == 3 else 0
-        elif st.moving:
+        elif running or (job is None and st.moving):
             gobj = 0
         elif st.object_detected:
             gobj = 2 if self._closing else 1
         else:
             gobj = 3
+        if st.fault:
+            self._minor_fault = 12
         gflt = self.faults.fault_code if self.faults.fault_code is not None else self._minor_fault
         status = (ract & 1) | (rgto << 3) | (gsta << 4) | (gobj << 6)
         gpr = self.out[1] & 0xFF
@@ -184,9 +193,11 @@ class HandEModel(ModbusModel):
 
 
 def hande_emulator(backend: Any | None = None, port: int = 0, framing: str = "rtu",
-                   slave: int = 9, **model_kw) -> ModbusEmulator:
-    """A Hand-E emulator (call .start()); `framing` "rtu" (RTU over TCP) or "socket" (MBAP)."""
+                   slave: int = 9, lock: Any = None, **model_kw) -> ModbusEmulator:
+    """A Hand-E emulator (call .start()); `framing` "rtu" (RTU over TCP) or "socket" (MBAP);
+    `lock` is held around every access to `backend` (a sim gripper on a stepped world)."""
     faults = FaultHooks()
     model = HandEModel(backend if backend is not None else SimpleGripperBackend(), faults,
                        **model_kw)
-    return ModbusEmulator(model, port=port, framing=framing, device_ids=[slave], faults=faults)
+    return ModbusEmulator(model, port=port, framing=framing, device_ids=[slave], faults=faults,
+                          lock=lock)

@@ -47,14 +47,17 @@ class _ModelContext(_context_base()):  # type: ignore[misc]
     request reads back what it wrote with the write's own function code (5/15 coils, 6/16/23
     holding registers); models see those as reads of the same table."""
 
-    def __init__(self, model: ModbusModel, faults: FaultHooks, device_ids: Sequence[int] | None):
+    def __init__(self, model: ModbusModel, faults: FaultHooks, device_ids: Sequence[int] | None,
+                 lock: Any = None):
         # deliberately not calling super().__init__: it builds data blocks we do not use
         self.model = model
         self.faults = faults
         self.ids = list(device_ids) if device_ids else None
         self.old_simulator = True
         self.simdevices: list = []
-        self.lock = threading.Lock()
+        # held around every access to the backing device: pass the real-time driver's lock when
+        # the backend is a simulated device on a world stepped by another thread
+        self.lock = lock if lock is not None else threading.Lock()
 
     def device_ids(self) -> list[int]:
         return self.ids or [0]
@@ -106,11 +109,11 @@ class ModbusEmulator:
 
     def __init__(self, model: ModbusModel, host: str = "127.0.0.1", port: int = 0,
                  framing: str = "socket", device_ids: Sequence[int] | None = None,
-                 faults: FaultHooks | None = None):
+                 faults: FaultHooks | None = None, lock: Any = None):
         self.model = model
         self.host, self.port, self.framing = host, port, framing
         self.faults = faults or FaultHooks()
-        self.context = _ModelContext(model, self.faults, device_ids)
+        self.context = _ModelContext(model, self.faults, device_ids, lock)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._server: Any = None
         self._thread: threading.Thread | None = None
@@ -308,10 +311,12 @@ class VacuumIOModel(ModbusModel):
         return None
 
 
-def vacuum_emulator(backend: Any | None = None, port: int = 0, **mapping) -> ModbusEmulator:
-    """A started-ready (call .start()) vacuum coupler emulator on 127.0.0.1:`port`."""
+def vacuum_emulator(backend: Any | None = None, port: int = 0, lock: Any = None,
+                    **mapping) -> ModbusEmulator:
+    """A vacuum coupler emulator on 127.0.0.1:`port` (call .start()); `lock` is held around
+    every access to `backend`."""
     model = VacuumIOModel(backend if backend is not None else SimpleVacuumBackend(), **mapping)
-    return ModbusEmulator(model, port=port)
+    return ModbusEmulator(model, port=port, lock=lock)
 
 
 def main(argv: list[str] | None = None) -> int:
