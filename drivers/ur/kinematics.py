@@ -31,6 +31,70 @@ _CA = tuple(math.cos(a) for a in _ALPHA)
 _SA = tuple(math.sin(a) for a in _ALPHA)
 
 
+def quat_to_matrix(q: Sequence[float]) -> np.ndarray:
+    """3x3 rotation of a unit quaternion (x, y, z, w), without scipy's per-call overhead."""
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def pose_matrix(p: Pose) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = quat_to_matrix(p.quaternion)
+    m[:3, 3] = p.position
+    return m
+
+
+def matrix_to_rotvec(Rm: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle) of a rotation matrix (no scipy: this runs every cycle)."""
+    w = np.array([Rm[2, 1] - Rm[1, 2], Rm[0, 2] - Rm[2, 0], Rm[1, 0] - Rm[0, 1]])
+    s2 = float(np.linalg.norm(w))            # 2 sin(theta)
+    c2 = float(Rm[0, 0] + Rm[1, 1] + Rm[2, 2] - 1.0)  # 2 cos(theta)
+    th = math.atan2(s2, c2)
+    if th < 1e-9:
+        return np.zeros(3)
+    if s2 > 1e-3:
+        return w * (th / s2)
+    # near 180 degrees: the axis from the column of R + I with the largest norm, sign from w
+    B = Rm + np.eye(3)
+    k = int(np.argmax(np.diag(B)))
+    axis = B[:, k] / np.linalg.norm(B[:, k])
+    if float(axis @ w) < 0:
+        axis = -axis
+    return axis * th
+
+
+def matrix_to_quat(Rm: np.ndarray) -> tuple[float, float, float, float]:
+    """Unit quaternion (x, y, z, w) of a rotation matrix (Shepperd's method)."""
+    t = Rm[0, 0] + Rm[1, 1] + Rm[2, 2]
+    if t > 0:
+        r = math.sqrt(1.0 + t) * 2
+        q = ((Rm[2, 1] - Rm[1, 2]) / r, (Rm[0, 2] - Rm[2, 0]) / r, (Rm[1, 0] - Rm[0, 1]) / r, 0.25 * r)
+    elif Rm[0, 0] > Rm[1, 1] and Rm[0, 0] > Rm[2, 2]:
+        r = math.sqrt(1.0 + Rm[0, 0] - Rm[1, 1] - Rm[2, 2]) * 2
+        q = (0.25 * r, (Rm[0, 1] + Rm[1, 0]) / r, (Rm[0, 2] + Rm[2, 0]) / r, (Rm[2, 1] - Rm[1, 2]) / r)
+    elif Rm[1, 1] > Rm[2, 2]:
+        r = math.sqrt(1.0 + Rm[1, 1] - Rm[0, 0] - Rm[2, 2]) * 2
+        q = ((Rm[0, 1] + Rm[1, 0]) / r, 0.25 * r, (Rm[1, 2] + Rm[2, 1]) / r, (Rm[0, 2] - Rm[2, 0]) / r)
+    else:
+        r = math.sqrt(1.0 + Rm[2, 2] - Rm[0, 0] - Rm[1, 1]) * 2
+        q = ((Rm[0, 2] + Rm[2, 0]) / r, (Rm[1, 2] + Rm[2, 1]) / r, 0.25 * r, (Rm[1, 0] - Rm[0, 1]) / r)
+    return tuple(float(v) for v in q)  # type: ignore[return-value]
+
+
+def slerp(q0: Sequence[float], q1: Sequence[float], s: float) -> np.ndarray:
+    a, b = np.asarray(q0, dtype=float), np.asarray(q1, dtype=float)
+    d = float(a @ b)
+    if d < 0:
+        b, d = -b, -d
+    if d > 0.9995:
+        q = a + s * (b - a)
+        return q / np.linalg.norm(q)
+    th = math.acos(d)
+    return (math.sin((1 - s) * th) * a + math.sin(s * th) * b) / math.sin(th)
+
+
 def pose_to_rotvec6(p: Pose) -> np.ndarray:
     """UR pose vector [x, y, z, rx, ry, rz] (rotation vector, rad) from a Pose."""
     rv = Rotation.from_quat(p.quaternion).as_rotvec()
@@ -91,7 +155,10 @@ class URKinematics:
         J = np.empty((6, 6))
         for i in range(6):
             z = fr[i][:3, 2]
-            J[:3, i] = np.cross(z, p - fr[i][:3, 3])
+            r = p - fr[i][:3, 3]
+            J[0, i] = z[1] * r[2] - z[2] * r[1]
+            J[1, i] = z[2] * r[0] - z[0] * r[2]
+            J[2, i] = z[0] * r[1] - z[1] * r[0]
             J[3:, i] = z
         return J, tcp
 
@@ -100,11 +167,13 @@ class URKinematics:
 
     def fk(self, q: Sequence[float]) -> Pose:
         """TCP pose in the world."""
-        return Pose.from_matrix(self._base_m @ self.tcp_in_base_matrix(q))
+        m = self._base_m @ self.tcp_in_base_matrix(q)
+        return Pose(tuple(m[:3, 3]), matrix_to_quat(m[:3, :3]))
 
     def fk_base(self, q: Sequence[float]) -> Pose:
         """TCP pose in the robot base frame (what the controller reports as actual_TCP_pose)."""
-        return Pose.from_matrix(self.tcp_in_base_matrix(q))
+        m = self.tcp_in_base_matrix(q)
+        return Pose(tuple(m[:3, 3]), matrix_to_quat(m[:3, :3]))
 
     def world_to_base(self, p: Pose) -> Pose:
         return self.base.inverse() @ p
@@ -115,7 +184,7 @@ class URKinematics:
     def ik(self, pose: Pose, seed: Sequence[float] | None = None, tol: float = 1e-6,
            max_iter: int = 200) -> np.ndarray | None:
         """Joint solution for a world TCP pose near `seed`, or None (unreachable / limits)."""
-        target = np.linalg.inv(self._base_m) @ pose.as_matrix()
+        target = np.linalg.inv(self._base_m) @ pose_matrix(pose)
         seeds = [np.asarray(seed, dtype=float)] if seed is not None else []
         seeds += [np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0]),
                   np.array([0.0, -1.0, 2.0, -2.5, -1.57, 0.0]),
@@ -128,16 +197,7 @@ class URKinematics:
 
     @staticmethod
     def _log(Rm: np.ndarray) -> np.ndarray:
-        """Rotation vector of a rotation matrix (cheap; near pi it falls back to scipy)."""
-        c = (np.trace(Rm) - 1.0) / 2.0
-        c = min(1.0, max(-1.0, c))
-        th = math.acos(c)
-        if th < 1e-9:
-            return np.zeros(3)
-        if th > math.pi - 1e-4:
-            return Rotation.from_matrix(Rm).as_rotvec()
-        w = np.array([Rm[2, 1] - Rm[1, 2], Rm[0, 2] - Rm[2, 0], Rm[1, 0] - Rm[0, 1]])
-        return w * (th / (2.0 * math.sin(th)))
+        return matrix_to_rotvec(Rm)
 
     def _dls(self, target: np.ndarray, q: np.ndarray, tol: float, max_iter: int
              ) -> np.ndarray | None:

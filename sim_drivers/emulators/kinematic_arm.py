@@ -20,7 +20,7 @@ from drivers.errors import InvalidCommand, ProtectiveStop
 from drivers.interfaces import Arm
 from drivers.job import Job
 from drivers.types import ArmState, ContactResult, JointTrajectory, Pose, Wrench
-from drivers.ur.kinematics import URKinematics
+from drivers.ur.kinematics import URKinematics, pose_matrix, slerp
 
 HOME_Q = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
 
@@ -90,7 +90,7 @@ class KinematicArm(Arm):
     def _track(self, target: Pose) -> np.ndarray:
         """One damped-least-squares step from the current joints toward `target` (the
         differential IK a controller runs every cycle), or a full solve if it is far off."""
-        m_t = target.as_matrix()
+        m_t = pose_matrix(target)
         J, m = self.kin.jacobian(self.q)
         base = self.kin._base_m
         m = base @ m
@@ -124,7 +124,7 @@ class KinematicArm(Arm):
 
     def _jac_pos(self, q: np.ndarray) -> np.ndarray:
         J, _ = self.kin.jacobian(q)
-        return self.kin.base.rotation_matrix() @ J[:3]
+        return self.kin._base_m[:3, :3] @ J[:3]
 
     def _start(self, description: str, advance: Callable[[float], bool]) -> Job:
         job = Job(description, on_cancel=self._halt, device=self.name)
@@ -186,13 +186,12 @@ class KinematicArm(Arm):
         duration = max(dist / max(speed, 1e-6), ang / 1.0, 1e-3)
         holder: dict = {"s": 0.0}
         p0, p1 = np.array(start.position), np.array(pose.position)
-        from scipy.spatial.transform import Rotation, Slerp
-        slerp = Slerp([0, 1], Rotation.from_quat([start.quaternion, pose.quaternion]))
 
         def advance(dt: float) -> bool:
             holder["s"] = min(1.0, holder["s"] + dt / duration)
             s = holder["s"]
-            target = Pose(tuple(p0 + s * (p1 - p0)), tuple(slerp([s]).as_quat()[0]))
+            target = Pose(tuple(p0 + s * (p1 - p0)), tuple(slerp(start.quaternion,
+                                                                 pose.quaternion, s)))
             self.q = self._track(target)
             if s >= 1.0:
                 self.q = q_end if self.kin.fk(q_end).distance_to(pose) < 1e-6 else \

@@ -41,7 +41,7 @@ from drivers.errors import DriverError
 from drivers.interfaces import Arm
 from drivers.types import JobState, Pose
 from drivers.ur import rtde, urscript as us
-from drivers.ur.kinematics import pose_to_rotvec6, rotvec6_to_pose
+from drivers.ur.kinematics import matrix_to_rotvec, pose_matrix, rotvec6_to_pose
 
 from .faults import FaultHooks
 from .tcpserver import TCPServer
@@ -73,6 +73,7 @@ class URControllerEmulator:
         self.base = base
         self._base_inv = base.inverse()
         self._R_base_inv = self._base_inv.rotation_matrix()
+        self._base_inv_m = self._base_inv.as_matrix()
         self.period = 1.0 / rate_hz
         self.rate_hz = rate_hz
         self.spin_s = spin_s
@@ -163,7 +164,8 @@ class URControllerEmulator:
             wrench = self.arm.tcp_wrench() if hasattr(self.arm, "tcp_wrench") else None
             if self.program_running:
                 self._program_step(st)
-        pose_b = pose_to_rotvec6(self._base_inv @ st.tcp_pose)
+        m = self._base_inv_m @ pose_matrix(st.tcp_pose)
+        pose_b = np.concatenate([m[:3, 3], matrix_to_rotvec(m[:3, :3])])
         if self._last_pose is None:
             speed = np.zeros(6)
         else:

@@ -1,0 +1,182 @@
+"""Benchmarks of the arm protocols on loopback: the UR RTDE state stream and b-CAP call latency.
+
+Each emulator runs in its own process (as a controller is its own machine), backed by the
+kinematic arm stepped in real time; the client side is our real adapter code.
+
+- `bench_rtde(seconds)`: URArm connects (RTDE negotiation, recipes, dashboard power-up, program
+  upload), then the stream is recorded for `seconds`: achieved rate, p50/p99 of the arrival period
+  and of its deviation from the median period (jitter), and missed packages counted two ways: by
+  the program's per-cycle counter (an output register) and by the controller timestamp.
+- `bench_bcap(calls)`: DensoArm connects, then `calls` Robot_Execute CurPos round trips; p50/p99.
+
+`python bench/drivers_arm.py [--seconds S] [--calls N]` prints the figures and merges
+rtde_rate_hz, rtde_jitter_p99_ms, rtde_missed_packages, bcap_call_p50_ms (and details) into
+bench/results/drivers.json. bench/drivers.py (all devices) imports these two functions.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+RESULTS = ROOT / "bench" / "results" / "drivers.json"
+
+
+def _serve(kind: str, conn, seconds: float) -> None:
+    """Child process: real-time driver + kinematic arm + one emulator; send ports, then serve."""
+    sys.setswitchinterval(0.0005)  # let the 500 Hz controller thread in promptly
+    from sim_drivers.emulators.kinematic_arm import KinematicArm
+    from sim_drivers.emulators.realtime import RealTimeDriver
+    arm = KinematicArm()
+    drv = RealTimeDriver(500.0)
+    drv.add_stepper(arm.step)
+    drv.start()
+    if kind == "ur":
+        from sim_drivers.emulators.ur_emulator import URControllerEmulator
+        emu = URControllerEmulator(arm, drv.lock, spin_s=0.0003)
+        conn.send((emu.rtde_port, emu.dashboard_port, emu.script_port))
+    else:
+        from sim_drivers.emulators.bcap_emulator import BCAPEmulator
+        emu = BCAPEmulator(arm, drv.lock)
+        conn.send((emu.port,))
+    conn.poll(seconds + 30.0)  # until the parent says stop (or a generous deadline)
+    skipped = getattr(emu, "skipped_cycles", 0)
+    emu.close()
+    drv.close()
+    conn.send({"emulator_skipped_cycles": skipped, "driver_overruns": drv.overruns})
+
+
+def _start(kind: str, seconds: float):
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=_serve, args=(kind, child, seconds), daemon=True)
+    proc.start()
+    if not parent.poll(30.0):
+        proc.kill()
+        raise RuntimeError(f"{kind} emulator did not start")
+    return proc, parent, parent.recv()
+
+
+def _stop(proc, pipe) -> dict:
+    pipe.send("stop")
+    info = pipe.recv() if pipe.poll(10.0) else {}
+    proc.join(timeout=10.0)
+    if proc.is_alive():
+        proc.kill()
+    return info
+
+
+def bench_rtde(seconds: float = 10.0) -> dict:
+    from drivers.ur.adapter import URArm, UROptions
+    proc, pipe, (rtde_port, dash_port, script_port) = _start("ur", seconds)
+    try:
+        arm = URArm("ur", UROptions(host="127.0.0.1", rtde_port=rtde_port,
+                                    dashboard_port=dash_port, script_port=script_port))
+        arm.connect()
+        time.sleep(0.5)  # settle after connect
+        c = arm.client
+        c.stats.arrivals.clear()
+        c.stats.arrivals = type(c.stats.arrivals)(maxlen=int(seconds * 600) + 100)
+        miss0, ts_miss0, n0 = arm.missed_cycles, c.stats.missed, c.stats.packages
+        time.sleep(seconds)
+        arr = np.array(c.stats.arrivals)
+        missed = arm.missed_cycles - miss0
+        ts_missed = c.stats.missed - ts_miss0
+        n = c.stats.packages - n0
+        err = c.error
+        arm.close()
+    finally:
+        info = _stop(proc, pipe)
+    d = np.diff(arr)
+    med = float(np.median(d))
+    dev = np.abs(d - med)
+    out = {
+        "rtde_rate_hz": round(float((len(arr) - 1) / (arr[-1] - arr[0])), 2),
+        "rtde_period_p50_ms": round(float(np.percentile(d, 50)) * 1e3, 4),
+        "rtde_period_p99_ms": round(float(np.percentile(d, 99)) * 1e3, 4),
+        "rtde_jitter_p50_ms": round(float(np.percentile(dev, 50)) * 1e3, 4),
+        "rtde_jitter_p99_ms": round(float(np.percentile(dev, 99)) * 1e3, 4),
+        "rtde_jitter_max_ms": round(float(dev.max()) * 1e3, 4),
+        "rtde_missed_packages": int(missed),
+        "rtde_missed_by_timestamp": int(ts_missed),
+        "rtde_packages": int(n),
+        "rtde_seconds": seconds,
+        "rtde_stream_error": str(err) if err else None,
+        **{f"rtde_{k}": v for k, v in info.items()},
+    }
+    return out
+
+
+def bench_bcap(calls: int = 1000) -> dict:
+    from drivers.denso.adapter import DensoArm, DensoOptions
+    proc, pipe, (port,) = _start("bcap", 60.0)
+    try:
+        arm = DensoArm("denso", DensoOptions(host="127.0.0.1", port=port))
+        arm.connect()
+        for _ in range(20):  # warm-up
+            arm._exec("CurPos")
+        lat = []
+        for _ in range(calls):
+            t = time.perf_counter()
+            arm._exec("CurPos")
+            lat.append(time.perf_counter() - t)
+        arm.close()
+    finally:
+        _stop(proc, pipe)
+    lat = np.array(lat) * 1e3
+    return {"bcap_call_p50_ms": round(float(np.percentile(lat, 50)), 4),
+            "bcap_call_p99_ms": round(float(np.percentile(lat, 99)), 4),
+            "bcap_calls": calls}
+
+
+def merge_results(figures: dict, path: Path = RESULTS) -> dict:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = {}
+    if path.exists():
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            data = {}
+    data.update(figures)
+    data.setdefault("machine", {})
+    data["machine"].update({"cpus": os.cpu_count(), "python": platform.python_version(),
+                            "load_avg_at_arm_bench": [round(x, 2) for x in os.getloadavg()]})
+    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    return data
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seconds", type=float, default=10.0, help="RTDE recording length (s)")
+    ap.add_argument("--calls", type=int, default=1000, help="b-CAP round trips")
+    a = ap.parse_args(argv)
+    figs = {}
+    figs.update(bench_rtde(a.seconds))
+    figs.update(bench_bcap(a.calls))
+    figs["arm_bench_command"] = f"python bench/drivers_arm.py --seconds {a.seconds:g} " \
+                                f"--calls {a.calls}"
+    for k, v in figs.items():
+        print(f"{k:32s} {v}")
+    goals = {"rtde_rate_hz >= 495": figs["rtde_rate_hz"] >= 495,
+             "rtde_jitter_p99_ms < 1": figs["rtde_jitter_p99_ms"] < 1.0,
+             "rtde_missed_packages == 0": figs["rtde_missed_packages"] == 0}
+    for g, ok in goals.items():
+        print(f"goal {g:28s} {'met' if ok else 'NOT met'}")
+    merge_results(figs)
+    print(f"wrote {RESULTS.relative_to(ROOT)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
