@@ -175,8 +175,8 @@ def save_preview(v0: np.ndarray, f0: np.ndarray, res: PowderResult, path: str | 
     hi = np.maximum(v0.max(0), res.vertices.max(0) if len(res.vertices) else v0.max(0))
     for i, (v, f, name) in enumerate([(v0, f0, "CAD"), (res.vertices, res.faces, "powdered")]):
         ax = fig.add_subplot(1, 2, i + 1, projection="3d")
-        if len(f) > 6000:  # keep the preview cheap
-            f = f[np.random.default_rng(0).choice(len(f), 6000, replace=False)]
+        if len(f) > 6000:  # keep the preview cheap: quadric decimation keeps the surface closed
+            v, f = _decimate(v, f, 6000)
         tri = v[f]
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
@@ -191,6 +191,14 @@ def save_preview(v0: np.ndarray, f0: np.ndarray, res: PowderResult, path: str | 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)
+
+
+def _decimate(v: np.ndarray, f: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f))
+    m = m.simplify_quadric_decimation(target_number_of_triangles=n)
+    return np.asarray(m.vertices), np.asarray(m.triangles)
 
 
 def add_subcommand(subparsers) -> None:

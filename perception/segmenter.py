@@ -74,10 +74,15 @@ class MaskRCNNSegmenter:
     """
 
     def __init__(self, model_path: str | Path = DEFAULT_MODEL, score_threshold: float = 0.5,
-                 device: str | None = None) -> None:
+                 device: str | None = None, fx: float | None = None) -> None:
+        """`fx`: the camera's focal length in pixels (DepthFrame.intrinsics.fx). Give it when the
+        camera differs from the training camera (320 x 256, fx = 500 px, ~0.9 m): the image is
+        then rescaled so parts have the pixel size the network learnt. Blank (NaN) the depth
+        outside the bin to have only the bin processed."""
         self.model_path = Path(model_path)
         self.score_threshold = float(score_threshold)
         self.device = device
+        self.fx = fx
         self._predictor = None
 
     def _load(self):
@@ -89,4 +94,4 @@ class MaskRCNNSegmenter:
 
     def segment(self, grey: np.ndarray, depth: np.ndarray) -> list[Instance]:
         check_inputs(grey, depth)
-        return self._load().predict(grey, depth, score_threshold=self.score_threshold)
+        return self._load().predict(grey, depth, score_threshold=self.score_threshold, fx=self.fx)

@@ -4,7 +4,8 @@
         --max-iters 700 --budget-min 45 --export models/maskrcnn_default.pt
 
 Each run trains until the schedule (`--max-iters`) is complete or this run's wall budget
-(`--budget-min`) is spent, saving `last.pt` (model + optimiser + schedule state + cumulative
+(`--budget-min`) is spent, exporting `--export` (fp16; its meta records whether the schedule
+was complete) and saving `last.pt` (model + optimiser + schedule state + cumulative
 training seconds) so that the next run with the same `--out` carries on where it stopped. Snapshots
 `snap_XXXXX.pt` are kept every `--snapshot-min` minutes of training for the learning curve.
 Uses CUDA when present; on the CPU it uses `--threads` threads (2 by default: the machine is shared).
@@ -133,7 +134,7 @@ def train(data: list[str], out: str, input_mode: str = "grey+depth", max_iters: 
     done = it >= max_iters
     summary = {"iter": it, "max_iters": max_iters, "train_s": train_s, "train_images": n_images,
                "batch": batch, "input": cfg.input, "done": done, "device": device}
-    if done and export:
+    if export:  # also after a partial run, so a budget-limited model is usable (meta says so)
         size = save_export(model, cfg, export, meta=summary | {"data": data, "seed": seed, "lr": lr})
         summary["export"] = export
         summary["model_size_mb"] = size / 1e6

@@ -67,3 +67,16 @@ def test_bad_inputs(tmp_path):
     torch.save({"x": 1}, tmp_path / "junk.pt")
     with pytest.raises(ValueError, match="not a perception model"):
         Predictor.load(tmp_path / "junk.pt")
+
+
+def test_roi_crop_and_rescale_keep_full_size_masks(tmp_path):
+    torch.manual_seed(1)
+    g, d, _ = _sample()
+    path = tmp_path / "m.pt"
+    save_export(build_model(TINY), TINY, path)
+    pred = Predictor.load(path, device="cpu")
+    d_roi = d.copy(); d_roi[:, 60:] = np.nan; d_roi[50:, :] = np.nan   # caller blanked outside ROI
+    for out in (pred.predict(g, d_roi, 0.0), pred.predict(g, d, 0.0, fx=900.0)):
+        for i in out:
+            assert i.mask.shape == (64, 80)
+    assert pred.model.transform.min_size == (64,)  # restored after a rescaled call

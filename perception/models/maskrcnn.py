@@ -22,6 +22,11 @@ from torch import nn
 from perception.segmenter import Instance, check_inputs
 
 DEPTH_SCALE_M = 0.05  # relative depth is divided by this (parts are ~1-10 cm tall)
+# Image scale the network was trained at, in pixels per metre at the parts, *at the network's
+# input*: training camera fx = 500 px at 320 px width, parts at ~0.9 m -> 555 px/m, times the
+# transform's 240/320 resize -> ~417 px/m. A camera with another resolution or distance (the
+# cell's Ensenso at 640 x 512 from ~1.5 m gives ~490 px/m) is rescaled to this at inference.
+TRAIN_PX_PER_M = 417.0
 
 
 @dataclass
@@ -185,17 +190,42 @@ class Predictor:
         return Predictor(model, cfg, device)
 
     @torch.no_grad()
-    def predict(self, grey: np.ndarray, depth: np.ndarray, score_threshold: float = 0.5) -> list[Instance]:
+    def predict(self, grey: np.ndarray, depth: np.ndarray, score_threshold: float = 0.5,
+                fx: float | None = None) -> list[Instance]:
+        """Segment one image. With the camera's `fx` (px), the image is rescaled so the parts have
+        the pixel size the network was trained at; without it, the training camera is assumed.
+        If the caller blanked (NaN) the depth outside a region of interest, only that region's
+        bounding box is processed (faster; masks are returned at full image size)."""
         check_inputs(grey, depth)
-        x = to_input(grey, depth, self.cfg).to(self.device)
-        out = self.model([x])[0]
+        h, w = grey.shape
+        valid = np.isfinite(depth) & (depth > 0)
+        y0, y1, x0, x1 = 0, h, 0, w
+        if valid.any() and valid.mean() < 0.6:  # an ROI was blanked around: crop to it
+            ys, xs = np.nonzero(valid)
+            m = 8
+            y0, y1 = max(0, ys.min() - m), min(h, ys.max() + 1 + m)
+            x0, x1 = max(0, xs.min() - m), min(w, xs.max() + 1 + m)
+        g, d = grey[y0:y1, x0:x1], depth[y0:y1, x0:x1]
+        t = self.model.transform
+        saved = (t.min_size, t.max_size)
+        if fx is not None and valid.any():
+            scale = TRAIN_PX_PER_M / (float(fx) / float(np.median(depth[valid])))
+            ch, cw = g.shape
+            t.min_size, t.max_size = (max(32, round(min(ch, cw) * scale)),), max(32, round(max(ch, cw) * scale))
+        try:
+            x = to_input(g, d, self.cfg).to(self.device)
+            out = self.model([x])[0]
+        finally:
+            t.min_size, t.max_size = saved
         res = []
         for m, s, l in zip(out["masks"], out["scores"], out["labels"]):
             if float(s) < score_threshold:
                 continue
-            mask = (m[0] > 0.5).cpu().numpy()
-            if not mask.any():
+            crop = (m[0] > 0.5).cpu().numpy()
+            if not crop.any():
                 continue
+            mask = np.zeros((h, w), bool)
+            mask[y0:y1, x0:x1] = crop
             res.append(Instance.from_mask(mask, float(s), self.cfg.classes[int(l) - 1]))
         res.sort(key=lambda i: -i.score)
         return res

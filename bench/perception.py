@@ -1,0 +1,135 @@
+"""Perception figures: mask mAP@0.5 of the networks and the classical segmenter on the held-out sets.
+
+    nice -n 10 .venv/bin/python bench/perception.py            # -> bench/results/perception.json
+    nice -n 10 .venv/bin/python bench/perception.py --curve    # + learning curve PNG for the docs
+
+Networks: `default` = models/maskrcnn_default.pt; ablation runs (same schedule and budget each)
+under runs/perception/abl_<name>/last.pt: clean, naive, enhanced (grey+depth) and enhanced_grey.
+Test sets: data/perception/test_insole and test_pump (generate them with the commands in
+docs/perception.md). Timings are CPU with 2 threads on the shared machine.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+TEST_SETS = {"insole": REPO / "data/perception/test_insole", "pump": REPO / "data/perception/test_pump"}
+ABLATION = ("clean", "naive", "enhanced", "enhanced_grey")
+
+
+def _summary(run: Path) -> dict:
+    p = run / "summary.json"
+    return json.loads(p.read_text()) if p.exists() else {}
+
+
+def main() -> int:
+    import torch
+
+    from perception.evaluate import evaluate, make_segmenter
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--curve", action="store_true", help="evaluate the default run's snapshots too")
+    ap.add_argument("--curve-images", type=int, default=15, help="images per set for curve points")
+    ap.add_argument("--skip-ablation", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    for name, d in TEST_SETS.items():
+        if not (d / "annotations.json").exists():
+            print(f"missing test set {d}: see docs/perception.md to generate it")
+            return 2
+    out: dict = {"test_sets": {k: str(v.relative_to(REPO)) for k, v in TEST_SETS.items()},
+                 "metric": "mask AP at IoU 0.5, COCO 101-point; map50 = mean over classes present",
+                 "machine": "2 shared CPU cores, torch threads = 2", "networks": {}}
+    classical = make_segmenter(None, True)
+    for task, d in TEST_SETS.items():
+        r = evaluate(classical, d)
+        out.setdefault(task, {})["classical_map50"] = r["ap50_class_agnostic"]
+        out[task]["classical_s_per_image"] = r["seconds_per_image"]
+        print(task, "classical", r["ap50_class_agnostic"], flush=True)
+    nets = {"default": REPO / "models/maskrcnn_default.pt"}
+    if not args.skip_ablation:
+        for a in ABLATION:
+            nets[a] = REPO / f"runs/perception/abl_{a}/last.pt"
+    for net, path in nets.items():
+        if not path.exists():
+            print(f"skip {net}: {path} not found")
+            continue
+        seg = make_segmenter(str(path), False)
+        run = REPO / ("runs/perception/default" if net == "default" else f"runs/perception/abl_{net}")
+        s = _summary(run)
+        info = {"model": str(path.relative_to(REPO)), "train_images": s.get("train_images"),
+                "train_iterations": s.get("iter"), "batch": s.get("batch"),
+                "train_hours": round(s.get("train_s", 0) / 3600, 3), "input": s.get("input"),
+                "schedule_complete": s.get("done")}
+        for task, d in TEST_SETS.items():
+            r = evaluate(seg, d)
+            out[task][net] = {"map50": r["map50"], "ap50_per_class": r["ap50_per_class"],
+                              "ap50_class_agnostic": r["ap50_class_agnostic"]}
+            info.setdefault("s_per_image", []).append(r["seconds_per_image"])
+            print(task, net, r["map50"], r["ap50_per_class"], flush=True)
+        info["inference_s_per_image"] = round(sum(info.pop("s_per_image")) / 2, 3)
+        out["networks"][net] = info
+    if "default" in out["networks"]:
+        dflt = out["networks"]["default"]
+        out["inference_s_per_image"] = dflt["inference_s_per_image"]
+        out["model_size_mb"] = round((REPO / "models/maskrcnn_default.pt").stat().st_size / 1e6, 2)
+        out["train_images"] = dflt["train_images"]
+        out["train_hours"] = dflt["train_hours"]
+        out["input"] = dflt["input"]
+    if args.curve:
+        out["learning_curve"] = learning_curve(args.curve_images)
+    res = REPO / "bench/results/perception.json"
+    res.parent.mkdir(parents=True, exist_ok=True)
+    res.write_text(json.dumps(out, indent=1))
+    print(f"wrote {res}")
+    return 0
+
+
+def learning_curve(n_images: int) -> list[dict]:
+    """mAP@0.5 of the default run's snapshots (first n images of each test set) -> PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    from perception.evaluate import evaluate, make_segmenter
+
+    run = REPO / "runs/perception/default"
+    snaps = sorted(run.glob("snap_*.pt")) + [run / "last.pt"]
+    pts = []
+    for sp in snaps:
+        if not sp.exists():
+            continue
+        t = torch.load(sp, map_location="cpu", weights_only=False)["train_s"]
+        seg = make_segmenter(str(sp), False)
+        row = {"snapshot": sp.name, "train_min": round(t / 60, 1)}
+        for task, d in TEST_SETS.items():
+            row[task] = evaluate(seg, d, limit=n_images)["map50"]
+        pts.append(row)
+        print("curve", row, flush=True)
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    for task in TEST_SETS:
+        ax.plot([p["train_min"] for p in pts], [p[task] for p in pts], "o-", label=f"{task} test set")
+    ax.set_xlabel("training time (min, 2 shared CPU cores)")
+    ax.set_ylabel(f"mask mAP@0.5 (first {n_images} test images)")
+    ax.set_ylim(0, 1); ax.grid(alpha=0.3); ax.legend()
+    ax.set_title("default network (grey+depth, enhanced powder)")
+    fig.tight_layout()
+    png = REPO / "docs/figures/perception_learning_curve.png"
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png)
+    return pts
+
+
+if __name__ == "__main__":
+    t0 = time.time()
+    rc = main()
+    print(f"bench took {time.time() - t0:.0f} s")
+    sys.exit(rc)
