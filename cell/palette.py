@@ -6,7 +6,8 @@ import sys
 from typing import Any
 
 from .behavior import REGISTRY, spec_fields
-from .registry import load_behaviors, load_errors
+from . import registry
+from .registry import load_behaviors
 from .treeload import CONTROL_TYPES
 
 
@@ -84,7 +85,7 @@ def format_palette(items: list[dict], controls: bool = True) -> str:
         for name, ct in CONTROL_TYPES.items():
             fields = [f for f in ct.fields.model_fields if f != "name"]
             lines.append(f"  {name:<18} {ct.doc}" + (f"  (fields: {', '.join(fields)})" if fields else ""))
-    for mod, err in load_errors.items():
+    for mod, err in registry.load_errors.items():
         lines.append(f"warning: behaviour module {mod} failed to import: {err}")
     return "\n".join(lines)
 

@@ -626,7 +626,7 @@ class _Loader:
                         ports=ports, devices=devices)
 
 
-def _dataflow(root: NodeSpec, initial: set[str], problems: Problems) -> None:
+def _dataflow(root: NodeSpec, initial: set[str], problems: Problems, severity: str = "error") -> None:
     """A required input port must be written by a node earlier in the tree (pre-order) or be in
     the initial blackboard. Later writers are named in the message (they only help next cycle)."""
     order = [n for n in root.walk() if n.type == "leaf"]
@@ -643,8 +643,11 @@ def _dataflow(root: NodeSpec, initial: set[str], problems: Problems) -> None:
                     later = writers.get(key, [])
                     hint = (f"; written only later by {later[0].path} (line {later[0].src.line})"
                             if later else "; no node writes it")
+                    extra = ("; this file is a subtree (it has parameters without default), so the "
+                             "including tree may write it first" if severity == "warning" else "")
                     problems.add(n.src, f"{n.behavior.name} reads blackboard key {key!r} (port {p!r}) "
-                                 f"that no earlier node can have written{hint}", n.path)
+                                 f"that no earlier node can have written{hint}{extra}", n.path,
+                                 severity=severity)
         written.update(_writes(n))
 
 
@@ -689,7 +692,10 @@ def load_tree(path: str | Path, params: dict[str, Any] | None = None, *, from_cl
         p, given, {k: Src("-p", 0, 0) for k in given}, from_cli, Src(str(p), 1, 1), "")
     # also collect initial blackboards of included files: they count as written
     if root is not None:
-        _dataflow(root, set(loader.bb_all), problems)
+        # a file validated alone that declares parameters without default is a subtree: its
+        # parent may write the keys it reads, so unknown writers are only warnings then
+        is_subtree = subtree_ok and any(d.required for d in decls.values())
+        _dataflow(root, set(loader.bb_all), problems, "warning" if is_subtree else "error")
     if root is not None and device_kinds is not None:
         check_devices(root, device_kinds, cell_file, problems)
     try:

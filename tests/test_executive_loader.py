@@ -232,3 +232,35 @@ def test_world_section_validated_by_simulator_model(tmp_path):
     """, "cell.yaml")
     _, probs = check_cell_config(path)
     assert re.search(r"cell.yaml:5:16: error: world arm.model", probs.format())
+
+
+def test_entry_point_modules_loaded_and_broken_ones_reported(monkeypatch):
+    import cell.registry as reg
+    from cell.behavior import REGISTRY
+
+    class EP:
+        def __init__(self, name, value):
+            self.name, self.value = name, value
+
+    monkeypatch.setattr(reg, "entry_points", lambda group: [EP("fakes", "executive_fakes"),
+                                                            EP("broken", "no_such_behaviour_pkg")])
+    monkeypatch.setattr(reg, "_loaded", False)
+    monkeypatch.setattr(reg, "load_errors", {})
+    reg.load_behaviors()
+    assert "FakeMove" in REGISTRY and "Wait" in REGISTRY
+    assert "ModuleNotFoundError" in reg.load_errors["no_such_behaviour_pkg"]
+    from cell.palette import format_palette, palette
+    assert "no_such_behaviour_pkg failed to import" in format_palette(palette())
+
+
+def test_two_includes_of_one_file_get_distinct_paths(tmp_path):
+    fk.tree_file(tmp_path, "root: {Succeed: {}}\n", "sub.yaml")
+    spec = load_tree(fk.tree_file(tmp_path, """
+        root:
+          sequence:
+            children:
+              - include: sub.yaml
+              - include: sub.yaml
+    """))
+    assert not spec.problems
+    assert [c.path for c in spec.root.children] == ["sequence/sub", "sequence/sub#2"]
