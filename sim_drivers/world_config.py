@@ -73,6 +73,7 @@ class ArmConfig(_Strict):
     tool: Tool = SuctionTool()
     home_deg: tuple[float, float, float, float, float, float] | None = None
     command_latency_s: float = Field(0.008, ge=0)  # controller cycle before a motion starts
+    control_hz: float = Field(125.0, gt=0)  # motion/force loop rate (Denso slave mode: 8 ms)
     position_gain: float = Field(0.3, gt=0)  # pybullet motor gains (stiff servo)
     velocity_gain: float = Field(1.0, gt=0)
 

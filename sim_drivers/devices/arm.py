@@ -277,7 +277,7 @@ class ForcePathMotion(Motion, CartesianMixin):
         self.integral = 0.0
         self.vz = 0.0
         self.f: float | None = None
-        self.alpha = 1.0 - math.exp(-2 * math.pi * o.force_filter_hz * arm.world.dt_phys)
+        self.alpha = 1.0 - math.exp(-2 * math.pi * o.force_filter_hz * arm.ctrl_dt)
         self.depth = 0.0  # offset along the tool axis from the start (m, + = pressing)
         self.s = 0.0
         self.v = 0.0
@@ -404,6 +404,12 @@ class SimArm(Arm):
         self.pstop_reason = ""
         self.last_force_bias: np.ndarray | None = None
         self.encoder_sigma = w.config.noise.joint_encoder_sigma
+        # controller cycle (Denso slave mode / b-CAP: 8 ms; UR RTDE: 2 ms): motions are computed
+        # at control_hz, the joint servo interpolates at the physics rate
+        self._k = max(1, int(round(w.physics_hz / w.config.arm.control_hz)))
+        self.ctrl_dt = self._k * w.dt_phys
+        self._sub = 0
+        self._q_from = self.q_cmd.copy()
         w.add_controller(self._control)
         w.add_monitor(self._monitor)
         w.arm_device = self
@@ -412,20 +418,28 @@ class SimArm(Arm):
     def _control(self, world: SimWorld, dt: float) -> None:
         if world.faults.get("estop") and not self.protective_stop:
             self._trip(ProtectiveStop("emergency stop input", device=self.name))
-        m = self.motion
-        if m is not None:
-            if self.latency_left > 0.0:
-                self.latency_left -= dt
-            else:
-                try:
-                    if m.step(dt):
-                        self.motion = None
-                except DriverError as e:
-                    if e.device is None:
-                        e.device = self.name
-                    m.job.fail(e)
-                    self.motion = BrakeMotion(self, self.tick)
-        world.set_joint_targets(self.q_cmd, self.qd_cmd)
+        if self._sub == 0:
+            # a control cycle: the motion computes the setpoint for the end of this cycle and the
+            # servo interpolates toward it over the cycle's physics steps
+            self._q_from = self.q_cmd.copy()
+            m = self.motion
+            if m is not None:
+                if self.latency_left > 0.0:
+                    self.latency_left -= self.ctrl_dt
+                else:
+                    try:
+                        if m.step(self.ctrl_dt):
+                            self.motion = None
+                    except DriverError as e:
+                        if e.device is None:
+                            e.device = self.name
+                        m.job.fail(e)
+                        self.motion = BrakeMotion(self, self.tick)
+        self._sub += 1
+        a = self._sub / self._k
+        if self._sub >= self._k:
+            self._sub = 0
+        world.set_joint_targets(self._q_from + a * (self.q_cmd - self._q_from), self.qd_cmd)
 
     def _monitor(self, world: SimWorld, dt: float) -> None:
         if self.protective_stop:
@@ -451,6 +465,7 @@ class SimArm(Arm):
             self.motion.job.fail(error)
         q, _ = self.world.joint_state()
         self.q_cmd, self.qd_cmd = q, np.zeros(6)
+        self._q_from = q.copy()
         self.motion = None
 
     def _tcp_speed(self) -> float:
@@ -636,6 +651,7 @@ class SimArm(Arm):
             raise ProtectiveStop(f"contact force {f:.0f} N is still above the limit", device=self.name)
         q, _ = self.world.joint_state()
         self.q_cmd, self.qd_cmd = q, np.zeros(6)
+        self._q_from = q.copy()
         self.protective_stop = False
         self.pstop_reason = ""
 

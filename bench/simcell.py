@@ -1,0 +1,197 @@
+"""Realtime factor of the simulated decaking cell (headless), on a scripted decaking-like sequence.
+
+Sequence (thesis ch. 3, one part, both sides): home -> above the part in the origin bin ->
+guarded approach -> suction on -> lift -> brush station -> guarded approach -> 20 s spiral force
+path -> flipping station entry -> release -> flip exit -> guarded pick -> 20 s brushing ->
+destination bin -> release -> home. Every motion runs through the sim.arm / sim.vacuum / sim.ft
+adapters built from cells/sim.yaml, in lock step with a 50 Hz SimClock, exactly as a tree would
+drive them. When sim_drivers.scene exists, its scene is built too (cells/sim.yaml `scene:`);
+otherwise a proxy part (insole-sized plate, 48 g) and a proxy brush block stand in.
+
+realtime_factor = simulated seconds / wall seconds for the whole sequence (physics, controllers,
+sensors, adapters; no rendering: the camera is not captured here).
+
+Run: .venv/bin/python bench/simcell.py [--cell cells/sim.yaml] [--repeats 1]
+Writes bench/results/simcell.json (keeps keys other benchmarks wrote, e.g. flip_success_rate).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+
+# bench/drivers.py (another benchmark) would shadow the `drivers` package when this file is run
+# as a script from bench/: put the repository root first instead
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [str(_HERE.parent)] + [s for s in sys.path if Path(s or ".").resolve() != _HERE]
+
+import numpy as np
+import pybullet as p
+
+from cell.cellconfig import build_cell, close_cell, load_cell_config
+from cell.clock import SimClock
+from drivers.types import JobState, Pose
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "bench" / "results" / "simcell.json"
+
+
+def spiral(cx: float, cy: float, r_max: float = 0.025, pitch: float = 0.006, step: float = 0.004):
+    pts, th = [], 0.0
+    while True:
+        r = pitch * th / (2 * math.pi)
+        if r > r_max:
+            break
+        pts.append((cx + r * math.cos(th), cy + r * math.sin(th)))
+        th += step / max(r, step)
+    for k in range(1, 200):  # keep circling the outer ring (the thesis' spiral)
+        a = th + k * step / r_max
+        pts.append((cx + r_max * math.cos(a), cy + r_max * math.sin(a)))
+    return np.array(pts)
+
+
+class Runner:
+    def __init__(self, clock: SimClock, tick: float):
+        self.clock, self.tick = clock, tick
+        self.log: list[tuple[str, str, float]] = []
+
+    def run(self, name: str, job, t_max: float = 60.0):
+        t0 = self.clock.now()
+        while job.poll() is JobState.RUNNING and self.clock.now() - t0 < t_max:
+            self.clock.wait_tick(self.tick)
+        self.log.append((name, job.state.value, round(self.clock.now() - t0, 3)))
+        return job
+
+    def wait(self, seconds: float) -> None:
+        for _ in range(int(round(seconds / self.tick))):
+            self.clock.wait_tick(self.tick)
+
+
+def decaking_sequence(cell_path: Path, seed: int = 1, scene: bool = True) -> dict:
+    cfg = load_cell_config(cell_path)
+    if not scene and cfg.world is not None:
+        cfg.world["scene"] = None  # arm + tool only, with proxy part and brush
+    clock = SimClock()
+    t_build = time.perf_counter()
+    devices, res = build_cell(cfg, clock, seed=seed)
+    build_s = time.perf_counter() - t_build
+    try:
+        arm, vac = devices["arm"], devices["vacuum"]
+        world = res.get("sim_world")
+        st = {k: v.pose() for k, v in cfg.stations.items()}
+        down = st["home"].quaternion
+        if world.scene is None:  # proxies where the scene would put its content
+            ob, br = st["origin_bin"].position, st["brush"].position
+            plate = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.125, 0.045, 0.002],
+                                           physicsClientId=world.client)
+            table = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.5, 0.7, 0.01],
+                                           physicsClientId=world.client)
+            p.createMultiBody(0, table, basePosition=[0.3, 0.0, -0.01], physicsClientId=world.client)
+            p.createMultiBody(0.048, plate, basePosition=[ob[0], ob[1], 0.003],
+                              physicsClientId=world.client)
+            brush = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.08, 0.08, br[2] / 2],
+                                           physicsClientId=world.client)
+            bid = p.createMultiBody(0, brush, basePosition=[br[0], br[1], br[2] / 2],
+                                    physicsClientId=world.client)
+            p.changeDynamics(bid, -1, contactStiffness=3000.0, contactDamping=60.0,
+                             lateralFriction=0.5, physicsClientId=world.client)
+        r = Runner(clock, 1.0 / cfg.tick_hz)
+        r.wait(0.2)
+
+        def above(name: str, dz: float = 0.08) -> Pose:
+            x, y, z = st[name].position
+            return Pose((x, y, z + dz), down)
+
+        def go(name: str, dz: float = 0.08):
+            q = arm.inverse_kinematics(above(name, dz))
+            return r.run(f"move to {name}", arm.move_joints(q, 2.0, 6.0))
+
+        def approach(what: str, dist: float = 0.12, thr: float = 5.0):
+            return r.run(f"guarded {what}", arm.guarded_move([0, 0, -1], 0.03, dist, thr))
+
+        def lift(dz: float = 0.10):
+            here = arm.state().tcp_pose
+            return r.run("lift", arm.move_linear(here.translated(dz=dz), 0.25, 1.5))
+
+        def brush_side(seconds: float = 20.0):
+            go("brush")
+            approach("brush", 0.12, 4.0)
+            x, y, _ = st["brush"].position
+            r.run("brush spiral", arm.force_path(spiral(x, y), 6.0, 0.05, seconds, 0.03), seconds + 5)
+            lift()
+
+        go("home", 0.0)
+        go("origin_bin")
+        approach("part", 0.095)
+        vac.set_vacuum(True)
+        r.wait(0.5)
+        lift()
+        brush_side()
+        go("flip_entry")
+        vac.set_vacuum(False)
+        r.wait(1.0)  # the part slides and flips (sim B's station)
+        go("flip_exit")
+        approach("flipped part", 0.095)
+        vac.set_vacuum(True)
+        r.wait(0.5)
+        lift()
+        brush_side()
+        go("dest_bin")
+        vac.set_vacuum(False)
+        r.wait(0.5)
+        go("home", 0.0)
+        return {"sim_s": clock.now(), "steps": world.substeps, "log": r.log, "build_s": build_s,
+                "scene": world.scene is not None}
+    finally:
+        close_cell(devices, res)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cell", default=str(ROOT / "cells" / "sim.yaml"))
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--no-scene", action="store_true",
+                    help="do not build sim_drivers.scene (proxy part and brush instead)")
+    args = ap.parse_args(argv)
+    factors, cpu_factors, sims = [], [], []
+    last = None
+    for k in range(args.repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        last = decaking_sequence(Path(args.cell), seed=args.seed + k, scene=not args.no_scene)
+        wall = time.perf_counter() - t0 - last["build_s"]
+        cpu = time.process_time() - c0
+        factors.append(last["sim_s"] / wall)
+        cpu_factors.append(last["sim_s"] / cpu)
+        sims.append(last["sim_s"])
+    for name, state, dt in last["log"]:
+        print(f"  {name:<20} {state:<10} {dt:7.2f} s sim")
+    rtf = float(np.median(factors))
+    print(f"decaking sequence: {np.mean(sims):.1f} s simulated, realtime factor {rtf:.1f}x wall "
+          f"({np.median(cpu_factors):.1f}x per CPU second; median of {len(factors)}; "
+          f"scene built: {last['scene']})")
+    data = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    data.update({
+        "realtime_factor": round(rtf, 2),
+        "realtime_factor_runs": [round(f, 2) for f in factors],
+        "realtime_factor_cpu": round(float(np.median(cpu_factors)), 2),
+        "decaking_sim_seconds": round(float(np.mean(sims)), 2),
+        "physics_steps": last["steps"],
+        "scene_built": last["scene"],
+        "realtime_factor_command": "nice -n 10 .venv/bin/python bench/simcell.py --repeats 3",
+        "realtime_factor_host": f"{platform.node()} {platform.processor() or platform.machine()}, "
+                                "2 cores shared with other jobs",
+        "all_jobs_succeeded": all(s == "succeeded" for _, s, _ in last["log"]),
+    })
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(data, indent=2) + "\n")
+    print(f"wrote {RESULTS.relative_to(ROOT)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
