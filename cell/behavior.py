@@ -132,6 +132,11 @@ class CellBehaviour(py_trees.behaviour.Behaviour):
                 self.blackboard.register_key(key=key, access=Access.READ)
 
     # --- helpers for subclasses ---------------------------------------------------------------
+    @property
+    def node_path(self) -> str:
+        """This node's path in the tree (set by the executive's builder), else its name."""
+        return getattr(self, "cell_path", None) or self.name
+
     def device(self, role: str) -> Any:
         return self.context.device(self.device_names[role])
 
@@ -152,13 +157,13 @@ class CellBehaviour(py_trees.behaviour.Behaviour):
 
     def emit(self, kind: str, **data: Any) -> None:
         """Journal an event of this node (e.g. part_state, measurement)."""
-        self.context.emit(kind, node=self.name, **data)
+        self.context.emit(kind, node=self.node_path, **data)
 
     def fail(self, reason: str) -> Status:
         """Return FAILURE with a reason that reaches the journal."""
         self.failure_reason = reason
         self.feedback_message = reason
-        self.context.emit("failure", node=self.name, reason=reason)
+        self.context.emit("failure", node=self.node_path, reason=reason)
         return Status.FAILURE
 
     @property
@@ -195,7 +200,7 @@ class CellBehaviour(py_trees.behaviour.Behaviour):
             return self._driver_failure(e)
 
     def _driver_failure(self, e: DriverError) -> Status:
-        self.context.fault(node=self.name, error=e)
+        self.context.fault(node=self.node_path, error=e)
         self.failure_reason = str(e)
         self.feedback_message = str(e)
         return Status.FAILURE
@@ -207,13 +212,13 @@ class CellBehaviour(py_trees.behaviour.Behaviour):
             try:
                 self.on_halt()
             except DriverError as e:
-                self.context.fault(node=self.name, error=e)
+                self.context.fault(node=self.node_path, error=e)
         for job in self._jobs:
             if not job.done:
                 try:
                     job.cancel()
                 except DriverError as e:
-                    self.context.fault(node=self.name, error=e)
+                    self.context.fault(node=self.node_path, error=e)
         self._jobs = []
 
 

@@ -66,7 +66,7 @@ class ClockTimeout(_Reflecting):
             self.feedback_message = f"timed out after {self.seconds:g} s"
             self.stop(FAILURE)  # Decorator.stop halts the RUNNING child (terminate once)
             if self.context is not None:
-                self.context.emit("failure", node=self.name, reason=self.feedback_message)
+                self.context.emit("failure", node=getattr(self, "cell_path", self.name), reason=self.feedback_message)
             yield self
             return
         yield from self._tick_child()
@@ -164,7 +164,7 @@ class Guard(_Reflecting):
         if (entering or self.every_tick) and not self.holds():
             self.feedback_message = f"guard {self.key} {self.op} {self.ref!r} is false"
             if not entering and self.context is not None:
-                self.context.emit("guard_halt", node=self.name, reason=self.feedback_message)
+                self.context.emit("guard_halt", node=getattr(self, "cell_path", self.name), reason=self.feedback_message)
             self.stop(FAILURE)  # halts a RUNNING child exactly once
             yield self
             return

@@ -91,6 +91,11 @@ def build_report(db: sqlite3.Connection, run: int) -> dict:
                           "leaf": items[0]["type"] not in CONTROL_TYPES,
                           "outcomes": dict(Counter(a["outcome"] for a in items)),
                           "duration_s": _stats(durs)}
+    by_type: dict[str, dict] = {}
+    for type_ in sorted({a["type"] for a in acts if a["type"] not in CONTROL_TYPES}):
+        items = [a for a in acts if a["type"] == type_]
+        durs = [a["end"] - a["start"] for a in items if a["end"] is not None and a["outcome"] != "OPEN"]
+        by_type[type_] = {"outcomes": dict(Counter(a["outcome"] for a in items)), "duration_s": _stats(durs)}
     failures = [{"sim_t": e["sim_t"], "node": e["node"], **json.loads(e["data"] or "{}")}
                 for e in db.execute("SELECT sim_t, node, data FROM events WHERE run=? AND kind='failure' "
                                     "ORDER BY rowid", (run,))]
@@ -102,7 +107,7 @@ def build_report(db: sqlite3.Connection, run: int) -> dict:
                                     "outcomes": dict(Counter(c["outcome"] for c in cycles)),
                                     "duration_s": _stats([c["duration_s"] for c in cycles]),
                                     "items": cycles},
-            "nodes": per_node, "failures": failures, "faults": faults, "events": events,
+            "nodes": per_node, "behaviours": by_type, "failures": failures, "faults": faults, "events": events,
             "_activations": acts}
 
 
@@ -134,6 +139,12 @@ def format_report(rep: dict, all_nodes: bool = False) -> str:
         s = n["duration_s"]
         oc = " ".join(f"{k}:{v}" for k, v in sorted(n["outcomes"].items()))
         lines.append(f"  {path:<{w}}  {n['type']:<16} {s['n']:>5} {_fmt(s['mean']):>8} {_fmt(s['sd']):>8}"
+                     f" {_fmt(s['min']):>8} {_fmt(s['max']):>8}  {oc}")
+    lines.append("behaviours (all nodes of a type):")
+    for type_, b in rep["behaviours"].items():
+        s = b["duration_s"]
+        oc = " ".join(f"{k}:{v}" for k, v in sorted(b["outcomes"].items()))
+        lines.append(f"  {type_:<{w}}  {'':<16} {s['n']:>5} {_fmt(s['mean']):>8} {_fmt(s['sd']):>8}"
                      f" {_fmt(s['min']):>8} {_fmt(s['max']):>8}  {oc}")
     if rep["failures"]:
         lines.append(f"failures: {len(rep['failures'])}")

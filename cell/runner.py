@@ -327,6 +327,8 @@ def run_tree(tree_path: str | Path, cell_path: str | Path, seed: int | None = No
             for sig in (signal.SIGINT, signal.SIGTERM):
                 old_handlers[sig] = signal.signal(sig, handler)
         result.exit_code, result.exit_reason = _loop(run, cycles, max_ticks, max_sim_s, stop_event)
+    except KeyboardInterrupt:  # Ctrl-C without our handler (handle_signals=False): same outcome
+        result.exit_code, result.exit_reason = EXIT_SIGINT, "interrupted (KeyboardInterrupt)"
     except Exception as e:  # noqa: BLE001 -- a bug in a behaviour or hook: halt, journal, exit 4
         result.exit_code = EXIT_INTERNAL
         tick = run.tick_count if run is not None else -1
