@@ -1,0 +1,89 @@
+"""FCSO benchmark: bunny design time and candidate table, and the pybullet precision/stability
+tests of FCSO fingers versus flat fingers (thesis Fig. 5.11). Writes bench/results/fcso.json.
+
+    .venv/bin/python bench/fcso.py [--trials 10] [--skip-sim]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from design import config, pipeline  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--skip-sim", action="store_true")
+    args = ap.parse_args()
+    out: dict = {}
+
+    cfg = config.load(ROOT / "design/configs/bunny.yaml")
+    cfg.output.dir = str(ROOT / "out/fcso/bench_bunny")
+    cfg.output.renders = False
+    t0 = time.perf_counter()
+    res = pipeline.run(cfg, write=False)
+    out["bunny_runtime_s"] = round(time.perf_counter() - t0, 3)
+    out["bunny_candidates"] = res.n_candidates
+    out["bunny_best_q"] = round(res.best.Q, 2)
+    out["bunny_best_i"] = res.best.i
+    out["bunny_N_s"] = [len(p.kept) for p in res.poses]
+    out["bunny_feasible_pairs"] = [len(p.pairs) for p in res.poses]
+    out["bunny_timings_s"] = {k: round(v, 3) for k, v in res.timings.items()}
+    out["bunny_fingers_print_ok"] = all(c.ok for c in res.checks.values())
+    print(pipeline.table_text(res))
+    print(f"bunny: C = {res.n_candidates}, best Q = {res.best.Q:.1f} mm^2, "
+          f"{out['bunny_runtime_s']:.2f} s")
+
+    for name in ("cube", "lshape", "multi"):
+        c = config.load(ROOT / f"design/configs/{name}.yaml")
+        c.output.renders = False
+        t = time.perf_counter()
+        r = pipeline.run(c, write=False)
+        out[f"{name}_candidates"] = r.n_candidates
+        out[f"{name}_best_q"] = round(r.best.Q, 2)
+        out[f"{name}_runtime_s"] = round(time.perf_counter() - t, 3)
+        print(f"{name}: C = {r.n_candidates}, best Q = {r.best.Q:.1f}, {out[f'{name}_runtime_s']} s")
+
+    if not args.skip_sim:
+        from design import grasp_test as gt
+        c = config.load(ROOT / "design/configs/cube.yaml")
+        c.output.renders = False
+        r = pipeline.run(c, write=False)
+        rig = gt.RigSpec()
+        out["sim_rig"] = {"grip_force_n": rig.grip_force, "mu": rig.mu,
+                          "close_speed_m_s": rig.close_speed, "dt_s": rig.dt,
+                          "collision": "octree convex pieces (grasp_test.octree_pieces)"}
+        for flat in (False, True):
+            tag = "flat" if flat else "fcso"
+            plan = gt.plan_from_result(r, 0, flat)
+            t = time.perf_counter()
+            pr = gt.precision_test(plan, rig, n=args.trials)
+            st = gt.stability_test(plan, rig)
+            out[f"precision_spread_mm_{tag}"] = round(pr.spread_mm, 3)
+            out[f"precision_spread_deg_{tag}"] = round(pr.spread_deg, 3)
+            out[f"precision_held_{tag}"] = f"{pr.held}/{pr.trials}"
+            out[f"holding_force_n_{tag}"] = round(st.holding_force_n, 2)
+            out[f"holding_readings_n_{tag}"] = [round(x, 2) for x in st.readings_n]
+            out[f"holding_slipped_{tag}"] = st.slipped
+            print(f"{tag}: spread {pr.spread_mm:.3f} mm / {pr.spread_deg:.3f} deg "
+                  f"(held {pr.held}/{pr.trials}); holding force {st.holding_force_n:.1f} N "
+                  f"{st.readings_n} ({time.perf_counter() - t:.0f} s)")
+
+    path = ROOT / "bench/results/fcso.json"
+    old = json.loads(path.read_text()) if path.exists() else {}
+    if args.skip_sim:
+        out = {**old, **out}
+    path.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
