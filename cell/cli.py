@@ -21,6 +21,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("perception.synth.generate:add_subcommand", "generate synthetic bin scenes + COCO masks"),
     "train": ("perception.train:add_subcommand", "train/resume the Mask R-CNN on synthetic data"),
     "evaluate": ("perception.evaluate:add_subcommand", "mask mAP@0.5 of a segmenter on a test set"),
+    "fcso": ("design.cli:add_subcommand", "design custom fingerpads"),
 }
 
 
