@@ -100,6 +100,11 @@ class HilURArm(URArm):
         self.opt.dashboard_port = self.emulator.dashboard_port
         self.opt.script_port = self.emulator.script_port
 
+    def close(self) -> None:
+        super().close()
+        self.driver.close()  # stop stepping before the cell closes the world
+        self.emulator.close()
+
     def inverse_kinematics(self, pose: Pose, seed: Sequence[float] | None = None
                            ) -> np.ndarray | None:
         with self.driver.lock:
@@ -147,3 +152,8 @@ class HilDensoArm(DensoArm):
                         with lock:
                             return w()
                 self.attach_force_sensor(_Wrist())  # type: ignore[arg-type]
+
+    def close(self) -> None:
+        super().close()
+        self.driver.close()  # stop stepping before the cell closes the world
+        self.emulator.close()

@@ -32,6 +32,8 @@ class RealTimeDriver:
         self.max_catch_up = max_catch_up
         self.steps = 0
         self.overruns = 0
+        self.error: str | None = None
+        self._t_start = time.monotonic()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -41,6 +43,7 @@ class RealTimeDriver:
     def start(self) -> "RealTimeDriver":
         if self._thread is None:
             self._stop.clear()
+            self._t_start = time.monotonic() - self.clock.now()
             self._thread = threading.Thread(target=self._run, name="realtime-driver",
                                             daemon=True)
             self._thread.start()
@@ -51,7 +54,13 @@ class RealTimeDriver:
         while not self._stop.is_set():
             nxt += self.period
             with self.lock:
-                self.clock.advance(self.period)
+                if self._stop.is_set():
+                    return
+                try:
+                    self.clock.advance(self.period)
+                except Exception as e:  # noqa: BLE001 -- a closed world: stop stepping, say why
+                    self.error = f"{type(e).__name__}: {e}"
+                    return
                 self.steps += 1
             delay = nxt - time.monotonic()
             if delay > 0:
@@ -59,6 +68,11 @@ class RealTimeDriver:
             elif -delay > self.max_catch_up * self.period:
                 self.overruns += 1
                 nxt = time.monotonic()  # drop the missed steps: simulated time lags, no burst
+
+    def realtime_factor(self) -> float:
+        """Simulated seconds per wall second since start (1.0 = keeping up)."""
+        wall = time.monotonic() - self._t_start
+        return self.clock.now() / wall if wall > 0 else 0.0
 
     def close(self) -> None:
         self._stop.set()

@@ -1,0 +1,54 @@
+"""HIL: cells/hil.yaml's arm -- the real DensoArm over b-CAP, through the emulator, onto the
+pybullet SimArm (VS060) stepped in real time by the RealTimeDriver. Kept short: the physics runs
+in real time (slower on a loaded machine), so only small motions."""
+import time
+
+import numpy as np
+import pytest
+
+from cell.clock import WallClock
+from drivers.registry import CellResources, create_device
+from drivers.types import JobState
+
+cellconfig = pytest.importorskip("cell.cellconfig")
+
+
+@pytest.fixture(scope="module")
+def hil():
+    cfg = cellconfig.load_cell_config("cells/hil.yaml")
+    res = CellResources(WallClock(), config=cfg, seed=cfg.seed)
+    entry = cfg.devices["arm"]
+    arm = create_device("arm", entry.driver, entry.options, res)
+    arm.connect()
+    yield arm, res
+    arm.close()
+    res.close()
+
+
+def run(job, limit):
+    t = time.monotonic()
+    while job.poll() is JobState.RUNNING:
+        assert time.monotonic() - t < limit, f"{job} still running after {limit} s"
+        time.sleep(0.01)
+    return job
+
+
+def test_state_over_bcap_matches_the_sim_arm(hil):
+    arm, res = hil
+    s = arm.state()
+    with arm.driver.lock:
+        truth = arm.sim_arm.state()
+    assert np.allclose(s.joint_positions, truth.joint_positions, atol=1e-3)
+    assert s.tcp_pose.distance_to(truth.tcp_pose) < 2e-3
+    assert res.get("emulators.realtime_driver").steps > 0  # the world advances on its own
+
+
+def test_small_joint_move_moves_the_sim_arm(hil):
+    arm, _ = hil
+    q0 = np.array(arm.state().joint_positions)
+    target = q0 + np.radians([3, 0, 0, 0, 0, 0])
+    job = run(arm.move_joints(target, 1.0, 2.0), limit=40)
+    assert job.state is JobState.SUCCEEDED, job.error
+    with arm.driver.lock:
+        q = np.array(arm.sim_arm.state().joint_positions)
+    assert np.allclose(q, target, atol=np.radians(0.5))
