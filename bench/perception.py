@@ -6,7 +6,7 @@
 Networks: `default` = models/maskrcnn_default.pt; ablation runs (same schedule and budget each)
 under runs/perception/abl_<name>/last.pt: clean, naive, enhanced (grey+depth) and enhanced_grey.
 Test sets: data/perception/test_insole and test_pump (generate them with the commands in
-docs/perception.md). Timings are CPU with 2 threads on the shared machine.
+docs/perception.md). Timings are CPU, 1 torch thread, on the shared 2-core machine.
 """
 from __future__ import annotations
 
@@ -38,20 +38,24 @@ def main() -> int:
     ap.add_argument("--curve-images", type=int, default=15, help="images per set for curve points")
     ap.add_argument("--skip-ablation", action="store_true")
     args = ap.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)  # faster than 2 on the oversubscribed shared cores
     for name, d in TEST_SETS.items():
         if not (d / "annotations.json").exists():
             print(f"missing test set {d}: see docs/perception.md to generate it")
             return 2
     out: dict = {"test_sets": {k: str(v.relative_to(REPO)) for k, v in TEST_SETS.items()},
                  "metric": "mask AP at IoU 0.5, COCO 101-point; map50 = mean over classes present",
-                 "machine": "2 shared CPU cores, torch threads = 2", "networks": {}}
+                 "machine": "2 shared CPU cores (other jobs running), torch threads = 1", "networks": {}}
     classical = make_segmenter(None, True)
     for task, d in TEST_SETS.items():
-        r = evaluate(classical, d)
+        # The classical segmenter expects the depth blanked outside the bin (its contract);
+        # it has no classes, so it is scored class-agnostic. Also scored on the raw image.
+        r = evaluate(classical, d, blank_outside_bin=True)
+        raw = evaluate(classical, d)
         out.setdefault(task, {})["classical_map50"] = r["ap50_class_agnostic"]
+        out[task]["classical_map50_no_roi"] = raw["ap50_class_agnostic"]
         out[task]["classical_s_per_image"] = r["seconds_per_image"]
-        print(task, "classical", r["ap50_class_agnostic"], flush=True)
+        print(task, "classical", r["ap50_class_agnostic"], raw["ap50_class_agnostic"], flush=True)
     nets = {"default": REPO / "models/maskrcnn_default.pt"}
     if not args.skip_ablation:
         for a in ABLATION:

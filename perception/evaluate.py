@@ -40,8 +40,24 @@ def _ap50(gt_dict: dict, results: list[dict], use_cats: bool, cat_ids: list[int]
     return float(np.mean(vals)) if vals else 0.0
 
 
-def evaluate(segmenter: Segmenter, data: str | Path, limit: int | None = None, warmup: int = 1) -> dict:
-    """Run `segmenter` on every image of the set and score it."""
+def bin_roi(im: dict, shape: tuple[int, int]) -> np.ndarray | None:
+    """Mask of the bin opening (from the scene metadata), or None if the set has no such record."""
+    import cv2
+
+    poly = im.get("meta", {}).get("bin", {}).get("opening_px")
+    if not poly:
+        return None
+    m = np.zeros(shape, np.uint8)
+    cv2.fillPoly(m, [np.round(np.array(poly)).astype(np.int32)], 1)
+    return m.astype(bool)
+
+
+def evaluate(segmenter: Segmenter, data: str | Path, limit: int | None = None, warmup: int = 1,
+             blank_outside_bin: bool = False) -> dict:
+    """Run `segmenter` on every image of the set and score it.
+
+    blank_outside_bin: set the depth outside the bin opening to NaN first, as Localize does for
+    the classical segmenter (the cell knows where its bin is)."""
     from pycocotools import mask as mask_util
 
     ds = CocoScenes(data)
@@ -51,6 +67,11 @@ def evaluate(segmenter: Segmenter, data: str | Path, limit: int | None = None, w
     images = ds.images[:n]
     for i in range(n):
         grey, depth, _, _, im = ds.load(i)
+        if blank_outside_bin:
+            roi = bin_roi(im, depth.shape)
+            if roi is None:
+                raise ValueError(f"{data}: image {im['file_name']} has no bin opening in its metadata")
+            depth = np.where(roi, depth, np.nan).astype(np.float32)
         if i < warmup:  # first call loads the model / allocates: not part of the per-image time
             segmenter.segment(grey, depth)
         t0 = time.perf_counter()
@@ -72,7 +93,7 @@ def evaluate(segmenter: Segmenter, data: str | Path, limit: int | None = None, w
         "ap50_per_class": per_class,
         "ap50_class_agnostic": round(_ap50(gt, results, False), 4),
         "seconds_per_image": round(float(np.mean(times)), 4) if times else None,
-        "detections": len(results),
+        "detections": len(results), "blank_outside_bin": blank_outside_bin,
     }
 
 
@@ -83,7 +104,9 @@ def add_subcommand(subparsers) -> None:
     g.add_argument("--model", help="model file (fp16 export or a training checkpoint)")
     g.add_argument("--classical", action="store_true", help="evaluate perception.classical instead")
     p.add_argument("--score", type=float, default=0.05, help="keep detections above this score")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--blank-outside-bin", action="store_true",
+                   help="NaN the depth outside the bin opening first (as Localize does)")
     p.add_argument("--json", help="also write the results here")
     p.set_defaults(func=_run)
 
@@ -104,7 +127,7 @@ def _run(args) -> int:
     torch.set_num_threads(args.threads)
     try:
         seg = make_segmenter(args.model, args.classical, args.score)
-        out = {d: evaluate(seg, d) for d in args.data}
+        out = {d: evaluate(seg, d, blank_outside_bin=args.blank_outside_bin) for d in args.data}
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}")
         return 2

@@ -245,6 +245,16 @@ def _render(p, cid: int, floor: int, cache: dict, created: list[int], seed: int,
             inst[m] = k
             labels.append(v.label)
             powdered.append(v.powdered)
+        # The bin opening in pixels (the cell knows its bin station, so Localize may blank the
+        # depth outside it; the classical segmenter expects that).
+        right = np.cross(fwd, up); down = -up
+        cy, sy = math.cos(bin_meta["yaw"]), math.sin(bin_meta["yaw"])
+        poly = []
+        for bx, by in ((lx / 2, ly / 2), (-lx / 2, ly / 2), (-lx / 2, -ly / 2), (lx / 2, -ly / 2)):
+            pw = np.array([cy * bx - sy * by, sy * bx + cy * by, h]) - eye
+            zc = float(pw @ fwd)
+            poly.append([K.fx * float(pw @ right) / zc + K.cx, K.fy * float(pw @ down) / zc + K.cy])
+        bin_meta = dict(bin_meta, opening_px=poly)
         meta = {"seed": int(seed), "bin": bin_meta, "camera": {"eye": eye.tolist(), "target": target.tolist(),
                 "height": height, "tilt_deg": math.degrees(tilt)}, "n_dropped": n}
         return SceneImage(grey.astype(np.uint8), depth, inst, labels, powdered, meta)
