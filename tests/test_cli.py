@@ -89,3 +89,9 @@ def test_rerun_recording_written(tmp_path, capsys):
     assert main(["run", HELLO, "--cell", CELL, "--journal", str(tmp_path / "j.db"), "--rerun", str(rrd),
                  "-p", "parts=1", "--quiet"]) == 0
     assert rrd.exists() and rrd.stat().st_size > 1000
+    exe = Path(sys.executable).parent / "rerun"
+    if exe.exists():  # the viewer's CLI can check and dump the recording without a display
+        ver = subprocess.run([str(exe), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=60)
+        assert ver.returncode == 0, ver.stderr
+        dump = subprocess.run([str(exe), "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=60)
+        assert "/tree/main/work/pause" in dump.stdout and "/log/Log" in dump.stdout
