@@ -626,20 +626,40 @@ class _Loader:
                         ports=ports, devices=devices)
 
 
+def _concrete(t: Any) -> bool:
+    return isinstance(t, type) and t is not object
+
+
+def _compatible(written: Any, read: Any) -> bool:
+    """Can a value declared `written` be read as `read`? Unknown (non-class) types always can."""
+    if not (_concrete(written) and _concrete(read)):
+        return True
+    if read is float and written is int:
+        return True
+    return issubclass(written, read)
+
+
+def _tname(t: Any) -> str:
+    return getattr(t, "__name__", str(t))
+
+
 def _dataflow(root: NodeSpec, initial: set[str], problems: Problems, severity: str = "error") -> None:
     """A required input port must be written by a node earlier in the tree (pre-order) or be in
-    the initial blackboard. Later writers are named in the message (they only help next cycle)."""
+    the initial blackboard. Later writers are named in the message (they only help next cycle).
+    Where writer and reader both declare a class for the port, the types must be compatible."""
     order = [n for n in root.walk() if n.type == "leaf"]
     writers: dict[str, list[NodeSpec]] = {}
     for n in order:
-        for key in _writes(n):
+        for key, _ in _writes(n):
             writers.setdefault(key, []).append(n)
-    written = set(initial)
+    written: dict[str, list[tuple[NodeSpec, Any]]] = {k: [] for k in initial}
     for n in order:
         for p, port in n.behavior.ports.items():
-            if port.direction == "in" and port.required:
-                key = n.ports[p]
-                if key not in written:
+            if port.direction not in ("in", "inout"):
+                continue
+            key = n.ports[p]
+            if key not in written:
+                if port.direction == "in" and port.required:
                     later = writers.get(key, [])
                     hint = (f"; written only later by {later[0].path} (line {later[0].src.line})"
                             if later else "; no node writes it")
@@ -648,14 +668,24 @@ def _dataflow(root: NodeSpec, initial: set[str], problems: Problems, severity: s
                     problems.add(n.src, f"{n.behavior.name} reads blackboard key {key!r} (port {p!r}) "
                                  f"that no earlier node can have written{hint}{extra}", n.path,
                                  severity=severity)
-        written.update(_writes(n))
+                continue
+            typed = [(w, t) for w, t in written[key] if _concrete(t)]
+            if _concrete(port.type) and typed and not any(_compatible(t, port.type) for _, t in typed):
+                w, t = typed[-1]
+                problems.add(n.src, f"{n.behavior.name} reads {key!r} (port {p!r}) as {_tname(port.type)} "
+                             f"but {w.path} (line {w.src.line}) writes it as {_tname(t)}", n.path,
+                             severity=severity)
+        for key, t in _writes(n):
+            written.setdefault(key, []).append((n, t))
 
 
-def _writes(n: NodeSpec) -> list[str]:
-    keys = [n.ports[p] for p, port in n.behavior.ports.items() if port.direction in ("out", "inout")]
+def _writes(n: NodeSpec) -> list[tuple[str, Any]]:
+    """(key, declared type) of every blackboard write of a leaf (ports, then static_writes)."""
+    keys = [(n.ports[p], port.type) for p, port in n.behavior.ports.items()
+            if port.direction in ("out", "inout")]
     extra = getattr(n.behavior.cls, "static_writes", None)
     if extra is not None and n.params is not None:
-        keys += [norm_key(k) for k in extra(n.params)]
+        keys += [(norm_key(k), object) for k in extra(n.params)]
     return keys
 
 

@@ -214,3 +214,15 @@ class Harness:
     def set(self, key: str, value: Any) -> None:
         import py_trees
         py_trees.blackboard.Blackboard.set(key, value)
+
+
+@behavior("ProduceText")
+class ProduceText(CellBehaviour):
+    """Write a string to port `out` (for the port type check)."""
+
+    from cell.behavior import Port as _P
+    ports = {"out": _P.output(str, "text")}
+
+    def on_tick(self) -> Status:
+        self.write("out", "x")
+        return Status.SUCCESS

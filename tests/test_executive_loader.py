@@ -264,3 +264,28 @@ def test_two_includes_of_one_file_get_distinct_paths(tmp_path):
     """))
     assert not spec.problems
     assert [c.path for c in spec.root.children] == ["sequence/sub", "sequence/sub#2"]
+
+
+def test_port_types_checked_between_writer_and_reader(tmp_path):
+    one(tmp_path, """
+        root:
+          sequence:
+            children:
+              - ProduceText: {name: txt, ports: {out: /part}}
+              - Consume: {ports: {inp: /part}}
+    """, r"Consume reads '/part' \(port 'inp'\) as int but sequence/txt \(line 5\) writes it as str", line=6)
+    assert not problems(tmp_path, """
+        root:
+          sequence:
+            children:
+              - ProduceText: {ports: {out: /part}}
+              - Produce: {ports: {out: /part}}
+              - Consume: {ports: {inp: /part}}
+    """)  # one compatible writer is enough (the check is for certain mistakes only)
+    assert not problems(tmp_path, """
+        root:
+          sequence:
+            children:
+              - SetBlackboard: {key: /part, value: 3}
+              - Consume: {ports: {inp: /part}}
+    """)  # untyped writers are not checked

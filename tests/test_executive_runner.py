@@ -188,3 +188,16 @@ def test_watch_swaps_at_cycle_boundary_and_rejects_bad_edit(tmp_path, cell):
     kinds = [r[0] for r in db.execute("select kind from events where kind in ('v1','v2','tree_swap','tree_rejected') order by rowid")]
     assert kinds == ["v1", "tree_rejected", "v1", "tree_swap", "v2", "v2"]
     assert any("rejected" in m and "Wiat" in m for m in lines)
+
+
+def test_wall_clock_run(tmp_path, monkeypatch):
+    fk.install_adapter(monkeypatch)
+    c = fk.tree_file(tmp_path, CELL.replace("clock: sim", "clock: wall").replace("tick_hz: 10", "tick_hz: 100"),
+                     "cell.yaml")
+    tree = fk.tree_file(tmp_path, "root: {FakeMove: {seconds: 0.1}}\n")
+    import time
+    t0 = time.monotonic()
+    res = run_tree(tree, c, cycles=2, journal_path=None)
+    wall = time.monotonic() - t0
+    assert res.ok and res.outcomes == ["SUCCESS", "SUCCESS"]
+    assert res.sim_time >= 0.2 and wall >= 0.2  # wall clock: the moves really took their time
