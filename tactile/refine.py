@@ -181,13 +181,26 @@ class InHandEstimate:
     x_off: float
     z_off: float
     yaw: float
+    roll_measured: float = 0.0   # registered rotation about the pad normal (rad), diagnostics
 
 
 def part_in_gripper(registration: Registration, placement: Placement,
-                    sensor_in_gripper: Pose) -> InHandEstimate:
+                    sensor_in_gripper: Pose, use_roll: bool = False,
+                    size_mm: float = 5.0) -> InHandEstimate:
     """Compose sensor <- pattern (registration, mm) with part <- pattern (augmentation placement)
-    and gripper <- sensor (finger geometry): gripper <- part."""
+    and gripper <- sensor (finger geometry): gripper <- part.
+
+    `use_roll=False` (default, as the thesis: only Y_ref is compensated) keeps the registered
+    position of the pattern's centre but takes the part's rotation about the pad normal as zero:
+    flat pads pinching flat faces hold it there, and a 5 mm pattern measures that angle to about
+    0.1 deg, which the ~26 mm lever to the part's base would turn into ~0.05 mm of Y error.
+    """
     t_sp = registration.transform.copy()
+    if not use_roll:
+        c = np.array([size_mm / 2, size_mm / 2, 0.0, 1.0])
+        centre = t_sp @ c
+        t_sp[:3, :3] = np.eye(3)
+        t_sp[:3, 3] = centre[:3] - c[:3]
     t_sp[:3, 3] *= 1e-3                          # mm -> m (rotation has no unit)
     t_part_pat = placement.matrix()              # pattern mm -> part m (scale in its axes)
     # pattern -> part as a rigid transform in metres: columns are unit axes, origin in m
@@ -197,4 +210,4 @@ def part_in_gripper(registration: Registration, placement: Placement,
     pose = Pose.from_matrix(t_gp)
     x, y, z = pose.position
     rz = math.atan2(t_gp[1, 0], t_gp[0, 0])
-    return InHandEstimate(pose, y, x, z, rz)
+    return InHandEstimate(pose, y, x, z, rz, registration.angle_rad)
