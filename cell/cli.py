@@ -21,6 +21,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("perception.synth.generate:add_subcommand", "generate synthetic bin scenes + COCO masks"),
     "train": ("perception.train:add_subcommand", "train/resume the Mask R-CNN on synthetic data"),
     "evaluate": ("perception.evaluate:add_subcommand", "mask mAP@0.5 of a segmenter on a test set"),
+    "patterns": ("tactile.cli:add_subcommand", "tactile pattern library: generate (SA + Hu dispersion), augment a part"),
+    "identify": ("tactile.cli:add_identify_subcommand", "identify a tactile imprint (IoU, eq 6.1) and refine its pose"),
     "fcso": ("design.cli:add_subcommand", "design custom fingerpads"),
 }
 
