@@ -146,26 +146,31 @@ class Journal:
                 self.flush()
 
     def flush(self) -> None:
-        """Commit everything buffered in one transaction."""
-        if not (self._status or self._events or self._faults or self._cycles):
+        """Commit everything buffered in one transaction. The buffers are swapped out first, so
+        events emitted meanwhile (e.g. from an adapter's thread) land in the next batch."""
+        status, events, faults, cycles = self._status, self._events, self._faults, self._cycles
+        if not (status or events or faults or cycles):
             self._last_flush = time.monotonic()
             return
+        self._status, self._events, self._faults, self._cycles = [], [], [], []
         db = self.db
         db.execute("BEGIN")
         try:
-            if self._status:
-                db.executemany("INSERT INTO node_status VALUES (?,?,?,?,?,?,?,?)", self._status)
-            if self._events:
-                db.executemany("INSERT INTO events VALUES (?,?,?,?,?,?,?)", self._events)
-            if self._faults:
-                db.executemany("INSERT INTO faults VALUES (?,?,?,?,?,?,?,?,?,?)", self._faults)
-            if self._cycles:
-                db.executemany("INSERT INTO cycles VALUES (?,?,?,?,?,?,?)", self._cycles)
+            if status:
+                db.executemany("INSERT INTO node_status VALUES (?,?,?,?,?,?,?,?)", status)
+            if events:
+                db.executemany("INSERT INTO events VALUES (?,?,?,?,?,?,?)", events)
+            if faults:
+                db.executemany("INSERT INTO faults VALUES (?,?,?,?,?,?,?,?,?,?)", faults)
+            if cycles:
+                db.executemany("INSERT INTO cycles VALUES (?,?,?,?,?,?,?)", cycles)
             db.execute("COMMIT")
         except BaseException:
             db.execute("ROLLBACK")
+            # keep the rows for the next attempt (e.g. the database was locked for too long)
+            self._status[:0], self._events[:0] = status, events
+            self._faults[:0], self._cycles[:0] = faults, cycles
             raise
-        self._status, self._events, self._faults, self._cycles = [], [], [], []
         self._last_flush = time.monotonic()
 
     def end_run(self, *, exit_reason: str, exit_code: int, sim_end: float, ticks: int,

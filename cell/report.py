@@ -173,11 +173,13 @@ def plot_timeline(rep: dict, out: str) -> None:
     colors = {"SUCCESS": "#34a853", "FAILURE": "#ea4335", "HALTED": "#9aa0a6", "OPEN": "#fbbc04"}
     fig, ax = plt.subplots(figsize=(12, max(2.5, 0.35 * len(lanes) + 1.2)))
     min_w = end_t / 800.0  # instantaneous activations stay visible
-    for i, lane in enumerate(lanes):
-        for a in (x for x in acts if x["path"] == lane):
-            t1 = a["end"] if a["end"] is not None else end_t
-            ax.barh(i, max(t1 - a["start"], min_w), left=a["start"], height=0.6,
-                    color=colors[a["outcome"]], linewidth=0)
+    segs: dict[tuple[int, str], list[tuple[float, float]]] = defaultdict(list)
+    lane_of = {lane: i for i, lane in enumerate(lanes)}
+    for a in acts:
+        t1 = a["end"] if a["end"] is not None else end_t
+        segs[(lane_of[a["path"]], a["outcome"])].append((a["start"], max(t1 - a["start"], min_w)))
+    for (i, outcome), xs in segs.items():  # one call per lane and colour: fast for long runs
+        ax.broken_barh(xs, (i - 0.3, 0.6), facecolors=colors[outcome], linewidth=0)
     for c in rep["cycles"]["items"]:
         ax.axvline(c["end_sim"], color="#1a73e8", lw=0.6, alpha=0.6)
     ax.set_yticks(range(len(lanes)))

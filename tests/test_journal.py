@@ -141,3 +141,23 @@ def test_journal_batches_and_flushes(tmp_path):
     j.close()
     assert other.execute("select kind, device from faults").fetchone() == ("timeout", "arm")
     assert other.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_cli_ctrl_c_exit_code_and_message(tmp_path):
+    tree = tmp_path / "long.yaml"
+    tree.write_text("root: {Wait: {name: long_wait, seconds: 600}}\n")
+    j = tmp_path / "j.db"
+    proc = subprocess.Popen([PY, "-m", "cell.cli", "run", str(tree), "--cell",
+                             "trees/examples/sim_nodevices.yaml", "--journal", str(j), "--realtime"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_rows(j, "node_status", proc)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130
+    assert "interrupted (SIGINT) (exit 130)" in err and "Traceback" not in err
+    db = open_readonly(j)
+    assert db.execute("select new from node_status where path='long_wait' order by rowid").fetchall()[-1][0] == "INVALID"
