@@ -124,12 +124,14 @@ def insole(length: float = INSOLE_LENGTH) -> Shape:
 
     def build(k: float) -> Manifold:
         cs = CrossSection([pts.tolist()])
-        slab = Manifold.extrude(cs, 1.0, n_divisions=2).refine_to_length(6 * MM)
+        # unit-free slab 1 mm thick; refine only splits the faces (a tall slab would also split
+        # the side walls into thousands of slivers)
+        slab = Manifold.extrude(cs, 1 * MM).refine_to_length(6 * MM)
 
         def warp(v: np.ndarray) -> np.ndarray:
             v = np.array(v, dtype=float)
             x, y, z = v[:, 0], v[:, 1], v[:, 2]
-            out = np.stack([x, y, bottom(x, y) + z * k * MM * thick(x, y)], axis=1)
+            out = np.stack([x, y, bottom(x, y) + (z / MM) * k * MM * thick(x, y)], axis=1)
             return out
 
         return slab.warp_batch(warp)

@@ -1,0 +1,129 @@
+"""Flip success rate of the passive flipping station (thesis Fig 3.6).
+
+Drops an insole at the station's drop pose many times with seeded perturbations (position, yaw,
+tilt, release speed, friction), runs physics until it comes to rest, and counts a success when the
+part rests in the pick-up tray upside down (part z axis pointing down).
+
+    .venv/bin/python bench/flip.py                 # 40 trials, merges flip_* keys into simcell.json
+    .venv/bin/python bench/flip.py --trials 100 --seed 3
+
+Writes `flip_success_rate` (and details) into bench/results/simcell.json, keeping other keys.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from drivers.types import Pose  # noqa: E402
+from sim_drivers import stations as st  # noqa: E402
+from sim_drivers.scene import part_body  # noqa: E402
+
+
+def flip_trial(seed: int, prm: st.FlipperParams | None = None, part: str = "insole",
+               mass_kg: float | None = 0.048, perturb: bool = True, max_s: float = 6.0,
+               physics_hz: float = 240.0) -> dict:
+    """One drop into a fresh flipper in a private DIRECT client. Returns the outcome."""
+    import workpieces
+
+    prm = prm or st.FlipperParams()
+    rng = np.random.default_rng(seed)
+    cid = p.connect(p.DIRECT)
+    try:
+        p.setGravity(0, 0, -9.81, physicsClientId=cid)
+        p.setPhysicsEngineParameter(fixedTimeStep=1 / physics_hz, numSolverIterations=50,
+                                    deterministicOverlappingPairs=1, physicsClientId=cid)
+        st.table(cid, Pose((0.0, 0.0, 0.0)))
+        if perturb:
+            prm = replace(prm, friction=float(prm.friction * rng.uniform(0.8, 1.2)))
+        info = st.flipping_station(cid, Pose((0.0, 0.0, 0.0)), prm)
+        model = workpieces.get(part)
+        drop = info.poses["drop"]
+        au = math.radians(prm.upper_angle_deg)
+        dx, dy, dyaw, droll, dpitch = ((rng.uniform(-0.02, 0.02), rng.uniform(-0.012, 0.012),
+                                        math.radians(rng.uniform(-8, 8)), math.radians(rng.uniform(-4, 4)),
+                                        math.radians(rng.uniform(-4, 4))) if perturb else (0, 0, 0, 0, 0))
+        # part's long axis along the chute, released parallel to the chute surface, centred on
+        # the chute: its heel end at the drop point
+        c = np.asarray(drop.position) + [model.dims[0] / 2 * math.cos(au) * 0.0 + dx, dy, 0.0]
+        pose = Pose.from_xyz_rpy(c[0] - model.dims[0] / 2 * math.cos(au) * 0, c[1], c[2],
+                                 droll, au + dpitch, dyaw)
+        if perturb and mass_kg is not None:
+            # after brushing side one a caked insole weighs between its clean and caked mass
+            mass_kg = float(mass_kg * rng.uniform(0.7, 1.05))
+        body = part_body(cid, model, pose, mass=mass_kg, friction=0.5)
+        if perturb:
+            v0 = rng.uniform(0.0, 0.15)
+            p.resetBaseVelocity(body, [v0 * math.cos(au), 0, -v0 * math.sin(au)], [0, 0, 0],
+                                physicsClientId=cid)
+        n = int(max_s * physics_hz)
+        rest_t = None
+        for i in range(n):
+            p.stepSimulation(physicsClientId=cid)
+            if i % 24 == 23 and i > physics_hz * 0.5:
+                lv, av = p.getBaseVelocity(body, physicsClientId=cid)
+                if np.linalg.norm(lv) < 0.005 and np.linalg.norm(av) < 0.05:
+                    rest_t = (i + 1) / physics_hz
+                    break
+        pos, q = p.getBasePositionAndOrientation(body, physicsClientId=cid)
+        zaxis = np.array(p.getMatrixFromQuaternion(q)).reshape(3, 3)[:, 2]
+        in_tray = info.regions["area"].contains(pos, margin=0.01)
+        flipped = bool(zaxis[2] < -0.8)
+        return {"seed": seed, "success": bool(in_tray and flipped), "in_tray": bool(in_tray),
+                "flipped": flipped, "z_axis_z": float(zaxis[2]), "rest_time_s": rest_t,
+                "final_position": [float(v) for v in pos]}
+    finally:
+        p.disconnect(cid)
+
+
+def run(trials: int, seed: int, prm: st.FlipperParams | None = None) -> dict:
+    t0 = time.perf_counter()
+    res = [flip_trial(seed * 100_000 + i, prm) for i in range(trials)]
+    wall = time.perf_counter() - t0
+    ok = sum(r["success"] for r in res)
+    rest = [r["rest_time_s"] for r in res if r["rest_time_s"] is not None]
+    prm = prm or st.FlipperParams()
+    return {
+        "flip_success_rate": ok / trials,
+        "flip_trials": trials,
+        "flip_seed": seed,
+        "flip_in_tray_rate": sum(r["in_tray"] for r in res) / trials,
+        "flip_flipped_rate": sum(r["flipped"] for r in res) / trials,
+        "flip_time_to_rest_mean_s": float(np.mean(rest)) if rest else None,
+        "flip_params": {k: getattr(prm, k) for k in prm.__dataclass_fields__},
+        "flip_wall_s": wall,
+        "flip_failures": [r for r in res if not r["success"]][:10],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=40)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "simcell.json"))
+    a = ap.parse_args(argv)
+    figs = run(a.trials, a.seed)
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    data = json.loads(out.read_text()) if out.exists() else {}
+    data.update(figs)
+    out.write_text(json.dumps(data, indent=1))
+    print(f"flip_success_rate = {figs['flip_success_rate']:.3f} over {a.trials} drops "
+          f"(in tray {figs['flip_in_tray_rate']:.2f}, flipped {figs['flip_flipped_rate']:.2f}, "
+          f"rest after {figs['flip_time_to_rest_mean_s']} s; wall {figs['flip_wall_s']:.1f} s) -> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,260 @@
+"""`sim.camera`: a fixed Ensenso N35-like stereo depth camera on the pybullet world.
+
+Intrinsics (stated; the N35-802-16-BL data sheet was not retrievable here, so the lens is our
+assumption): 1280 x 1024 CMOS sensor (the N35 series' 1.3 MP sensor), 5.3 um pixels, 8 mm lens ->
+f = 1509 px full resolution. We capture 2x2 binned, 640 x 512: fx = fy = 754.7 px,
+cx = 319.5, cy = 255.5 (FOV 46.0 x 37.5 deg). Stereo baseline 100 mm (assumption).
+
+Rendering: pybullet's CPU TinyRenderer (`p.ER_TINY_RENDERER`, no GL context) gives colour, depth
+buffer and the segmentation buffer. Sensor model on top:
+- depth noise: stereo triangulation error sigma_z = z^2 * sigma_d / (f * b), sigma_d = 0.08 px
+  (subpixel matching), so it grows with the square of the distance (about 2 mm at 1.5 m);
+- missing pixels (NaN): surfaces seen at a grazing angle (the Ensenso manual: surfaces observed
+  at an angle below ~30 deg cannot be reconstructed), depth discontinuities (one stereo camera
+  sees what the other cannot: the far side of a step is lost over the baseline's shadow width),
+  outside the working range, and a small random dropout;
+- grey image: luma of the rendered colour with shading, plus sensor noise (Gaussian, 8-bit);
+- latency: `capture()` returns a Job; the scene is rendered at the end of the exposure (sim time)
+  and the frame is delivered after exposure + processing (stereo matching), 0.04 s + 0.45 s by
+  default. Behaviours see only the `DepthFrame`.
+The segmentation buffer stays in the simulator: `ground_truth(frame)` (simulator-only accessor for
+tests and labels) returns the body-id mask and the part ids.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pybullet as p
+from pydantic import Field
+
+from drivers.errors import DeviceFault
+from drivers.interfaces import DepthCamera, DeviceOptions
+from drivers.job import Job
+from drivers.types import CameraIntrinsics, DepthFrame, Pose
+
+SENSOR_W, SENSOR_H = 1280, 1024
+PIXEL_M = 5.3e-6
+LENS_F_M = 8.0e-3
+
+
+def ensenso_n35_intrinsics(binning: int = 2) -> CameraIntrinsics:
+    """Pinhole intrinsics of the N35-like camera at the given binning (1 = full 1280 x 1024)."""
+    w, h = SENSOR_W // binning, SENSOR_H // binning
+    f = LENS_F_M / (PIXEL_M * binning)
+    return CameraIntrinsics(width=w, height=h, fx=f, fy=f, cx=(w - 1) / 2, cy=(h - 1) / 2)
+
+
+def look_at_pose(position, target, up=(0.0, 1.0, 0.0)) -> Pose:
+    """Camera frame (Z forward, X right, Y down) at `position` looking at `target`; `up` is the
+    world direction that should appear at the top of the image."""
+    pos = np.asarray(position, float)
+    z = np.asarray(target, float) - pos
+    z /= np.linalg.norm(z)
+    up = np.asarray(up, float)
+    y = -(up - np.dot(up, z) * z)          # image rows grow downwards: y = -up, made normal to z
+    if np.linalg.norm(y) < 1e-6:
+        raise ValueError("camera 'up' is parallel to the viewing direction")
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, z, pos
+    return Pose.from_matrix(m)
+
+
+def gl_matrices(pose: Pose, k: CameraIntrinsics, near: float, far: float) -> tuple[list, list]:
+    """pybullet (OpenGL, column-major) view and projection matrices for a pinhole camera."""
+    t_wc = pose.as_matrix()
+    view = np.diag([1.0, -1.0, -1.0, 1.0]) @ np.linalg.inv(t_wc)   # our cam frame -> GL camera
+    w, h = k.width, k.height
+    # pixel centres: u = 0 is the centre of the first column (hence the +0.5)
+    proj = np.array([
+        [2 * k.fx / w, 0.0, 1.0 - 2 * (k.cx + 0.5) / w, 0.0],
+        [0.0, 2 * k.fy / h, 2 * (k.cy + 0.5) / h - 1.0, 0.0],
+        [0.0, 0.0, -(far + near) / (far - near), -2 * far * near / (far - near)],
+        [0.0, 0.0, -1.0, 0.0]])
+    return view.T.flatten().tolist(), proj.T.flatten().tolist()
+
+
+def linearise_depth(buf: np.ndarray, near: float, far: float) -> np.ndarray:
+    """OpenGL depth buffer in [0, 1] -> distance along the optical axis (m)."""
+    return far * near / (far - (far - near) * buf)
+
+
+class SimDepthCamera(DepthCamera):
+    class Options(DeviceOptions):
+        position: tuple[float, float, float] = (0.12, 0.0, 1.60)   # m, world
+        look_at: tuple[float, float, float] = (0.12, 0.0, 0.0)
+        up: tuple[float, float, float] = (1.0, 0.0, 0.0)           # world +x at the image top
+        binning: int = Field(2, ge=1, le=4)
+        near: float = Field(0.3, gt=0)
+        far: float = Field(3.0, gt=0)
+        min_range: float = Field(0.5, ge=0)        # working range of the stereo matcher (m)
+        max_range: float = Field(2.5, gt=0)
+        baseline: float = Field(0.10, gt=0)        # m
+        disparity_sigma_px: float = Field(0.08, ge=0)
+        grazing_limit_deg: float = Field(30.0, ge=0, lt=90)   # surfaces seen flatter than this: NaN
+        edge_jump: float = Field(0.012, ge=0)      # depth step (m) that counts as a discontinuity
+        dropout: float = Field(0.002, ge=0, le=1)  # random missing-pixel rate
+        grey_sigma: float = Field(2.0, ge=0)       # grey-level noise (8-bit)
+        exposure_s: float = Field(0.04, ge=0)
+        processing_s: float = Field(0.45, ge=0)
+        noise: bool = True
+
+    def __init__(self, name: str, options: "SimDepthCamera.Options", resources: Any):
+        super().__init__(name)
+        from sim_drivers.world import world_from_resources
+
+        self.options = options
+        self.world = world_from_resources(resources)
+        self._init(self.world, options)
+
+    @classmethod
+    def on_world(cls, world: Any, options: "SimDepthCamera.Options | None" = None,
+                 name: str = "camera") -> "SimDepthCamera":
+        """Build on an existing world (tests, bench, data generation) without cell resources."""
+        self = cls.__new__(cls)
+        DepthCamera.__init__(self, name)
+        self.options = options or cls.Options()
+        self.world = world
+        self._init(world, self.options)
+        return self
+
+    def _init(self, world: Any, o: "SimDepthCamera.Options") -> None:
+        self._k = ensenso_n35_intrinsics(o.binning)
+        self._pose = look_at_pose(o.position, o.look_at, o.up)
+        self._view, self._proj = gl_matrices(self._pose, self._k, o.near, o.far)
+        rng_fn = getattr(world, "child_rng", None)
+        self._rng = rng_fn(f"camera.{self.name}") if rng_fn else np.random.default_rng(0)
+        self._pending: list[tuple[float, float, Job]] = []
+        self._truth: dict[int, dict] = {}   # id(frame) -> ground truth (simulator only)
+        self._hooked = False
+
+    # --- interface ---
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self._k
+
+    @property
+    def pose(self) -> Pose:
+        return self._pose
+
+    def _now(self) -> float:
+        return float(getattr(self.world, "time", 0.0))
+
+    def capture(self) -> Job:
+        if getattr(self.world, "faults", {}).get(f"{self.name}.disconnected"):
+            job = Job(f"{self.name} capture", device=self.name)
+            job.fail(DeviceFault("camera does not answer (fault injected)", device=self.name))
+            return job
+        if not self._hooked:
+            hook = getattr(self.world, "add_monitor", None) or self.world.add_controller
+            hook(self._tick)
+            self._hooked = True
+        t0 = self._now()
+        job = Job(f"{self.name} capture", device=self.name)
+        self._pending.append((t0 + self.options.exposure_s,
+                              t0 + self.options.exposure_s + self.options.processing_s, job))
+        self._tick(self.world, 0.0)   # zero exposure: render now
+        return job
+
+    def _tick(self, world: Any, dt: float) -> None:
+        """World monitor: render at the end of exposure, deliver after processing."""
+        if not self._pending:
+            return
+        now = self._now() + 1e-9
+        keep = []
+        for t_exp, t_done, job in self._pending:
+            if job.done:   # cancelled
+                continue
+            if not hasattr(job, "_frame") and now >= t_exp:
+                job._frame = self.render(stamp=t_exp)
+            if hasattr(job, "_frame") and now >= t_done:
+                job.succeed(job._frame)
+                continue
+            keep.append((t_exp, t_done, job))
+        self._pending = keep
+
+    # --- rendering and sensor model ---
+    def render(self, stamp: float | None = None) -> DepthFrame:
+        """Render one frame now (no latency). Also stores its ground truth."""
+        o, k = self.options, self._k
+        w, h, rgb, depth_buf, seg = p.getCameraImage(
+            k.width, k.height, viewMatrix=self._view, projectionMatrix=self._proj,
+            renderer=p.ER_TINY_RENDERER, flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
+            lightDirection=[0.3, 0.2, 1.0], shadow=1, lightAmbientCoeff=0.45,
+            lightDiffuseCoeff=0.6, lightSpecularCoeff=0.05, physicsClientId=self.world.client)
+        rgb = np.asarray(rgb, np.uint8).reshape(h, w, 4)[:, :, :3].astype(np.float32)
+        z = linearise_depth(np.asarray(depth_buf, np.float32).reshape(h, w), o.near, o.far)
+        seg = np.asarray(seg, np.int64).reshape(h, w)
+        body = np.where(seg >= 0, seg & ((1 << 24) - 1), -1)
+        background = seg < 0
+        z = np.where(background, np.nan, z).astype(np.float32)
+        grey = 0.299 * rgb[:, :, 0] + 0.587 * rgb[:, :, 1] + 0.114 * rgb[:, :, 2]
+        if o.noise:
+            z, grey = self._sensor_model(z, grey)
+        image = np.clip(np.round(grey), 0, 255).astype(np.uint8)
+        frame = DepthFrame(image=image, depth=z.astype(np.float32), intrinsics=k,
+                           camera_pose=self._pose, stamp=self._now() if stamp is None else stamp)
+        scene = getattr(self.world, "scene", None)
+        ids = {}
+        if scene is not None and hasattr(scene, "parts"):
+            ids = {pt.body: pid for pid, pt in scene.parts.items()}
+        self._truth[id(frame)] = {"body_mask": body, "part_ids": ids, "frame": frame}
+        if len(self._truth) > 16:       # bounded: keep the last few frames only
+            self._truth.pop(next(iter(self._truth)))
+        return frame
+
+    def _sensor_model(self, z: np.ndarray, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        o, k, rng = self.options, self._k, self._rng
+        h, w = z.shape
+        # surface normals from the clean depth: deproject and take neighbour differences
+        v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+        x = (u - k.cx) * z / k.fx
+        y = (v - k.cy) * z / k.fy
+        pts = np.stack([x, y, z], axis=2)
+        du = np.zeros_like(pts)
+        dv = np.zeros_like(pts)
+        du[:, 1:-1] = pts[:, 2:] - pts[:, :-2]
+        dv[1:-1, :] = pts[2:, :] - pts[:-2, :]
+        n = np.cross(du, dv)
+        nn = np.linalg.norm(n, axis=2)
+        ray = pts / np.maximum(np.linalg.norm(pts, axis=2, keepdims=True), 1e-9)
+        cos_inc = np.abs(np.sum(n * ray, axis=2)) / np.maximum(nn, 1e-12)
+        grazing = cos_inc < math.sin(math.radians(o.grazing_limit_deg))
+        # depth discontinuities: the far side of a step loses a strip ~ shadow of the baseline
+        zp = np.nan_to_num(z, nan=o.far)
+        jump = np.zeros_like(z, bool)
+        dz_u = np.abs(np.diff(zp, axis=1)) > o.edge_jump
+        dz_v = np.abs(np.diff(zp, axis=0)) > o.edge_jump
+        jump[:, 1:] |= dz_u
+        jump[:, :-1] |= dz_u
+        jump[1:, :] |= dz_v
+        jump[:-1, :] |= dz_v
+        missing = (grazing & (nn > 0)) | jump | (rng.random(z.shape) < o.dropout)
+        missing |= (z < o.min_range) | (z > o.max_range)
+        sigma = z ** 2 * o.disparity_sigma_px / (k.fx * o.baseline)
+        zn = z + rng.normal(size=z.shape).astype(np.float32) * np.nan_to_num(sigma)
+        zn = np.where(missing | ~np.isfinite(z), np.nan, zn)
+        g = grey + rng.normal(scale=o.grey_sigma, size=grey.shape) if o.grey_sigma > 0 else grey
+        return zn.astype(np.float32), g
+
+    # --- simulator-only ground truth ---
+    def ground_truth(self, frame: DepthFrame) -> dict:
+        """Segmentation of a frame this camera produced: `body_mask` (HxW pybullet body id, -1 =
+        background) and `part_ids` (body id -> scene part id). For tests and label generation;
+        behaviours never call this (it does not exist on a real camera)."""
+        entry = self._truth.get(id(frame))
+        if entry is None or entry["frame"] is not frame:
+            raise KeyError("no ground truth kept for this frame (only the last 16)")
+        return entry
+
+    def close(self) -> None:
+        if self._hooked:
+            remove = getattr(self.world, "remove_controller", None)
+            if remove:
+                remove(self._tick)
+            self._hooked = False
+        self._pending.clear()
+        self.connected = False

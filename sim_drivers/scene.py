@@ -1,0 +1,427 @@
+"""Scene content of the simulated cell: table, bins, brush rack, flipper, shadow boxes and parts.
+
+`build_scene(world, cfg)` is called by `sim_drivers.world.SimWorld` with the cell config's
+`world.scene` dict. It needs only `world.client`, `world.rng` (or `world.child_rng`) and
+`world.add_controller`. The returned `Scene` holds:
+
+- `parts`: every spawned part (`ScenePart`: id, body id, PartModel, PowderLayer, ground-truth pose),
+- `stations`: `StationInfo` per station (regions such as the brush area, poses such as the
+  flipper's drop point); `stations_config()` gives them in the cell `stations:` format for trees,
+- `locate(part)`: which station/bin a part is in (ground truth for tests and accounting).
+
+The powder removal controller runs every `powder.update_every` physics sub-steps: for each part
+touching the brush bed it turns the physics contact force into per-cell Winkler pressures and
+applies Preston's law (sim_drivers/powder.py), then updates the part's pybullet mass.
+
+Cell config (`world: scene:`), all keys optional, unknown keys are errors:
+
+    scene:
+      layout: decaking          # decaking | sortpack
+      parts: {insole: 10}       # name -> count (decaking pile in the origin bin)
+      stations: {brush: {position: [0.0, 0.45, 0.0], rpy_deg: [0, 0, 0]}, ...}
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import pybullet as p
+from pydantic import BaseModel, ConfigDict, Field
+
+from drivers.types import Pose
+from sim_drivers import powder as pw
+from sim_drivers import stations as st
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class StationPose(_Strict):
+    position: tuple[float, float, float]
+    rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def pose(self) -> Pose:
+        return Pose.from_xyz_rpy(*self.position, *np.radians(self.rpy_deg))
+
+
+class BinCfg(StationPose):
+    inner_mm: tuple[float, float] = (420.0, 320.0)
+    wall_height_mm: float = Field(100.0, gt=0)
+
+
+class BrushCfg(StationPose):
+    area_mm: tuple[float, float] = (340.0, 220.0)
+    base_height_mm: float = Field(60.0, gt=0)
+    bristle_length_mm: float = Field(30.0, gt=0)
+    contact_stiffness: float = Field(3000.0, gt=0)
+    contact_damping: float = Field(120.0, ge=0)
+    friction: float = Field(0.8, ge=0)   # bullet multiplies: 0.8 x part 0.5 = 0.4
+
+
+class FlipperCfg(StationPose):
+    upper_angle_deg: float = Field(st.FlipperParams.upper_angle_deg, gt=10, lt=80)
+    lip_height_mm: float = Field(st.FlipperParams.lip_height * 1e3, gt=50)
+    mouth_gap_mm: float = Field(st.FlipperParams.mouth_gap * 1e3, gt=10)
+    wall_height_mm: float = Field(st.FlipperParams.wall_height * 1e3, gt=10)
+    lower_angle_deg: float = Field(st.FlipperParams.lower_angle_deg, ge=0, lt=60)
+    friction: float = Field(st.FlipperParams.friction, ge=0)
+
+    def params(self) -> st.FlipperParams:
+        return st.FlipperParams(upper_angle_deg=self.upper_angle_deg, lip_height=self.lip_height_mm / 1e3,
+                                mouth_gap=self.mouth_gap_mm / 1e3, wall_height=self.wall_height_mm / 1e3,
+                                lower_angle_deg=self.lower_angle_deg, friction=self.friction)
+
+
+class ShadowBoxCfg(StationPose):
+    model: Literal["shadow_box_cube", "shadow_box_cube_tight", "shadow_box_cylinder", "shadow_box_stairs"]
+
+
+class StationsCfg(_Strict):
+    table: StationPose | None = StationPose(position=(0.15, 0.0, 0.0))
+    origin_bin: BinCfg | None = BinCfg(position=(0.42, 0.0, 0.0))
+    brush: BrushCfg | None = BrushCfg(position=(0.0, 0.42, 0.0))
+    flipper: FlipperCfg | None = FlipperCfg(position=(0.05, -0.46, 0.0))
+    destination_bin: BinCfg | None = BinCfg(position=(-0.36, 0.34, 0.0), inner_mm=(300.0, 300.0))
+    reject_bin: BinCfg | None = BinCfg(position=(-0.36, -0.30, 0.0), inner_mm=(260.0, 220.0),
+                                       wall_height_mm=80.0)
+    shadow_boxes: dict[str, ShadowBoxCfg] = {}
+
+
+class PowderCfg(_Strict):
+    enabled: bool = True
+    preston_k: float = Field(pw.PRESTON_K, gt=0)   # kg/J, see docs/scene.md
+    update_every: int = Field(4, ge=1, le=100)     # physics sub-steps per powder update
+    contact_margin_mm: float = Field(1.0, ge=0)
+
+
+class SpawnCfg(_Strict):
+    """Where the pile is dropped: above the origin bin (or a named station's area)."""
+
+    into: str = "origin_bin"
+    drop_height_mm: float = Field(80.0, gt=0)
+    layer_gap_mm: float = Field(25.0, gt=0)
+    settle_s: float = Field(2.0, gt=0, le=20)
+    max_tilt_deg: float = Field(12.0, ge=0, le=90)
+
+
+class SceneConfig(_Strict):
+    layout: Literal["decaking", "sortpack", "empty"] = "decaking"
+    parts: dict[str, int] = {"insole": 10}
+    stations: StationsCfg = StationsCfg()
+    powder: PowderCfg = PowderCfg()
+    spawn: SpawnCfg = SpawnCfg()
+    caked: bool = True                     # parts come out of the powder bed caked
+
+
+# --- parts ----------------------------------------------------------------------------------------
+
+POWDER_RGBA = (0.93, 0.93, 0.9, 1.0)      # PA12 powder: white
+PART_RGBA = (0.3, 0.3, 0.32, 1.0)         # printed PA12: dark grey
+
+
+def part_body(client: int, model: Any, pose: Pose, mass: float | None = None,
+              rgba=PART_RGBA, friction: float = 0.5) -> int:
+    """A pybullet body for a PartModel: compound of its convex pieces, visual mesh, COM/inertia."""
+    col = p.createCollisionShapeArray([p.GEOM_MESH] * len(model.collision_paths),
+                                      fileNames=[str(f) for f in model.collision_paths],
+                                      physicsClientId=client)
+    vis = p.createVisualShape(p.GEOM_MESH, fileName=str(model.mesh_path), rgbaColor=rgba,
+                              physicsClientId=client)
+    m = model.mass_kg if mass is None else mass
+    body = p.createMultiBody(m, col, vis, basePosition=pose.position, baseOrientation=pose.quaternion,
+                             baseInertialFramePosition=model.com if m > 0 else (0, 0, 0),
+                             physicsClientId=client)
+    if m > 0:
+        # sleeping on (pybullet's default is off): a settled pile of 10 insoles costs ~4 s of wall
+        # time per simulated second awake and ~0.04 s asleep; a low threshold so a part sliding
+        # slowly down a chute never freezes. Contacts and constraints wake a body.
+        p.changeDynamics(body, -1, lateralFriction=friction, spinningFriction=0.001,
+                         rollingFriction=0.0005, localInertiaDiagonal=[
+                             v * m / model.mass_kg for v in model.inertia_diag],
+                         activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING, sleepThreshold=0.005,
+                         physicsClientId=client)
+    else:
+        p.changeDynamics(body, -1, lateralFriction=friction, physicsClientId=client)
+    return body
+
+
+@dataclass
+class ScenePart:
+    id: str
+    body: int
+    model: Any
+    powder: pw.PowderLayer | None
+    _client: int = 0
+    history: list = field(default_factory=list)   # (time, station) when the location changes
+
+    def pose(self) -> Pose:
+        """Ground-truth pose of the part frame in the world (simulator only)."""
+        pos, q = p.getBasePositionAndOrientation(self.body, physicsClientId=self._client)
+        # pybullet reports the inertial (COM) frame; go back to the part frame
+        com = np.asarray(self.model.com)
+        r = np.array(p.getMatrixFromQuaternion(q)).reshape(3, 3)
+        return Pose(tuple(np.asarray(pos) - r @ com), q)
+
+    def mass(self) -> float:
+        return self.powder.part_mass_kg if self.powder is not None else self.model.mass_kg
+
+    def upside_down(self) -> bool:
+        return self.pose().rotation_matrix()[2, 2] < 0
+
+
+class Scene:
+    """What build_scene made. Simulator-side ground truth; behaviours never read it."""
+
+    def __init__(self, world: Any, cfg: SceneConfig):
+        self.world = world
+        self.client = world.client
+        self.cfg = cfg
+        self.parts: dict[str, ScenePart] = {}
+        self.stations: dict[str, st.StationInfo] = {}
+        self.powder_removed_log: list[tuple[float, str, float]] = []
+        self._sub = 0
+        self._mass_synced: dict[str, float] = {}
+
+    # --- queries ---
+    def part_by_body(self, body: int) -> ScenePart | None:
+        for part in self.parts.values():
+            if part.body == body:
+                return part
+        return None
+
+    def locate(self, part: ScenePart | str) -> str:
+        """Name of the station whose region contains the part's centre of mass, 'held' when the
+        tool holds it, 'floor' below the table, else 'elsewhere'."""
+        if isinstance(part, str):
+            part = self.parts[part]
+        if part.body in getattr(self.world, "attached", {}):
+            return "held"
+        pos, _ = p.getBasePositionAndOrientation(part.body, physicsClientId=self.client)
+        if pos[2] < -0.05:
+            return "floor"
+        for name, info in self.stations.items():
+            if info.kind in ("table",):
+                continue
+            for rname, reg in info.regions.items():
+                if rname == "area":
+                    hi = np.asarray(reg.hi) + [0, 0, 0.08 if info.kind != "bin" else 0.05]
+                    if st.Region(reg.lo, tuple(hi)).contains(pos, margin=0.005):
+                        return name
+        return "elsewhere"
+
+    def locations(self) -> dict[str, str]:
+        return {pid: self.locate(part) for pid, part in self.parts.items()}
+
+    def stations_config(self) -> dict[str, dict]:
+        """Station entries in the cell config's `stations:` format."""
+        return {name: info.station_entry() for name, info in self.stations.items()}
+
+    def powder_report(self) -> dict[str, dict]:
+        return {pid: part.powder.report() for pid, part in self.parts.items() if part.powder}
+
+    # --- powder controller ---
+    def _powder_step(self, world: Any, dt: float) -> None:
+        self._sub += 1
+        pc = self.cfg.powder
+        if self._sub % pc.update_every:
+            return
+        brush = self.stations.get("brush")
+        if brush is None:
+            return
+        self.brush_contact_step(brush, dt * pc.update_every, pc.preston_k, pc.contact_margin_mm / 1e3)
+
+    def brush_contact_step(self, brush: st.StationInfo, dt: float, k: float, margin: float) -> float:
+        """One powder update: every part touching the bristle bed loses powder. Returns kg removed."""
+        bed = brush.params["bed_body"]
+        forces: dict[int, float] = {}
+        for c in p.getContactPoints(bodyA=bed, physicsClientId=self.client):
+            forces[c[2]] = forces.get(c[2], 0.0) + c[9]
+        total = 0.0
+        area = brush.regions["area"]
+        for body, f in forces.items():
+            part = self.part_by_body(body)
+            if part is None or part.powder is None or f <= 0:
+                continue
+            cells = part.powder.cells
+            pos, q = p.getBasePositionAndOrientation(body, physicsClientId=self.client)
+            lin, ang = p.getBaseVelocity(body, physicsClientId=self.client)
+            r = np.array(p.getMatrixFromQuaternion(q)).reshape(3, 3)
+            origin = np.asarray(pos) - r @ np.asarray(part.model.com)
+            pts = cells.centroids @ r.T + origin
+            nrm = cells.normals @ r.T
+            idx, pr = pw.winkler_contact(pts, nrm, cells.areas, brush.params["tip_z"], area.lo[:2],
+                                         area.hi[:2], normal_force=f, margin=margin)
+            if idx.size == 0:
+                continue
+            rel = pts[idx] - np.asarray(pos)
+            vel = np.asarray(lin)[None] + np.cross(np.asarray(ang)[None], rel)
+            speed = np.linalg.norm(vel[:, :2], axis=1)     # sliding on the horizontal bed
+            removed = part.powder.apply_preston(idx, pr, speed, dt, k)
+            if removed > 0:
+                total += removed
+                self._sync_mass(part)
+        return total
+
+    def _sync_mass(self, part: ScenePart, force: bool = False) -> None:
+        """Keep the body's pybullet mass equal to part + remaining powder (0.1 g resolution)."""
+        m = part.mass()
+        if force or abs(self._mass_synced.get(part.id, 0.0) - m) > 1e-4:
+            scale = m / part.model.mass_kg
+            p.changeDynamics(part.body, -1, mass=m,
+                             localInertiaDiagonal=[v * scale for v in part.model.inertia_diag],
+                             physicsClientId=self.client)
+            self._mass_synced[part.id] = m
+            # powder is white, the printed part dark grey: shade by the powder left
+            frac = 0.0 if part.powder is None or part.powder.initial.sum() <= 0 else \
+                part.powder.powder_kg / part.powder.initial.sum()
+            rgba = tuple(PART_RGBA[i] + (POWDER_RGBA[i] - PART_RGBA[i]) * min(1.0, frac) for i in range(3)) + (1.0,)
+            p.changeVisualShape(part.body, -1, rgbaColor=rgba, physicsClientId=self.client)
+
+
+# --- building -------------------------------------------------------------------------------------
+
+def _rng(world: Any, name: str) -> np.random.Generator:
+    if hasattr(world, "child_rng"):
+        return world.child_rng(name)
+    return np.random.default_rng(world.rng.integers(0, 2 ** 31))
+
+
+def build_stations(client: int, cfg: SceneConfig) -> dict[str, st.StationInfo]:
+    """All stations of a layout in `client` (also usable from a planning client)."""
+    s = cfg.stations
+    out: dict[str, st.StationInfo] = {}
+    if cfg.layout == "empty":
+        return out
+    if s.table is not None:
+        out["table"] = st.table(client, s.table.pose())
+    if cfg.layout == "decaking":
+        for name in ("origin_bin", "destination_bin", "reject_bin"):
+            bc = getattr(s, name)
+            if bc is not None:
+                out[name] = st.bin_station(client, bc.pose(), st.BinParams(
+                    inner=(bc.inner_mm[0] / 1e3, bc.inner_mm[1] / 1e3),
+                    wall_height=bc.wall_height_mm / 1e3), name=name)
+        if s.brush is not None:
+            b = s.brush
+            out["brush"] = st.brush_station(client, b.pose(), st.BrushParams(
+                area=(b.area_mm[0] / 1e3, b.area_mm[1] / 1e3), base_height=b.base_height_mm / 1e3,
+                bristle_length=b.bristle_length_mm / 1e3, contact_stiffness=b.contact_stiffness,
+                contact_damping=b.contact_damping, friction=b.friction))
+        if s.flipper is not None:
+            out["flipper"] = st.flipping_station(client, s.flipper.pose(), s.flipper.params())
+    boxes = dict(s.shadow_boxes)
+    if cfg.layout == "sortpack" and not boxes:
+        boxes = {"box_cube": ShadowBoxCfg(position=(0.45, 0.15, 0.0), model="shadow_box_cube"),
+                 "box_cylinder": ShadowBoxCfg(position=(0.45, 0.0, 0.0), model="shadow_box_cylinder"),
+                 "box_stairs": ShadowBoxCfg(position=(0.45, -0.15, 0.0), model="shadow_box_stairs")}
+    for name, bc in boxes.items():
+        out[name] = st.shadow_box(client, bc.pose(), bc.model, name=name)
+    return out
+
+
+def build_scene(world: Any, scene_cfg: dict) -> Scene:
+    """Build the scene into `world` from the validated `scene:` dict (see module docstring)."""
+    # no `scene:` section at all -> an empty world (device tests that only need the arm); a
+    # present section defaults to the decaking layout
+    cfg = SceneConfig.model_validate(scene_cfg) if scene_cfg else SceneConfig(layout="empty")
+    scene = Scene(world, cfg)
+    scene.stations = build_stations(world.client, cfg)
+    if cfg.layout == "decaking":
+        spawn_pile(scene, cfg)
+    elif cfg.layout == "sortpack":
+        spawn_on_table(scene, cfg)
+    if cfg.powder.enabled and any(pt.powder for pt in scene.parts.values()):
+        world.add_controller(scene._powder_step)
+    if hasattr(world, "stations") and isinstance(world.stations, dict):
+        world.stations.update(scene.stations_config())
+    return scene
+
+
+def _new_part(scene: Scene, name: str, idx: int, pose: Pose, rng: np.random.Generator) -> ScenePart:
+    import workpieces
+
+    model = workpieces.get(name)
+    layer = pw.layer_for(name, rng) if (scene.cfg.caked and model.powder) else None
+    mass = layer.part_mass_kg if layer else model.mass_kg
+    body = part_body(scene.client, model, pose, mass=mass, rgba=POWDER_RGBA if layer else PART_RGBA)
+    pid = f"{name}_{idx}"
+    part = ScenePart(pid, body, model, layer, _client=scene.client)
+    scene.parts[pid] = part
+    if hasattr(scene.world, "bodies"):
+        scene.world.bodies[pid] = body
+    if layer:
+        scene._mass_synced[pid] = mass
+    return part
+
+
+def spawn_pile(scene: Scene, cfg: SceneConfig) -> None:
+    """Drop the parts into the origin bin one layer at a time and let physics settle them."""
+    rng = _rng(scene.world, "scene.spawn")
+    target = scene.stations.get(cfg.spawn.into)
+    if target is None:
+        raise ValueError(f"scene.spawn.into: no station {cfg.spawn.into!r} "
+                         f"(have: {', '.join(scene.stations)})")
+    reg = target.regions["area"]
+    lo, hi = np.asarray(reg.lo), np.asarray(reg.hi)
+    import workpieces
+
+    k = 0
+    order = [(name, i) for name, n in sorted(cfg.parts.items()) for i in range(n)]
+    for name, i in order:
+        model = workpieces.get(name)
+        half = 0.5 * np.asarray(model.dims[:2])
+        yaw = rng.uniform(-0.35, 0.35) + (0 if (hi - lo)[0] >= (hi - lo)[1] else math.pi / 2)
+        if rng.random() < 0.5:
+            yaw += math.pi
+        ext = np.abs([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]) @ half
+        span = np.maximum((hi - lo)[:2] / 2 - ext - 0.005, 0.0)
+        c = (lo[:2] + hi[:2]) / 2 + rng.uniform(-1, 1, 2) * span
+        tilt = math.radians(cfg.spawn.max_tilt_deg)
+        z = lo[2] + cfg.spawn.drop_height_mm / 1e3 + k * cfg.spawn.layer_gap_mm / 1e3
+        pose = Pose.from_xyz_rpy(c[0], c[1], z, rng.uniform(-tilt, tilt), rng.uniform(-tilt, tilt), yaw)
+        _new_part(scene, name, i, pose, rng)
+        k += 1
+    settle(scene.client, list(pt.body for pt in scene.parts.values()), cfg.spawn.settle_s,
+           getattr(scene.world, "dt_phys", 1 / 240))
+
+
+def spawn_on_table(scene: Scene, cfg: SceneConfig) -> None:
+    """Sort-and-pack: parts at random positions on the table in front of the shadow boxes."""
+    rng = _rng(scene.world, "scene.spawn")
+    import workpieces
+
+    names = cfg.parts if cfg.parts != {"insole": 10} else {"cube": 1, "cylinder": 1, "stairs": 1}
+    k = 0
+    for name, n in sorted(names.items()):
+        model = workpieces.get(name)
+        for i in range(n):
+            x = 0.30 + rng.uniform(-0.04, 0.04)
+            y = -0.20 + 0.13 * k + rng.uniform(-0.02, 0.02)
+            pose = Pose.from_xyz_rpy(x, y, 0.002, 0.0, 0.0, rng.uniform(-math.pi, math.pi))
+            _new_part(scene, name, i, pose, rng)
+            k += 1
+            del model
+    settle(scene.client, list(pt.body for pt in scene.parts.values()), 0.5,
+           getattr(scene.world, "dt_phys", 1 / 240))
+
+
+def settle(client: int, bodies: list[int], max_s: float, dt: float,
+           lin_tol: float = 0.005, ang_tol: float = 0.1) -> float:
+    """Step physics until all bodies are slow (SD Mask R-CNN's settle rule) or `max_s` passes.
+    Steps the private client directly: the executive's clock has not started yet."""
+    n = int(max_s / dt)
+    for i in range(n):
+        p.stepSimulation(physicsClientId=client)
+        if i % 24 == 23:
+            slow = True
+            for b in bodies:
+                lv, av = p.getBaseVelocity(b, physicsClientId=client)
+                if np.linalg.norm(lv) > lin_tol or np.linalg.norm(av) > ang_tol:
+                    slow = False
+                    break
+            if slow:
+                return (i + 1) * dt
+    return n * dt
