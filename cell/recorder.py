@@ -3,6 +3,8 @@ behaviours log through `context.recorder`. Written to a file with a RecordingStr
 open it later with `rerun OUT.rrd`.
 
 Timeline "sim" is the run's clock time in seconds. Entity paths:
+  events/<kind>          every journal event as text (failures, faults, part_state...)
+  cycles                 one line per completed cycle
   tree/<node path>       status of every node as a scalar (0 INVALID, 1 RUNNING, 2 SUCCESS, 3 FAILURE)
                          plus a text line at each change
   <whatever behaviours pass>  images, depth, points, poses, scalars, text
@@ -67,6 +69,15 @@ class RerunRecorder:
     def log_text(self, path: str, text: str, level: str = "info") -> None:
         self._time()
         self.rec.log(path, self.rr.TextLog(str(text), level=level.upper()))
+
+    def log_event(self, kind: str, data: dict) -> None:
+        """A journal event as text on events/<kind> (at its own clock time)."""
+        from .journal import to_json
+        d = dict(data)
+        self._time(d.pop("t", None))
+        node = d.pop("node", None)
+        level = "WARN" if kind in ("failure", "fault", "error", "guard_halt") else "INFO"
+        self.rec.log(f"events/{kind}", self.rr.TextLog(f"{node or ''} {to_json(d)}".strip(), level=level))
 
     def close(self) -> None:
         try:

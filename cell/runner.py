@@ -200,6 +200,9 @@ class Run:
             self.journal.cycle(len(self.outcomes), self._cycle_start_sim, sim_t,
                                self._cycle_start_wall, wall, outcome)
             self.journal.maybe_flush()  # batched: a fast simulated cycle takes milliseconds
+        if self.recorder.enabled:
+            self.recorder.log_text("cycles", f"cycle {len(self.outcomes)}: {outcome}",
+                                   level="info" if outcome == "SUCCESS" else "warn")
         self.log(f"cycle {len(self.outcomes)}: {outcome} in {sim_t - self._cycle_start_sim:.2f} s "
                  f"({'sim' if self.clock.simulated else 'wall'})")
         self._cycle_start_sim, self._cycle_start_wall = sim_t, wall
@@ -273,6 +276,8 @@ def run_tree(tree_path: str | Path, cell_path: str | Path, seed: int | None = No
                      cell_file=str(cell_path))
     if spec.problems:
         return _fail(EXIT_INVALID, f"invalid tree {tree_path}", spec.problems)
+    for p in spec.problems.sorted():  # only warnings are left
+        say(str(p))
     seed = config.seed if seed is None else int(seed)
     clock = SimClock(realtime=realtime) if config.clock == "sim" else WallClock()
     journal = Journal(journal_path) if journal_path else None
@@ -306,9 +311,14 @@ def run_tree(tree_path: str | Path, cell_path: str | Path, seed: int | None = No
             result.exit_code = EXIT_DEVICE
             result.exit_reason = f"device setup failed: {type(e).__name__}: {e}"
             return result
+        sink = journal.event if journal is not None else None
+        if recorder is not None:  # events also go to the recording, as text on events/<kind>
+            def sink(kind: str, data: dict, _journal: Journal | None = journal) -> None:
+                if _journal is not None:
+                    _journal.event(kind, data)
+                recorder.log_event(kind, data)
         context = RunContext(devices, clock, stations=dict(config.stations), config=config, seed=seed,
-                             event_sink=journal.event if journal is not None else None,
-                             recorder=recorder)
+                             event_sink=sink, recorder=recorder)
         py_trees.blackboard.Blackboard.clear()  # one blackboard per run (runs may share a process)
         for key, value in spec.blackboard.items():
             py_trees.blackboard.Blackboard.set(key, value)

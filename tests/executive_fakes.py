@@ -61,8 +61,12 @@ class FakeMover(Device):
         self.jobs.append(job)
         return job
 
+    stop_fails = False  # set on an instance: stop() cannot confirm standstill
+
     def stop(self) -> None:
         self.stops += 1
+        if self.stop_fails:
+            raise DeviceFault("brake did not confirm standstill", device=self.name, code=12)
         self.moving = False
 
     def close(self) -> None:

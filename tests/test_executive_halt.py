@@ -274,3 +274,17 @@ def test_driver_error_becomes_failure_and_fault(tmp_path):
     assert "fault" in kinds
     fault = dict(h.ctx.events)["fault"]
     assert fault["error_kind"] == "device_fault" and fault["code"] == 7
+
+
+def test_cancel_that_cannot_confirm_stop_is_journaled_as_fault(tmp_path):
+    h = Harness(tmp_path, """
+        root:
+          timeout: {seconds: 0.2, child: {FakeMove: {name: move, seconds: 10}}}
+    """)
+    h.mover.stop_fails = True
+    assert h.tick(2) is R
+    assert h.tick() is F                      # the halt returns; the error is not swallowed silently
+    faults = [d for k, d in h.ctx.events if k == "fault"]
+    assert len(faults) == 1 and faults[0]["node"] == "timeout/move"
+    assert faults[0]["error_kind"] == "device_fault" and "standstill" in faults[0]["message"]
+    assert h.node("move").halt_count == 1 and h.mover.stops == 1
