@@ -362,6 +362,7 @@ class _Loader:
         self.files: list[str] = []
         self.stack: list[Path] = []
         self.bb_all: dict[str, Any] = {}  # initial blackboard of the top file and every include
+        self.tree_name: str | None = None
 
     # one file (top level or included)
     def load_file(self, path: Path, given: dict, given_src: dict, from_cli: bool, where: Src,
@@ -390,6 +391,8 @@ class _Loader:
                 if k not in TOP_KEYS:
                     self.problems.add(doc.kloc(k), f"unknown top-level key {k!r}{closest(str(k), TOP_KEYS)}"
                                       f" (expected {', '.join(TOP_KEYS)})")
+            if len(self.stack) == 1 and isinstance(doc.get("tree"), str):
+                self.tree_name = doc["tree"]
             decls = _declare_params(doc.get("params"), file, self.problems)
             values = _resolve_values(decls, given, given_src, from_cli, where, self.problems, tree_path,
                                      subtree_ok=self.subtree_ok and not self.stack[:-1])
@@ -559,16 +562,9 @@ class _Loader:
         name = fields.name or target.stem
         # reserve the include's name among siblings/explicit names like any other node
         name, _ = self._name(body, name, parent_path, names, None, sibling_names)
+        # the included root takes the include's name, so paths (and messages) read main/brush_top/...
         root, _, _, _, _ = self.load_file(target, dict(fields.params), given_src, False, body.loc("file"),
-                                          parent_path, name_override=None)
-        if root is None:
-            return None
-        # the included root gets the include's name so paths read main/brush_top/...
-        old = root.path
-        root.name = name
-        new = f"{parent_path}/{name}" if parent_path else name
-        for n in root.walk():
-            n.path = new + n.path[len(old):]
+                                          parent_path, name_override=name)
         return root
 
     def leaf(self, type_: str, body: LMap, src: Src, parent_path: str, names: dict[str, Src],
@@ -732,7 +728,7 @@ def load_tree(path: str | Path, params: dict[str, Any] | None = None, *, from_cl
         content = p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError):
         content = ""
-    name = p.stem
+    name = loader.tree_name or p.stem
     return TreeSpec(name=name, file=str(p), root=root, params=decls, values=values,
                     blackboard=loader.bb_all, files=loader.files, problems=problems, content=content)
 

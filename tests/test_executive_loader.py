@@ -289,3 +289,18 @@ def test_port_types_checked_between_writer_and_reader(tmp_path):
               - SetBlackboard: {key: /part, value: 3}
               - Consume: {ports: {inp: /part}}
     """)  # untyped writers are not checked
+
+
+def test_error_inside_included_file_points_there(tmp_path):
+    fk.tree_file(tmp_path, "root:\n  sequence:\n    children:\n      - Wait: {seconds: x}\n", "inner.yaml")
+    fk.tree_file(tmp_path, "root: {Wait: {seconds: [}\n", "broken.yaml")
+    probs = problems(tmp_path, """
+        root:
+          sequence:
+            children:
+              - include: inner.yaml
+              - include: broken.yaml
+    """)
+    joined = "\n".join(probs)
+    assert re.search(r"inner.yaml:4:25: error: Wait.seconds should be float, got string 'x' \[sequence/inner/Wait\]", joined)
+    assert re.search(r"broken.yaml:1:\d+: error: YAML syntax error", joined)

@@ -201,3 +201,14 @@ def test_wall_clock_run(tmp_path, monkeypatch):
     wall = time.monotonic() - t0
     assert res.ok and res.outcomes == ["SUCCESS", "SUCCESS"]
     assert res.sim_time >= 0.2 and wall >= 0.2  # wall clock: the moves really took their time
+
+
+def test_same_seed_same_journal(tmp_path, cell):
+    rows = []
+    for i in range(2):
+        j = str(tmp_path / f"j{i}.db")
+        res = run_tree("trees/examples/recovery.yaml", cell, cycles=2, seed=7, journal_path=j)
+        assert res.ok
+        db = sqlite3.connect(j)
+        rows.append(db.execute("select tick, sim_t, path, old, new from node_status order by rowid").fetchall())
+    assert rows[0] == rows[1] and len(rows[0]) > 30
