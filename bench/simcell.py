@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import sys
 import time
@@ -63,7 +64,8 @@ class Runner:
         t0 = self.clock.now()
         while job.poll() is JobState.RUNNING and self.clock.now() - t0 < t_max:
             self.clock.wait_tick(self.tick)
-        self.log.append((name, job.state.value, round(self.clock.now() - t0, 3)))
+        self.log.append((name, job.state.value, round(self.clock.now() - t0, 3),
+                         "" if job.error is None else str(job.error)))
         return job
 
     def wait(self, seconds: float) -> None:
@@ -82,7 +84,12 @@ def decaking_sequence(cell_path: Path, seed: int = 1, scene: bool = True) -> dic
     try:
         arm, vac = devices["arm"], devices["vacuum"]
         world = res.get("sim_world")
-        st = {k: v.pose() for k, v in cfg.stations.items()}
+        # station poses: the cell config's, replaced by where the scene built them (if it did)
+        from cell.cellconfig import Station
+
+        st = {k: Station.model_validate(v).pose() for k, v in world.stations.items()
+              if isinstance(v, dict) and "position" in v}
+        st = {**{k: v.pose() for k, v in cfg.stations.items()}, **st}
         down = st["home"].quaternion
         if world.scene is None:  # proxies where the scene would put its content
             ob, br = st["origin_bin"].position, st["brush"].position
@@ -168,25 +175,35 @@ def main(argv: list[str] | None = None) -> int:
         factors.append(last["sim_s"] / wall)
         cpu_factors.append(last["sim_s"] / cpu)
         sims.append(last["sim_s"])
-    for name, state, dt in last["log"]:
-        print(f"  {name:<20} {state:<10} {dt:7.2f} s sim")
+    for name, state, dt, err in last["log"]:
+        print(f"  {name:<20} {state:<10} {dt:7.2f} s sim  {err}")
     rtf = float(np.median(factors))
     print(f"decaking sequence: {np.mean(sims):.1f} s simulated, realtime factor {rtf:.1f}x wall "
           f"({np.median(cpu_factors):.1f}x per CPU second; median of {len(factors)}; "
           f"scene built: {last['scene']})")
     data = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
-    data.update({
+    figures = {
         "realtime_factor": round(rtf, 2),
         "realtime_factor_runs": [round(f, 2) for f in factors],
         "realtime_factor_cpu": round(float(np.median(cpu_factors)), 2),
         "decaking_sim_seconds": round(float(np.mean(sims)), 2),
         "physics_steps": last["steps"],
-        "scene_built": last["scene"],
-        "realtime_factor_command": "nice -n 10 .venv/bin/python bench/simcell.py --repeats 3",
-        "realtime_factor_host": f"{platform.node()} {platform.processor() or platform.machine()}, "
-                                "2 cores shared with other jobs",
-        "all_jobs_succeeded": all(s == "succeeded" for _, s, _ in last["log"]),
-    })
+        "all_jobs_succeeded": all(s == "succeeded" for _, s, _, _ in last["log"]),
+        "command": "nice -n 10 .venv/bin/python bench/simcell.py " + " ".join(argv or sys.argv[1:]),
+        "host": f"{platform.node()} {platform.machine()}, 2 cores shared with other agents "
+                f"(load average {os.getloadavg()[0]:.1f} at the end)",
+    }
+    if last["scene"] or args.no_scene is False:
+        # the full cell (scene content included when sim_drivers.scene exists)
+        data.update(figures)
+        data["scene_built"] = last["scene"]
+    if args.no_scene or not last["scene"]:
+        data.update({f"arm_tool_{k}": v for k, v in figures.items()})
+    data["realtime_factor_note"] = (
+        "realtime_factor: simulated s per wall s of the scripted decaking sequence on cells/sim.yaml "
+        "(scene_built says whether sim_drivers.scene content was in the world); *_cpu: per CPU "
+        "second of this process (the host is shared, wall time includes other agents' load); "
+        "arm_tool_*: the same sequence with --no-scene (arm, suction, F/T only, proxy part/brush)")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(data, indent=2) + "\n")
     print(f"wrote {RESULTS.relative_to(ROOT)}")

@@ -47,7 +47,8 @@ def tool_geometry(tool: SuctionTool | GripperTool) -> SuctionToolGeometry | Grip
 class SimWorld:
     """pybullet world with one arm (+ tool) and whatever the scene adds."""
 
-    def __init__(self, config: WorldConfig | dict | None, clock: Any, seed: int = 0):
+    def __init__(self, config: WorldConfig | dict | None, clock: Any, seed: int = 0,
+                 stations: dict | None = None):
         if not isinstance(config, WorldConfig):
             config = WorldConfig.model_validate(config or {})
         self.config = config
@@ -62,6 +63,9 @@ class SimWorld:
         self.bodies: dict[str, int] = {}
         self.attached: dict[int, int] = {}  # held body id -> constraint id (suction/gripper)
         self.safety: Any = None  # the cell's safety section, set by the arm adapter
+        # named station poses ({position, rpy_deg}); world_from_resources fills them from the cell
+        # config, the scene may add/replace its own (where it actually built the stations)
+        self.stations: dict[str, dict] = {}
         self.io_inputs: dict[str, bool] = {}  # sim.io inputs (simulator side drives them)
         self.io_outputs: dict[str, bool] = {}
         self._controllers: list[Controller] = []
@@ -78,6 +82,8 @@ class SimWorld:
         floor = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid)
         self.bodies["floor"] = p.createMultiBody(0, floor, basePosition=(0, 0, config.floor_z),
                                                  physicsClientId=cid)
+        for name, st in (stations or {}).items():
+            self.stations[name] = st.model_dump() if hasattr(st, "model_dump") else dict(st)
         self._load_arm()
         self.scene = self._build_scene()
         if clock is not None:
@@ -280,7 +286,8 @@ def world_from_resources(resources: Any) -> SimWorld:
             world_cfg = world_cfg.model_dump()
         seed = _section(cfg, "seed")
         world = SimWorld(world_cfg or {}, resources.clock,
-                         seed=int(seed if seed is not None else getattr(resources, "seed", 0)))
+                         seed=int(seed if seed is not None else getattr(resources, "seed", 0)),
+                         stations=_section(cfg, "stations"))
         world.safety = _section(cfg, "safety")
         return world
     return resources.shared("sim_world", make)

@@ -287,3 +287,16 @@ def test_same_seed_same_trajectory():
     q3, f3 = _trajectory(8)
     assert np.array_equal(q1, q2) and np.array_equal(f1, f2)
     assert not np.array_equal(f1, f3)  # the noise streams come from the seed
+
+
+def test_joint_move_is_slowed_to_the_tcp_speed_limit():
+    clock, res, arm, world = make_cell(safety={**SAFETY, "max_tcp_speed": 0.4})
+    try:
+        q0 = np.array(arm.state().joint_positions)
+        speeds = []
+        job = run(clock, arm.move_joints(q0 + np.array([1.5, -0.3, 0.3, 0, 0, 0]), 3.0, 8.0),
+                  each=lambda: speeds.append(arm.state().tcp_speed))
+        assert job.state is JobState.SUCCEEDED, job.error
+        assert 0.25 < max(speeds) <= 0.4 * 1.05  # slowed to the limit, not far below it
+    finally:
+        res.close()
