@@ -1,0 +1,465 @@
+"""Sort-and-pack behaviours (thesis chapter 6): TactileReference, Grasp, TactileIdentify, Refine,
+MoveToShadowBox, Insert, Release.
+
+They use driver interfaces only (Arm, Gripper, TactileSensor) and the `tactile` algorithms.
+
+Frames (docs/sortpack.md). Tool (TCP) frame: +z out of the flange (down for a top grasp), the
+fingers close along y; the gel is on the +y finger. Sensor frame: x_s = x_tool, y_s = z_tool,
+z_s = -y_tool, origin on the gel at the TCP height, `width/2` from the TCP along +y_tool. Part
+frame: origin at the centre of the part's base, z up; the pattern is on the part's -x face, which
+faces the gel when the part is grasped with x_part = -y_tool (x_part, y_part, z_part) =
+(-y_tool, -x_tool, -z_tool).
+
+The thesis's Y_ref (offset of the part along the pad, the one unknown after a parallel grasp) is
+the part's offset along x_tool here.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from py_trees.common import Status
+from pydantic import Field
+
+from cell.behavior import BehaviorParams, Port, behavior, param
+from drivers.interfaces import Arm, Gripper, TactileSensor
+from drivers.types import ContactResult, Pose, TactileFrame
+
+from .common import Failed, ProcessBehaviour, station_pose, tool_down
+
+# part frame axes in the tool frame for the nominal grasp (columns x_p, y_p, z_p)
+R_TOOL_PART = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+R_TOOL_SENSOR = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def sensor_in_tool(width: float) -> Pose:
+    m = np.eye(4)
+    m[:3, :3] = R_TOOL_SENSOR
+    m[:3, 3] = (0.0, width / 2.0, 0.0)
+    return Pose.from_matrix(m)
+
+
+@dataclass(frozen=True)
+class GraspInfo:
+    """What Grasp did: the TCP pose at the grasp, the part height and the finger opening."""
+
+    tcp_pose: Pose
+    part_height: float
+    pad_below_top: float
+    width: float
+
+
+@dataclass(frozen=True)
+class Identification:
+    pattern_id: int
+    label: str
+    loss: float
+    margin: float
+    frame: TactileFrame
+    mask: np.ndarray
+    match: Any
+
+
+class MotionParams(BehaviorParams):
+    transit_z: float = param(0.30, unit="m", ge=0.05, le=1.5, doc="transit height (world z)")
+    transit_speed: float = param(0.5, unit="m/s", gt=0, le=2.0, doc="linear TCP speed in transit")
+    transit_accel: float = param(1.5, unit="m/s^2", gt=0, le=10.0, doc="linear acceleration")
+    near_speed: float = param(0.05, unit="m/s", gt=0, le=0.5, doc="speed near the part or box")
+
+
+class _Moves:
+    params: Any
+
+    def move_over(self, arm: Arm, target: Pose):
+        p = self.params
+        st = arm.state()
+        x, y, z = st.tcp_pose.position
+        if z < p.transit_z - 0.005:
+            yield from self.wait(arm.move_linear(Pose((x, y, p.transit_z), st.tcp_pose.quaternion),
+                                                 p.transit_speed, p.transit_accel))
+        tx, ty, tz = target.position
+        yield from self.wait(arm.move_linear(Pose((tx, ty, max(p.transit_z, tz)),
+                                                  target.quaternion),
+                                             p.transit_speed, p.transit_accel))
+        yield from self.wait(arm.move_linear(target, p.near_speed * 4, p.transit_accel))
+
+
+# --- TactileReference ---------------------------------------------------------------------------
+
+class ReferenceParams(BehaviorParams):
+    frames: int = param(3, ge=1, le=20, doc="frames averaged into the no-contact reference")
+
+
+@behavior("TactileReference")
+class TactileReference(ProcessBehaviour):
+    """Record the tactile sensor's no-contact frame (fingers open, nothing touching): the
+    background every imprint is compared with, as the real pipeline does at start-up."""
+
+    Params = ReferenceParams
+    ports = {"reference": Port.output(np.ndarray, "no-contact RGB frame")}
+    devices = {"tactile": TactileSensor}
+
+    def process(self):
+        acc = None
+        for _ in range(self.params.frames):
+            frame: TactileFrame = yield from self.wait(self.device("tactile").capture())
+            img = frame.image.astype(np.float64)
+            acc = img if acc is None else acc + img
+        self.write("reference", np.clip(np.rint(acc / self.params.frames), 0, 255).astype(np.uint8))
+        return Status.SUCCESS
+
+
+# --- Grasp --------------------------------------------------------------------------------------
+
+class GraspParams(MotionParams):
+    station: str = param("pick_area", doc="station whose pose is the part's estimated base centre "
+                         "(a camera estimate writes the `target` port instead)")
+    part_height: float = param(0.0302, unit="m", gt=0.005, le=0.2, doc="height of the part")
+    pad_below_top: float = param(0.004, unit="m", ge=0.0, le=0.03,
+                                 doc="pad centre this far below the part's top")
+    approach: float = param(0.05, unit="m", gt=0.005, le=0.2, doc="approach height above grasp")
+    open_width: float = param(0.045, unit="m", gt=0.005, le=0.05, doc="opening before closing")
+    grip_force: float = param(60.0, unit="N", ge=20, le=185, doc="grip force")
+    grip_speed: float = param(0.05, unit="m/s", ge=0.02, le=0.15, doc="finger speed")
+    perturb_xy_mm: float = param(0.0, unit="mm", ge=0.0, le=10.0,
+                                 doc="random X, Y offset of the grasp (thesis 6.3.3: 2.5)")
+    perturb_yaw_deg: float = param(0.0, unit="deg", ge=0.0, le=15.0,
+                                   doc="random yaw offset of the grasp (thesis 6.3.3: 3)")
+    min_width: float = param(0.005, unit="m", ge=0.0, le=0.05,
+                             doc="closed narrower than this: nothing was grasped")
+
+
+@behavior("Grasp")
+class Grasp(_Moves, ProcessBehaviour):
+    """Top grasp of a part with the parallel gripper at its estimated pose, optionally perturbed
+    by a random X, Y, yaw offset as in the thesis's experiment; checks the gripper detected the
+    part, lifts it."""
+
+    Params = GraspParams
+    ports = {"target": Port.input(Pose, "estimated part base pose (world)", required=False),
+             "grasp": Port.output(GraspInfo, "TCP pose, part height and opening at the grasp")}
+    devices = {"arm": Arm, "gripper": Gripper}
+
+    def process(self):
+        p = self.params
+        arm, grip = self.device("arm"), self.device("gripper")
+        target: Pose | None = self.read("target")
+        if target is None:
+            target = station_pose(self.context, p.station)
+        rng = self.context.rng
+        dx, dy = rng.uniform(-1, 1, 2) * p.perturb_xy_mm * 1e-3
+        dyaw = math.radians(rng.uniform(-1, 1) * p.perturb_yaw_deg)
+        yaw = target.rpy()[2] + dyaw
+        x, y, z = target.position
+        z_grasp = z + p.part_height - p.pad_below_top
+        grasp = tool_down((x + dx, y + dy, z_grasp), yaw)
+        self.emit("grasp_perturbation", dx_mm=dx * 1e3, dy_mm=dy * 1e3, dyaw_deg=math.degrees(dyaw))
+        yield from self.wait(grip.move_to(p.open_width, p.grip_speed, p.grip_force))
+        yield from self.move_over(arm, grasp.translated(dz=p.approach))
+        yield from self.wait(arm.move_linear(grasp, p.near_speed, p.transit_accel))
+        state = yield from self.wait(grip.move_to(0.0, p.grip_speed, p.grip_force))
+        if not state.object_detected or state.width < p.min_width:
+            yield from self.wait(grip.move_to(p.open_width, p.grip_speed, p.grip_force))
+            raise Failed(f"no part between the fingers (closed to {state.width * 1e3:.1f} mm)")
+        self.write("grasp", GraspInfo(arm.state().tcp_pose, p.part_height, p.pad_below_top,
+                                      state.width))
+        st = arm.state()
+        yield from self.wait(arm.move_linear(st.tcp_pose.translated(dz=p.approach), p.near_speed,
+                                             p.transit_accel))
+        if not grip.state().object_detected:
+            raise Failed("part slipped out of the fingers while lifting")
+        return Status.SUCCESS
+
+
+# --- TactileIdentify ----------------------------------------------------------------------------
+
+class IdentifyParams(BehaviorParams):
+    library: str = param("", doc="pattern library file (library.json); empty: generate one with "
+                         "`library_size` and `library_seed`")
+    library_size: int = param(1095, ge=1, le=20000, doc="size of a generated library")
+    library_seed: int = param(0, doc="seed of a generated library")
+    labels: str = param("", doc="label file (pattern id -> part, placement); empty: parts are "
+                        "named pattern-<id> and carry the pattern on their -x face")
+    max_loss: float = param(0.35, gt=0.0, le=1.0, doc="IoU loss above which nothing is accepted")
+    min_margin: float = param(0.02, ge=0.0, le=1.0,
+                              doc="required gap to the second-best pattern's loss")
+
+
+def _library(context: Any, p: IdentifyParams):
+    from tactile.identify import Identifier
+    from tactile.patterns import PatternLibrary, PatternParams, generate
+
+    def make():
+        if p.library:
+            if not Path(p.library).exists():
+                raise Failed(f"pattern library {p.library!r} not found")
+            try:
+                lib = PatternLibrary.load(p.library)
+            except ValueError as e:
+                raise Failed(str(e)) from None
+        else:
+            lib = generate(PatternParams(size=p.library_size), p.library_seed)
+        return lib, Identifier(lib)
+
+    return context.service(f"tactile.library:{p.library}:{p.library_size}:{p.library_seed}", make)
+
+
+def _labels(path: str) -> dict[int, dict]:
+    from tactile.augment import read_labels
+
+    if not path:
+        return {}
+    try:
+        return read_labels(path)
+    except ValueError as e:
+        raise Failed(str(e)) from None
+
+
+@behavior("TactileIdentify")
+class TactileIdentify(ProcessBehaviour):
+    """Capture the tactile imprint of the grasped part, segment the pattern (threshold +
+    morphology against the reference frame) and identify it against the whole library by the IoU
+    loss of eq 6.1. FAILS when no imprint is seen or the best match is not convincing."""
+
+    Params = IdentifyParams
+    ports = {"reference": Port.input(np.ndarray, "no-contact frame (TactileReference)"),
+             "identification": Port.output(Identification, "pattern, label, frame, mask, match"),
+             "label": Port.output(str, "the part's label (from the label file)")}
+    devices = {"tactile": TactileSensor}
+
+    def process(self):
+        from tactile.identify import imprint_mask
+
+        p = self.params
+        ref = self.read("reference")
+        if ref is None:
+            raise Failed("no tactile reference frame (run TactileReference with the fingers open)")
+        lib, ident = _library(self.context, p)
+        frame: TactileFrame = yield from self.wait(self.device("tactile").capture())
+        if frame.image.shape != ref.shape:
+            raise Failed(f"tactile frame {frame.image.shape} differs from the reference {ref.shape}")
+        mask = imprint_mask(frame.image, ref)
+        if not mask.any():
+            raise Failed("no pattern imprint on the tactile sensor (part not touching the gel, or "
+                         "its pattern is not on the grasped face)")
+        match = ident.identify(mask)
+        labels = _labels(p.labels)
+        label = labels.get(match.pattern_id, {}).get("part", f"pattern-{match.pattern_id}")
+        self.emit("identified", pattern_id=match.pattern_id, label=label,
+                  loss=round(match.loss, 4), margin=round(match.margin, 4))
+        if match.loss > p.max_loss or match.margin < p.min_margin:
+            raise Failed(f"imprint not identified: best pattern {match.pattern_id} loss "
+                         f"{match.loss:.3f}, margin {match.margin:.3f}")
+        if labels and match.pattern_id not in labels:
+            raise Failed(f"pattern {match.pattern_id} is in the library but not in the label file")
+        self.write("identification", Identification(match.pattern_id, label, match.loss,
+                                                    match.margin, frame, mask, match))
+        self.write("label", label)
+        return Status.SUCCESS
+
+
+# --- Refine -------------------------------------------------------------------------------------
+
+class RefineParams(IdentifyParams):
+    max_correction_mm: float = param(6.0, unit="mm", gt=0, le=20,
+                                     doc="a larger Y_ref is implausible: FAIL")
+    max_rmse_mm: float = param(0.15, unit="mm", gt=0, le=2, doc="worst accepted ICP residual")
+
+
+@behavior("Refine")
+class Refine(ProcessBehaviour):
+    """Register the identified pattern's point cloud onto the imprint (Open3D ICP, initialised at
+    the mask's bounding-box centre) and write the part's pose in the hand and Y_ref."""
+
+    Params = RefineParams
+    ports = {"identification": Port.input(Identification, "from TactileIdentify"),
+             "grasp": Port.input(GraspInfo, "from Grasp"),
+             "in_hand": Port.output(Any, "tactile.refine.InHandEstimate (tool frame)"),
+             "y_ref": Port.output(float, "correction along the pad (m)")}
+    devices = {}
+
+    def process(self):
+        from tactile.augment import Placement, placement
+        from tactile.refine import part_in_gripper, refine
+
+        p = self.params
+        idn: Identification | None = self.read("identification")
+        grasp: GraspInfo | None = self.read("grasp")
+        if idn is None or grasp is None:
+            raise Failed("Refine needs an identification and a grasp on the blackboard")
+        lib, _ = _library(self.context, p)
+        reg = refine(idn.mask, idn.frame.height_map, idn.match, lib, idn.frame.mm_per_pixel)
+        if reg.rmse_mm > p.max_rmse_mm:
+            raise Failed(f"registration residual {reg.rmse_mm:.3f} mm > {p.max_rmse_mm} mm")
+        labels = _labels(p.labels)
+        entry = labels.get(idn.pattern_id)
+        if entry and "placement" in entry:
+            pl = Placement.from_dict(entry["placement"])
+        else:  # default: a cube of the given height, pattern on its -x face
+            import trimesh
+
+            box = trimesh.creation.box((grasp.part_height,) * 3)
+            box.apply_translation((0, 0, grasp.part_height / 2))
+            pl = placement(box, "-x", lib.params.size_mm)
+        # registration gives sensor <- part; the part frame's axes in the sensor frame are fixed
+        # by the grasp convention (module doc)
+        est = part_in_gripper(reg, pl, _sensor_for_part(grasp.width))
+        if abs(est.y_ref) * 1e3 > p.max_correction_mm:
+            raise Failed(f"Y_ref {est.y_ref * 1e3:.2f} mm exceeds {p.max_correction_mm} mm")
+        yield
+        self.write("in_hand", est)
+        self.write("y_ref", est.y_ref)
+        self.emit("refined", y_ref_mm=round(est.y_ref * 1e3, 4), rmse_mm=round(reg.rmse_mm, 4),
+                  roll_deg=round(math.degrees(est.roll_measured), 3))
+        return Status.SUCCESS
+
+
+def _sensor_for_part(width: float) -> Pose:
+    """Sensor pose in the frame G used by tactile.refine.part_in_gripper, where the part's Y_ref
+    comes out along y_G: we take G = the tool frame turned so that y_G = x_tool (the pad's
+    horizontal axis) and x_G = -y_tool (the closing axis, towards the gel side), z_G = z_tool."""
+    g_from_tool = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    m = sensor_in_tool(width).as_matrix()
+    out = np.eye(4)
+    out[:3, :3] = g_from_tool @ m[:3, :3]
+    out[:3, 3] = g_from_tool @ m[:3, 3]
+    return Pose.from_matrix(out)
+
+
+# --- MoveToShadowBox ----------------------------------------------------------------------------
+
+class BoxParams(MotionParams):
+    boxes: dict[str, str] = Field(default_factory=dict,
+                                  description="part label -> station of its shadow box (hole "
+                                  "centre at the box's top surface); others use `default_box`")
+    default_box: str = param("shadow_box", doc="station used for labels not in `boxes`")
+    clearance: float = param(0.005, unit="m", ge=0.0, le=0.05,
+                             doc="part bottom this far above the box top before inserting")
+    use_refinement: bool = param(True, doc="apply Y_ref (False: assume the part is centred)")
+
+
+@behavior("MoveToShadowBox")
+class MoveToShadowBox(_Moves, ProcessBehaviour):
+    """Bring the held part over its shadow box's hole, yaw aligned with the hole, compensating the
+    in-hand offset Y_ref measured by the tactile refinement."""
+
+    Params = BoxParams
+    ports = {"label": Port.input(str, "part label"),
+             "grasp": Port.input(GraspInfo, "from Grasp"),
+             "y_ref": Port.input(float, "from Refine", required=False),
+             "insert_start": Port.output(Pose, "TCP pose where the insertion starts")}
+    devices = {"arm": Arm}
+
+    def process(self):
+        p = self.params
+        label = self.read("label") or ""
+        grasp: GraspInfo | None = self.read("grasp")
+        if grasp is None:
+            raise Failed("no grasp on the blackboard")
+        box = station_pose(self.context, p.boxes.get(label, p.default_box))
+        y_ref = float(self.read("y_ref") or 0.0) if p.use_refinement else 0.0
+        # part base in the tool frame: Y_ref along x_tool, centred between the fingers, and the
+        # grasp depth below the TCP
+        t_tool_part = np.eye(4)
+        t_tool_part[:3, :3] = R_TOOL_PART
+        t_tool_part[:3, 3] = (y_ref, 0.0, grasp.part_height - grasp.pad_below_top)
+        yaw = box.rpy()[2]
+        goal_part = Pose.from_xyz_rpy(*box.translated(dz=p.clearance).position, 0.0, 0.0, yaw)
+        tcp = Pose.from_matrix(goal_part.as_matrix() @ np.linalg.inv(t_tool_part))
+        yield from self.move_over(self.device("arm"), tcp)
+        self.write("insert_start", tcp)
+        return Status.SUCCESS
+
+
+# --- Insert -------------------------------------------------------------------------------------
+
+class InsertParams(BehaviorParams):
+    depth: float = param(0.015, unit="m", gt=0.001, le=0.1, doc="insertion depth below the top")
+    clearance: float = param(0.005, unit="m", ge=0.0, le=0.05, doc="start height above the top")
+    speed: float = param(0.01, unit="m/s", gt=0.0005, le=0.05, doc="guarded descent speed")
+    jam_force: float = param(10.0, unit="N", gt=0.5, le=80, doc="contact force that stops it")
+    tolerance: float = param(0.002, unit="m", gt=0, le=0.01,
+                             doc="stopping this much short of the depth is a jam")
+    search_radius: float = param(0.0008, unit="m", ge=0.0, le=0.005,
+                                 doc="radius of the search motion of the retry")
+    search_points: int = param(8, ge=0, le=64, doc="points of the search motion (0: no retry)")
+    retries: int = param(1, ge=0, le=3, doc="retries with a search motion after a jam")
+
+
+@behavior("Insert")
+class Insert(ProcessBehaviour):
+    """Compliant insertion: force-guarded descent from `insert_start`; stopping short of the depth
+    (a jam on the rim) lifts, and retries once with a search motion (points on a circle of
+    `search_radius` around the start, each a guarded descent) before FAILING."""
+
+    Params = InsertParams
+    ports = {"insert_start": Port.input(Pose, "from MoveToShadowBox"),
+             "inserted": Port.output(bool, "True once the part is in the hole")}
+    devices = {"arm": Arm}
+
+    def _descend(self, arm: Arm):
+        p = self.params
+        travel = p.clearance + p.depth
+        res: ContactResult = yield from self.wait(
+            arm.guarded_move((0.0, 0.0, -1.0), p.speed, travel, p.jam_force))
+        return res.travelled >= travel - p.tolerance, res
+
+    def process(self):
+        p = self.params
+        arm = self.device("arm")
+        start: Pose | None = self.read("insert_start")
+        if start is None:
+            raise Failed("no insert_start pose on the blackboard")
+        ok, res = yield from self._descend(arm)
+        tries = 0
+        offsets = [(p.search_radius * math.cos(2 * math.pi * k / max(p.search_points, 1)),
+                    p.search_radius * math.sin(2 * math.pi * k / max(p.search_points, 1)))
+                   for k in range(p.search_points)]
+        while not ok and tries < p.retries and offsets:
+            tries += 1
+            self.emit("jam", travelled_mm=round(res.travelled * 1e3, 2),
+                      force_n=round(res.wrench.force_norm(), 2), retry=tries)
+            for dx, dy in offsets:
+                yield from self.wait(arm.move_linear(start, 0.02, 0.5))
+                yield from self.wait(arm.move_linear(start.translated(dx, dy), 0.01, 0.5))
+                ok, res = yield from self._descend(arm)
+                if ok:
+                    break
+        if not ok:
+            yield from self.wait(arm.move_linear(start, 0.02, 0.5))
+            raise Failed(f"jammed: stopped {res.travelled * 1e3:.1f} mm into a "
+                         f"{(p.clearance + p.depth) * 1e3:.1f} mm descent "
+                         f"({res.wrench.force_norm():.1f} N)")
+        self.write("inserted", True)
+        self.emit("inserted", travelled_mm=round(res.travelled * 1e3, 2), retries=tries)
+        return Status.SUCCESS
+
+
+# --- Release ------------------------------------------------------------------------------------
+
+class ReleaseParams(BehaviorParams):
+    open_width: float = param(0.045, unit="m", gt=0.005, le=0.05, doc="opening to release")
+    retreat: float = param(0.05, unit="m", ge=0.0, le=0.3, doc="lift after releasing")
+    speed: float = param(0.05, unit="m/s", gt=0, le=0.5, doc="retreat speed")
+
+
+@behavior("Release")
+class Release(ProcessBehaviour):
+    """Open the gripper and retreat upwards."""
+
+    Params = ReleaseParams
+    ports = {"label": Port.input(str, "part label", required=False)}
+    devices = {"arm": Arm, "gripper": Gripper}
+
+    def process(self):
+        p = self.params
+        arm, grip = self.device("arm"), self.device("gripper")
+        yield from self.wait(grip.move_to(p.open_width, 0.05, 20.0))
+        st = arm.state()
+        if p.retreat:
+            yield from self.wait(arm.move_linear(st.tcp_pose.translated(dz=p.retreat), p.speed, 1.0))
+        self.emit("part_state", part=self.read("label") or "part", state="packed", place="box")
+        return Status.SUCCESS

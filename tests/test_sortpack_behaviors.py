@@ -1,0 +1,162 @@
+"""Sort-and-pack behaviours on fake devices (interfaces only): a cube held with an unknown in-hand
+offset is identified from its simulated imprint, refined, brought over its box and inserted;
+without refinement it jams; Insert's search motion recovers a small miss."""
+import math
+
+import numpy as np
+import py_trees
+import pytest
+from py_trees.common import Status
+
+import behaviors.sortpack as sp
+from cell.clock import SimClock
+from cell.context import RunContext
+from drivers.interfaces import Arm, Gripper, TactileSensor
+from drivers.job import CompletedJob
+from drivers.types import ArmState, ContactResult, GripperState, Pose, TactileFrame, Wrench
+from tactile import gelsight_sim as gs
+from tactile.patterns import PatternParams, generate
+
+CUBE = 0.0302
+LIB = generate(PatternParams(size=80), seed=5)
+BOX = (-0.45, 0.20, 0.05)   # hole centre at the box top
+
+
+class FakeWorld:
+    """The held part's true offset along x_tool, the hole, and a record of the descents."""
+
+    def __init__(self, y_true: float, hole: float = 0.0316, pattern: int = 12):
+        self.y_true, self.hole, self.pattern = y_true, hole, pattern
+        self.tcp = Pose.from_xyz_rpy(-0.45, -0.15, 0.3, math.pi, 0, 0)
+        self.descents = []
+
+    def part_xy(self, tcp: Pose) -> np.ndarray:
+        return tcp.transform_point((self.y_true, 0.0, 0.0))[:2]
+
+
+class FakeArm(Arm):
+    def __init__(self, w):
+        super().__init__("arm")
+        self.w = w
+
+    def state(self):
+        return ArmState(self.w.tcp, (0.0,) * 6, (0.0,) * 6, 0.0, False)
+
+    def move_linear(self, pose, speed, accel):
+        self.w.tcp = pose
+        return CompletedJob("move")
+
+    def guarded_move(self, direction, speed, max_distance, force_threshold):
+        err = np.abs(self.w.part_xy(self.w.tcp) - BOX[:2])
+        fits = np.all(err + CUBE / 2 <= self.w.hole / 2)
+        travelled = max_distance if fits else 0.005        # lands on the rim after the clearance
+        self.w.descents.append(bool(fits))
+        self.w.tcp = self.w.tcp.translated(dz=-travelled)
+        return CompletedJob("guarded", ContactResult(not fits, self.w.tcp,
+                                                     Wrench((0, 0, 0 if fits else 12.0)), travelled))
+
+    def move_joints(self, q, speed, accel): return CompletedJob("j")
+    def execute_trajectory(self, trajectory): return CompletedJob("t")
+    def force_path(self, *a, **k): return CompletedJob("f")
+    def stop(self): pass
+    def inverse_kinematics(self, pose, seed=None): return np.zeros(6)
+    def forward_kinematics(self, q): return self.w.tcp
+
+
+class FakeGripper(Gripper):
+    def __init__(self, w):
+        super().__init__("gripper")
+        self.width = 0.045
+
+    def move_to(self, width, speed=0.05, force=60.0):
+        self.width = max(width, CUBE)
+        return CompletedJob("grip", self.state())
+
+    def state(self):
+        return GripperState(self.width, self.width <= CUBE + 1e-9, False)
+
+
+class FakeTactile(TactileSensor):
+    """Renders the imprint of the held cube's pattern with the true in-hand offset."""
+
+    def __init__(self, w, gripper):
+        super().__init__("tactile")
+        self.w, self.g, self.rng = w, gripper, np.random.default_rng(0)
+
+    def capture(self):
+        if self.g.width > CUBE + 1e-6:   # open: nothing touches the gel
+            img = gs.render(np.zeros((240, 320)), gs.MM_PER_PIXEL, self.rng)
+            return CompletedJob("cap", TactileFrame(img, np.zeros((240, 320), np.float32), gs.MM_PER_PIXEL))
+        # sensor x_s = x_tool: the pattern centre is at x_s = y_true; top edge 4 mm above centre
+        d = gs.pattern_face_depth(LIB.triangles_mm(self.w.pattern), (self.w.y_true * 1e3, 0.5),
+                                  0.0, -4.0, shape=(960, 1280), mm_per_pixel=gs.MM_PER_PIXEL / 4)
+        img, h = gs.simulate_capture(d, self.rng, supersample=4)
+        return CompletedJob("cap", TactileFrame(img, h, gs.MM_PER_PIXEL))
+
+
+def tick(node, limit=200):
+    for _ in range(limit):
+        node.tick_once()
+        if node.status != Status.RUNNING:
+            return node.status
+    raise AssertionError("behaviour did not finish")
+
+
+def make(w):
+    py_trees.blackboard.Blackboard.clear()  # the blackboard is process-global
+    grip = FakeGripper(w)
+    devices = {"arm": FakeArm(w), "gripper": grip, "tactile": FakeTactile(w, grip)}
+    stations = {"pick_area": {"position": [-0.45, -0.15, 0.05]},
+                "shadow_box": {"position": list(BOX)}}
+    ctx = RunContext(devices, SimClock(), stations=stations, seed=3)
+    ctx.services["tactile.library::1095:0"] = (LIB, __import__("tactile.identify", fromlist=["x"]).Identifier(LIB))
+    return ctx
+
+
+def node(cls, ctx, **params):
+    return cls(cls.behavior_name, cls.Params(**params), ctx)
+
+
+def run_job(y_true, hole, use_refinement=True, search_points=8):
+    w = FakeWorld(y_true, hole)
+    ctx = make(w)
+    seq = [node(sp.TactileReference, ctx), node(sp.Grasp, ctx), node(sp.TactileIdentify, ctx),
+           node(sp.Refine, ctx), node(sp.MoveToShadowBox, ctx, use_refinement=use_refinement),
+           node(sp.Insert, ctx, search_points=search_points), node(sp.Release, ctx)]
+    for n in seq:
+        st = tick(n)
+        if st != Status.SUCCESS:
+            return n, ctx, w
+    return None, ctx, w
+
+
+def test_refined_insertion_succeeds_where_the_unrefined_one_jams():
+    failed, ctx, w = run_job(0.0021, 0.0307)
+    assert failed is None, failed and failed.failure_reason
+    ident = [d for k, d in ctx.events if k == "identified"][0]
+    assert ident["pattern_id"] == 12 and ident["label"] == "pattern-12"
+    refined = [d for k, d in ctx.events if k == "refined"][0]
+    assert refined["y_ref_mm"] == pytest.approx(2.1, abs=0.1)
+    assert w.descents == [True]
+    failed, ctx, w = run_job(0.0021, 0.0307, use_refinement=False)
+    assert isinstance(failed, sp.Insert) and "jammed" in failed.failure_reason
+    assert len(w.descents) == 1 + 8          # first try, then one search round
+
+
+def test_search_motion_recovers_a_small_miss():
+    # unrefined with a 0.7 mm offset in a 31.6 mm hole (0.7 mm allowance): the first descent just
+    # fits; with 0.9 mm it jams and the 0.8 mm search circle brings it in
+    failed, ctx, w = run_job(0.0009, 0.0316, use_refinement=False)
+    assert failed is None
+    assert w.descents[0] is False and w.descents[-1] is True
+    assert [k for k, _ in ctx.events].count("jam") == 1
+
+
+def test_identify_without_reference_or_imprint_fails_clearly():
+    w = FakeWorld(0.0, 0.0316)
+    ctx = make(w)
+    n = node(sp.TactileIdentify, ctx)
+    assert tick(n) == Status.FAILURE and "reference" in n.failure_reason
+    tick(node(sp.TactileReference, ctx))
+    n = node(sp.TactileIdentify, ctx)            # fingers open: no imprint
+    assert tick(n) == Status.FAILURE and "no pattern imprint" in n.failure_reason
