@@ -227,3 +227,21 @@ def test_connect_refused_is_disconnected():
     s.close()
     with pytest.raises(Disconnected):
         rtde.RTDEClient("127.0.0.1", port, timeout=0.3).connect()
+
+
+def test_a_failing_callback_latches_an_error_instead_of_a_dead_reader(emu):
+    c = client_for(emu)
+    try:
+        c.negotiate()
+        c.setup_outputs(FIELDS, 500.0)
+
+        def boom(data):
+            raise KeyError("bug")
+        c.on_data = boom
+        c.start()
+        t = time.monotonic()
+        while c.error is None and time.monotonic() - t < 1.0:
+            time.sleep(0.005)
+        assert isinstance(c.error, ProtocolError) and "reader stopped" in str(c.error)
+    finally:
+        c.close()

@@ -226,6 +226,9 @@ class URArm(Arm):
             raise c.error
         if c.latest is None:
             raise Disconnected("no RTDE data yet", device=self.name)
+        age = c.data_age()
+        if c._streaming and age > self.opt.stream_timeout_s:  # the reader thread reports it too
+            raise DeviceTimeout(f"RTDE state is {1000 * age:.0f} ms old", device=self.name)
         return c.latest
 
     def _wait(self, cond: Callable[[], bool], timeout: float, what: str) -> None:

@@ -21,7 +21,6 @@ import collections
 import queue
 import socket
 import struct
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -211,6 +210,10 @@ class RTDEClient:
     def connected(self) -> bool:
         return self._sock is not None and self.error is None
 
+    def data_age(self) -> float:
+        """Seconds since the last data package (inf before the first)."""
+        return time.monotonic() - self._last_data if self.latest is not None else float("inf")
+
     def _fail(self, err: DriverError) -> None:
         if err.device is None:
             err.device = self.device
@@ -250,6 +253,10 @@ class RTDEClient:
                     buf = self._parse(buf, now)
                 except DriverError as e:
                     self._fail(e)
+                    return
+                except Exception as e:  # noqa: BLE001 -- a bug in a callback must not leave
+                    # a dead reader behind a "connected" client: latch it as a typed error
+                    self._fail(ProtocolError(f"RTDE reader stopped: {type(e).__name__}: {e}"))
                     return
             if self._streaming and now - self._last_data > self.stream_timeout:
                 self._fail(DeviceTimeout(f"RTDE: no data package for "
