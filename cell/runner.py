@@ -36,7 +36,7 @@ from .builder import build
 from .cellconfig import CellConfig, build_cell, close_cell, load_cell_config
 from .clock import SimClock, WallClock
 from .context import RunContext
-from .diagnostics import Problems, Src, ValidationFailed
+from .diagnostics import Problems, ValidationFailed
 from .journal import Journal
 from .treeload import TreeSpec, load_tree
 

@@ -31,7 +31,7 @@ from typing import Any, Literal, Optional, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from .behavior import REGISTRY, BehaviorParams, BehaviorSpec
+from .behavior import BehaviorParams, BehaviorSpec
 from .diagnostics import Problems, Src, ValidationFailed, closest
 from .registry import load_behaviors
 from .yamlsrc import LList, LMap, load_file, locate, plain, type_name

@@ -95,3 +95,16 @@ def test_rerun_recording_written(tmp_path, capsys):
         assert ver.returncode == 0, ver.stderr
         dump = subprocess.run([str(exe), "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=60)
         assert "/tree/main/work/pause" in dump.stdout and "/log/Log" in dump.stdout
+
+
+def test_validate_with_cell_checks_device_names(tmp_path, capsys, monkeypatch):
+    import executive_fakes as fk
+    fk.install_adapter(monkeypatch)
+    cell = tmp_path / "cell.yaml"
+    cell.write_text("name: t\nclock: sim\ndevices:\n  mover: {driver: fake.mover}\n")
+    tree = tmp_path / "t.yaml"
+    tree.write_text("root:\n  sequence:\n    children:\n      - FakeMove: {}\n      - FakeMove: {devices: {mover: movr}}\n")
+    assert main(["validate", "--cell", str(cell), str(tree)]) == 1
+    out = capsys.readouterr().out
+    assert "t.yaml:5:9: error: FakeMove needs device 'movr' (role 'mover')" in out and "(did you mean: mover?)" in out
+    assert f"{cell}: ok" in out
