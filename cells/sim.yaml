@@ -30,6 +30,13 @@ world:
     ft_force_sigma: 0.06
     ft_torque_sigma: 0.003
     ft_bias_walk_force: 0.02
+  # scene content (sim_drivers/scene.py, docs/scene.md): stations at their default layout
+  # (origin bin (0.42, -0.22), brush (0.45, 0.12) tips at 60 mm, flipper drop (0.29, 0.42),
+  # destination bin (-0.25, 0.40), reject bin (-0.05, -0.45)); 10 caked insoles dropped as a pile
+  scene:
+    layout: decaking
+    parts: {insole: 10}
+    powder: {enabled: true, update_every: 5}
 
 stations:
   origin_bin:   {position: [0.42, -0.22, 0.00], rpy_deg: [180, 0, 0]}

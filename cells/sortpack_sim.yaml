@@ -15,6 +15,11 @@ world:
       stroke_mm: 50
       max_force: 185
       finger_friction: 1.0
+  # scene content (sim_drivers/scene.py): table, shadow boxes for cube / cylinder / stairs
+  # (chapter 6 hole sizes) at the shadow_box station, the three parts on the pick area
+  scene:
+    layout: sortpack
+    parts: {cube: 1, cylinder: 1, stairs: 1}
 
 stations:
   pick_area:  {position: [-0.45, -0.15, 0.05], rpy_deg: [180, 0, 0]}

@@ -54,7 +54,7 @@ class BinCfg(StationPose):
 
 class BrushCfg(StationPose):
     area_mm: tuple[float, float] = (340.0, 220.0)
-    base_height_mm: float = Field(60.0, gt=0)
+    base_height_mm: float = Field(30.0, gt=0)   # tips 60 mm above the table
     bristle_length_mm: float = Field(30.0, gt=0)
     contact_stiffness: float = Field(3000.0, gt=0)
     contact_damping: float = Field(120.0, ge=0)
@@ -80,12 +80,16 @@ class ShadowBoxCfg(StationPose):
 
 
 class StationsCfg(_Strict):
-    table: StationPose | None = StationPose(position=(0.15, 0.0, 0.0))
-    origin_bin: BinCfg | None = BinCfg(position=(0.42, 0.0, 0.0))
-    brush: BrushCfg | None = BrushCfg(position=(0.0, 0.42, 0.0))
-    flipper: FlipperCfg | None = FlipperCfg(position=(0.05, -0.46, 0.0))
-    destination_bin: BinCfg | None = BinCfg(position=(-0.36, 0.34, 0.0), inner_mm=(300.0, 300.0))
-    reject_bin: BinCfg | None = BinCfg(position=(-0.36, -0.30, 0.0), inner_mm=(260.0, 220.0),
+    """Default layout (world frame, robot base at the origin): everything within ~0.55 m of the
+    base for the VS060-like arm; the camera above sees the origin bin, the brush and the flipper's
+    pick-up tray. Set a station to null to leave it out."""
+
+    table: StationPose | None = StationPose(position=(0.10, 0.0, 0.0))
+    origin_bin: BinCfg | None = BinCfg(position=(0.42, -0.22, 0.0))
+    brush: BrushCfg | None = BrushCfg(position=(0.45, 0.12, 0.0))
+    flipper: FlipperCfg | None = FlipperCfg(position=(0.08, 0.42, 0.0), rpy_deg=(0.0, 0.0, 180.0))
+    destination_bin: BinCfg | None = BinCfg(position=(-0.25, 0.40, 0.0), inner_mm=(300.0, 300.0))
+    reject_bin: BinCfg | None = BinCfg(position=(-0.05, -0.45, 0.0), inner_mm=(260.0, 220.0),
                                        wall_height_mm=80.0)
     shadow_boxes: dict[str, ShadowBoxCfg] = {}
 
@@ -314,9 +318,10 @@ def build_stations(client: int, cfg: SceneConfig) -> dict[str, st.StationInfo]:
             out["flipper"] = st.flipping_station(client, s.flipper.pose(), s.flipper.params())
     boxes = dict(s.shadow_boxes)
     if cfg.layout == "sortpack" and not boxes:
-        boxes = {"box_cube": ShadowBoxCfg(position=(0.45, 0.15, 0.0), model="shadow_box_cube"),
-                 "box_cylinder": ShadowBoxCfg(position=(0.45, 0.0, 0.0), model="shadow_box_cylinder"),
-                 "box_stairs": ShadowBoxCfg(position=(0.45, -0.15, 0.0), model="shadow_box_stairs")}
+        # a row of boxes around the cell's `shadow_box` station (cells/sortpack_sim.yaml)
+        boxes = {"box_cube": ShadowBoxCfg(position=(-0.45, 0.10, 0.0), model="shadow_box_cube"),
+                 "box_cylinder": ShadowBoxCfg(position=(-0.45, 0.21, 0.0), model="shadow_box_cylinder"),
+                 "box_stairs": ShadowBoxCfg(position=(-0.45, 0.32, 0.0), model="shadow_box_stairs")}
     for name, bc in boxes.items():
         out[name] = st.shadow_box(client, bc.pose(), bc.model, name=name)
     return out
@@ -398,8 +403,9 @@ def spawn_on_table(scene: Scene, cfg: SceneConfig) -> None:
     for name, n in sorted(names.items()):
         model = workpieces.get(name)
         for i in range(n):
-            x = 0.30 + rng.uniform(-0.04, 0.04)
-            y = -0.20 + 0.13 * k + rng.uniform(-0.02, 0.02)
+            # spread over the cell's `pick_area` station, 100 mm apart
+            x = -0.45 + rng.uniform(-0.03, 0.03)
+            y = -0.25 + 0.10 * k + rng.uniform(-0.015, 0.015)
             pose = Pose.from_xyz_rpy(x, y, 0.002, 0.0, 0.0, rng.uniform(-math.pi, math.pi))
             _new_part(scene, name, i, pose, rng)
             k += 1

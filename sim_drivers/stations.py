@@ -167,7 +167,7 @@ def bin_station(client: int, pose: Pose, prm: BinParams = BinParams(), name: str
 @dataclass
 class BrushParams:
     area: tuple[float, float] = (0.34, 0.22)    # bristle bed, m (holds a 250 mm insole + path)
-    base_height: float = 0.06                   # rack frame top above the table
+    base_height: float = 0.03                   # rack frame top above the table (tips at 60 mm)
     bristle_length: float = 0.03
     # compliant contact of the bristle tips (pybullet soft contact): a few mm deflection at the
     # 5-20 N the brushing uses, like a nylon tuft bed

@@ -35,7 +35,7 @@ def test_station_builders_take_a_client_and_a_pose():
         reg = ia.regions["area"]
         assert reg.hi[0] - reg.lo[0] == pytest.approx(0.22, abs=1e-6)
         assert reg.hi[1] - reg.lo[1] == pytest.approx(0.34, abs=1e-6)
-        assert ia.params["tip_z"] == pytest.approx(0.09)
+        assert ia.params["tip_z"] == pytest.approx(0.06)  # BrushParams defaults: 30 + 30 mm
     finally:
         p.disconnect(a)
         p.disconnect(b)

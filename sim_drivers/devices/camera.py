@@ -84,8 +84,8 @@ def linearise_depth(buf: np.ndarray, near: float, far: float) -> np.ndarray:
 
 class SimDepthCamera(DepthCamera):
     class Options(DeviceOptions):
-        position: tuple[float, float, float] = (0.12, 0.0, 1.60)   # m, world
-        look_at: tuple[float, float, float] = (0.12, 0.0, 0.0)
+        position: tuple[float, float, float] = (0.42, 0.07, 1.35)  # m, world: above bin+brush+tray
+        look_at: tuple[float, float, float] = (0.42, 0.07, 0.0)
         up: tuple[float, float, float] = (1.0, 0.0, 0.0)           # world +x at the image top
         binning: int = Field(2, ge=1, le=4)
         near: float = Field(0.3, gt=0)
