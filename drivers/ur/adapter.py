@@ -464,8 +464,12 @@ class URArm(Arm):
 
         def result(data: dict) -> dict:
             o = self._out_d
-            return {"duration_s": float(data[o[0]]), "mean_force_n": float(data[o[1]]),
-                    "path_length_m": float(data[o[2]]), "contact_fraction": float(data[o[3]])}
+
+            def val(i: int) -> float | None:  # the program writes -1 for "not measured"
+                v = float(data[o[i]])
+                return None if v < 0 else v
+            return {"duration_s": val(0), "mean_force_n": val(1), "path_length_m": val(2),
+                    "contact_fraction": val(3)}
 
         try:
             d = self._latest()
@@ -474,7 +478,7 @@ class URArm(Arm):
         except DriverError as e:
             return FailedJob("force_path", e, self.name)
         self._cancel_running()
-        job = _CommandJob(self, "force_path", result, steps=steps)
+        job = _CommandJob(self, "force_path", result, steps=steps, time_limit=time_limit)
         self._job = job
         job.next_step()
         return job
@@ -505,9 +509,12 @@ class _CommandJob(Job):
     """A register command (or a sequence of them) awaiting the program's acknowledgement."""
 
     def __init__(self, arm: URArm, description: str, result: Callable[[dict], Any] | None,
-                 steps: list[tuple[int, list[float]]] | None = None):
+                 steps: list[tuple[int, list[float]]] | None = None,
+                 time_limit: float | None = None):
         super().__init__(description, on_cancel=arm._send_stop, device=arm.name)
         self.arm = arm
+        self.time_limit = time_limit   # for the last step (force path): STOP, then succeed
+        self.run_started: float | None = None
         self.result_fn = result
         self.steps = list(steps or [])
         self.seq = 0
@@ -536,6 +543,16 @@ class _CommandJob(Job):
                 raise DeviceTimeout(f"{self.description}: the program did not acknowledge "
                                     f"command {self.seq} within {a.opt.ack_timeout_s:.2f} s",
                                     device=a.name)
+            return
+        if status == us.ST_RUNNING and not self.steps and self.time_limit is not None:
+            self.run_started = self.run_started or time.monotonic()
+            if time.monotonic() - self.run_started > self.time_limit + a.opt.ack_timeout_s:
+                # the program does not watch the clock of a force path: the client does
+                a._send_stop()
+                # the program wrote no statistics for an interrupted path: say what we know
+                self.succeed({"duration_s": time.monotonic() - self.run_started,
+                              "mean_force_n": None, "path_length_m": None,
+                              "contact_fraction": None, "stopped_at_time_limit": True})
             return
         if status == us.ST_DONE:
             if self.steps:

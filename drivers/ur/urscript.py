@@ -149,12 +149,15 @@ def $name():
       force_mode(tool_pose(), [0, 0, 1, 0, 0, 0], [0, 0, a[0], 0, 0, 0], 2, [0.1, 0.1, 0.05, 0.35, 0.35, 0.35])
       n = floor(a[4])
       i = 0
-      t = 0.0
       fsum = 0.0
       k = 0
-      while i < n and t < a[2]:
+      plen = 0.0
+      prev = start
+      while i < n:
         target = p[path_x[i], path_y[i], start[2], start[3], start[4], start[5]]
         movel(target, a=1.0, v=a[1])
+        plen = plen + point_dist(prev, target)
+        prev = target
         f = get_tcp_force()
         fsum = fsum + norm([f[0], f[1], f[2]])
         k = k + 1
@@ -168,8 +171,12 @@ def $name():
       end
       end_force_mode()
       stopl(5.0)
+      # duration and contact fraction are not measured by this program: -1 = "not measured"
+      # (the time limit d2 is enforced by the client, which sends STOP when it expires)
+      write_output_float_register(R + 0, -1.0)
       write_output_float_register(R + 1, fsum / max(k, 1))
-      write_output_float_register(R + 3, 1.0)
+      write_output_float_register(R + 2, plen)
+      write_output_float_register(R + 3, -1.0)
     end
     ack(s, $ST_DONE, 0)
   end
