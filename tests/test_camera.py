@@ -47,7 +47,8 @@ def test_look_at_pose_axes():
 
 @pytest.mark.parametrize("target", [(0.0, 0.0, 0.05), (0.25, -0.18, 0.1), (-0.3, 0.3, 0.0)])
 def test_point_projects_to_the_right_pixel_and_back(world, target):
-    cam = SimDepthCamera.on_world(world, SimDepthCamera.Options(noise=False))
+    cam = SimDepthCamera.on_world(world, SimDepthCamera.Options(
+        noise=False, position=(0.05, -0.02, 1.4), look_at=(0.0, 0.0, 0.0)))
     r = 0.015
     body = _sphere(world, target, r)
     frame = cam.render()
