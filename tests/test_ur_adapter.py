@@ -228,3 +228,18 @@ def test_dashboard_replies(rig):
     assert d.command("bogus").startswith("could not understand")
     with pytest.raises(DeviceFault):
         d.unlock_protective_stop()  # no protective stop to unlock: the reply says so
+
+
+def test_force_path_time_limit_is_enforced_by_the_client(rig):
+    # the URScript program does not watch the clock of a force path: make the backing arm
+    # ignore its time limit too, and the adapter must stop the path itself
+    orig = rig.arm.force_path
+    rig.arm.force_path = lambda wp, f, v, tl, md=0.02: orig(wp, f, v, 1e9, md)
+    run(rig.ur.guarded_move([0, 0, -1], 0.25, 0.6, 5.0), limit=10)
+    x, y, _ = rig.ur.state().tcp_pose.position
+    t = time.monotonic()
+    job = run(rig.ur.force_path(np.array([[x + 0.5, y]]), 8.0, 0.05, 0.3), limit=5)
+    assert job.state is JobState.SUCCEEDED, job.error
+    assert job.result["stopped_at_time_limit"] and job.result["path_length_m"] is None
+    assert time.monotonic() - t < 0.3 + 0.5 + 1.0
+    assert float(np.max(np.abs(rig.ur.state().joint_velocities))) < 1e-3
