@@ -169,7 +169,8 @@ class Run:
         if self.tick_hooks:
             for hook in self.tick_hooks:
                 hook(self)
-        if journal is not None and (journal._status or journal._events):
+        # the flush deadline is looked at every 8th tick only (at 50 Hz: 0.16 s more latency)
+        if journal is not None and not self.tick_count & 7 and (journal._status or journal._events):
             journal.maybe_flush()
         self.tick_count += 1
         return self.root.status
