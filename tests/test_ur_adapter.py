@@ -243,3 +243,16 @@ def test_force_path_time_limit_is_enforced_by_the_client(rig):
     assert job.result["stopped_at_time_limit"] and job.result["path_length_m"] is None
     assert time.monotonic() - t < 0.3 + 0.5 + 1.0
     assert float(np.max(np.abs(rig.ur.state().joint_velocities))) < 1e-3
+
+
+def test_upper_register_range():
+    r = Rig(register_offset=24)
+    try:
+        assert r.emu.offset == 24 and r.emu.out_int[24 + us.OUT_MAGIC] == us.MAGIC
+        assert r.emu.out_int[us.OUT_MAGIC] == 0  # the lower half is left alone
+        q0 = np.array(r.ur.state().joint_positions)
+        job = run(r.ur.move_joints(q0 + 0.05, 1.0, 2.0))
+        assert job.state is JobState.SUCCEEDED, job.error
+        assert r.emu.out_int[24 + us.OUT_ACK_SEQ] == r.emu.in_int[24 + us.IN_SEQ]
+    finally:
+        r.close()
