@@ -16,6 +16,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "show": ("cell.show:add_subcommand", "print a tree (ASCII) or write it as DOT/SVG/PNG"),
     "behaviors": ("cell.palette:add_subcommand", "list registered behaviours (the palette)"),
     "report": ("cell.report:add_subcommand", "durations, outcomes and failures of a journaled run"),
+    "schema": ("cell.schema:add_subcommand", "write a JSON Schema of the tree format (for editors)"),
     "demo": ("cell.demo:add_subcommand", "run the simulated decaking demo"),
     "powder": ("perception.powder_sim:add_subcommand", "add artificial powder to an STL (naive/enhanced)"),
     "synth": ("perception.synth.generate:add_subcommand", "generate synthetic bin scenes + COCO masks"),

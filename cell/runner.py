@@ -19,6 +19,7 @@ Hooks (fault injection builds on these):
 from __future__ import annotations
 
 import signal
+import sqlite3
 import sys
 import threading
 import time
@@ -281,7 +282,10 @@ def run_tree(tree_path: str | Path, cell_path: str | Path, seed: int | None = No
         say(str(p))
     seed = config.seed if seed is None else int(seed)
     clock = SimClock(realtime=realtime) if config.clock == "sim" else WallClock()
-    journal = Journal(journal_path) if journal_path else None
+    try:
+        journal = Journal(journal_path) if journal_path else None
+    except (sqlite3.Error, OSError) as e:
+        return _fail(EXIT_INVALID, f"cannot open the journal {journal_path}: {e}")
     run_id = None
     if journal is not None:
         run_id = journal.start_run(
@@ -441,6 +445,9 @@ def cmd_run(args: Any) -> int:
     except ValueError as e:
         print(f"cell run: {e}", file=sys.stderr)
         return EXIT_INVALID
+    if args.cycles is not None and args.cycles < 0:
+        print(f"cell run: --cycles must be 0 or more, got {args.cycles}", file=sys.stderr)
+        return EXIT_INVALID
     for f, what in ((args.tree, "tree"), (args.cell, "cell config")):
         if not Path(f).is_file():
             print(f"cell run: {what} file not found: {f}", file=sys.stderr)
@@ -450,6 +457,9 @@ def cmd_run(args: Any) -> int:
                       realtime=args.realtime, journal_path=args.journal, rerun_path=args.rerun,
                       watch=args.watch, max_ticks=args.max_ticks, max_sim_s=args.max_sim_s,
                       handle_signals=True, log=log)
+    if result.exit_code == EXIT_INVALID and not result.problems:
+        print(f"cell run: {result.exit_reason}", file=sys.stderr)
+        return result.exit_code
     if result.problems:
         print(result.problems.format(), file=sys.stderr)
         n = len(result.problems.errors)

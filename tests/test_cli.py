@@ -34,6 +34,9 @@ def test_unknown_command_and_usage_errors(capsys):
     assert "NAME=VALUE" in capsys.readouterr().err
     assert main(["run", "nothere.yaml", "--cell", CELL]) == 2
     assert "tree file not found" in capsys.readouterr().err
+    assert main(["run", HELLO, "--cell", CELL, "--cycles", "-1"]) == 2
+    assert main(["run", HELLO, "--cell", CELL, "--journal", "/proc/no/such/dir/j.db"]) == 2
+    assert "cannot open the journal" in capsys.readouterr().err
 
 
 def test_validate_prints_all_and_exit_code(tmp_path, capsys):
@@ -108,3 +111,18 @@ def test_validate_with_cell_checks_device_names(tmp_path, capsys, monkeypatch):
     out = capsys.readouterr().out
     assert "t.yaml:5:9: error: FakeMove needs device 'movr' (role 'mover')" in out and "(did you mean: mover?)" in out
     assert f"{cell}: ok" in out
+
+
+def test_schema_accepts_examples_rejects_typos(tmp_path, capsys):
+    jsonschema = pytest.importorskip("jsonschema")
+    import yaml
+    out = tmp_path / "s.json"
+    assert main(["schema", "--out", str(out)]) == 0
+    schema = json.loads(out.read_text())
+    jsonschema.Draft7Validator.check_schema(schema)
+    v = jsonschema.Draft7Validator(schema)
+    for f in ("hello.yaml", "decake_like.yaml", "recovery.yaml"):
+        assert not list(v.iter_errors(yaml.safe_load(open(f"trees/examples/{f}")))), f
+    assert list(v.iter_errors(yaml.safe_load("root: {sequence: {children: [{Wiat: {}}]}}")))
+    assert list(v.iter_errors(yaml.safe_load("root: {Wait: {secs: 1}}")))
+    assert not list(v.iter_errors(yaml.safe_load("root: {Wait: {seconds: '${t}'}}")))
