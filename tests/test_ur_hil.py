@@ -8,7 +8,7 @@ import pytest
 
 from cell.clock import WallClock
 from drivers.registry import CellResources, create_device
-from drivers.types import JobState
+from drivers.types import JobState, JointTrajectory
 
 cellconfig = pytest.importorskip("cell.cellconfig")
 
@@ -58,3 +58,13 @@ def test_small_moves_through_the_register_protocol(hil):
     job = run(hil.move_linear(p, 0.1, 0.5), limit=40)
     assert job.state is JobState.SUCCEEDED, job.error
     assert hil.state().tcp_pose.distance_to(p) < 2e-3
+
+
+def test_streamed_trajectory_through_the_servo_fallback(hil):
+    # SimArm has no servo_joints: each servoJ set-point becomes a short move_joints on it
+    q0 = np.array(hil.state().joint_positions)
+    traj = JointTrajectory(np.array([0.0, 0.5, 1.0]), np.vstack([q0, q0 + 0.02, q0 + 0.04]))
+    job = run(hil.execute_trajectory(traj), limit=40)
+    assert job.state is JobState.SUCCEEDED, job.error
+    assert job.sent > 10
+    assert np.allclose(hil.state().joint_positions, q0 + 0.04, atol=3e-3)
