@@ -304,3 +304,40 @@ def test_error_inside_included_file_points_there(tmp_path):
     joined = "\n".join(probs)
     assert re.search(r"inner.yaml:4:25: error: Wait.seconds should be float, got string 'x' \[sequence/inner/Wait\]", joined)
     assert re.search(r"broken.yaml:1:\d+: error: YAML syntax error", joined)
+
+
+def _fuzz_strategy():
+    from hypothesis import strategies as st
+    keys = st.sampled_from(["root", "params", "blackboard", "sequence", "selector", "parallel", "retry",
+                            "timeout", "guard", "include", "children", "child", "name", "Wait", "Log",
+                            "Counter", "seconds", "ports", "devices", "attempts", "success", "key",
+                            "op", "value", "type", "default", "memory", "file", "${x}", "count",
+                            "devices", "driver", "options", "tick_hz", "clock", "world", "stations",
+                            "position", "safety"])
+    scalars = st.one_of(st.none(), st.booleans(), st.integers(-5, 5), st.floats(-10, 10, allow_nan=False),
+                        st.sampled_from(["${x}", "${nope}", "a", "all", "one", "==", "sub.yaml", "/k"]))
+    return st.recursive(scalars, lambda inner: st.one_of(st.lists(inner, max_size=4),
+                                                         st.dictionaries(keys, inner, max_size=4)),
+                        max_leaves=25)
+
+
+def test_fuzz_loader_never_raises(tmp_path):
+    """Whatever YAML an engineer writes, the loader reports problems instead of raising."""
+    import yaml
+    from hypothesis import HealthCheck, given, settings
+
+    fk.tree_file(tmp_path, "params: {x: {type: int, default: 1}}\nroot: {Succeed: {}}\n", "sub.yaml")
+    path = tmp_path / "fuzz.yaml"
+
+    @settings(max_examples=80, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(_fuzz_strategy())
+    def check(doc):
+        path.write_text(yaml.safe_dump({"params": {"x": 2}, "root": doc} if not isinstance(doc, dict) else doc))
+        spec = load_tree(path, {"x": "3"})
+        for p in spec.problems:
+            assert p.src.file and isinstance(p.message, str)
+        _, probs = check_cell_config(path, check_adapters=False)  # the same text as a cell config
+        for p in probs:
+            assert isinstance(p.message, str)
+
+    check()
