@@ -68,7 +68,8 @@ class RerunRecorder:
 
     def log_text(self, path: str, text: str, level: str = "info") -> None:
         self._time()
-        self.rec.log(path, self.rr.TextLog(str(text), level=level.upper()))
+        lvl = {"warning": "WARN", "warn": "WARN", "critical": "CRITICAL"}.get(level.lower(), level.upper())
+        self.rec.log(path, self.rr.TextLog(str(text), level=lvl))
 
     def log_event(self, kind: str, data: dict) -> None:
         """A journal event as text on events/<kind> (at its own clock time)."""
