@@ -395,6 +395,12 @@ class AtiCanSensor(_StreamingFT):
             while len(got) < replies:
                 left = deadline - time.monotonic()
                 if left <= 0:
+                    # CAN replies carry no request id: a late reply to this request could be
+                    # taken for the next one's. Wait until the board has been quiet for one
+                    # timeout (bounded), discarding what still comes, before anyone asks again.
+                    quiet_until = time.monotonic() + 4 * timeout
+                    while time.monotonic() < quiet_until and self.bus.recv(timeout) is not None:
+                        pass
                     raise DeviceTimeout(f"opcode {opcode}: {len(got)}/{replies} reply frames "
                                         f"within {timeout * 1e3:.0f} ms", self.name)
                 msg = self.bus.recv(left)

@@ -20,6 +20,7 @@ from sim_drivers.emulators.ati_ft_emulator import (AtiCanEmulator, NetFTEmulator
                                                    SimpleFTBackend)
 
 LOAD = (1.5, -2.0, -12.0, 0.12, -0.25, 0.03)
+STALE = 0.25  # s
 _chan = itertools.count()
 
 
@@ -50,8 +51,11 @@ def _eventually(fn, timeout=1.0):
 def netft():
     backend = SimpleFTBackend(load=LOAD)
     emu = NetFTEmulator(backend, rate_hz=1000.0).start()
+    # stale_after_s well above the 1 ms period: a starved thread on a loaded CI machine must not
+    # read as a silent sensor; the fault tests wait longer than this
     s = NetFTSensor("ft", NetFTOptions(host="127.0.0.1", port=emu.port,
-                                       calinfo_port=emu.calinfo_port, counts_source="tcp"))
+                                       calinfo_port=emu.calinfo_port, counts_source="tcp",
+                                       stale_after_s=STALE, restart_after_s=1.0))
     s.connect()
     yield emu, s, backend
     s.close()
@@ -121,8 +125,8 @@ def test_netft_faults_typed_then_stream_recovers(netft, fault, error):
     elif fault == "drop":
         f.drop()
     else:
-        f.delay_s = 0.3
-    time.sleep(0.12)
+        f.delay_s = 2 * STALE
+    time.sleep(STALE + 0.15)
     with pytest.raises(error):
         s.wrench()
     f.clear()
@@ -245,8 +249,9 @@ def test_netft_hostile_calinfo(reply, error):
 def atican():
     ch = f"ati-test-{next(_chan)}"
     backend = SimpleFTBackend(load=LOAD)
-    emu = AtiCanEmulator(backend, channel=ch).start()
-    s = AtiCanSensor("ftcan", AtiCanOptions(interface="virtual", channel=ch, rate_hz=500))
+    emu = AtiCanEmulator(backend, channel=ch, drop_s=1.0).start()
+    s = AtiCanSensor("ftcan", AtiCanOptions(interface="virtual", channel=ch, rate_hz=500,
+                                            stale_after_s=STALE, reply_timeout_s=0.05))
     s.connect()
     yield emu, s, backend
     s.close()
@@ -297,8 +302,8 @@ def test_can_faults_typed_then_recovers(atican, fault, error):
     elif fault == "drop":
         f.drop()
     else:
-        f.delay_s = 0.08
-    time.sleep(0.15)
+        f.delay_s = 0.08  # longer than the reply timeout (50 ms): every READ_SG times out
+    time.sleep(STALE + 0.15)
     with pytest.raises(error):
         s.wrench()
     f.clear()
@@ -395,7 +400,7 @@ def test_hil_netft_over_the_pybullet_wrist_sensor():
            "safety": {"max_tcp_speed": 1.0, "max_contact_force": 150.0}}
     res = CellResources(WallClock(), cfg, 4)
     try:
-        side = sim_side_resources(res, rate_hz=100.0)
+        side = sim_side_resources(res, rate_hz=50.0)
         lock = realtime_driver(res).lock
         with lock:
             create_device("arm", "sim.arm", {}, side).connect()

@@ -92,7 +92,8 @@ def test_capture_through_emulator_gives_height_map_of_the_press(rig):
     emu, dev = rig
     press = ph.render_presses(1, seed=7)[0]
     emu.set_height_map(press.height)
-    time.sleep(0.1)
+    # a frame already being rendered when the press started shows no contact: skip it
+    assert _run(dev.capture()) is JobState.SUCCEEDED
     job = dev.capture()
     assert _run(job) is JobState.SUCCEEDED
     f = job.result
