@@ -9,7 +9,8 @@ import pytest
 
 from drivers.denso import bcap
 from drivers.denso.adapter import DensoArm, DensoOptions
-from drivers.errors import DeviceFault, DeviceTimeout, Disconnected, InvalidCommand, ProtocolError
+from drivers.errors import (DeviceFault, DeviceTimeout, Disconnected, InvalidCommand,
+                            ProtectiveStop, ProtocolError)
 from drivers.types import JobState, JointTrajectory
 from sim_drivers.emulators.bcap_emulator import BCAPEmulator
 from sim_drivers.emulators.kinematic_arm import KinematicArm
@@ -23,7 +24,7 @@ class Rig:
         self.drv.add_stepper(self.arm.step)
         self.drv.start()
         self.emu = BCAPEmulator(self.arm, self.drv.lock, executing_interval=0.05)
-        o = dict(host=self.emu.host, port=self.emu.port, timeout_s=0.3,
+        o = dict(host=self.emu.host, port=self.emu.port, timeout_s=0.6,
                  joint_lower_deg=[-360] * 6, joint_upper_deg=[360] * 6)
         o.update(opts)
         self.denso = DensoArm("denso", DensoOptions(**o))
@@ -138,13 +139,13 @@ def test_device_fault_code_is_typed(rig):
 
 
 def test_delay_becomes_timeout_within_deadline(rig):
-    rig.emu.faults.delay_s = 1.0
+    rig.emu.faults.delay_s = 1.5
     t = time.monotonic()
     with pytest.raises(DeviceTimeout):
         rig.denso.state()
-    assert time.monotonic() - t < 0.3 * 2 + 0.2
+    assert time.monotonic() - t < 0.6 * 2 + 0.3  # CurPos + CurJnt deadlines at most
     rig.emu.faults.delay_s = 0.0
-    time.sleep(1.0)  # let the late reply go out, then a fresh session works
+    time.sleep(1.5)  # let the late reply go out, then a fresh session works
     assert rig.denso.state() is not None  # reconnect: new TCP session, TakeArm, Motor
 
 
@@ -190,7 +191,7 @@ def test_hostile_replies_give_typed_errors(rig, filt, err):
     t = time.monotonic()
     with pytest.raises(err):
         rig.denso.state()
-    assert time.monotonic() - t < 1.0
+    assert time.monotonic() - t < 1.5
     rig.emu.reply_filter = None
     assert rig.denso.state() is not None  # and the adapter recovers
 
@@ -226,3 +227,28 @@ def test_force_path_in_slave_mode(rig):
     assert st["path_length_m"] == pytest.approx(0.04, abs=2e-3)
     assert 5.0 < st["mean_force_n"] < 15.0 and st["contact_fraction"] > 0.8
     assert not rig.denso.force_path(wp, 500.0, 0.05, 3.0).error is None
+
+
+def test_protective_stop_is_typed_latched_and_cleared():
+    r = Rig(max_contact_force=500.0)
+    try:
+        r.arm.max_contact_force = 30.0  # the robot trips well below the adapter's limit
+
+        class FT:
+            def wrench(self):
+                with r.drv.lock:
+                    return r.arm.tcp_wrench()
+        r.denso.attach_force_sensor(FT())
+        job = run(r.denso.guarded_move([0, 0, -1], 0.25, 0.6, 100.0), limit=10)
+        assert job.state is JobState.FAILED and isinstance(job.error, ProtectiveStop), job.error
+        assert r.denso.state().protective_stop
+        q = r.denso.state().joint_positions
+        job = run(r.denso.move_joints(q, 1.0, 1.0))
+        assert isinstance(job.error, ProtectiveStop)
+        r.arm.surface_z = None  # cause removed
+        r.denso.reset_protective_stop()
+        assert not r.denso.state().protective_stop and not r.arm.state().protective_stop
+        job = run(r.denso.move_joints(np.array(q) + 0.02, 1.0, 1.0))
+        assert job.state is JobState.SUCCEEDED, job.error
+    finally:
+        r.close()

@@ -70,6 +70,10 @@ class DensoOptions(DeviceOptions):
     reconnect: bool = True
     max_contact_force: float = 150.0
     force_sensor: str | None = None   # F/T device name (resources.get("devices")[name])
+    # HRESULTs meaning "stopped for safety" (collision detection / protective stop). The RC8's own
+    # codes were not available to us; the default is the emulator's. UNVERIFIED, configurable.
+    protective_stop_codes: list[str] = ["0x83500007"]
+    clear_error_cmd: str = "ClearError"   # Controller_Execute command (UNVERIFIED name)
     force_kp: float = 0.004           # m/s per N, Z admittance of force_path
     force_max_speed: float = 0.05     # m/s along Z
     force_contact_fraction: float = 0.2
@@ -97,7 +101,9 @@ class DensoArm(Arm):
         self._streaming = threading.Event()
         self._force: ForceTorque | None = None
         self._last_q = np.zeros(6)
+        self._last_pos = np.zeros(3)
         self._last_stamp = 0.0
+        self._pstop = False  # latched when the controller answers with a protective-stop code
 
     # --- lifecycle -------------------------------------------------------------------------
     def _handle(self, h):
@@ -139,7 +145,17 @@ class DensoArm(Arm):
 
     def _exec(self, command: str, param=None, timeout: float | None = None):
         with self._io:
-            return self._ensure().robot_execute(self._h_robot, command, param, timeout)
+            try:
+                return self._ensure().robot_execute(self._h_robot, command, param, timeout)
+            except DeviceFault as e:
+                raise self._typed(e) from None
+
+    def _typed(self, e: DeviceFault) -> DriverError:
+        """A controller error whose code says "protective stop" becomes ProtectiveStop."""
+        if str(e.code).upper() in {c.upper() for c in self.opt.protective_stop_codes}:
+            self._pstop = True
+            return ProtectiveStop(e.message, device=self.name, code=e.code)
+        return e
 
     def close(self) -> None:
         self._streaming.clear()
@@ -168,11 +184,17 @@ class DensoArm(Arm):
                                      device=self.name)
         now = time.monotonic()
         q = deg_to_joints(j)
-        dt = now - self._last_stamp
-        qd = (q - self._last_q) / dt if 0 < dt < 1.0 else np.zeros(6)
-        self._last_q, self._last_stamp = q, now
         pose = self.base @ p_to_pose(p, self.opt.euler)
-        return ArmState(pose, tuple(q), tuple(qd), 0.0, False, now)
+        pos = np.asarray(pose.position)
+        dt = now - self._last_stamp
+        # speeds by differencing successive reads (b-CAP has no velocity read-out we verified)
+        if 0 < dt < 1.0:
+            qd = (q - self._last_q) / dt
+            v = float(np.linalg.norm(pos - self._last_pos)) / dt
+        else:
+            qd, v = np.zeros(6), 0.0
+        self._last_q, self._last_pos, self._last_stamp = q, pos, now
+        return ArmState(pose, tuple(q), tuple(qd), v, self._pstop, now)
 
     def forward_kinematics(self, q: Sequence[float]) -> Pose:
         p = self._exec(self.opt.j2p_cmd, joints_to_deg(q))
@@ -205,7 +227,10 @@ class DensoArm(Arm):
             self._exec("ExtSpeed", [percent, self.opt.accel_percent, self.opt.accel_percent])
             if self.opt.move_next:
                 with self._io:
-                    self._ensure().robot_move(self._h_robot, comp, pose_str, "NEXT")
+                    try:
+                        self._ensure().robot_move(self._h_robot, comp, pose_str, "NEXT")
+                    except DeviceFault as e:
+                        raise self._typed(e) from None
             else:
                 job.start_blocking(comp, pose_str)
         except DriverError as e:
@@ -375,7 +400,13 @@ class DensoArm(Arm):
             c.robot_halt(self._h_robot, "")
 
     def reset_protective_stop(self) -> None:
-        """Re-take the arm and switch the motor on again (after a controller error)."""
+        """Clear the controller error (Controller_Execute `clear_error_cmd`), then take the arm
+        and switch the motor on again."""
+        with self._io:
+            self._ensure().call(bcap.ID_CONTROLLER_EXECUTE,
+                                [self._h_ctrl, self.opt.clear_error_cmd, None],
+                                f"Controller_Execute {self.opt.clear_error_cmd}")
+        self._pstop = False
         self._exec("TakeArm", list(self.opt.take_arm))
         self._exec("Motor", [1, 0])
 
@@ -398,6 +429,8 @@ class _DensoMoveJob(Job):
                 with self.arm._io:
                     self.arm._ensure().robot_move(self.arm._h_robot, comp, pose_str, "")
                 self.succeed(self.arm.state())
+            except DeviceFault as e:
+                self.fail(self.arm._typed(e))
             except DriverError as e:
                 self.fail(e)
 
@@ -458,16 +491,22 @@ class _SlaveStreamJob(Job):
                 nxt = time.monotonic()
                 for values, _ in self.setpoints:
                     if self._cancel.is_set():
-                        return
+                        break
                     a._exec("slvMove", list(values))
                     self.cycles += 1
                     nxt += a.opt.slave_cycle_s  # mode 2 paces itself; this covers modes 0/1
                     delay = nxt - time.monotonic()
                     if delay > 0:
                         time.sleep(delay)
-            finally:
-                a._exec("slvChangeMode", 0)
-            self.succeed(self.finish() if self.finish else a.state())
+            except DriverError as e:
+                try:
+                    a._exec("slvChangeMode", 0)
+                except DriverError:
+                    pass  # the first error is the one to report
+                raise e
+            a._exec("slvChangeMode", 0)
+            if not self._cancel.is_set():
+                self.succeed(self.finish() if self.finish else a.state())
         except DriverError as e:
             self.fail(e)
 

@@ -7,7 +7,8 @@ MotionComplete, P2J, J2P, slvChangeMode, slvMove, slvSendFormat, slvRecvFormat. 
 (PTP) and 2 (linear) with the pose as string or list; option "NEXT" returns at once, otherwise the
 reply is S_EXECUTING every `executing_interval` s until the motion ends. Robot_Halt stops.
 
-Error HRESULTs for arm-state violations (not taken, motor off, unreachable, protective stop) are
+Controller_Execute "ClearError" resets a protective stop. Error HRESULTs for arm-state violations
+(not taken, motor off, unreachable, motion failed, slave mode, taken elsewhere, protective stop) are
 this emulator's own choice in the 0x835000xx range, since we could not read the RC8 error list;
 adapters treat any negative HRESULT as a typed error carrying the code, so this is harmless.
 
@@ -28,7 +29,7 @@ import numpy as np
 
 from drivers.denso import bcap
 from drivers.denso.poses import deg_to_joints, joints_to_deg, p_to_pose, parse_pose, pose_to_p
-from drivers.errors import DriverError, ProtocolError
+from drivers.errors import DriverError, ProtectiveStop, ProtocolError
 from drivers.interfaces import Arm
 from drivers.types import JobState, Pose
 
@@ -46,6 +47,7 @@ E_UNREACHABLE = _u32_to_i32(0x83500003)
 E_MOTION_FAILED = _u32_to_i32(0x83500004)
 E_SLAVE_MODE = _u32_to_i32(0x83500005)
 E_TAKEN_ELSEWHERE = _u32_to_i32(0x83500006)
+E_PROTECTIVE_STOP = _u32_to_i32(0x83500007)
 
 H_CONTROLLER, H_ROBOT = 1, 2
 
@@ -143,6 +145,13 @@ class BCAPEmulator:
             return [H_CONTROLLER]
         if fid == bcap.ID_CONTROLLER_DISCONNECT:
             return []
+        if fid == bcap.ID_CONTROLLER_EXECUTE:
+            self._handle_arg(args, H_CONTROLLER)
+            if len(args) >= 2 and isinstance(args[1], str) and args[1].lower() == "clearerror":
+                with self.lock:
+                    self.arm.reset_protective_stop()
+                return [None]
+            raise _Failure(bcap.E_NOTIMPL)
         if fid == bcap.ID_CONTROLLER_GETROBOT:
             self._handle_arg(args, H_CONTROLLER)
             return [H_ROBOT]
@@ -175,6 +184,10 @@ class BCAPEmulator:
             raise _Failure(E_NOT_TAKEN if self.taken_by is None else E_TAKEN_ELSEWHERE)
         if motor and not self.motor_on:
             raise _Failure(E_MOTOR_OFF)
+        if motor:
+            with self.lock:
+                if self.arm.state().protective_stop:
+                    raise _Failure(E_PROTECTIVE_STOP)
 
     def _current_p(self) -> list[float]:
         with self.lock:
@@ -229,7 +242,8 @@ class BCAPEmulator:
                 return 0
             if st is JobState.FAILED:
                 self._job = None
-                raise _Failure(E_MOTION_FAILED)
+                raise _Failure(E_PROTECTIVE_STOP if isinstance(job.error, ProtectiveStop)
+                               else E_MOTION_FAILED)
             return 1
         if c == "p2j":
             try:
@@ -252,8 +266,8 @@ class BCAPEmulator:
         if c in ("slvsendformat", "slvrecvformat"):
             return None
         if c == "slvchangemode":
-            self._require_arm(cid)
             mode = int(param[0] if isinstance(param, list) else (param or 0))
+            self._require_arm(cid, motor=mode != 0)  # leaving slave mode is always allowed
             if mode != 0 and ((mode & 0xF) not in (1, 2) or (mode >> 8) not in (0, 1, 2)):
                 raise _Failure(bcap.E_INVALIDARG)
             self.slave_mode = mode
@@ -287,6 +301,8 @@ class BCAPEmulator:
                     servo(q)
                 else:  # any Arm: a short joint move towards the set-point
                     self._job = self.arm.move_joints(q, self.max_joint_speed, 10.0)
+            except ProtectiveStop:
+                raise _Failure(E_PROTECTIVE_STOP) from None
             except DriverError:
                 raise _Failure(E_MOTION_FAILED) from None
         if (self.slave_mode >> 8) == 2:  # mode 2: synchronous with wait, paced by the cycle
@@ -340,7 +356,9 @@ class BCAPEmulator:
                 self._send(conn, req.serial, bcap.S_OK, [])
                 return
             if st is not JobState.RUNNING:
-                self._send(conn, req.serial, E_MOTION_FAILED, [])
+                code = E_PROTECTIVE_STOP if isinstance(job.error, ProtectiveStop) \
+                    else E_MOTION_FAILED
+                self._send(conn, req.serial, code, [])
                 return
             time.sleep(self.executing_interval)
             if job.state is JobState.RUNNING:
