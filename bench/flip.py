@@ -54,11 +54,17 @@ def flip_trial(seed: int, prm: st.FlipperParams | None = None, part: str = "inso
         dx, dy, dyaw, droll, dpitch = ((rng.uniform(-0.02, 0.02), rng.uniform(-0.012, 0.012),
                                         math.radians(rng.uniform(-8, 8)), math.radians(rng.uniform(-4, 4)),
                                         math.radians(rng.uniform(-4, 4))) if perturb else (0, 0, 0, 0, 0))
-        # part's long axis along the chute, released parallel to the chute surface, centred on
-        # the chute: its heel end at the drop point
-        c = np.asarray(drop.position) + [model.dims[0] / 2 * math.cos(au) * 0.0 + dx, dy, 0.0]
-        pose = Pose.from_xyz_rpy(c[0] - model.dims[0] / 2 * math.cos(au) * 0, c[1], c[2],
-                                 droll, au + dpitch, dyaw)
+        # the part's long axis along the chute, centred at the drop point, top side up. A suction
+        # cup releases it anywhere between level (tool straight down) and parallel to the chute,
+        # toe or heel first (perception does not tell them apart reliably).
+        pitch = rng.uniform(0.0, au) if perturb else au
+        yaw = (math.pi if (perturb and rng.random() < 0.5) else 0.0) + dyaw
+        c = np.asarray(drop.position) + [dx, dy, 0.0]
+        # station yaw is 0 here; pitch about the chute's cross axis tilts the part down-slope
+        rot = Pose.from_xyz_rpy(0, 0, 0, droll, pitch + dpitch, 0).as_matrix() @ \
+            Pose.from_xyz_rpy(0, 0, 0, 0, 0, yaw).as_matrix()
+        rot[:3, 3] = c
+        pose = Pose.from_matrix(rot)
         if perturb and mass_kg is not None:
             # after brushing side one a caked insole weighs between its clean and caked mass
             mass_kg = float(mass_kg * rng.uniform(0.7, 1.05))
@@ -81,10 +87,16 @@ def flip_trial(seed: int, prm: st.FlipperParams | None = None, part: str = "inso
         in_tray = info.regions["area"].contains(pos, margin=0.01)
         flipped = bool(zaxis[2] < -0.8)
         return {"seed": seed, "success": bool(in_tray and flipped), "in_tray": bool(in_tray),
+                "release_pitch_deg": math.degrees(pitch), "heel_first": bool(abs(yaw) > math.pi / 2),
+                "mass_kg": mass_kg,
                 "flipped": flipped, "z_axis_z": float(zaxis[2]), "rest_time_s": rest_t,
                 "final_position": [float(v) for v in pos]}
     finally:
         p.disconnect(cid)
+
+
+def _rate(rs: list[dict]) -> float | None:
+    return sum(r["success"] for r in rs) / len(rs) if rs else None
 
 
 def run(trials: int, seed: int, prm: st.FlipperParams | None = None) -> dict:
@@ -103,6 +115,9 @@ def run(trials: int, seed: int, prm: st.FlipperParams | None = None) -> dict:
         "flip_time_to_rest_mean_s": float(np.mean(rest)) if rest else None,
         "flip_params": {k: getattr(prm, k) for k in prm.__dataclass_fields__},
         "flip_wall_s": wall,
+        "flip_success_rate_toe_first": _rate([r for r in res if not r["heel_first"]]),
+        "flip_success_rate_heel_first": _rate([r for r in res if r["heel_first"]]),
+        "flip_success_rate_release_level_half": _rate([r for r in res if r["release_pitch_deg"] < prm.upper_angle_deg / 2]),
         "flip_failures": [r for r in res if not r["success"]][:10],
     }
 
@@ -111,14 +126,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=40)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "simcell.json"))
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "simcell.json"),
+                    help="figures file to merge the flip_* keys into (other keys are kept)")
     a = ap.parse_args(argv)
     figs = run(a.trials, a.seed)
+    figs["flip_command"] = "nice -n 10 .venv/bin/python bench/flip.py " + " ".join(argv or sys.argv[1:])
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     data = json.loads(out.read_text()) if out.exists() else {}
     data.update(figs)
     out.write_text(json.dumps(data, indent=1))
+    # our own copy, so the figure survives whoever rewrites simcell.json
+    (out.parent / "flip.json").write_text(json.dumps(figs, indent=1))
     print(f"flip_success_rate = {figs['flip_success_rate']:.3f} over {a.trials} drops "
           f"(in tray {figs['flip_in_tray_rate']:.2f}, flipped {figs['flip_flipped_rate']:.2f}, "
           f"rest after {figs['flip_time_to_rest_mean_s']} s; wall {figs['flip_wall_s']:.1f} s) -> {out}")

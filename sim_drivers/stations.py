@@ -231,14 +231,15 @@ class FlipperParams:
     width: float = 0.13                 # chute inside width (insole ~92 mm)
     upper_length: float = 0.30
     upper_angle_deg: float = 30.0       # slope of the upper chute
-    lip_height: float = 0.26            # height of the upper chute's lip above the tray
+    lip_height: float = 0.32            # height of the upper chute's lip above the tray
     mouth_gap: float = 0.11             # horizontal distance lip -> back wall of the lower level
-    wall_height: float = 0.26           # back wall height above the tray
-    lower_angle_deg: float = 20.0       # slope of the lower chute (descends towards -x)
+    wall_height: float = 0.40           # back wall height above the tray
+    lower_angle_deg: float = 28.0       # slope of the lower chute (descends towards -x)
     lower_length: float = 0.28
     tray_length: float = 0.30           # flat pick-up area at the exit
     side_height: float = 0.06
     friction: float = 0.25              # smooth sheet metal / PTFE on PA12
+    tray_friction: float = 1.0          # rubber mat in the pick-up tray (x part 0.5 in bullet)
     thickness: float = 0.006
 
 
@@ -272,11 +273,16 @@ def flipping_station(client: int, pose: Pose, prm: FlipperParams = FlipperParams
     low_top = np.array([wall_x, tray_z + prm.lower_length * math.sin(al)])
     low_end = low_top - prm.lower_length * np.array([math.cos(al), math.sin(al)])
     plate((low_top + low_end) / 2, prm.lower_length, -al, prm.side_height)
-    # tray: flat, continues from the lower chute's end towards -x, with a stop at the end
+    # tray: flat, continues from the lower chute's end towards -x, with a stop at the end. It is
+    # lined with a rubber mat (its own body, high friction): on bare sheet metal the flipped part
+    # arrived fast, struck the end stop and flipped back over (seen in bench/flip.py traces)
+    chute_boxes = boxes
+    boxes = []
     tray_c = np.array([low_end[0] - prm.tray_length / 2, tray_z])
     plate(tray_c, prm.tray_length, 0.0, prm.side_height)
     stop_x = low_end[0] - prm.tray_length
     boxes.append(Box((t / 2, hw + t, 0.03), (stop_x - t / 2, 0.0, tray_z + 0.03)))
+    tray_boxes, boxes = boxes, chute_boxes
     # back wall (the mouth of the lower level) and side walls of the drop zone
     boxes.append(Box((t / 2, hw + t, prm.wall_height / 2), (wall_x + t / 2, 0.0, tray_z + prm.wall_height / 2)))
     x0 = min(lip[0], low_end[0]) - 0.02
@@ -285,13 +291,15 @@ def flipping_station(client: int, pose: Pose, prm: FlipperParams = FlipperParams
                          ((wall_x + x0) / 2, sy * (hw + t / 2), tray_z + prm.wall_height / 2)))
     # support pillars (visual and collision, under the upper chute), and a base plate
     body = compound_boxes(client, pose, boxes, rgba=STEEL, friction=prm.friction)
+    tray = compound_boxes(client, pose, tray_boxes, rgba=DARK, friction=prm.tray_friction,
+                          restitution=0.0)
     entrance = np.array([top[0] + 0.06 * math.cos(au), 0.0, top[1] - 0.06 * math.sin(au) + 0.06])
     drop_pose = Pose(tuple(_world(pose, entrance)), pose.quaternion)
     tray_lo = (stop_x, -hw, tray_z)
     tray_hi = (low_end[0], hw, tray_z + 0.05)
     entry_lo = (top[0], -hw, lip[1])
     entry_hi = (lip[0], hw, top[1] + 0.1)
-    return StationInfo(name, "flipper", pose, [body],
+    return StationInfo(name, "flipper", pose, [body, tray],
                        regions={"area": _region(pose, tray_lo, tray_hi),
                                 "entrance": _region(pose, entry_lo, entry_hi)},
                        poses={"drop": drop_pose,

@@ -121,3 +121,26 @@ def test_injected_disconnect_fails_capture(world):
     world.faults["camera.disconnected"] = True
     job = cam.capture()
     assert job.poll() is JobState.FAILED and "does not answer" in str(job.error)
+
+
+def test_camera_is_created_from_the_cell_config_like_any_adapter():
+    """`sim.camera` through the registry, on the shared world of the cell's resources."""
+    from cell.clock import SimClock
+    from drivers.registry import CellResources, create_device
+
+    cfg = {"seed": 4, "world": {"physics_hz": 250, "scene": {"parts": {"insole": 2}}}}
+    res = CellResources(SimClock(), cfg, seed=4)
+    try:
+        cam = create_device("camera", "sim.camera", {"exposure_s": 0.02}, res)
+        assert cam.intrinsics.width == 640
+        job = cam.capture()
+        for _ in range(40):
+            res.clock.wait_tick(0.02)
+        assert job.poll() is JobState.SUCCEEDED
+        gt = cam.ground_truth(job.result)
+        seen = {gt["part_ids"][b] for b in np.unique(gt["body_mask"]) if b in gt["part_ids"]}
+        assert seen == {"insole_0", "insole_1"}       # the default pose sees the origin bin
+        with pytest.raises(Exception, match="exposur"):
+            create_device("camera", "sim.camera", {"exposur_s": 0.02}, res)
+    finally:
+        res.close()
