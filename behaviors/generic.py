@@ -8,7 +8,7 @@ from __future__ import annotations
 from typing import Any, Literal, Optional
 
 from cell.behavior import BehaviorParams, CellBehaviour, Port, Status, behavior, param
-from cell.nodes import _MISSING, guard_holds
+from cell.nodes import _MISSING, describe_condition, guard_holds
 
 OPS = Literal["==", "!=", "<", "<=", ">", ">=", "in", "not_in", "exists", "missing", "true", "false"]
 
@@ -94,7 +94,8 @@ class CheckBlackboard(_KeyReader):
     def on_tick(self) -> Status:
         if self.holds():
             return Status.SUCCESS
-        return self.fail(f"{self.key} {self.params.op} {self.params.value!r} is false")
+        return self.fail(f"condition ({describe_condition(self.key, self.params.op, self.params.value)}) "
+                         "does not hold")
 
 
 @behavior("WaitForBlackboard")
@@ -111,7 +112,8 @@ class WaitForBlackboard(_KeyReader):
         if self.holds():
             return Status.SUCCESS
         if self.params.timeout_s is not None and self.now - self.t0 >= self.params.timeout_s - 1e-9:
-            return self.fail(f"timed out waiting for {self.key} {self.params.op} {self.params.value!r}")
+            return self.fail(f"timed out waiting for "
+                             f"({describe_condition(self.key, self.params.op, self.params.value)})")
         return Status.RUNNING
 
 

@@ -121,6 +121,18 @@ _OPS = {"==": operator.eq, "!=": operator.ne, "<": operator.lt, "<=": operator.l
         ">": operator.gt, ">=": operator.ge}
 
 
+UNARY_OPS = ("exists", "missing", "true", "false")
+
+
+def describe_condition(key: str, op: str, ref: Any) -> str:
+    """'/vac == True', '/part exists', '/flag is true' -- for messages."""
+    if op in ("exists", "missing"):
+        return f"{key} {op}"
+    if op in ("true", "false"):
+        return f"{key} is {op}"
+    return f"{key} {op} {ref!r}"
+
+
 def guard_holds(value: Any, op: str, ref: Any) -> bool:
     """Evaluate a data-only condition: blackboard `value` <op> `ref`."""
     if op == "exists":
@@ -162,7 +174,7 @@ class Guard(_Reflecting):
     def tick(self) -> Iterator[Behaviour]:
         entering = self.status != RUNNING
         if (entering or self.every_tick) and not self.holds():
-            self.feedback_message = f"guard {self.key} {self.op} {self.ref!r} is false"
+            self.feedback_message = f"guard ({describe_condition(self.key, self.op, self.ref)}) does not hold"
             if not entering and self.context is not None:
                 self.context.emit("guard_halt", node=getattr(self, "cell_path", self.name), reason=self.feedback_message)
             self.stop(FAILURE)  # halts a RUNNING child exactly once

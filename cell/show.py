@@ -37,7 +37,8 @@ def label(n: NodeSpec) -> str:
         elif n.type == "repeat":
             extra = " until failure" if f.until_failure else f" x{f.count}"
         elif n.type == "guard":
-            extra = f" [{f.key} {f.op} {f.value!r}, {f.check}]"
+            from .nodes import describe_condition
+            extra = f" [{describe_condition(f.key, f.op, f.value)}, {f.check}]"
         elif n.type == "run_once":
             extra = f" then {f.then}"
     sym = SYMBOL.get(n.type, "")
