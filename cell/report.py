@@ -130,6 +130,13 @@ def format_report(rep: dict, all_nodes: bool = False) -> str:
     if d["n"]:
         lines.append(f"  cycle time (s): mean {_fmt(d['mean'])}  sd {_fmt(d['sd'])}  min {_fmt(d['min'])}"
                      f"  max {_fmt(d['max'])}")
+    items = c["items"]
+    shown = items if len(items) <= 12 else items[:6] + items[-6:]
+    for i, cy in enumerate(shown):
+        if len(items) > 12 and i == 6:
+            lines.append(f"    ... {len(items) - 12} more cycles")
+        lines.append(f"    cycle {cy['idx']:>4}: {cy['outcome']:<7} {cy['duration_s']:8.3f} s  "
+                     f"(t {cy['start_sim']:.2f} -> {cy['end_sim']:.2f})")
     lines.append("nodes (clock seconds per activation):")
     w = max([len(p) for p in rep["nodes"]] + [4])
     lines.append(f"  {'node':<{w}}  {'type':<16} {'n':>5} {'mean':>8} {'sd':>8} {'min':>8} {'max':>8}  outcomes")
