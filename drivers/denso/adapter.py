@@ -28,9 +28,10 @@ from __future__ import annotations
 import math
 import threading
 import time
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
+from pydantic import Field
 
 from drivers.errors import (DeviceFault, DeviceTimeout, Disconnected, DriverError,
                             InvalidCommand, ProtectiveStop, SafetyLimit)
@@ -45,18 +46,18 @@ from .poses import deg_to_joints, format_pose, joints_to_deg, p_to_pose, pose_to
 class DensoOptions(DeviceOptions):
     host: str = "192.168.0.1"
     port: int = bcap.DEFAULT_PORT
-    timeout_s: float = 1.0            # per reply
+    timeout_s: float = Field(1.0, gt=0)  # per reply
     exec_timeout_s: float = 120.0     # whole call incl. S_EXECUTING (blocking moves)
     provider: str = "CaoProv.DENSO.VRC"   # "CaoProv.DENSO.VRC9" on an RC9
     machine: str = "localhost"
     robot_name: str = "Arm"
     take_arm: list[int] = [0, 0]      # samples send [0, 0]; the ROS driver [arm_group, 1]
-    handle_vt: str = "I4"             # "UI4" as the ROS driver does (unverified which is needed)
+    handle_vt: Literal["I4", "UI4"] = "I4"             # "UI4" as the ROS driver does (unverified which is needed)
     euler: str = "xyz"
-    base_position: list[float] = [0.0, 0.0, 0.0]   # robot base in the world (m)
-    base_rpy_deg: list[float] = [0.0, 0.0, 0.0]
-    max_joint_speed: float = 3.0      # rad/s at ExtSpeed 100 % (VS060 datasheet not checked)
-    max_linear_speed: float = 1.0     # m/s at ExtSpeed 100 %
+    base_position: list[float] = Field([0.0, 0.0, 0.0], min_length=3, max_length=3)  # m
+    base_rpy_deg: list[float] = Field([0.0, 0.0, 0.0], min_length=3, max_length=3)
+    max_joint_speed: float = Field(3.0, gt=0)  # rad/s at ExtSpeed 100 % (datasheet unchecked)
+    max_linear_speed: float = Field(1.0, gt=0)    # m/s at ExtSpeed 100 %
     accel_percent: float = 50.0
     move_next: bool = True
     motion_complete_cmd: str = "MotionComplete"
@@ -64,9 +65,11 @@ class DensoOptions(DeviceOptions):
     p2j_cmd: str = "P2J"
     j2p_cmd: str = "J2P"
     slave_mode: int = 0x202
-    slave_cycle_s: float = 0.008
-    joint_lower_deg: list[float] = [-170, -120, 19, -270, -120, -360]   # placeholders for VS060,
-    joint_upper_deg: list[float] = [170, 120, 160, 270, 120, 360]        # check the datasheet
+    slave_cycle_s: float = Field(0.008, gt=0)
+    joint_lower_deg: list[float] = Field([-170, -120, 19, -270, -120, -360], min_length=6,
+                                         max_length=6)  # placeholders for VS060,
+    joint_upper_deg: list[float] = Field([170, 120, 160, 270, 120, 360], min_length=6,
+                                         max_length=6)  # check the datasheet
     reconnect: bool = True
     max_contact_force: float = 150.0
     force_sensor: str | None = None   # F/T device name (resources.get("devices")[name])

@@ -25,9 +25,10 @@ from __future__ import annotations
 import math
 import threading
 import time
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Literal, Sequence
 
 import numpy as np
+from pydantic import Field
 
 from drivers.errors import (DeviceFault, DeviceTimeout, Disconnected, DriverError,
                             InvalidCommand, ProtectiveStop, SafetyLimit)
@@ -50,8 +51,8 @@ class UROptions(DeviceOptions):
     dashboard_port: int = 29999
     script_port: int = 30002          # secondary interface; 30001 (primary) also runs scripts
     frequency_hz: float | None = None  # None: 500 on e-Series (major >= 5), 125 on CB3
-    register_offset: int = 0           # 0, or 24 to use the upper register half
-    timeout_s: float = 1.0             # connect / request replies
+    register_offset: Literal[0, 24] = 0  # 0, or 24 to use the upper register half
+    timeout_s: float = Field(1.0, gt=0)  # connect / request replies
     stream_timeout_s: float = 0.2      # no state package for this long -> DeviceTimeout
     ack_timeout_s: float = 0.25        # command not acknowledged -> DeviceTimeout
     program_timeout_s: float = 2.0     # program must report its magic word within this
@@ -61,19 +62,19 @@ class UROptions(DeviceOptions):
     upload_program: bool = True
     stop_timeout_s: float = 2.0
     stop_decel: float = 2.0
-    model: str = "ur5e"
-    dh: list[float] | None = None      # override d1, a2, a3, d4, d5, d6 (m)
-    base_position: list[float] = [0.0, 0.0, 0.0]   # robot base in the world (m)
-    base_rpy_deg: list[float] = [0.0, 0.0, 0.0]
-    tcp_position: list[float] = [0.0, 0.0, 0.0]    # TCP in the flange frame (m)
-    tcp_rpy_deg: list[float] = [0.0, 0.0, 0.0]
-    joint_lower: list[float] = [-2 * math.pi] * 6
-    joint_upper: list[float] = [2 * math.pi] * 6
+    model: Literal["ur3e", "ur5e", "ur10e"] = "ur5e"
+    dh: list[float] | None = Field(None, min_length=6, max_length=6)  # d1 a2 a3 d4 d5 d6 (m)
+    base_position: list[float] = Field([0.0, 0.0, 0.0], min_length=3, max_length=3)  # m
+    base_rpy_deg: list[float] = Field([0.0, 0.0, 0.0], min_length=3, max_length=3)
+    tcp_position: list[float] = Field([0.0, 0.0, 0.0], min_length=3, max_length=3)  # flange
+    tcp_rpy_deg: list[float] = Field([0.0, 0.0, 0.0], min_length=3, max_length=3)
+    joint_lower: list[float] = Field([-2 * math.pi] * 6, min_length=6, max_length=6)
+    joint_upper: list[float] = Field([2 * math.pi] * 6, min_length=6, max_length=6)
     max_joint_speed: float = 3.14
-    workspace_min: list[float] | None = None        # safety box (world, m)
-    workspace_max: list[float] | None = None
-    max_tcp_speed: float = 1.0
-    max_contact_force: float = 150.0
+    workspace_min: list[float] | None = Field(None, min_length=3, max_length=3)  # world, m
+    workspace_max: list[float] | None = Field(None, min_length=3, max_length=3)
+    max_tcp_speed: float = Field(1.0, gt=0)
+    max_contact_force: float = Field(150.0, gt=0)
     settle_tolerance: float = 2e-3     # rad, end of a streamed trajectory
 
 

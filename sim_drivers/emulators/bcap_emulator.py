@@ -20,12 +20,10 @@ from __future__ import annotations
 
 import socket
 import struct
-import threading
 import time
 from contextlib import nullcontext
 from typing import Any, Callable
 
-import numpy as np
 
 from drivers.denso import bcap
 from drivers.denso.poses import deg_to_joints, joints_to_deg, p_to_pose, parse_pose, pose_to_p
