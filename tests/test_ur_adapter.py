@@ -18,12 +18,12 @@ SURFACE_Z = 0.10
 
 
 class Rig:
-    def __init__(self, arm_kw=None, **opts):
+    def __init__(self, arm_kw=None, emu_kw=None, **opts):
         self.arm = KinematicArm(surface_z=SURFACE_Z, **(arm_kw or {}))
         self.drv = RealTimeDriver(250)
         self.drv.add_stepper(self.arm.step)
         self.drv.start()
-        self.emu = URControllerEmulator(self.arm, self.drv.lock, spin_s=0.0)
+        self.emu = URControllerEmulator(self.arm, self.drv.lock, spin_s=0.0, **(emu_kw or {}))
         o = dict(host="127.0.0.1", rtde_port=self.emu.rtde_port,
                  dashboard_port=self.emu.dashboard_port, script_port=self.emu.script_port,
                  ack_timeout_s=0.5, stream_timeout_s=0.3)
@@ -254,5 +254,18 @@ def test_upper_register_range():
         job = run(r.ur.move_joints(q0 + 0.05, 1.0, 2.0))
         assert job.state is JobState.SUCCEEDED, job.error
         assert r.emu.out_int[24 + us.OUT_ACK_SEQ] == r.emu.in_int[24 + us.IN_SEQ]
+    finally:
+        r.close()
+
+
+def test_cb3_controller_gets_125_hz():
+    r = Rig(emu_kw={"version": (3, 15, 7, 106331)})
+    try:
+        assert r.ur.client.frequency == 125.0
+        n0 = r.ur.packages
+        time.sleep(0.4)
+        assert 20 < r.ur.packages - n0 < 80
+        q0 = np.array(r.ur.state().joint_positions)
+        assert run(r.ur.move_joints(q0 + 0.05, 1.0, 2.0)).state is JobState.SUCCEEDED
     finally:
         r.close()
