@@ -14,6 +14,9 @@ Merges its keys into the figures file (other keys already there are kept):
   gelsight_frame_ms_p50 height map from one 320x240 frame (photometric model + Poisson)
   gelsight_contact_rmse_mm / gelsight_peak_error_mm   reconstruction error on held-out
                         simulated ball presses (model calibrated on 40 others)
+  gelsight_autolabel_*  the same for a model fitted on 40 presses of one 3 mm ball labelled
+                        from the images alone (ball centre and depth found by fit_ball_press),
+                        the route a real sensor's calibration takes
 The machine's load matters (figures are from whatever else runs): the file records the load
 average next to the figures.
 """
@@ -117,9 +120,18 @@ def bench_gelsight() -> dict:
         t = time.perf_counter()
         model.height_map(p.image)
         times.append((time.perf_counter() - t) * 1e3)
+    # the real-sensor route: one 3 mm ball, presses labelled from the images alone
+    from tactile import gelsight_sim as gs
+
+    ref = gs.reference_image().astype(np.float64)
+    imgs = [p.image for p in ph.render_presses(40, seed=2, radii_mm=(3.0,))]
+    auto = ph.fit(ph.presses_from_images(imgs, ref, 3.0, gs.MM_PER_PIXEL), ref, gs.MM_PER_PIXEL)
+    ma = ph.evaluate(auto, test)
     return {"gelsight_frame_ms_p50": round(float(np.median(times)), 2),
             "gelsight_contact_rmse_mm": round(m["contact_rmse_mm"], 4),
-            "gelsight_peak_error_mm": round(m["peak_depth_error_mm"], 4)}
+            "gelsight_peak_error_mm": round(m["peak_depth_error_mm"], 4),
+            "gelsight_autolabel_contact_rmse_mm": round(ma["contact_rmse_mm"], 4),
+            "gelsight_autolabel_peak_error_mm": round(ma["peak_depth_error_mm"], 4)}
 
 
 def bench_arms() -> tuple[dict, str | None]:

@@ -256,3 +256,126 @@ def evaluate(model: PhotometricModel, presses: Sequence[Press]) -> dict:
         rmse_all.append(math.sqrt(float(np.mean((est - p.height) ** 2))))
     return {"contact_rmse_mm": float(np.mean(rmse_c)), "peak_depth_error_mm": float(np.mean(peak)),
             "frame_rmse_mm": float(np.mean(rmse_all)), "presses": len(presses)}
+
+
+# --- labelling recorded presses (real sensor) ----------------------------------------------------
+@dataclass
+class BallFit:
+    centre_px: tuple[float, float]   # (column, row)
+    contact_radius_px: float
+    depth_mm: float                  # how far the ball is pressed in
+
+
+def fit_ball_press(image: np.ndarray, reference: np.ndarray, ball_radius_mm: float,
+                   mm_per_pixel: float, threshold: float = 12.0,
+                   relative_threshold: float = 0.4) -> BallFit | None:
+    """Locate a ball press in a recorded image: the contact region (colour difference to the
+    no-contact reference above max(`threshold`, `relative_threshold` x its peak), largest
+    connected blob), its centroid and equivalent-circle radius a, and the press depth d from the
+    ball geometry a^2 = 2 R d - d^2. None when no contact is visible. This labels real
+    calibration presses (gs_sdk's calibration fits the circle by hand), so `fit` can learn from
+    real images. The elastomer's spreading makes the visible blob larger than the true contact;
+    0.4 of the peak gives depths within 5 % (std 1.4 %) on the simulated sensor, which is where it
+    was tuned: check it against a stage-measured press depth on a real gel."""
+    import cv2
+
+    diff = np.abs(np.asarray(image, np.float64) - reference).sum(axis=-1)
+    peak = float(diff.max())
+    if peak <= threshold:
+        return None
+    mask = (diff > max(threshold, relative_threshold * peak)).astype(np.uint8)
+    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    n, labels, stats, cents = cv2.connectedComponentsWithStats(mask)
+    if n <= 1:
+        return None
+    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    area = float(stats[k, cv2.CC_STAT_AREA])
+    a_mm = math.sqrt(area / math.pi) * mm_per_pixel
+    r = float(ball_radius_mm)
+    a_mm = min(a_mm, r * 0.999)
+    depth = r - math.sqrt(r * r - a_mm * a_mm)
+    return BallFit((float(cents[k][0]), float(cents[k][1])), a_mm / mm_per_pixel, depth)
+
+
+def ball_height(shape: tuple[int, int], mm_per_pixel: float, fit_: BallFit,
+                ball_radius_mm: float) -> np.ndarray:
+    """Indentation (mm) of a rigid ball pressed `fit_.depth_mm` deep at `fit_.centre_px`: the
+    spherical cap (the gel's spreading outside the contact is ignored)."""
+    h, w = shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    r2 = ((xx - fit_.centre_px[0]) ** 2 + (yy - fit_.centre_px[1]) ** 2) * mm_per_pixel ** 2
+    r = float(ball_radius_mm)
+    cap = fit_.depth_mm - (r - np.sqrt(np.clip(r * r - r2, 0.0, None)))
+    return np.clip(cap, 0.0, None)
+
+
+def presses_from_images(images: Sequence[np.ndarray], reference: np.ndarray,
+                        ball_radius_mm: float, mm_per_pixel: float, threshold: float = 12.0,
+                        relative_threshold: float = 0.4) -> list[Press]:
+    """Label recorded ball presses (one ball size) for `fit`; images without contact are
+    skipped."""
+    ref = np.asarray(reference, np.float64)
+    out = []
+    for img in images:
+        f = fit_ball_press(img, ref, ball_radius_mm, mm_per_pixel, threshold,
+                           relative_threshold)
+        if f is not None:
+            out.append(Press(np.asarray(img), ball_height(ref.shape[:2], mm_per_pixel, f,
+                                                          ball_radius_mm)))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Calibrate a model file for the gelsight.uvc adapter's `model_path`.
+
+    From the simulated sensor:   python -m drivers.photometric --sim --out model.npz
+    From recorded ball presses:  python -m drivers.photometric --images DIR --reference REF.png
+                                     --ball-radius-mm 3.0 [--mm-per-pixel 0.0634] --out model.npz
+    Images are 320x240 processed frames (PNG/JPG, RGB as the adapter delivers, saved with
+    cv2.imwrite(path, cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))); REF is a no-contact frame.
+    """
+    import argparse
+
+    import cv2
+
+    ap = argparse.ArgumentParser(description="calibrate the GelSight photometric model")
+    ap.add_argument("--sim", action="store_true", help="ball presses on the simulated sensor")
+    ap.add_argument("--presses", type=int, default=40)
+    ap.add_argument("--images", type=Path)
+    ap.add_argument("--reference", type=Path)
+    ap.add_argument("--ball-radius-mm", type=float, default=3.0)
+    ap.add_argument("--mm-per-pixel", type=float, default=0.0634)
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+    if args.sim:
+        model = calibrate_on_renderer(args.presses)
+    else:
+        if args.images is None or args.reference is None:
+            ap.error("give --sim, or --images and --reference")
+
+        def read(p: Path) -> np.ndarray:
+            img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            if img is None:
+                raise SystemExit(f"{p}: not an image OpenCV can read")
+            return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+        ref = read(args.reference).astype(np.float64)
+        files = sorted(f for f in args.images.iterdir()
+                       if f.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp"))
+        images = [read(f) for f in files]
+        bad = [f.name for f, im in zip(files, images) if im.shape != ref.shape]
+        if bad:
+            raise SystemExit(f"{args.images}: {len(bad)} image(s) differ in size from the "
+                             f"reference {ref.shape}: {bad[:5]}")
+        presses = presses_from_images(images, ref, args.ball_radius_mm, args.mm_per_pixel)
+        if len(presses) < 5:
+            raise SystemExit(f"{args.images}: only {len(presses)} image(s) show a press; "
+                             "need at least 5 (gs_sdk uses about 50)")
+        model = fit(presses, ref, args.mm_per_pixel)
+    path = model.save(args.out)
+    print(f"wrote {path} ({model.info})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

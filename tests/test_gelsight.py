@@ -159,3 +159,41 @@ def test_model_of_wrong_size_is_refused(model_file):
             dev.connect()
     finally:
         emu.close()
+
+
+def test_ball_presses_are_labelled_from_images_for_a_real_calibration():
+    """The real-sensor route: locate the ball and its depth in recorded images, fit on those
+    labels, and reconstruct held-out presses nearly as well as with true labels."""
+    from tactile import gelsight_sim as gs
+
+    ref = gs.reference_image().astype(np.float64)
+    presses = ph.render_presses(20, seed=3, radii_mm=(3.0,))
+    for p in presses[:5]:
+        f = ph.fit_ball_press(p.image, ref, 3.0, gs.MM_PER_PIXEL)
+        assert f.depth_mm == pytest.approx(p.height.max(), rel=0.12)
+        peak = np.unravel_index(np.argmax(p.height), p.height.shape)
+        assert np.hypot(f.centre_px[0] - peak[1], f.centre_px[1] - peak[0]) < 3
+    assert ph.fit_ball_press(ref.astype(np.uint8), ref, 3.0, gs.MM_PER_PIXEL) is None
+    labelled = ph.presses_from_images([p.image for p in presses], ref, 3.0, gs.MM_PER_PIXEL)
+    model = ph.fit(labelled, ref, gs.MM_PER_PIXEL)
+    m = ph.evaluate(model, ph.render_presses(5, seed=77, radii_mm=(2.0, 3.0, 4.0)))
+    assert m["contact_rmse_mm"] < 0.06
+
+
+def test_calibration_cli_from_recorded_images(tmp_path):
+    import cv2
+    from tactile import gelsight_sim as gs
+
+    ref = gs.reference_image()
+    cv2.imwrite(str(tmp_path / "ref.png"), cv2.cvtColor(ref, cv2.COLOR_RGB2BGR))
+    (tmp_path / "presses").mkdir()
+    for i, p in enumerate(ph.render_presses(8, seed=5, radii_mm=(3.0,))):
+        cv2.imwrite(str(tmp_path / "presses" / f"{i}.png"),
+                    cv2.cvtColor(p.image, cv2.COLOR_RGB2BGR))
+    out = tmp_path / "model.npz"
+    assert ph.main(["--images", str(tmp_path / "presses"), "--reference",
+                    str(tmp_path / "ref.png"), "--ball-radius-mm", "3", "--out", str(out)]) == 0
+    assert ph.PhotometricModel.load(out).shape == (240, 320)
+    with pytest.raises(SystemExit, match="at least 5"):
+        ph.main(["--images", str(tmp_path), "--reference", str(tmp_path / "ref.png"),
+                 "--out", str(out)])
