@@ -222,8 +222,22 @@ class Scene:
         return {pid: self.locate(part) for pid, part in self.parts.items()}
 
     def stations_config(self) -> dict[str, dict]:
-        """Station entries in the cell config's `stations:` format."""
-        return {name: info.station_entry() for name, info in self.stations.items()}
+        """Station entries in the cell config's `stations:` format (what the trees read).
+
+        Besides one entry per station, the flipper gives the two named places the decaking tree
+        uses: `flipper_entrance` (release point; rpy = tool pointing down, yaw = chute direction)
+        and `flipper_exit` (the pick-up tray: floor centre + size)."""
+        out = {name: info.station_entry() for name, info in self.stations.items()}
+        flip = self.stations.get("flipper")
+        if flip is not None:
+            drop = flip.poses["drop"]
+            yaw = math.degrees(drop.rpy()[2])
+            out["flipper_entrance"] = {"position": [float(v) for v in drop.position],
+                                       "rpy_deg": [180.0, 0.0, yaw]}
+            tray = flip.station_entry()
+            out["flipper_exit"] = {"position": tray["position"], "size": tray["size"],
+                                   "rpy_deg": [0.0, 0.0, yaw]}
+        return out
 
     def powder_report(self) -> dict[str, dict]:
         return {pid: part.powder.report() for pid, part in self.parts.items() if part.powder}

@@ -71,6 +71,12 @@ def test_pile_spawns_in_the_origin_bin_seeded_and_stations_exported():
             cfg = sc.stations_config()
             assert cfg["brush"]["size"][:2] == pytest.approx([0.34, 0.22])
             assert "drop" in cfg["flipper"]["poses"] and "area" in cfg["flipper"]["regions"]
+            # the names the decaking tree uses, tool-down at the entrance
+            assert cfg["flipper_entrance"]["position"] == pytest.approx(
+                list(sc.stations["flipper"].poses["drop"].position))
+            assert cfg["flipper_entrance"]["rpy_deg"][0] == 180.0
+            assert cfg["flipper_exit"]["size"] == pytest.approx(cfg["flipper"]["size"])
+            assert w.stations["flipper_exit"] == cfg["flipper_exit"]     # pushed into world.stations
             # parts carry powder and their pybullet mass is clean + powder
             for part in sc.parts.values():
                 m = p.getDynamicsInfo(part.body, -1, physicsClientId=w.client)[0]

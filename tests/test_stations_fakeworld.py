@@ -20,6 +20,7 @@ class FakeWorld:
         self.attached: dict = {}
         self.faults: dict = {}
         self.scene = None
+        self.stations: dict = {}
         self._controllers: list = []
         self._monitors: list = []
         p.setGravity(0, 0, -9.81, physicsClientId=self.client)
