@@ -177,17 +177,22 @@ class Run:
         return self.root.status
 
     def halt(self) -> int:
-        """Halt the whole tree (Ctrl-C, errors, end of run); returns how many nodes were halted."""
-        if self.root.status is not RUNNING:
+        """Halt the whole tree (Ctrl-C, errors, end of run); returns how many nodes were halted.
+
+        Looks at every node, not at the root's status: an exception in the middle of a tick can
+        leave a child RUNNING (its job started) under a root whose status is still from the
+        previous cycle."""
+        running = [n for n in self.root.iterate() if n.status is RUNNING]
+        if not running:
             return 0
         self.root.stop(INVALID)
         sim_t, wall = self.clock.now(), time.time()
-        halted = 0
-        for n in self.root.iterate():
-            if n._jstat is RUNNING and n.status is not RUNNING:
-                self._record(n, RUNNING, n.status, sim_t, wall)
-                n._jstat = n.status
-                halted += 1
+        for n in running:
+            if n._jstat is not RUNNING:  # entered in the tick that raised: journal its start too
+                self._record(n, INVALID, RUNNING, sim_t, wall)
+            self._record(n, RUNNING, n.status, sim_t, wall)
+            n._jstat = n.status
+        halted = len(running)
         self._running = []
         self._steady = False
         self.context.emit("halt", nodes=halted)

@@ -230,3 +230,11 @@ class ProduceText(CellBehaviour):
     def on_tick(self) -> Status:
         self.write("out", "x")
         return Status.SUCCESS
+
+
+@behavior("Boom")
+class Boom(CellBehaviour):
+    """Raise a non-driver exception (a bug) on its first tick."""
+
+    def on_tick(self) -> Status:
+        raise RuntimeError("bug in a behaviour")

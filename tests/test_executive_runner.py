@@ -212,3 +212,23 @@ def test_same_seed_same_journal(tmp_path, cell):
         db = sqlite3.connect(j)
         rows.append(db.execute("select tick, sim_t, path, old, new from node_status order by rowid").fetchall())
     assert rows[0] == rows[1] and len(rows[0]) > 30
+
+
+def test_exception_mid_tick_still_halts_what_started(tmp_path, cell):
+    """The move starts in the same tick as the bug: the root's status is stale, the move must
+    still be halted (job cancelled, device stopped) and journaled."""
+    tree = fk.tree_file(tmp_path, """
+        root:
+          parallel:
+            children:
+              - FakeMove: {name: move, seconds: 10}
+              - Boom: {}
+    """)
+    j = str(tmp_path / "j.db")
+    res = run_tree(tree, cell, journal_path=j)
+    assert res.exit_code == runner.EXIT_INTERNAL and "bug in a behaviour" in res.exit_reason
+    dev = fk.FakeMover.instances[-1]
+    assert dev.stops == 1 and dev.jobs[0].cancel_count == 1
+    db = sqlite3.connect(j)
+    rows = db.execute("select old, new from node_status where path='parallel/move' order by rowid").fetchall()
+    assert rows == [("INVALID", "RUNNING"), ("RUNNING", "INVALID")]
