@@ -280,3 +280,51 @@ def test_hil_adapter_emulator_and_pybullet_gripper_grasp_a_cube():
             emu.stop()
     finally:
         res.close()
+
+
+def test_serial_transport_through_a_pty():
+    """transport: serial, as on the real RS-485 link: pyserial on a pseudo-terminal whose other
+    end is bridged to the emulator's RTU stream (no RS-485 adapter needed)."""
+    import os
+    import select
+    import tty
+
+    emu = hande_emulator(activation_s=0.05).start()
+    master, slave = os.openpty()
+    tty.setraw(master)
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+    sock = socket.create_connection(("127.0.0.1", emu.port))
+    stop = threading.Event()
+
+    def bridge():
+        while not stop.is_set():
+            r, _, _ = select.select([master, sock], [], [], 0.05)
+            try:
+                if master in r:
+                    sock.sendall(os.read(master, 512))
+                if sock in r:
+                    data = sock.recv(512)
+                    if not data:
+                        return
+                    os.write(master, data)
+            except OSError:
+                return
+
+    th = threading.Thread(target=bridge, daemon=True)
+    th.start()
+    try:
+        g = RobotiqHandE("gripper", HandEOptions(transport="serial", serial_port=path,
+                                                 timeout_s=0.3))
+        g.connect()
+        assert g.read_status().gSTA == 3
+        assert _run(g.move_to(0.02, speed=0.15)) is JobState.SUCCEEDED
+        assert abs(g.state().width - 0.02) < 5e-4
+        g.close()
+    finally:
+        stop.set()
+        th.join(2)
+        sock.close()
+        os.close(master)
+        os.close(slave)
+        emu.stop()
