@@ -208,14 +208,20 @@ class Scene:
         pos, _ = p.getBasePositionAndOrientation(part.body, physicsClientId=self.client)
         if pos[2] < -0.05:
             return "floor"
+        table = None
         for name, info in self.stations.items():
-            if info.kind in ("table",):
+            if info.kind == "table":
+                table = (name, info)
                 continue
-            for rname, reg in info.regions.items():
-                if rname == "area":
-                    hi = np.asarray(reg.hi) + [0, 0, 0.08 if info.kind != "bin" else 0.05]
-                    if st.Region(reg.lo, tuple(hi)).contains(pos, margin=0.005):
-                        return name
+            reg = info.regions.get("area")
+            if reg is not None:
+                hi = np.asarray(reg.hi) + [0, 0, 0.08 if info.kind != "bin" else 0.05]
+                if st.Region(reg.lo, tuple(hi)).contains(pos, margin=0.005):
+                    return name
+        if table is not None:
+            reg = table[1].regions["area"]
+            if st.Region(reg.lo, (reg.hi[0], reg.hi[1], reg.hi[2] + 0.06)).contains(pos, margin=0.005):
+                return table[0]      # lying on the table top, outside every station
         return "elsewhere"
 
     def locations(self) -> dict[str, str]:

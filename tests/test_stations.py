@@ -127,3 +127,23 @@ def test_dropped_insole_comes_out_flipped():
         res = flip_trial(seed)
         assert res["in_tray"], res
         assert res["flipped"], res
+
+
+def test_same_seed_same_powder_and_sortpack_layout_on_the_table():
+    masses = []
+    for _ in range(2):
+        w = FakeWorld(seed=5)
+        try:
+            sc = build_scene(w, {"parts": {"insole": 2}})
+            masses.append(np.concatenate([pt.powder.mass for pt in sc.parts.values()]))
+        finally:
+            w.close()
+    assert np.array_equal(masses[0], masses[1])
+    w = FakeWorld(seed=5)
+    try:
+        sc = build_scene(w, {"layout": "sortpack", "parts": {"cube": 1, "cylinder": 1, "stairs": 1}})
+        assert set(sc.locations().values()) == {"table"}
+        assert all(pt.powder is None for pt in sc.parts.values())     # chapter-6 parts are clean
+        assert {"box_cube", "box_cylinder", "box_stairs"} <= set(sc.stations)
+    finally:
+        w.close()

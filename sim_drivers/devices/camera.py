@@ -101,6 +101,7 @@ class SimDepthCamera(DepthCamera):
         exposure_s: float = Field(0.04, ge=0)
         processing_s: float = Field(0.45, ge=0)
         noise: bool = True
+        shadows: bool = False                      # cast shadows: ~2x render time (TinyRenderer)
 
     def __init__(self, name: str, options: "SimDepthCamera.Options", resources: Any):
         super().__init__(name)
@@ -183,7 +184,7 @@ class SimDepthCamera(DepthCamera):
         w, h, rgb, depth_buf, seg = p.getCameraImage(
             k.width, k.height, viewMatrix=self._view, projectionMatrix=self._proj,
             renderer=p.ER_TINY_RENDERER, flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
-            lightDirection=[0.3, 0.2, 1.0], shadow=1, lightAmbientCoeff=0.45,
+            lightDirection=[0.3, 0.2, 1.0], shadow=int(o.shadows), lightAmbientCoeff=0.45,
             lightDiffuseCoeff=0.6, lightSpecularCoeff=0.05, physicsClientId=self.world.client)
         rgb = np.asarray(rgb, np.uint8).reshape(h, w, 4)[:, :, :3].astype(np.float32)
         z = linearise_depth(np.asarray(depth_buf, np.float32).reshape(h, w), o.near, o.far)
