@@ -223,3 +223,71 @@ def test_hostile_replies_give_typed_errors_fast(case):
 def test_all_errors_are_driver_errors():
     assert all(issubclass(e, DriverError) for e in (DeviceTimeout, ProtocolError, DeviceFault,
                                                     Disconnected))
+
+
+def test_hil_adapter_emulator_and_pybullet_suction_pick_a_box():
+    """ModbusVacuum -> Modbus TCP -> coupler emulator -> the pybullet suction cup: the seal
+    builds, the box comes up with the cup, and switching off over the wire drops it. The world is
+    stepped here under the same lock the emulator takes (lock-step, deterministic)."""
+    pb = pytest.importorskip("pybullet")
+    from cell.clock import SimClock
+    from drivers.types import JobState, Pose
+
+    down = (1.0, 0.0, 0.0, 0.0)
+    cfg = {"tick_hz": 50, "seed": 5, "world": {"physics_hz": 250, "scene": None},
+           "safety": {"max_tcp_speed": 1.0, "max_contact_force": 150.0}}
+    clock = SimClock()
+    res = CellResources(clock, cfg, 5)
+    lock = threading.RLock()
+
+    def ticks(n):
+        for _ in range(n):
+            with lock:
+                clock.wait_tick(0.02)
+
+    def run(job, t_max=10.0):
+        t0 = clock.now()
+        while job.poll() is JobState.RUNNING and clock.now() - t0 < t_max:
+            ticks(1)
+        return job
+
+    try:
+        arm = create_device("arm", "sim.arm", {}, res)
+        sim_vac = create_device("vacuum", "sim.vacuum", {}, res)
+        world = res.get("sim_world")
+        cid = world.client
+        tab = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[0.2, 0.2, 0.01], physicsClientId=cid)
+        pb.createMultiBody(0, tab, basePosition=[0.35, 0.05, -0.01], physicsClientId=cid)
+        bx = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[0.04, 0.03, 0.005],
+                                     physicsClientId=cid)
+        box = pb.createMultiBody(0.05, bx, basePosition=[0.35, 0.05, 0.005], physicsClientId=cid)
+        ticks(5)
+        run(arm.move_joints(arm.inverse_kinematics(Pose((0.35, 0.05, 0.10), down)), 2.0, 5.0))
+        assert run(arm.guarded_move([0, 0, -1], 0.02, 0.12, 6.0)).result.contact
+
+        emu = vacuum_emulator(sim_vac, lock=lock).start()
+        vac = ModbusVacuum("vacuum", ModbusVacuumOptions(port=emu.port))
+        try:
+            vac.connect()
+            assert not vac.state().seal_ok
+            vac.set_vacuum(True)
+            ticks(30)
+            st = vac.state()
+            with lock:
+                sim_st = sim_vac.state()
+            assert st.on and st.seal_ok and st.vacuum_level > 15.0
+            # the 15-bit register quantises 100 kPa in 0.003 kPa steps; the sim adds read noise
+            assert st.vacuum_level == pytest.approx(sim_st.vacuum_level, abs=2.0)
+            run(arm.move_linear(Pose((0.35, 0.05, 0.15), down), 0.2, 1.0))
+            ticks(10)
+            z = pb.getBasePositionAndOrientation(box, physicsClientId=cid)[0][2]
+            assert z > 0.12 and vac.state().seal_ok
+            vac.set_vacuum(False)
+            ticks(25)
+            z = pb.getBasePositionAndOrientation(box, physicsClientId=cid)[0][2]
+            assert z < 0.02 and not vac.state().seal_ok
+        finally:
+            vac.close()
+            emu.stop()
+    finally:
+        res.close()
