@@ -52,3 +52,14 @@ def test_small_joint_move_moves_the_sim_arm(hil):
     with arm.driver.lock:
         q = np.array(arm.sim_arm.state().joint_positions)
     assert np.allclose(q, target, atol=np.radians(0.5))
+
+
+def test_guarded_move_in_slave_mode_on_the_sim_arm(hil):
+    # slave-mode P set-points through the servo fallback, force loop on the world's wrist sensor
+    arm, _ = hil
+    z0 = arm.state().tcp_pose.position[2]
+    job = run(arm.guarded_move((0, 0, -1), 0.05, 0.01, 20.0), limit=40)
+    assert job.state is JobState.SUCCEEDED, job.error
+    assert not job.result.contact  # nothing below within 1 cm
+    assert job.result.travelled == pytest.approx(0.01, abs=1e-3)
+    assert z0 - arm.state().tcp_pose.position[2] == pytest.approx(0.01, abs=1e-3)

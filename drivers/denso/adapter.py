@@ -82,6 +82,9 @@ class DensoOptions(DeviceOptions):
     force_contact_fraction: float = 0.2
     force_contact_lost_s: float = 0.3
     force_settle_s: float = 0.2
+    settle_timeout_s: float = 1.0     # after a stream: wait this long at most for standstill
+    settle_tolerance_rad: float = 1e-4  # joint change per 20 ms that counts as standing still
+    trajectory_tolerance_rad: float = 2e-3
 
 
 def _rpy_pose(xyz: Sequence[float], rpy_deg: Sequence[float]) -> Pose:
@@ -268,7 +271,17 @@ class DensoArm(Arm):
                 t += self.opt.slave_cycle_s
                 yield joints_to_deg(trajectory.sample(t)), None
 
-        return self._stream("execute_trajectory", setpoints(), joint_mode=True)
+        final = pos[-1]
+
+        def finish() -> ArmState:
+            st = self.state()
+            err = float(np.max(np.abs(np.asarray(st.joint_positions) - final)))
+            if err > self.opt.trajectory_tolerance_rad:
+                raise DeviceTimeout(f"trajectory end not reached: {err:.4f} rad off after "
+                                    f"{self.opt.settle_timeout_s:.1f} s", device=self.name)
+            return st
+
+        return self._stream("execute_trajectory", setpoints(), joint_mode=True, finish=finish)
 
     def attach_force_sensor(self, ft: ForceTorque) -> None:
         """The F/T device whose readings stop a guarded move (world-frame force expected)."""
@@ -306,8 +319,10 @@ class DensoArm(Arm):
             result["contact"] = (False, ft.wrench(), s)
 
         def finish() -> ContactResult:
-            contact, w, s = result.get("contact", (False, ft.wrench(), 0.0))
-            return ContactResult(contact, self.state().tcp_pose, w, s)
+            contact, w, _ = result.get("contact", (False, ft.wrench(), 0.0))
+            pose = self.state().tcp_pose
+            travelled = float(np.dot(np.subtract(pose.position, start.position), d))
+            return ContactResult(contact, pose, w, travelled)
 
         return self._stream("guarded_move", setpoints(), joint_mode=False, finish=finish)
 
@@ -509,9 +524,23 @@ class _SlaveStreamJob(Job):
                 raise e
             a._exec("slvChangeMode", 0)
             if not self._cancel.is_set():
+                self._settle()
                 self.succeed(self.finish() if self.finish else a.state())
         except DriverError as e:
             self.fail(e)
+
+    def _settle(self) -> None:
+        """Wait (bounded by settle_timeout_s) until the joints stop moving: the controller may
+        still be tracking the last set-point."""
+        a = self.arm
+        deadline = time.monotonic() + a.opt.settle_timeout_s
+        last = np.asarray(a.state().joint_positions)
+        while time.monotonic() < deadline and not self._cancel.is_set():
+            time.sleep(0.02)
+            q = np.asarray(a.state().joint_positions)
+            if float(np.max(np.abs(q - last))) < a.opt.settle_tolerance_rad:
+                return
+            last = q
 
     def _stop(self) -> None:
         self._cancel.set()

@@ -270,9 +270,8 @@ class BCAPEmulator:
                 raise _Failure(bcap.E_INVALIDARG)
             self.slave_mode = mode
             self._slave_next = time.monotonic()
-            if mode == 0:
-                with self.lock:
-                    self.arm.stop()
+            # leaving slave mode does not stop the arm: it finishes tracking the last set-point
+            # (on the controller that is one cycle away; Robot_Halt stops at once)
             return None
         if c == "slvmove":
             return self._slave_move(cid, param)
