@@ -52,9 +52,15 @@ def _serve(kind: str, conn, seconds: float) -> None:
         conn.send((emu.port,))
     conn.poll(seconds + 30.0)  # until the parent says stop (or a generous deadline)
     skipped = getattr(emu, "skipped_cycles", 0)
+    sends = np.array(getattr(emu, "periods", [])[-int(seconds * 500):])
     emu.close()
     drv.close()
-    conn.send({"emulator_skipped_cycles": skipped, "driver_overruns": drv.overruns})
+    info = {"emulator_skipped_cycles": skipped, "driver_overruns": drv.overruns}
+    if len(sends) > 2:  # the emulator's own send schedule, before the socket and the client
+        dev = np.abs(np.diff(sends) - 1.0 / 500.0)
+        info["emulator_send_jitter_p50_ms"] = round(float(np.percentile(dev, 50)) * 1e3, 4)
+        info["emulator_send_jitter_p99_ms"] = round(float(np.percentile(dev, 99)) * 1e3, 4)
+    conn.send(info)
 
 
 def _start(kind: str, seconds: float):
