@@ -25,6 +25,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "patterns": ("tactile.cli:add_subcommand", "tactile pattern library: generate (SA + Hu dispersion), augment a part"),
     "identify": ("tactile.cli:add_identify_subcommand", "identify a tactile imprint (IoU, eq 6.1) and refine its pose"),
     "fcso": ("design.cli:add_subcommand", "design custom fingerpads"),
+    "emulate": ("sim_drivers.emulators.cli:add_subcommand", "serve a UR (RTDE/dashboard) or Denso (b-CAP) arm emulator"),
 }
 
 

@@ -269,3 +269,28 @@ def test_cb3_controller_gets_125_hz():
         assert run(r.ur.move_joints(q0 + 0.05, 1.0, 2.0)).state is JobState.SUCCEEDED
     finally:
         r.close()
+
+
+def test_cell_emulate_serves_a_controller_the_adapter_can_drive():
+    import re
+    import subprocess
+    import sys
+    proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "emulate", "ur", "--rtde-port",
+                             "0", "--dashboard-port", "0", "--script-port", "0", "--seconds", "8"],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        m = re.search(r"RTDE (\d+), dashboard (\d+), secondary \(script\) (\d+)", line)
+        assert m, line
+        ur = URArm("ur", UROptions(host="127.0.0.1", rtde_port=int(m[1]),
+                                   dashboard_port=int(m[2]), script_port=int(m[3]),
+                                   stream_timeout_s=0.5, ack_timeout_s=1.0, timeout_s=2.0))
+        ur.connect()
+        try:
+            q0 = np.array(ur.state().joint_positions)
+            assert run(ur.move_joints(q0 + 0.05, 1.0, 2.0)).state is JobState.SUCCEEDED
+        finally:
+            ur.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
