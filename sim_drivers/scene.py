@@ -89,8 +89,10 @@ class StationsCfg(_Strict):
     table: StationPose | None = StationPose(position=(0.10, 0.0, 0.0))
     origin_bin: BinCfg | None = BinCfg(position=(0.42, -0.22, 0.0))
     brush: BrushCfg | None = BrushCfg(position=(0.45, 0.12, 0.0))
-    flipper: FlipperCfg | None = FlipperCfg(position=(0.08, 0.42, 0.0), rpy_deg=(0.0, 0.0, 180.0))
-    destination_bin: BinCfg | None = BinCfg(position=(-0.25, 0.40, 0.0), inner_mm=(300.0, 300.0))
+    # flipper: drop point (0.21, 0.35, 0.52) is within the VS060's reach with the tool down (IK
+    # checked up to 0.55 m); its back wall clears the destination bin by 1 cm
+    flipper: FlipperCfg | None = FlipperCfg(position=(0.0, 0.35, 0.0), rpy_deg=(0.0, 0.0, 180.0))
+    destination_bin: BinCfg | None = BinCfg(position=(-0.30, 0.38, 0.0), inner_mm=(300.0, 300.0))
     reject_bin: BinCfg | None = BinCfg(position=(-0.05, -0.45, 0.0), inner_mm=(260.0, 220.0),
                                        wall_height_mm=80.0)
     shadow_boxes: dict[str, ShadowBoxCfg] = {}
