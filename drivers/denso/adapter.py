@@ -52,7 +52,7 @@ class DensoOptions(DeviceOptions):
     machine: str = "localhost"
     robot_name: str = "Arm"
     take_arm: list[int] = [0, 0]      # samples send [0, 0]; the ROS driver [arm_group, 1]
-    handle_vt: Literal["I4", "UI4"] = "I4"             # "UI4" as the ROS driver does (unverified which is needed)
+    handle_vt: Literal["I4", "UI4"] = "I4"  # "UI4" as the ROS driver does (which one: unverified)
     euler: str = "xyz"
     base_position: list[float] = Field([0.0, 0.0, 0.0], min_length=3, max_length=3)  # m
     base_rpy_deg: list[float] = Field([0.0, 0.0, 0.0], min_length=3, max_length=3)

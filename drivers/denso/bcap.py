@@ -295,7 +295,8 @@ def recv_exact(sock: socket.socket, n: int, deadline: float) -> bytes:
         try:
             c = sock.recv(n - got)
         except socket.timeout:
-            raise DeviceTimeout(f"no complete reply within the deadline ({got}/{n} bytes)") from None
+            raise DeviceTimeout(f"no complete reply within the deadline "
+                                f"({got}/{n} bytes)") from None
         except OSError as e:
             raise Disconnected(f"connection lost: {e}") from None
         if not c:

@@ -1,1 +1,1 @@
-"""Universal Robots e-Series adapter: RTDE client, dashboard client, our URScript control program."""
+"""Universal Robots e-Series adapter: RTDE client, dashboard client, our URScript program."""

@@ -89,7 +89,8 @@ class DashboardClient:
             return line.decode("utf-8").strip()
         except UnicodeDecodeError:
             self.close()
-            raise ProtocolError(f"dashboard {what}: reply is not text", device=self.device) from None
+            raise ProtocolError(f"dashboard {what}: reply is not text",
+                                device=self.device) from None
 
     def command(self, cmd: str) -> str:
         """Send one command, return its reply line (reconnects once if the link was closed)."""

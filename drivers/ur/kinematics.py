@@ -67,19 +67,20 @@ def matrix_to_rotvec(Rm: np.ndarray) -> np.ndarray:
 
 def matrix_to_quat(Rm: np.ndarray) -> tuple[float, float, float, float]:
     """Unit quaternion (x, y, z, w) of a rotation matrix (Shepperd's method)."""
-    t = Rm[0, 0] + Rm[1, 1] + Rm[2, 2]
+    R = Rm
+    t = R[0, 0] + R[1, 1] + R[2, 2]
     if t > 0:
         r = math.sqrt(1.0 + t) * 2
-        q = ((Rm[2, 1] - Rm[1, 2]) / r, (Rm[0, 2] - Rm[2, 0]) / r, (Rm[1, 0] - Rm[0, 1]) / r, 0.25 * r)
+        q = ((R[2, 1] - R[1, 2]) / r, (R[0, 2] - R[2, 0]) / r, (R[1, 0] - R[0, 1]) / r, 0.25 * r)
     elif Rm[0, 0] > Rm[1, 1] and Rm[0, 0] > Rm[2, 2]:
         r = math.sqrt(1.0 + Rm[0, 0] - Rm[1, 1] - Rm[2, 2]) * 2
-        q = (0.25 * r, (Rm[0, 1] + Rm[1, 0]) / r, (Rm[0, 2] + Rm[2, 0]) / r, (Rm[2, 1] - Rm[1, 2]) / r)
+        q = (0.25 * r, (R[0, 1] + R[1, 0]) / r, (R[0, 2] + R[2, 0]) / r, (R[2, 1] - R[1, 2]) / r)
     elif Rm[1, 1] > Rm[2, 2]:
         r = math.sqrt(1.0 + Rm[1, 1] - Rm[0, 0] - Rm[2, 2]) * 2
-        q = ((Rm[0, 1] + Rm[1, 0]) / r, 0.25 * r, (Rm[1, 2] + Rm[2, 1]) / r, (Rm[0, 2] - Rm[2, 0]) / r)
+        q = ((R[0, 1] + R[1, 0]) / r, 0.25 * r, (R[1, 2] + R[2, 1]) / r, (R[0, 2] - R[2, 0]) / r)
     else:
         r = math.sqrt(1.0 + Rm[2, 2] - Rm[0, 0] - Rm[1, 1]) * 2
-        q = ((Rm[0, 2] + Rm[2, 0]) / r, (Rm[1, 2] + Rm[2, 1]) / r, 0.25 * r, (Rm[1, 0] - Rm[0, 1]) / r)
+        q = ((R[0, 2] + R[2, 0]) / r, (R[1, 2] + R[2, 1]) / r, 0.25 * r, (R[1, 0] - R[0, 1]) / r)
     return tuple(float(v) for v in q)  # type: ignore[return-value]
 
 
@@ -148,7 +149,8 @@ class URKinematics:
         return self.frames(q)[-1]
 
     def jacobian(self, q: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
-        """Geometric Jacobian (6x6, base frame, linear rows first) at the TCP, and the TCP matrix."""
+        """Geometric Jacobian (6x6, base frame, linear rows first) at the TCP, and the TCP
+        matrix."""
         fr = self.frames(q)
         tcp = fr[-1] @ self._tcp_m
         p = tcp[:3, 3]

@@ -53,7 +53,8 @@ N_OUT_DOUBLES = 6
 ST_IDLE, ST_RUNNING, ST_DONE, ST_FAILED, ST_REJECTED = 0, 1, 2, 3, 4
 STATUS_NAMES = {0: "idle", 1: "running", 2: "done", 3: "failed", 4: "rejected"}
 # error codes (out int R+2)
-ERR_NONE, ERR_UNKNOWN_CMD, ERR_BAD_ARGS, ERR_WATCHDOG, ERR_DEPTH, ERR_CONTACT_LOST = 0, 1, 2, 3, 4, 5
+ERR_NONE, ERR_UNKNOWN_CMD, ERR_BAD_ARGS, ERR_WATCHDOG = 0, 1, 2, 3
+ERR_DEPTH, ERR_CONTACT_LOST = 4, 5
 ERR_MOTION = 6
 ERROR_NAMES = {1: "unknown command", 2: "bad arguments", 3: "watchdog: client went silent",
                4: "force path exceeded max depth", 5: "contact lost", 6: "motion failed"}
@@ -146,7 +147,9 @@ def $name():
     elif c == $CMD_FORCE_PATH:
       start = get_actual_tcp_pose()
       zero_ftsensor()
-      force_mode(tool_pose(), [0, 0, 1, 0, 0, 0], [0, 0, a[0], 0, 0, 0], 2, [0.1, 0.1, 0.05, 0.35, 0.35, 0.35])
+      # task frame = the TCP at the start: compliant along its Z, pressing with a[0] N
+      force_mode(start, [0, 0, 1, 0, 0, 0], [0, 0, a[0], 0, 0, 0], 2,
+                 [0.1, 0.1, 0.05, 0.35, 0.35, 0.35])
       n = floor(a[4])
       i = 0
       fsum = 0.0

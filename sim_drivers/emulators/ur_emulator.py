@@ -537,7 +537,8 @@ class URControllerEmulator:
         if c == "unlock protective stop":
             with self.lock:
                 if not self.arm.state().protective_stop:
-                    return "Cannot unlock protective stop until 5s after occurrence. Always inspect cause of protective stop before unlocking"  # noqa: E501
+                    return ("Cannot unlock protective stop until 5s after occurrence. "
+                            "Always inspect cause of protective stop before unlocking")
                 self.arm.reset_protective_stop()
             return "Protective stop releasing"
         if c == "close safety popup":
