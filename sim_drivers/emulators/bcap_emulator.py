@@ -77,11 +77,15 @@ class BCAPEmulator:
         self._slave_next = 0.0
         self._job = None
         self.requests = 0
+        self._closed = False
         self.server = TCPServer(self._handle, host, port, name="bcap-emulator")
         self.faults.on_drop(self.server.drop_all)
         self.host, self.port = self.server.host, self.server.port
 
     def close(self) -> None:
+        if self._closed:  # closed by its adapter and again by the cell's resources
+            return
+        self._closed = True
         self.server.close()
         with self.lock:
             try:

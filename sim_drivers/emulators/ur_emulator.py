@@ -106,6 +106,7 @@ class URControllerEmulator:
         self._sessions: list[_Session] = []
         self._slock = threading.Lock()
         self._stop = threading.Event()
+        self._closed = False
         self.rtde = TCPServer(self._rtde_conn, host, rtde_port, name="ur-rtde")
         self.dashboard = TCPServer(self._dash_conn, host, dashboard_port, name="ur-dashboard")
         self.script = TCPServer(self._script_conn, host, script_port, name="ur-secondary")
@@ -122,6 +123,9 @@ class URControllerEmulator:
             s.drop_all()
 
     def close(self) -> None:
+        if self._closed:  # closed by its adapter and again by the cell's resources
+            return
+        self._closed = True
         self._stop.set()
         self._thread.join(timeout=2.0)
         for s in (self.rtde, self.dashboard, self.script):
