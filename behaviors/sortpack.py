@@ -35,6 +35,12 @@ R_TOOL_PART = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 R_TOOL_SENSOR = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
 
+def _yaw(pose: Pose) -> float:
+    """Heading of a pose's x axis in the world XY plane (a station's roll/pitch are ignored)."""
+    r = pose.rotation_matrix()
+    return math.atan2(r[1, 0], r[0, 0])
+
+
 def sensor_in_tool(width: float) -> Pose:
     m = np.eye(4)
     m[:3, :3] = R_TOOL_SENSOR
@@ -68,12 +74,15 @@ class MotionParams(BehaviorParams):
     transit_speed: float = param(0.5, unit="m/s", gt=0, le=2.0, doc="linear TCP speed in transit")
     transit_accel: float = param(1.5, unit="m/s^2", gt=0, le=10.0, doc="linear acceleration")
     near_speed: float = param(0.05, unit="m/s", gt=0, le=0.5, doc="speed near the part or box")
+    joint_speed: float = param(1.5, unit="rad/s", gt=0, le=6.0, doc="joint speed of transit moves")
+    joint_accel: float = param(4.0, unit="rad/s^2", gt=0, le=30.0, doc="joint acceleration")
 
 
 class _Moves:
     params: Any
 
     def move_over(self, arm: Arm, target: Pose):
+        """Up to transit height, a joint move (IK) above `target`, then straight down to it."""
         p = self.params
         st = arm.state()
         x, y, z = st.tcp_pose.position
@@ -81,10 +90,13 @@ class _Moves:
             yield from self.wait(arm.move_linear(Pose((x, y, p.transit_z), st.tcp_pose.quaternion),
                                                  p.transit_speed, p.transit_accel))
         tx, ty, tz = target.position
-        yield from self.wait(arm.move_linear(Pose((tx, ty, max(p.transit_z, tz)),
-                                                  target.quaternion),
-                                             p.transit_speed, p.transit_accel))
-        yield from self.wait(arm.move_linear(target, p.near_speed * 4, p.transit_accel))
+        over = Pose((tx, ty, max(p.transit_z, tz)), target.quaternion)
+        q = arm.inverse_kinematics(over, seed=arm.state().joint_positions)
+        if q is None:
+            raise Failed(f"no IK solution above {np.round(target.position, 3).tolist()}")
+        yield from self.wait(arm.move_joints(q, p.joint_speed, p.joint_accel))
+        if over.position[2] - tz > 1e-4:
+            yield from self.wait(arm.move_linear(target, p.near_speed * 4, p.transit_accel))
 
 
 # --- TactileReference ---------------------------------------------------------------------------
@@ -130,6 +142,8 @@ class GraspParams(MotionParams):
                                    doc="random yaw offset of the grasp (thesis 6.3.3: 3)")
     min_width: float = param(0.005, unit="m", ge=0.0, le=0.05,
                              doc="closed narrower than this: nothing was grasped")
+    lift: bool = param(False, doc="lift after closing (default: stay, so the imprint is read at "
+                       "the grasp, as the thesis does; MoveToShadowBox lifts)")
 
 
 @behavior("Grasp")
@@ -152,7 +166,8 @@ class Grasp(_Moves, ProcessBehaviour):
         rng = self.context.rng
         dx, dy = rng.uniform(-1, 1, 2) * p.perturb_xy_mm * 1e-3
         dyaw = math.radians(rng.uniform(-1, 1) * p.perturb_yaw_deg)
-        yaw = target.rpy()[2] + dyaw
+        # part x = -y_tool (module doc): the tool's yaw is the part's minus 90 degrees
+        yaw = _yaw(target) - math.pi / 2 + dyaw
         x, y, z = target.position
         z_grasp = z + p.part_height - p.pad_below_top
         grasp = tool_down((x + dx, y + dy, z_grasp), yaw)
@@ -166,11 +181,12 @@ class Grasp(_Moves, ProcessBehaviour):
             raise Failed(f"no part between the fingers (closed to {state.width * 1e3:.1f} mm)")
         self.write("grasp", GraspInfo(arm.state().tcp_pose, p.part_height, p.pad_below_top,
                                       state.width))
-        st = arm.state()
-        yield from self.wait(arm.move_linear(st.tcp_pose.translated(dz=p.approach), p.near_speed,
-                                             p.transit_accel))
-        if not grip.state().object_detected:
-            raise Failed("part slipped out of the fingers while lifting")
+        if p.lift:
+            st = arm.state()
+            yield from self.wait(arm.move_linear(st.tcp_pose.translated(dz=p.approach),
+                                                 p.near_speed, p.transit_accel))
+            if not grip.state().object_detected:
+                raise Failed("part slipped out of the fingers while lifting")
         return Status.SUCCESS
 
 
@@ -351,7 +367,7 @@ class MoveToShadowBox(_Moves, ProcessBehaviour):
              "grasp": Port.input(GraspInfo, "from Grasp"),
              "y_ref": Port.input(float, "from Refine", required=False),
              "insert_start": Port.output(Pose, "TCP pose where the insertion starts")}
-    devices = {"arm": Arm}
+    devices = {"arm": Arm, "gripper": Gripper}
 
     def process(self):
         p = self.params
@@ -360,16 +376,19 @@ class MoveToShadowBox(_Moves, ProcessBehaviour):
         if grasp is None:
             raise Failed("no grasp on the blackboard")
         box = station_pose(self.context, p.boxes.get(label, p.default_box))
+        grip = self.device("gripper")
         y_ref = float(self.read("y_ref") or 0.0) if p.use_refinement else 0.0
         # part base in the tool frame: Y_ref along x_tool, centred between the fingers, and the
         # grasp depth below the TCP
         t_tool_part = np.eye(4)
         t_tool_part[:3, :3] = R_TOOL_PART
         t_tool_part[:3, 3] = (y_ref, 0.0, grasp.part_height - grasp.pad_below_top)
-        yaw = box.rpy()[2]
+        yaw = _yaw(box)
         goal_part = Pose.from_xyz_rpy(*box.translated(dz=p.clearance).position, 0.0, 0.0, yaw)
         tcp = Pose.from_matrix(goal_part.as_matrix() @ np.linalg.inv(t_tool_part))
         yield from self.move_over(self.device("arm"), tcp)
+        if not grip.state().object_detected:
+            raise Failed(f"{label or 'part'} lost from the fingers on the way to the box")
         self.write("insert_start", tcp)
         return Status.SUCCESS
 

@@ -407,3 +407,78 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# --- the job on the full simulated cell -------------------------------------------------------------
+def cell_e2e(workdir: Path, use_refinement: bool, seed: int = 0, hole: float = 0.0316,
+             pattern_id: int = 7, max_sim_s: float = 120.0, cube_mass: float = 2.0) -> dict:
+    """Run trees/sort_pack.yaml on cells/sortpack_sim.yaml (UR5e-like arm, Hand-E-like gripper,
+    sim.tactile) for one pattern-augmented cube. The cell's scene has no pattern-augmented parts
+    yet, so this hook adds them before the first tick: a pedestal at `pick_area` with the cube on
+    it (pattern on its -x face, visual mesh = the augmented STL) and a box with a square hole at
+    `shadow_box`. Everything else is the executive, the behaviours and the simulated devices.
+
+    `cube_mass` is 2 kg, not the real 28 g: sim.gripper's position-controlled fingers (60 N)
+    push through a light dynamic box in pybullet (at 0.3 kg they still sink 1.3 mm into it; at
+    2 kg they stop on its faces). Reported to the sim-cell owner; see docs/sortpack.md."""
+    import pybullet as p
+    import trimesh
+
+    from cell.runner import run_tree
+    from tactile.augment import augment, write_labels
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    lib = generate(PatternParams(), seed=seed)
+    lib_path = lib.save(workdir / "library.json")
+    cube = cube_mesh()
+    aug, pl = augment(cube, lib.triangles_mm(pattern_id), face="-x")
+    labels = write_labels(workdir / "labels.json", [{"pattern_id": pattern_id, "part": "cube",
+                                                     "placement": pl.to_dict()}])
+    info: dict = {}
+
+    def on_run(run) -> None:
+        w = run.context.devices["tactile"].world
+        cid = w.client
+        st = run.context.stations
+        px, py, pz = st["pick_area"]["position"] if isinstance(st["pick_area"], dict) else \
+            st["pick_area"].position
+        bx, by, bz = st["shadow_box"]["position"] if isinstance(st["shadow_box"], dict) else \
+            st["shadow_box"].position
+        ped = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.03, 0.03, pz / 2], physicsClientId=cid)
+        p.createMultiBody(0, ped, basePosition=(px, py, pz / 2), physicsClientId=cid)
+        vis = p.createVisualShape(p.GEOM_MESH, vertices=(aug.vertices - [0, 0, CUBE / 2]).tolist(),
+                                  indices=aug.faces.ravel().tolist(), physicsClientId=cid)
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[CUBE / 2] * 3, physicsClientId=cid)
+        body = p.createMultiBody(cube_mass, col, vis, basePosition=(px, py, pz + CUBE / 2),
+                                 physicsClientId=cid)
+        p.changeDynamics(body, -1, lateralFriction=0.5, physicsClientId=cid)
+        h, t = hole / 2, 0.02
+        for (cx, cy), (hx, hy) in [((-h - t / 2, 0), (t / 2, h + t)), ((h + t / 2, 0), (t / 2, h + t)),
+                                   ((0, -h - t / 2), (h, t / 2)), ((0, h + t / 2), (h, t / 2))]:
+            c = p.createCollisionShape(p.GEOM_BOX, halfExtents=[hx, hy, bz / 2], physicsClientId=cid)
+            p.createMultiBody(0, c, basePosition=(bx + cx, by + cy, bz / 2), physicsClientId=cid)
+        info["cube"], info["world"], info["box"] = body, w, (bx, by, bz)
+
+    def track(run) -> None:  # the world closes with the run: record the cube every tick
+        if "world" in info:
+            w = info["world"]
+            info["pos"] = p.getBasePositionAndOrientation(info["cube"], physicsClientId=w.client)[0]
+            info["time"] = w.time
+
+    t0 = time.perf_counter()
+    res = run_tree(str(ROOT / "trees" / "sort_pack.yaml"), str(ROOT / "cells" / "sortpack_sim.yaml"),
+                   seed=seed, params={"parts": "1", "library": str(lib_path), "labels": str(labels),
+                                      "use_refinement": str(use_refinement).lower()},
+                   journal_path=workdir / f"journal_{int(use_refinement)}.db", on_run=on_run,
+                   max_sim_s=max_sim_s, tick_hooks=[track], cycles=1)
+    out = {"exit_code": res.exit_code, "exit_reason": res.exit_reason,
+           "wall_s": round(time.perf_counter() - t0, 1)}
+    if "pos" in info:
+        pos = info["pos"]
+        bx, by, bz = info["box"]
+        out["cube_final_mm"] = [round((pos[0] - bx) * 1e3, 2), round((pos[1] - by) * 1e3, 2),
+                                round((pos[2] - CUBE / 2 - bz) * 1e3, 2)]
+        out["inserted"] = bool(pos[2] - CUBE / 2 < bz - 0.005 and abs(pos[0] - bx) < hole / 2
+                               and abs(pos[1] - by) < hole / 2)
+        out["sim_time_s"] = round(info["time"], 2)
+    return out
