@@ -294,3 +294,12 @@ def test_cell_emulate_serves_a_controller_the_adapter_can_drive():
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def test_speed_linear(rig):
+    p0 = np.array(rig.ur.state().tcp_pose.position)
+    job = run(rig.ur.speed_linear([0.05, 0.0, 0.0], 1.0, 0.2))
+    assert job.state is JobState.SUCCEEDED, job.error
+    d = np.array(rig.ur.state().tcp_pose.position) - p0
+    assert d[0] == pytest.approx(0.01, abs=1e-3) and abs(d[1]) < 1e-4 and abs(d[2]) < 1e-4
+    assert isinstance(rig.ur.speed_linear([5.0, 0, 0], 1.0, 0.1).error, SafetyLimit)
