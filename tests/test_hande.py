@@ -70,9 +70,12 @@ def test_grasp_detects_object_and_reports_its_width(rig):
 def test_commanded_speed_reaches_the_device(rig):
     emu, g, backend = rig
     t0 = time.monotonic()
-    assert _run(g.move_to(0.0, speed=0.02)) is JobState.SUCCEEDED  # slowest: 50 mm / 20 mm/s
+    assert _run(g.move_to(0.03, speed=0.02)) is JobState.SUCCEEDED  # slowest: 20 mm / 20 mm/s
     slow = time.monotonic() - t0
-    assert 2.0 < slow < 3.0
+    assert 0.95 < slow < 1.6
+    t0 = time.monotonic()
+    assert _run(g.move_to(0.05, speed=0.15)) is JobState.SUCCEEDED  # fastest: 20 mm / 150 mm/s
+    assert time.monotonic() - t0 < 0.6
 
 
 def test_cancel_stops_the_fingers(rig):
