@@ -64,8 +64,11 @@ class Runner:
         t0 = self.clock.now()
         while job.poll() is JobState.RUNNING and self.clock.now() - t0 < t_max:
             self.clock.wait_tick(self.tick)
-        self.log.append((name, job.state.value, round(self.clock.now() - t0, 3),
-                         "" if job.error is None else str(job.error)))
+        note = "" if job.error is None else str(job.error)
+        res = job.result
+        if hasattr(res, "contact"):
+            note = f"contact={res.contact} after {res.travelled * 1000:.0f} mm"
+        self.log.append((name, job.state.value, round(self.clock.now() - t0, 3), note))
         return job
 
     def wait(self, seconds: float) -> None:
@@ -87,8 +90,8 @@ def decaking_sequence(cell_path: Path, seed: int = 1, scene: bool = True) -> dic
         # station poses: the cell config's, replaced by where the scene built them (if it did)
         from cell.cellconfig import Station
 
-        st = {k: Station.model_validate(v).pose() for k, v in world.stations.items()
-              if isinstance(v, dict) and "position" in v}
+        st = {k: Station(position=v["position"], rpy_deg=v.get("rpy_deg", (0, 0, 0))).pose()
+              for k, v in world.stations.items() if isinstance(v, dict) and "position" in v}
         st = {**{k: v.pose() for k, v in cfg.stations.items()}, **st}
         down = st["home"].quaternion
         if world.scene is None:  # proxies where the scene would put its content
@@ -131,25 +134,70 @@ def decaking_sequence(cell_path: Path, seed: int = 1, scene: bool = True) -> dic
             r.run("brush spiral", arm.force_path(spiral(x, y), 6.0, 0.05, seconds, 0.03), seconds + 5)
             lift()
 
+        scene = world.scene
+
+        def top_part() -> int | None:
+            """Ground truth stands in for perception here: the highest part in the origin bin."""
+            if scene is None:
+                return None
+            best, best_z = None, -1.0
+            for part in scene.parts.values():
+                pos, _ = p.getBasePositionAndOrientation(part.body, physicsClientId=world.client)
+                if scene.locate(part) == "origin_bin" and pos[2] > best_z:
+                    best, best_z = part.body, pos[2]
+            return best
+
+        def go_xyz(name: str, xyz, dz: float = 0.08):
+            q = arm.inverse_kinematics(Pose((xyz[0], xyz[1], xyz[2] + dz), down))
+            return r.run(f"move to {name}", arm.move_joints(q, 2.0, 6.0))
+
+        def pick(name: str, body: int | None, station: str) -> None:
+            if body is None:
+                go(station)
+            else:
+                pos, _ = p.getBasePositionAndOrientation(body, physicsClientId=world.client)
+                go_xyz(name, pos, 0.06)
+            approach(name, 0.095)
+            vac.set_vacuum(True)
+            r.wait(0.5)
+            lift()
+
+        def climb(z: float):
+            here = arm.state().tcp_pose
+            return r.run("climb", arm.move_linear(
+                Pose((here.position[0], here.position[1], z), down), 0.25, 1.5))
+
+        def flip_drop():
+            if scene is not None and "flipper" in scene.stations:
+                drop = scene.stations["flipper"].poses["drop"].position
+                climb(drop[2] - 0.01)  # up first: over the chute, not through it
+                go_xyz("flipper drop", drop, -0.01)
+            else:
+                go("flip_entry")
+
+        def stow():
+            # swing at a small radius (clear of the flipper) and above the bin walls
+            climb(0.35)
+            go_xyz("via", (0.0, 0.2, 0.35), 0.0)
+            if scene is not None and "destination_bin" in scene.stations:
+                go_xyz("destination bin", scene.stations["destination_bin"].pose.position, 0.2)
+            else:
+                go("dest_bin")
+
         go("home", 0.0)
-        go("origin_bin")
-        approach("part", 0.095)
-        vac.set_vacuum(True)
-        r.wait(0.5)
-        lift()
+        part = top_part()
+        pick("part", part, "origin_bin")
         brush_side()
-        go("flip_entry")
+        flip_drop()
         vac.set_vacuum(False)
-        r.wait(1.0)  # the part slides and flips (sim B's station)
-        go("flip_exit")
-        approach("flipped part", 0.095)
-        vac.set_vacuum(True)
-        r.wait(0.5)
-        lift()
+        r.wait(1.5)  # the part slides and flips (sim B's station)
+        pick("flipped part", part, "flip_exit")
         brush_side()
-        go("dest_bin")
+        stow()
         vac.set_vacuum(False)
         r.wait(0.5)
+        climb(0.35)
+        go_xyz("via", (0.0, 0.2, 0.35), 0.0)
         go("home", 0.0)
         return {"sim_s": clock.now(), "steps": world.substeps, "log": r.log, "build_s": build_s,
                 "scene": world.scene is not None}

@@ -27,7 +27,6 @@ import math
 from typing import Any, Callable, Sequence
 
 import numpy as np
-import pybullet as p
 from pydantic import Field
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -111,13 +110,13 @@ class JointMotion(Motion):
             return
         for _ in range(4):
             peak = 0.0
-            for s in np.linspace(0.0, 1.0, 12):
+            for s in np.linspace(0.0, 1.0, 25):
                 q = self.q0 + s * (self.q1 - self.q0)
                 J, _ = self.arm.kin.jacobian(q)
                 peak = max(peak, float(np.linalg.norm(J[:3] @ (self.q1 - self.q0))) * self.profile.v)
-            if peak <= 0.95 * vmax_tcp:
+            if peak <= 0.92 * vmax_tcp:
                 return
-            f = 0.9 * vmax_tcp / peak
+            f = 0.88 * vmax_tcp / peak
             self.profile = Trapezoid(1.0, self.profile.v * f, self.profile.a * f * f)
 
     def step(self, dt: float) -> bool:
@@ -409,6 +408,7 @@ class SimArm(Arm):
         self._k = max(1, int(round(w.physics_hz / w.config.arm.control_hz)))
         self.ctrl_dt = self._k * w.dt_phys
         self._sub = 0
+        self._mon = 0
         self._q_from = self.q_cmd.copy()
         w.add_controller(self._control)
         w.add_monitor(self._monitor)
@@ -450,7 +450,8 @@ class SimArm(Arm):
                 self._trip(ProtectiveStop(f"contact force {f:.0f} N above the limit "
                                           f"{float(self.max_contact_force):.0f} N", device=self.name))
                 return
-        if self.max_tcp_speed is not None:
+        self._mon += 1
+        if self.max_tcp_speed is not None and self._mon % self._k == 0:  # at the control rate
             v = self._tcp_speed()
             if v > self.options.tcp_speed_margin * float(self.max_tcp_speed):
                 self._trip(SafetyLimit(f"TCP speed {v:.2f} m/s above the limit "
@@ -469,10 +470,12 @@ class SimArm(Arm):
         self.motion = None
 
     def _tcp_speed(self) -> float:
-        w = self.world
-        v = p.getLinkState(w.arm_body, w.tool_link, computeLinkVelocity=1,
-                           physicsClientId=w.client)[6]
-        return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+        """TCP speed of the rigid arm + tool from the joint velocities (the bellows' own bounce
+        is not TCP motion), as a robot controller computes it."""
+        q, qd = self.world.joint_state()
+        J, _ = self.kin.jacobian(q)
+        v = J[:3] @ qd
+        return math.sqrt(float(v @ v))
 
     # --- job plumbing -------------------------------------------------------------------------
     def _start(self, description: str, make: Callable[[Job], Motion]) -> Job:
@@ -526,9 +529,11 @@ class SimArm(Arm):
                         protective_stop=self.protective_stop, stamp=self.world.time)
 
     def move_joints(self, q: Sequence[float], speed: float, accel: float) -> Job:
-        q1 = np.asarray(q, dtype=float)
+        q1 = np.asarray([] if q is None else q, dtype=float)
 
         def make(job: Job) -> Motion:
+            if q is None:
+                raise InvalidCommand("no joint target (an unreachable pose gave no IK solution?)")
             if q1.shape != (6,):
                 raise InvalidCommand(f"expected 6 joint positions, got {q1.shape}")
             if np.any(q1 < self.lower) or np.any(q1 > self.upper):
