@@ -245,3 +245,25 @@ def test_a_failing_callback_latches_an_error_instead_of_a_dead_reader(emu):
         assert isinstance(c.error, ProtocolError) and "reader stopped" in str(c.error)
     finally:
         c.close()
+
+
+def test_input_registers_belong_to_one_session(emu):
+    a, b = client_for(emu), client_for(emu)
+    try:
+        a.negotiate()
+        b.negotiate()
+        a.setup_inputs(["input_int_register_5"])
+        with pytest.raises(DeviceFault, match="in use"):
+            b.setup_inputs(["input_int_register_5"])
+        b.setup_inputs(["input_int_register_6"])  # another register is free
+        a.close()
+        time.sleep(0.3)  # the controller notices the session is gone and frees its registers
+        c = client_for(emu)
+        try:
+            c.negotiate()
+            c.setup_inputs(["input_int_register_5"])
+        finally:
+            c.close()
+    finally:
+        a.close()
+        b.close()

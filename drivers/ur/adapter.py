@@ -127,7 +127,7 @@ class URArm(Arm):
             freq = o.frequency_hz or (500.0 if major >= 5 else 125.0)
             c.setup_outputs(OUTPUT_FIELDS + us.output_register_names(o.register_offset)
                             + [self._reg["in_seq"]], freq)
-            self._in_recipe = c.setup_inputs(self._in_names)
+            self._in_recipe = self._setup_inputs(c)
             c.on_data = self._on_data
             c.start()
             self._wait(lambda: c.latest is not None, o.timeout_s, "first RTDE data package")
@@ -141,6 +141,18 @@ class URArm(Arm):
             self.close()
             raise
         self.connected = True
+
+    def _setup_inputs(self, c: rtde.RTDEClient) -> rtde.Recipe:
+        """Input recipe; IN_USE is retried for one timeout, since right after a reconnect the
+        controller may not yet have noticed that our previous session is gone."""
+        deadline = time.monotonic() + self.opt.timeout_s
+        while True:
+            try:
+                return c.setup_inputs(self._in_names)
+            except DeviceFault as e:
+                if e.code != "IN_USE" or time.monotonic() > deadline:
+                    raise
+                time.sleep(0.05)
 
     def _power_up(self) -> None:
         o, d = self.opt, self.dashboard

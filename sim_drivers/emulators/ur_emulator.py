@@ -104,6 +104,7 @@ class URControllerEmulator:
         self.periods: list[float] = []   # actual send times, for the emulator-side jitter
         self._last_pose: np.ndarray | None = None
         self._sessions: list[_Session] = []
+        self._input_owner: dict[str, _Session] = {}
         self._slock = threading.Lock()
         self._stop = threading.Event()
         self._closed = False
@@ -422,6 +423,8 @@ class URControllerEmulator:
             s.started = False
             with self._slock:
                 self._sessions.remove(s)
+                for n in [n for n, o in self._input_owner.items() if o is s]:
+                    del self._input_owner[n]
 
     def _rtde_request(self, s: _Session, ptype: int, payload: bytes) -> None:
         if ptype == rtde.REQUEST_PROTOCOL_VERSION:
@@ -447,11 +450,17 @@ class URControllerEmulator:
         elif ptype == rtde.SETUP_INPUTS:
             names = payload.decode("ascii", "replace").split(",")
             types = []
-            for n in names:
-                t = rtde.FIELD_TYPES.get(n, "NOT_FOUND") if n.startswith("input_") \
-                    else "NOT_FOUND"
-                types.append(t)
-            ok = "NOT_FOUND" not in types
+            with self._slock:  # an input register belongs to one RTDE session at a time
+                for n in names:
+                    t = rtde.FIELD_TYPES.get(n, "NOT_FOUND") if n.startswith("input_") \
+                        else "NOT_FOUND"
+                    if t != "NOT_FOUND" and self._input_owner.get(n, s) is not s:
+                        t = "IN_USE"
+                    types.append(t)
+                ok = "NOT_FOUND" not in types and "IN_USE" not in types
+                if ok:
+                    for n in names:
+                        self._input_owner[n] = s
             rid = len(s.inputs) + 2 if ok else 0
             if ok:
                 s.inputs[rid] = rtde.Recipe(rid, names, types)
