@@ -417,7 +417,7 @@ class Insert(ProcessBehaviour):
     Params = InsertParams
     ports = {"insert_start": Port.input(Pose, "from MoveToShadowBox"),
              "inserted": Port.output(bool, "True once the part is in the hole")}
-    devices = {"arm": Arm}
+    devices = {"arm": Arm, "gripper": Gripper}
 
     def _descend(self, arm: Arm):
         p = self.params
@@ -432,6 +432,9 @@ class Insert(ProcessBehaviour):
         start: Pose | None = self.read("insert_start")
         if start is None:
             raise Failed("no insert_start pose on the blackboard")
+        grip = self.device("gripper")
+        if not grip.state().object_detected:
+            raise Failed("no part in the fingers at the start of the insertion")
         ok, res = yield from self._descend(arm)
         tries = 0
         offsets = [(p.search_radius * math.cos(2 * math.pi * k / max(p.search_points, 1)),
@@ -447,6 +450,8 @@ class Insert(ProcessBehaviour):
                 ok, res = yield from self._descend(arm)
                 if ok:
                     break
+        if ok and not grip.state().object_detected:
+            raise Failed("the part left the fingers during the insertion")
         if not ok:
             yield from self.wait(arm.move_linear(start, 0.02, 0.5))
             raise Failed(f"jammed: stopped {res.travelled * 1e3:.1f} mm into a "

@@ -304,7 +304,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="smaller run (CI smoke)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "sortpack.json"))
+    ap.add_argument("--cell", action="store_true",
+                    help="only run the tree on the full simulated cell (cell_e2e), print, exit")
+    ap.add_argument("--cube-mass", type=float, default=0.3, help="cube mass for --cell (kg)")
     args = ap.parse_args(argv)
+    if args.cell:
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as d:
+            for refined in (True, False):
+                r = cell_e2e(Path(d) / str(refined), refined, seed=args.seed,
+                             cube_mass=args.cube_mass)
+                print(json.dumps({"use_refinement": refined, **r}))
+        return 0
     rng = np.random.default_rng(args.seed)
     res: dict = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                              "load_avg_1min_at_start": os.getloadavg()[0]}}
@@ -411,16 +423,16 @@ if __name__ == "__main__":
 
 # --- the job on the full simulated cell -------------------------------------------------------------
 def cell_e2e(workdir: Path, use_refinement: bool, seed: int = 0, hole: float = 0.0316,
-             pattern_id: int = 7, max_sim_s: float = 120.0, cube_mass: float = 2.0) -> dict:
+             pattern_id: int = 7, max_sim_s: float = 120.0, cube_mass: float = 0.3) -> dict:
     """Run trees/sort_pack.yaml on cells/sortpack_sim.yaml (UR5e-like arm, Hand-E-like gripper,
     sim.tactile) for one pattern-augmented cube. The cell's scene has no pattern-augmented parts
     yet, so this hook adds them before the first tick: a pedestal at `pick_area` with the cube on
     it (pattern on its -x face, visual mesh = the augmented STL) and a box with a square hole at
     `shadow_box`. Everything else is the executive, the behaviours and the simulated devices.
 
-    `cube_mass` is 2 kg, not the real 28 g: sim.gripper's position-controlled fingers (60 N)
-    push through a light dynamic box in pybullet (at 0.3 kg they still sink 1.3 mm into it; at
-    2 kg they stop on its faces). Reported to the sim-cell owner; see docs/sortpack.md."""
+    `cube_mass` is 0.3 kg, not the real 28 g: sim.gripper's position-controlled fingers (60 N)
+    push through a light dynamic box in pybullet (at 0.3 kg they sink 1.3 mm into it, at 2 kg they
+    stop on its faces). See docs/sortpack.md for what this run shows and what still fails."""
     import pybullet as p
     import trimesh
 
