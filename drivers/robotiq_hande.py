@@ -7,6 +7,8 @@ positions and fault names as in pyRobotiqGripper (`gripper.py`, `constants.py`, 
 
 What could not be verified, and is therefore an option:
 - the status read function code: FC04 in one manual revision, FC03 in another (`status_function`);
+- the register bases (`output_register`, `input_register`): 0x03E8 / 0x07D0 on the RTU link;
+  the 2F-200's Modbus TCP manual starts at 0x0000, so a TCP gateway may differ;
 - the 0-255 position to mm calibration (`open_mm` at count 0, `closed_mm` at count 255; calibrate
   per unit as pyRobotiqGripper's calibrate_mm / ur_rtde's setPositionRange_mm do). The 50 mm
   stroke is UNVERIFIED;
@@ -47,6 +49,10 @@ class HandEOptions(ModbusLinkOptions):
     device_id: int = Field(9, ge=1, le=247)
     baudrate: int = 115200
     status_function: int = Field(4, ge=3, le=4, description="FC04 or FC03 for the status read")
+    output_register: int = Field(OUT_BASE, ge=0, le=0xFFFF,
+                                 description="first request register (0x03E8 on RTU)")
+    input_register: int = Field(IN_BASE, ge=0, le=0xFFFF,
+                                description="first status register (0x07D0 on RTU)")
     open_mm: float = Field(50.0, description="finger width at position count 0")
     closed_mm: float = Field(0.0, description="finger width at position count 255")
     speed_range_mps: tuple[float, float] = (0.02, 0.15)
@@ -106,14 +112,15 @@ class RobotiqHandE(Gripper):
 
     # --- registers ---------------------------------------------------------------------------
     def read_status(self) -> HandEStatus:
-        return HandEStatus(self.link.read_registers(self.opts.status_function, IN_BASE, 3))
+        return HandEStatus(self.link.read_registers(self.opts.status_function,
+                                                    self.opts.input_register, 3))
 
     def _write_request(self, action: int, position: int = 0, speed: int = 0,
                        force: int = 0) -> None:
         wait = self.opts.min_command_period_s - (time.monotonic() - self._last_cmd)
         if wait > 0:  # the Hand-E takes at most 200 commands per second
             time.sleep(wait)
-        self.link.write_registers(OUT_BASE, [(action & 0xFF) << 8, position & 0xFF,
+        self.link.write_registers(self.opts.output_register, [(action & 0xFF) << 8, position & 0xFF,
                                              ((speed & 0xFF) << 8) | (force & 0xFF)])
         self._last_cmd = time.monotonic()
 

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import signal
-import warnings
 import socket
 import threading
 import time
@@ -213,77 +212,74 @@ def test_hostile_rtu_replies():
 
 def test_hil_adapter_emulator_and_pybullet_gripper_grasp_a_cube():
     """The whole hardware path: RobotiqHandE -> Modbus RTU over TCP -> Hand-E emulator -> the
-    pybullet sim gripper on a world stepped in real time, closing on a 30.2 mm cube."""
+    pybullet sim gripper, closing on a 30.2 mm cube. The world is stepped lock-step here, under
+    the lock the emulator takes, between the adapter's polls (deterministic physics; the real-time
+    stepping path is covered by the F/T HIL test)."""
     pb = pytest.importorskip("pybullet")
-    from cell.clock import WallClock
+    from cell.clock import SimClock
     from drivers.registry import CellResources, create_device
-    from sim_drivers.emulators.realtime import realtime_driver, sim_side_resources
 
     cfg = {"tick_hz": 50, "seed": 3, "world": {"physics_hz": 250, "scene": None, "arm": {
         "model": "ur5e", "tool": {"type": "gripper"}}},
         "safety": {"max_tcp_speed": 1.0, "max_contact_force": 150.0}}
-    res = CellResources(WallClock(), cfg, 3)
+    clock = SimClock()
+    res = CellResources(clock, cfg, 3)
+    lock = threading.RLock()
+
+    def tick(n=1):
+        for _ in range(n):
+            with lock:
+                clock.wait_tick(0.02)
+
+    def run_sim(job, t_sim=5.0):
+        t0 = clock.now()
+        while job.poll() is JobState.RUNNING and clock.now() - t0 < t_sim:
+            tick()
+        return job.state
+
     try:
-        # 50 Hz = 5 physics steps per advance: with a period that is not a whole number of
-        # physics steps (e.g. 100 Hz at 250 Hz physics) the sim gripper never detects the cube
-        side = sim_side_resources(res, rate_hz=50.0)
-        lock = realtime_driver(res).lock
-        with lock:
-            arm = create_device("arm", "sim.arm", {}, side)
-            sim_g = create_device("gripper", "sim.gripper", {}, side)
-            arm.connect()
-            sim_g.connect()
-        emu = hande_emulator(sim_g, lock=lock, activation_s=0.05).start()
+        arm = create_device("arm", "sim.arm", {}, res)
+        sim_g = create_device("gripper", "sim.gripper", {}, res)
+        world = res.get("sim_world")
+        emu = hande_emulator(sim_g, lock=lock, activation_s=0.0).start()
         g = RobotiqHandE("gripper", HandEOptions(transport="rtu_over_tcp", port=emu.port,
-                                                 closed_mm=0.0, open_mm=50.0))
+                                                 move_timeout_s=15.0))
         try:
             g.connect()
-            assert _run(g.move_to(0.05, speed=0.15)) is JobState.SUCCEEDED
-            world = side.get("sim_world")
-            # let the arm settle in simulated time (a loaded machine runs the world slower than
-            # the wall clock): the cube goes where the fingers are, not where they were
-            end = time.monotonic() + 10.0
-            while time.monotonic() < end:
-                with lock:
-                    t_sim, p0 = world.time, np.array(arm.state().tcp_pose.position)
-                time.sleep(0.1)
-                with lock:
-                    moved = np.linalg.norm(np.array(arm.state().tcp_pose.position) - p0)
-                if t_sim > 0.5 and moved < 2e-4:
-                    break
-            with lock:
-                tcp = arm.state().tcp_pose.position
-                half = 0.0151
-                table = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[0.1, 0.1, 0.01],
-                                                physicsClientId=world.client)
-                pb.createMultiBody(0, table, basePosition=[tcp[0], tcp[1], tcp[2] - half - 0.0101],
-                                   physicsClientId=world.client)
-                cube = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[half] * 3,
-                                               physicsClientId=world.client)
-                pb.createMultiBody(0.05, cube, basePosition=list(tcp),
-                                   physicsClientId=world.client)
-            time.sleep(0.1)
-
-            job = g.move_to(0.0, speed=0.05, force=100)
-            _run(job, timeout=8.0)
-            assert job.state is JobState.SUCCEEDED, job.error
+            assert run_sim(g.move_to(0.05, speed=0.15)) is JobState.SUCCEEDED
+            tick(5)
+            tcp = arm.state().tcp_pose.position
+            half = 0.0151
+            cid = world.client
+            table = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[0.1, 0.1, 0.01],
+                                            physicsClientId=cid)
+            pb.createMultiBody(0, table, basePosition=[tcp[0], tcp[1], tcp[2] - half - 0.0101],
+                               physicsClientId=cid)
+            cube = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[half] * 3,
+                                           physicsClientId=cid)
+            pb.createMultiBody(0.05, cube, basePosition=list(tcp), physicsClientId=cid)
+            tick(5)
+            # NB the sim gripper itself loses this cube for some commands (e.g. 50.08 and
+            # 100.04 mm/s at 99.8 N, with no protocol in between): reported to the sim owner
+            job = g.move_to(0.0, speed=0.04, force=100)
+            assert run_sim(job) is JobState.SUCCEEDED, job.error
             with lock:
                 sim_state = sim_g.state()
+            assert sim_state.object_detected  # the sim closed on the cube
             # what came over the wire is what the simulated gripper reports (0-255 counts of a
             # 50 mm stroke: 0.2 mm resolution)
-            assert job.result.object_detected == sim_state.object_detected
+            assert job.result.object_detected
             assert job.result.width == pytest.approx(sim_state.width, abs=3e-4)
-            assert g.read_status().gOBJ == (2 if sim_state.object_detected else 3)
-            if sim_state.object_detected:
-                assert job.result.width == pytest.approx(0.0302, abs=2e-3)
-            else:  # the sim pushed the cube out (seen under heavy load): say so, do not hide it
-                warnings.warn("sim gripper did not detect the cube in this run")
+            assert job.result.width == pytest.approx(0.0302, abs=2e-3)
+            assert g.read_status().gOBJ == 2  # contact while closing
+            release = g.move_to(0.05, speed=0.15)
+            assert run_sim(release) is JobState.SUCCEEDED
+            assert release.result.width > job.result.width + 0.005  # the fingers let go
         finally:
             g.close()
             emu.stop()
     finally:
         res.close()
-
 
 def test_serial_transport_through_a_pty():
     """transport: serial, as on the real RS-485 link: pyserial on a pseudo-terminal whose other
@@ -330,4 +326,23 @@ def test_serial_transport_through_a_pty():
         sock.close()
         os.close(master)
         os.close(slave)
+        emu.stop()
+
+
+def test_modbus_tcp_gateway_with_other_register_bases():
+    """MBAP framing (a Modbus TCP gateway) with the map at 0x0000/0x0010, both configurable."""
+    emu = hande_emulator(framing="socket", activation_s=0.05, out_base=0x0000,
+                         in_base=0x0010).start()
+    try:
+        g = RobotiqHandE("g", HandEOptions(transport="tcp", port=emu.port, output_register=0,
+                                           input_register=0x10))
+        g.connect()
+        assert _run(g.move_to(0.025)) is JobState.SUCCEEDED
+        g.close()
+        wrong = RobotiqHandE("g", HandEOptions(transport="tcp", port=emu.port))
+        with pytest.raises(ProtocolError) as ei:
+            wrong.connect()  # 0x07D0 does not exist there: Modbus exception 2
+        assert ei.value.code == 2
+        wrong.close()
+    finally:
         emu.stop()

@@ -79,8 +79,9 @@ class HandEModel(ModbusModel):
     def __init__(self, backend: Any, faults: FaultHooks, open_mm: float = 50.0,
                  closed_mm: float = 0.0, speed_range_mps: tuple[float, float] = (0.02, 0.15),
                  force_range_n: tuple[float, float] = (20.0, 130.0),
-                 activation_s: float = 0.3):
+                 activation_s: float = 0.3, out_base: int = OUT_BASE, in_base: int = IN_BASE):
         self.backend, self.faults = backend, faults
+        self.out_base, self.in_base = out_base, in_base
         self.open_mm, self.closed_mm = open_mm, closed_mm
         self.speed_range, self.force_range = speed_range_mps, force_range_n
         self.activation_s = activation_s
@@ -136,21 +137,23 @@ class HandEModel(ModbusModel):
         return [status << 8, ((gflt & 0xFF) << 8) | gpr, (gpo << 8) | (gcu & 0xFF)]
 
     def read(self, fc: int, address: int, count: int):
-        if fc in (3, 4, 23) and IN_BASE <= address and address + count <= IN_BASE + 3:
+        ib, ob = self.in_base, self.out_base
+        if fc in (3, 4, 23) and ib <= address and address + count <= ib + 3:
             regs = self._status_regs()
-            return regs[address - IN_BASE:address - IN_BASE + count]
-        if fc in (3, 6, 16, 23) and OUT_BASE <= address and address + count <= OUT_BASE + 3:
-            return self.out[address - OUT_BASE:address - OUT_BASE + count]
+            return regs[address - ib:address - ib + count]
+        if fc in (3, 6, 16, 23) and ob <= address and address + count <= ob + 3:
+            return self.out[address - ob:address - ob + count]
         return 2  # illegal data address
 
     def write(self, fc: int, address: int, values):
         if fc not in (6, 16, 23):
             return 1
-        if not (OUT_BASE <= address and address + len(values) <= OUT_BASE + 3):
+        ob = self.out_base
+        if not (ob <= address and address + len(values) <= ob + 3):
             return 2
         before = list(self.out)
         for i, v in enumerate(values):
-            self.out[address - OUT_BASE + i] = int(v) & 0xFFFF
+            self.out[address - ob + i] = int(v) & 0xFFFF
         self._apply(before)
         return None
 
