@@ -307,6 +307,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cell", action="store_true",
                     help="only run the tree on the full simulated cell (cell_e2e), print, exit")
     ap.add_argument("--cube-mass", type=float, default=0.3, help="cube mass for --cell (kg)")
+    ap.add_argument("--supersample", type=int, default=4,
+                    help="depth-map supersampling of the synthetic imprints (4: anti-aliased)")
     args = ap.parse_args(argv)
     if args.cell:
         import tempfile
@@ -317,8 +319,10 @@ def main(argv: list[str] | None = None) -> int:
                              cube_mass=args.cube_mass)
                 print(json.dumps({"use_refinement": refined, **r}))
         return 0
+    global SS
+    SS = args.supersample
     rng = np.random.default_rng(args.seed)
-    res: dict = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+    res: dict = {"supersample": SS, "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                              "load_avg_1min_at_start": os.getloadavg()[0]}}
 
     size = 200 if args.quick else 1095
