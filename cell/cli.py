@@ -26,6 +26,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "identify": ("tactile.cli:add_identify_subcommand", "identify a tactile imprint (IoU, eq 6.1) and refine its pose"),
     "fcso": ("design.cli:add_subcommand", "design custom fingerpads"),
     "emulate": ("sim_drivers.emulators.cli:add_subcommand", "serve a UR (RTDE/dashboard) or Denso (b-CAP) arm emulator"),
+    "probe": ("drivers.probe:add_subcommand", "bring-up: connect one device through its adapter and read it"),
 }
 
 

@@ -291,3 +291,22 @@ def test_hil_adapter_emulator_and_pybullet_suction_pick_a_box():
             emu.stop()
     finally:
         res.close()
+
+
+def test_cell_probe_reads_the_device_and_reports_errors_without_traceback(capsys):
+    from drivers.probe import main
+
+    emu = vacuum_emulator(SimpleVacuumBackend()).start()
+    try:
+        assert main(["modbus.vacuum", "-o", "host=127.0.0.1", "-o", f"port={emu.port}"]) == 0
+        out = capsys.readouterr().out
+        assert "vacuum on=False level=0.00 kPa seal_ok=False" in out
+        emu.faults.fault_code = 4
+        assert main(["modbus.vacuum", "-o", f"port={emu.port}"]) == 2
+        assert "error: device_fault:" in capsys.readouterr().out
+    finally:
+        emu.stop()
+    assert main(["modbus.vacuum", "-o", "prot=1"]) == 1
+    assert "error: options: prot" in capsys.readouterr().out
+    assert main(["no.such"]) == 1
+    assert "unknown adapter" in capsys.readouterr().out
