@@ -128,7 +128,7 @@ def decaking_sequence(cell_path: Path, seed: int = 1, scene: bool = True) -> dic
             return r.run("lift", arm.move_linear(here.translated(dz=dz), 0.25, 1.5))
 
         def brush_side(seconds: float = 20.0):
-            go("brush")
+            transfer("brush", st["brush"].position, 0.08)
             approach("brush", 0.12, 4.0)
             x, y, _ = st["brush"].position
             r.run("brush spiral", arm.force_path(spiral(x, y), 6.0, 0.05, seconds, 0.03), seconds + 5)
@@ -153,10 +153,10 @@ def decaking_sequence(cell_path: Path, seed: int = 1, scene: bool = True) -> dic
 
         def pick(name: str, body: int | None, station: str) -> None:
             if body is None:
-                go(station)
+                transfer(name, st[station].position, 0.08)
             else:
                 pos, _ = p.getBasePositionAndOrientation(body, physicsClientId=world.client)
-                go_xyz(name, pos, 0.06)
+                transfer(name, pos, 0.06)
             approach(name, 0.095)
             vac.set_vacuum(True)
             r.wait(0.5)
@@ -167,22 +167,36 @@ def decaking_sequence(cell_path: Path, seed: int = 1, scene: bool = True) -> dic
             return r.run("climb", arm.move_linear(
                 Pose((here.position[0], here.position[1], z), down), 0.25, 1.5))
 
+        def station_xyz(*names: str, pose: str | None = None):
+            """First of `names` the scene built (optionally one of its named poses), else the
+            cell config's station of that name."""
+            for n in names:
+                if scene is not None and n in scene.stations:
+                    info = scene.stations[n]
+                    return (info.poses[pose] if pose and pose in info.poses else info.pose).position
+            for n in names:
+                if n in st:
+                    return st[n].position
+            raise KeyError(f"none of the stations {names} in the cell config or scene")
+
+        def transfer(name: str, xyz, dz: float, z_safe: float = 0.35):
+            """Up to a safe height, sweep at a small radius (clear of the stations), then over."""
+            z = max(z_safe, xyz[2] + dz)
+            climb(z)
+            u = np.asarray(xyz[:2], dtype=float)
+            u = 0.22 * u / max(np.linalg.norm(u), 1e-6)
+            go_xyz("via", (u[0], u[1], z), 0.0)
+            go_xyz(name, (xyz[0], xyz[1], z), 0.0)
+            if z > xyz[2] + dz + 1e-3:
+                r.run(f"down to {name}", arm.move_linear(Pose((xyz[0], xyz[1], xyz[2] + dz), down),
+                                                         0.25, 1.5))
+
         def flip_drop():
-            if scene is not None and "flipper" in scene.stations:
-                drop = scene.stations["flipper"].poses["drop"].position
-                climb(drop[2] - 0.01)  # up first: over the chute, not through it
-                go_xyz("flipper drop", drop, -0.01)
-            else:
-                go("flip_entry")
+            drop = station_xyz("flipper", "flipper_entrance", "flip_entry", pose="drop")
+            transfer("flipper drop", drop, -0.01, z_safe=drop[2] - 0.01)
 
         def stow():
-            # swing at a small radius (clear of the flipper) and above the bin walls
-            climb(0.35)
-            go_xyz("via", (0.0, 0.2, 0.35), 0.0)
-            if scene is not None and "destination_bin" in scene.stations:
-                go_xyz("destination bin", scene.stations["destination_bin"].pose.position, 0.2)
-            else:
-                go("dest_bin")
+            transfer("destination bin", station_xyz("destination_bin", "dest_bin"), 0.2)
 
         go("home", 0.0)
         part = top_part()
@@ -191,14 +205,12 @@ def decaking_sequence(cell_path: Path, seed: int = 1, scene: bool = True) -> dic
         flip_drop()
         vac.set_vacuum(False)
         r.wait(1.5)  # the part slides and flips (sim B's station)
-        pick("flipped part", part, "flip_exit")
+        pick("flipped part", part, "flipper_exit" if "flipper_exit" in st else "flip_exit")
         brush_side()
         stow()
         vac.set_vacuum(False)
         r.wait(0.5)
-        climb(0.35)
-        go_xyz("via", (0.0, 0.2, 0.35), 0.0)
-        go("home", 0.0)
+        transfer("home", st["home"].position, 0.0)
         return {"sim_s": clock.now(), "steps": world.substeps, "log": r.log, "build_s": build_s,
                 "scene": world.scene is not None}
     finally:

@@ -86,6 +86,7 @@ class SimWorld:
             self.stations[name] = st.model_dump() if hasattr(st, "model_dump") else dict(st)
         self._load_arm()
         self.scene = self._build_scene()
+        self._t0 = clock.now() if clock is not None else 0.0
         if clock is not None:
             clock.add_stepper(self.step)
 
@@ -196,7 +197,8 @@ class SimWorld:
 
     def step(self, dt: float) -> None:
         """Advance by dt (s): as many physics sub-steps as keep world.time on the clock."""
-        target = self.time + dt if self.clock is None else self.clock.now() + dt
+        # world.time counts from the world's creation; the clock may have been running before
+        target = self.time + dt if self.clock is None else self.clock.now() - self._t0 + dt
         n = int(round((target - self.time) * self.physics_hz))
         for _ in range(max(n, 0)):
             self.substep()

@@ -300,3 +300,21 @@ def test_joint_move_is_slowed_to_the_tcp_speed_limit():
         assert 0.25 < max(speeds) <= 0.4 * 1.05  # slowed to the limit, not far below it
     finally:
         res.close()
+
+
+def test_world_time_follows_the_clock_at_240hz():
+    from sim_drivers.world import SimWorld
+
+    clock = SimClock()
+    clock.wait_tick(0.5)  # the clock may run before the world exists
+    world = SimWorld({"physics_hz": 240, "scene": None}, clock, seed=0)
+    try:
+        seen = []
+        world.add_controller(lambda w, dt: seen.append(dt))
+        for _ in range(50):  # 4.8 physics steps per 20 ms tick
+            clock.wait_tick(0.02)
+        assert abs(world.time - 1.0) <= 0.5 / 240
+        assert len(seen) == world.substeps == 240
+        assert set(seen) == {1.0 / 240}
+    finally:
+        world.close()
