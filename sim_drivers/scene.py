@@ -176,6 +176,12 @@ class ScenePart:
     def mass(self) -> float:
         return self.powder.part_mass_kg if self.powder is not None else self.model.mass_kg
 
+    def wake(self) -> None:
+        """Wake the body (a settled pile sleeps; contacts with moving bodies and constraints to
+        them wake it, but a constraint to the world frame driven by changeConstraint does not)."""
+        p.changeDynamics(self.body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP,
+                         physicsClientId=self._client)
+
     def upside_down(self) -> bool:
         return self.pose().rotation_matrix()[2, 2] < 0
 
@@ -249,6 +255,35 @@ class Scene:
 
     def powder_report(self) -> dict[str, dict]:
         return {pid: part.powder.report() for pid, part in self.parts.items() if part.powder}
+
+    # --- fault hook: `world.faults["flipper_jam"]` (cell.faults) ---
+    def _jam_step(self, world: Any, dt: float) -> None:
+        """While the fault is set, a free part entering the flipper's entrance is held there (a
+        jam: fixed to the world where it is); clearing the fault frees it."""
+        jams = getattr(self, "_jams", None)
+        if jams is None:
+            jams = self._jams = {}
+        if not world.faults.get("flipper_jam"):
+            if jams:
+                for cid in jams.values():
+                    p.removeConstraint(cid, physicsClientId=self.client)
+                jams.clear()
+            return
+        self._jam_sub = getattr(self, "_jam_sub", 0) + 1
+        if self._jam_sub % 5:
+            return
+        reg = self.stations["flipper"].regions.get("entrance")
+        if reg is None:
+            return
+        zone = st.Region(tuple(np.asarray(reg.lo) - 0.03), tuple(np.asarray(reg.hi) + 0.03))
+        for part in self.parts.values():
+            if part.body in jams or part.body in getattr(world, "attached", {}):
+                continue
+            pos, orn = p.getBasePositionAndOrientation(part.body, physicsClientId=self.client)
+            if zone.contains(pos):
+                jams[part.body] = p.createConstraint(
+                    part.body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos,
+                    childFrameOrientation=orn, physicsClientId=self.client)
 
     # --- powder controller ---
     def _powder_step(self, world: Any, dt: float) -> None:
@@ -366,6 +401,8 @@ def build_scene(world: Any, scene_cfg: dict) -> Scene:
         world.add_controller(scene._powder_step)
     if hasattr(world, "stations") and isinstance(world.stations, dict):
         world.stations.update(scene.stations_config())
+    if "flipper" in scene.stations and hasattr(world, "faults"):
+        world.add_controller(scene._jam_step)
     return scene
 
 
@@ -413,8 +450,13 @@ def spawn_pile(scene: Scene, cfg: SceneConfig) -> None:
         pose = Pose.from_xyz_rpy(c[0], c[1], z, rng.uniform(-tilt, tilt), rng.uniform(-tilt, tilt), yaw)
         _new_part(scene, name, i, pose, rng)
         k += 1
-    settle(scene.client, list(pt.body for pt in scene.parts.values()), cfg.spawn.settle_s,
-           getattr(scene.world, "dt_phys", 1 / 240))
+    bodies = [pt.body for pt in scene.parts.values()]
+    settle(scene.client, bodies, cfg.spawn.settle_s, getattr(scene.world, "dt_phys", 1 / 240))
+    # the settled pile goes to sleep now rather than after bullet's 2 s deactivation time (an
+    # awake pile of 10 insoles costs several wall seconds per simulated second on this host);
+    # the first contact (the cup) wakes it
+    for b in bodies:
+        p.changeDynamics(b, -1, activationState=p.ACTIVATION_STATE_SLEEP, physicsClientId=scene.client)
 
 
 def spawn_on_table(scene: Scene, cfg: SceneConfig) -> None:

@@ -95,6 +95,7 @@ def test_brushing_through_physics_contacts_removes_powder_and_tracks_mass():
         pos, q = p.getBasePositionAndOrientation(part.body, physicsClientId=w.client)
         cons = p.createConstraint(part.body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos,
                                   childFrameOrientation=q, physicsClientId=w.client)
+        part.wake()          # the settled pile sleeps; a world-anchored constraint does not wake it
         # without motion there is no sliding, so no removal
         w.run(0.3)
         assert part.powder.report()["powder_removed_g"] == pytest.approx(0.0, abs=1e-6)
