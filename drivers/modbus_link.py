@@ -23,7 +23,7 @@ from typing import Literal, Sequence
 
 from pydantic import Field
 
-from .errors import DeviceFault, DeviceTimeout, Disconnected, DriverError, ProtocolError
+from .errors import DeviceFault, DeviceTimeout, Disconnected, ProtocolError
 from .interfaces import DeviceOptions
 
 # Modbus exception codes (Modbus Application Protocol v1.1b3, section 7).
@@ -188,4 +188,4 @@ class ModbusLink:
                    address, [int(v) & 0xFFFF for v in values])
 
 
-__all__ = ["ModbusLink", "ModbusLinkOptions", "EXCEPTION_NAMES", "DriverError"]
+__all__ = ["ModbusLink", "ModbusLinkOptions", "EXCEPTION_NAMES"]

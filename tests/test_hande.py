@@ -6,7 +6,6 @@ import socket
 import threading
 import time
 
-import numpy as np
 import pytest
 
 from drivers.errors import DeviceFault, DeviceTimeout, InvalidCommand, ProtocolError
