@@ -27,8 +27,9 @@ import math
 from typing import Any, Callable, Sequence
 
 import numpy as np
+import pybullet as p
 from pydantic import Field
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from drivers.errors import (DeviceFault, DriverError, InvalidCommand, ProtectiveStop,
                             SafetyLimit)
@@ -76,6 +77,39 @@ class Trapezoid:
             r = T - t
             return self.length - 0.5 * a * r * r, a * r
         return 0.5 * a * ta * ta + v * (t - ta), v
+
+
+def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(R).as_quat()
+
+
+def _matrix_from_quat(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+class QuatSlerp:
+    """Spherical linear interpolation between two orientations (shortest arc); scipy's Slerp
+    costs ~1 ms a call, this runs every control cycle."""
+
+    def __init__(self, R0: np.ndarray, R1: np.ndarray):
+        q0, q1 = _quat_from_matrix(R0), _quat_from_matrix(R1)
+        d = float(q0 @ q1)
+        if d < 0.0:
+            q1, d = -q1, -d
+        self.q0, self.q1 = q0, q1
+        self.theta = math.acos(min(1.0, d))
+
+    def __call__(self, s: float) -> np.ndarray:
+        s = min(max(s, 0.0), 1.0)
+        if self.theta < 1e-6:
+            q = self.q0 + s * (self.q1 - self.q0)
+        else:
+            st = math.sin(self.theta)
+            q = (math.sin((1 - s) * self.theta) * self.q0 + math.sin(s * self.theta) * self.q1) / st
+        return _matrix_from_quat(q / np.linalg.norm(q))
 
 
 class Motion:
@@ -182,7 +216,7 @@ class LinearMotion(Motion, CartesianMixin):
         dist = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
         rots = Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]]))
         angle = float(np.linalg.norm((rots[1] * rots[0].inv()).as_rotvec()))
-        self.slerp = Slerp([0.0, 1.0], rots)
+        self.slerp = QuatSlerp(T0[:3, :3], T1[:3, :3])
         # one scalar s in [0,1]: speed-limited by the translation and by the rotation
         sv = min(speed / dist if dist > 1e-9 else np.inf, rot_speed / angle if angle > 1e-9 else np.inf)
         sa = min(accel / dist if dist > 1e-9 else np.inf, 4 * rot_speed / angle if angle > 1e-9 else np.inf)
@@ -192,7 +226,7 @@ class LinearMotion(Motion, CartesianMixin):
     def pose_at(self, s: float) -> np.ndarray:
         T = np.eye(4)
         T[:3, 3] = self.T0[:3, 3] + s * (self.T1[:3, 3] - self.T0[:3, 3])
-        T[:3, :3] = self.slerp([min(max(s, 0.0), 1.0)]).as_matrix()[0]
+        T[:3, :3] = self.slerp(s)
         return T
 
     def step(self, dt: float) -> bool:
@@ -409,6 +443,16 @@ class SimArm(Arm):
         self.ctrl_dt = self._k * w.dt_phys
         self._sub = 0
         self._mon = 0
+        # the last rigid link before the bellows/fingers, and the TCP in that link's frame
+        self._rigid_link = w.link_ids["tool_body"]
+        q_now, _ = w.joint_state()
+        T_tcp = self.kin.fk(q_now)
+        ls = p.getLinkState(w.arm_body, self._rigid_link, computeForwardKinematics=1,
+                            physicsClientId=w.client)
+        T_rigid = np.eye(4)
+        T_rigid[:3, :3] = np.array(p.getMatrixFromQuaternion(ls[1])).reshape(3, 3)
+        T_rigid[:3, 3] = ls[0]
+        self._tcp_in_rigid = (np.linalg.inv(T_rigid) @ T_tcp)[:3, 3]
         self._q_from = self.q_cmd.copy()
         w.add_controller(self._control)
         w.add_monitor(self._monitor)
@@ -470,11 +514,13 @@ class SimArm(Arm):
         self.motion = None
 
     def _tcp_speed(self) -> float:
-        """TCP speed of the rigid arm + tool from the joint velocities (the bellows' own bounce
-        is not TCP motion), as a robot controller computes it."""
-        q, qd = self.world.joint_state()
-        J, _ = self.kin.jacobian(q)
-        v = J[:3] @ qd
+        """TCP speed of the rigid arm + tool (the bellows' own bounce is not TCP motion): the
+        rigid tool body's velocity moved to the TCP point, v + w x (p_tcp - p_body)."""
+        w = self.world
+        ls = p.getLinkState(w.arm_body, self._rigid_link, computeLinkVelocity=1,
+                            computeForwardKinematics=1, physicsClientId=w.client)
+        R = np.array(p.getMatrixFromQuaternion(ls[1])).reshape(3, 3)  # centre-of-mass frame
+        v = np.asarray(ls[6]) + np.cross(ls[7], R @ self._tcp_in_rigid)
         return math.sqrt(float(v @ v))
 
     # --- job plumbing -------------------------------------------------------------------------
@@ -562,7 +608,7 @@ class SimArm(Arm):
         n = max(2, min(60, int(dist / 0.01) + 2))
         probe = LinearMotion.__new__(LinearMotion)
         probe.T0, probe.T1 = T0, T1
-        probe.slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]])))
+        probe.slerp = QuatSlerp(T0[:3, :3], T1[:3, :3])
         q = self.q_cmd.copy()
         for s in np.linspace(0.0, 1.0, n)[1:]:
             sol = self.kin.ik(probe.pose_at(float(s)), q, restarts=0)
