@@ -1,0 +1,310 @@
+"""Collision-free joint-space planning on OMPL (RRT-Connect, the thesis's BiRRT) + Cartesian lines.
+
+    planner = Planner(CollisionModel.from_cell_config(cfg), PlanningConfig())
+    move = planner.plan_move(q_now, goal_pose, approach=0.06)   # PlannedMove: path + timed trajectory
+    arm.execute_trajectory(move.trajectory)
+
+A move is: [retreat line] -> free-space path -> [approach line]. The free-space part first tries
+the straight joint segment (checked densely); only when that collides does RRT-Connect run, and
+its path is shortcut (OMPL's PathSimplifier) and re-checked at the fine resolution. Approach and
+retreat lines are straight in Cartesian space: IK every `cartesian_step_m` seeded with the previous
+solution, joint continuity required, every point and every joint segment between them checked.
+Failures raise the typed errors of planning/errors.py.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from drivers.types import JointTrajectory
+
+from .collision import CollisionModel
+from .errors import GoalInCollision, IKFailed, NoPathFound, StartInCollision
+from .timing import TimedPath, time_parametrize
+
+
+class PlanningConfig(BaseModel):
+    """The cell config's optional `planning:` section (all keys optional; SI units)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = True
+    margin_m: float = Field(0.01, ge=0.0, le=0.1, description="clearance to every body")
+    time_limit_s: float = Field(1.0, gt=0, le=30, description="RRT-Connect time limit per move")
+    resolution_rad: float = Field(0.01, gt=0, le=0.1,
+                                  description="largest joint step between checked configurations")
+    rrt_range_rad: float = Field(0.6, gt=0, le=3.0, description="RRT-Connect extension step")
+    simplify_time_s: float = Field(0.03, ge=0, le=5)
+    cartesian_step_m: float = Field(0.005, gt=0, le=0.05)
+    velocity_scale: float = Field(1.0, gt=0, le=1.0, description="fraction of each joint's vmax")
+    acceleration_scale: float = Field(1.0, gt=0, le=1.0, description="fraction of each joint's amax")
+    jerk_per_accel: float = Field(10.0, gt=0, le=1000,
+                                  description="jerk limit = this x the acceleration limit (1/s); "
+                                              "neither data sheet gives one")
+    timing_dt_s: float = Field(0.008, gt=0, le=0.05, description="trajectory sample period")
+    blend: bool = True
+    transit_z: float | None = Field(None, description="decaking: lift/approach height override")
+    seed: int = 1
+
+
+@dataclass
+class PlannedMove:
+    path: np.ndarray                    # (N, 6) collision-checked vertices
+    timed: TimedPath
+    method: str                         # "direct" or "rrt_connect" (+ "+lines")
+    plan_time_s: float
+    checks: int
+    segments: dict = field(default_factory=dict)
+
+    @property
+    def trajectory(self) -> JointTrajectory:
+        return self.timed.trajectory()
+
+
+class Planner:
+    """RRT-Connect + shortcutting in joint space over a CollisionModel."""
+
+    def __init__(self, model: CollisionModel, config: PlanningConfig | dict | None = None,
+                 accel_scale: float = 1.0):
+        self.model = model
+        self.cfg = config if isinstance(config, PlanningConfig) else PlanningConfig.model_validate(config or {})
+        spec = model.spec
+        self.kin = model.kinematics
+        self.lower, self.upper = spec.lower, spec.upper
+        self.vmax = spec.max_velocity * self.cfg.velocity_scale
+        self.amax = spec.max_acceleration * self.cfg.acceleration_scale * accel_scale
+        self.jmax = self.amax * self.cfg.jerk_per_accel
+        self._rng = np.random.default_rng(self.cfg.seed)
+        self._setup_ompl()
+
+    # --- OMPL -----------------------------------------------------------------------------------
+    def _setup_ompl(self) -> None:
+        from ompl import base as ob
+        from ompl import util as ou
+
+        ou.setLogLevel(ou.LOG_WARN)
+        try:  # reproducible plans: OMPL's sampler seed (only settable before its first use)
+            ou.RNG.setSeed(int(self.cfg.seed))
+        except Exception:  # noqa: BLE001 -- already seeded in this process
+            pass
+        self._ob = ob
+        dof = len(self.lower)
+        space = ob.RealVectorStateSpace(dof)
+        bounds = ob.RealVectorBounds(dof)
+        for i in range(dof):
+            bounds.setLow(i, float(self.lower[i]))
+            bounds.setHigh(i, float(self.upper[i]))
+        space.setBounds(bounds)
+        self.space = space
+        self.dof = dof
+
+    def _rrt(self, q0: np.ndarray, q1: np.ndarray, time_limit: float) -> np.ndarray:
+        from ompl import geometric as og
+
+        ob = self._ob
+        ss = og.SimpleSetup(self.space)
+        ss.setStateValidityChecker(lambda s: self.model.is_valid([s[i] for i in range(self.dof)]))
+        si = ss.getSpaceInformation()
+        # OMPL's resolution is a fraction of the space's extent; during the search a coarser
+        # step (x2) keeps the tree cheap, the result is re-checked at the fine step below
+        si.setStateValidityCheckingResolution(2 * self.cfg.resolution_rad / self.space.getMaximumExtent())
+        start, goal = self.space.allocState(), self.space.allocState()
+        for i in range(self.dof):
+            start[i], goal[i] = float(q0[i]), float(q1[i])
+        ss.setStartAndGoalStates(start, goal)
+        planner = og.RRTConnect(si)
+        planner.setRange(self.cfg.rrt_range_rad)
+        ss.setPlanner(planner)
+        status = ss.solve(time_limit)
+        if not ss.haveExactSolutionPath() or "Exact" not in str(status):
+            raise NoPathFound(time_limit, f"RRT-Connect: {status}")
+        if self.cfg.simplify_time_s > 0:
+            ss.simplifySolution(self.cfg.simplify_time_s)
+        path = ss.getSolutionPath()
+        return np.array([[path.getState(k)[i] for i in range(self.dof)]
+                         for k in range(path.getStateCount())])
+
+    # --- checks -----------------------------------------------------------------------------------
+    def _check_ends(self, q0: np.ndarray, q1: np.ndarray) -> None:
+        hit = self.model.check(q0)
+        if hit is not None:
+            raise StartInCollision(str(hit), hit.distance, self.model.margin)
+        hit = self.model.check(q1)
+        if hit is not None:
+            raise GoalInCollision(str(hit), hit.distance, self.model.margin)
+
+    def path_clear(self, path: np.ndarray, resolution: float | None = None) -> bool:
+        r = resolution or self.cfg.resolution_rad
+        return all(self.model.segment_clear(path[i], path[i + 1], r)[0] for i in range(len(path) - 1))
+
+    def _shortcut(self, path: np.ndarray, tries: int = 30) -> np.ndarray:
+        """Random shortcuts at the fine resolution (after OMPL's own simplification, which
+        checked at the coarse one): fewer vertices = fewer direction changes to time."""
+        P = [np.asarray(q) for q in path]
+        for _ in range(tries):
+            if len(P) <= 2:
+                break
+            i, j = sorted(self._rng.choice(len(P), 2, replace=False))
+            if j - i < 2:
+                continue
+            if self.model.segment_clear(P[i], P[j], self.cfg.resolution_rad)[0]:
+                P = P[:i + 1] + P[j:]
+        return np.array(P)
+
+    # --- free-space joint path ------------------------------------------------------------------
+    def joint_path(self, q0: Sequence[float], q1: Sequence[float],
+                   time_limit: float | None = None) -> tuple[np.ndarray, str]:
+        a, b = np.asarray(q0, float), np.asarray(q1, float)
+        for q, what in ((a, "start"), (b, "goal")):
+            if np.any(q < self.lower - 1e-9) or np.any(q > self.upper + 1e-9):
+                j = int(np.argmax(np.maximum(self.lower - q, q - self.upper)))
+                raise IKFailed(f"the {what} configuration (joint {j + 1} at "
+                               f"{math.degrees(q[j]):.1f} deg is outside its limits)")
+        self._check_ends(a, b)
+        if self.model.segment_clear(a, b, self.cfg.resolution_rad)[0]:
+            return np.array([a, b]), "direct"
+        limit = time_limit or self.cfg.time_limit_s
+        deadline = time.perf_counter() + limit
+        for attempt in range(3):  # a path that fails the fine re-check is planned again
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                break
+            path = self._rrt(a, b, left)
+            path[0], path[-1] = a, b
+            path = self._densify_failures(path)
+            if path is not None:
+                return self._shortcut(path), "rrt_connect"
+        raise NoPathFound(limit, "paths found failed the fine-resolution re-check")
+
+    def _densify_failures(self, path: np.ndarray) -> np.ndarray | None:
+        """Fine re-check of a coarse-checked path; None if a segment collides."""
+        return path if self.path_clear(path) else None
+
+    # --- Cartesian lines --------------------------------------------------------------------------
+    def cartesian_line(self, q0: Sequence[float], T1: np.ndarray, what: str = "approach"
+                       ) -> np.ndarray:
+        """Joint path of a straight TCP line from FK(q0) to T1 (orientation interpolated)."""
+        from scipy.spatial.transform import Rotation, Slerp
+
+        q = np.asarray(q0, float)
+        T0 = self.kin.fk(q)
+        dist = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
+        n = max(1, int(math.ceil(dist / self.cfg.cartesian_step_m)))
+        slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]])))
+        out = [q]
+        for k in range(1, n + 1):
+            s = k / n
+            T = np.eye(4)
+            T[:3, :3] = slerp([s]).as_matrix()[0]
+            T[:3, 3] = T0[:3, 3] + s * (T1[:3, 3] - T0[:3, 3])
+            qk = self.kin.ik(T, seed=out[-1], restarts=0)
+            where = np.round(T[:3, 3], 3).tolist()
+            if qk is None or float(np.max(np.abs(qk - out[-1]))) > 0.2:
+                raise IKFailed(f"the {what} line at {where} (no continuous joint solution)")
+            clear, hit, _ = self.model.segment_clear(out[-1], qk, self.cfg.resolution_rad)
+            if not clear:
+                raise GoalInCollision(str(hit), hit.distance, self.model.margin,
+                                      where=f"{what} line at {where}")
+            out.append(qk)
+        return np.array(out)
+
+    # --- whole moves ------------------------------------------------------------------------------
+    def ik(self, T: np.ndarray, seed: Sequence[float], what: str = "the goal pose") -> np.ndarray:
+        """IK near `seed`; then from the home pose turned towards the target about J1 (fast to
+        converge for the cell's tool-down poses); then the solver's own restarts."""
+        s = np.asarray(seed, float)
+        q = self.kin.ik(T, seed=s, restarts=0)
+        if q is None:
+            toward = np.array(self.model.home, float)
+            b = np.linalg.inv(self.kin.base) @ T
+            toward[0] = math.atan2(b[1, 3], b[0, 3])
+            q = self.kin.ik(T, seed=toward, restarts=0)
+        if q is None:
+            q = self.kin.ik(T, seed=s)
+        if q is None:
+            raise IKFailed(f"{what} at {np.round(T[:3, 3], 3).tolist()}")
+        return q
+
+    def plan_move(self, q_start: Sequence[float], goal: np.ndarray | Sequence[float], *,
+                  goal_is_pose: bool | None = None, approach: float = 0.0, retreat: float = 0.0,
+                  time_limit: float | None = None) -> PlannedMove:
+        """Plan start -> goal (joint vector, or 4x4 TCP pose in the world). `retreat` (m): first a
+        straight line that far up (world +z); `approach` (m): the goal is reached by a straight
+        line from that far above it. Returns the checked path and its jerk-limited timing."""
+        t0 = time.perf_counter()
+        c0 = self.model.checks
+        q0 = np.asarray(q_start, float)
+        g = np.asarray(goal, float)
+        is_pose = g.shape == (4, 4) if goal_is_pose is None else goal_is_pose
+        hit = self.model.check(q0)
+        if hit is not None and retreat > 0 and "held part" in str(hit):
+            # a part just picked lies on its support (bin floor, flipper tray): the retreat line
+            # may leave that one contact; its end and everything after must be clear
+            self.model.allowed = {frozenset((hit.a, hit.b))}
+            hit = self.model.check(q0)
+        pieces: list[np.ndarray] = []
+        method = []
+        try:
+            if hit is not None:
+                raise StartInCollision(str(hit), hit.distance, self.model.margin)
+            if retreat > 0:
+                T = self.kin.fk(q0)
+                T[2, 3] += retreat
+                line = self.cartesian_line(q0, T, "retreat")
+                pieces.append(line)
+                q0 = line[-1]
+                method.append("retreat")
+        finally:
+            self.model.allowed = set()
+        approach_line = None
+        if is_pose:
+            T_goal = g
+            if approach > 0:
+                T_above = T_goal.copy()
+                T_above[2, 3] += approach
+                q_above = self.ik(T_above, q0, "the point above the goal")
+                hit = self.model.check(q_above)
+                if hit is not None:
+                    raise GoalInCollision(str(hit), hit.distance, self.model.margin,
+                                          where="the point above the goal")
+                q_goal_seed = self.ik(T_goal, q_above)
+                hit = self.model.check(q_goal_seed)
+                if hit is not None:
+                    raise GoalInCollision(str(hit), hit.distance, self.model.margin)
+                approach_line = self.cartesian_line(q_above, T_goal, "approach")
+                q_free_goal = q_above
+            else:
+                q_free_goal = self.ik(T_goal, q0)
+        else:
+            q_free_goal = g
+        free, how = self.joint_path(q0, q_free_goal, time_limit)
+        method.append(how)
+        pieces.append(free)
+        if approach_line is not None:
+            pieces.append(approach_line)
+            method.append("approach")
+        path = pieces[0]
+        for piece in pieces[1:]:
+            path = np.vstack([path, piece[1:]])
+        timed = time_parametrize(path, self.vmax, self.amax, self.jmax, self.cfg.timing_dt_s,
+                                 blend=self.cfg.blend, validate=self._samples_clear,
+                                 lower=self.lower, upper=self.upper)
+        return PlannedMove(path, timed, "+".join(method), time.perf_counter() - t0,
+                           self.model.checks - c0)
+
+    def _samples_clear(self, positions: np.ndarray) -> bool:
+        """Dense check of a blended trajectory as executed (linear between its samples): the
+        samples thinned to about one per `resolution_rad` of joint motion, then every segment
+        between kept samples checked at that resolution."""
+        r = self.cfg.resolution_rad
+        kept = [positions[0]]
+        for q in positions[1:-1]:
+            if float(np.max(np.abs(q - kept[-1]))) >= r:
+                kept.append(q)
+        kept.append(positions[-1])
+        return self.path_clear(np.array(kept))
