@@ -5,6 +5,9 @@
 
 Networks: `default` = models/maskrcnn_default.pt; ablation runs (same schedule and budget each)
 under runs/perception/abl_<name>/last.pt: clean, naive, enhanced (grey+depth) and enhanced_grey.
+`map50`: the image as it comes (the network resizes it to 240 x 192); `map50_scale_matched`: the
+segmenter is given the camera's fx (as Localize can, from DepthFrame.intrinsics) and rescales the
+image so parts have the training pixel size (the test camera is nearer than the training one).
 Test sets: data/perception/test_insole and test_pump (generate them with the commands in
 docs/perception.md). Timings are CPU, 1 torch thread, on the shared 2-core machine.
 """
@@ -21,6 +24,7 @@ sys.path.insert(0, str(REPO))
 
 TEST_SETS = {"insole": REPO / "data/perception/test_insole", "pump": REPO / "data/perception/test_pump"}
 ABLATION = ("clean", "naive", "enhanced", "enhanced_grey")
+SCENE_FX = 500.0  # px, the synthetic camera (perception/synth/scene.py SceneConfig)
 
 
 def _summary(run: Path) -> dict:
@@ -37,17 +41,28 @@ def main() -> int:
     ap.add_argument("--curve", action="store_true", help="evaluate the default run's snapshots too")
     ap.add_argument("--curve-images", type=int, default=15, help="images per set for curve points")
     ap.add_argument("--skip-ablation", action="store_true")
+    ap.add_argument("--nets", nargs="*", default=None,
+                    help="evaluate only these networks (+ classical unless --no-classical); the "
+                         "other entries of an existing results file are kept")
+    ap.add_argument("--no-classical", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(1)  # faster than 2 on the oversubscribed shared cores
     for name, d in TEST_SETS.items():
         if not (d / "annotations.json").exists():
             print(f"missing test set {d}: see docs/perception.md to generate it")
             return 2
+    res = REPO / "bench/results/perception.json"
+    old = json.loads(res.read_text()) if res.exists() and args.nets is not None else {}
     out: dict = {"test_sets": {k: str(v.relative_to(REPO)) for k, v in TEST_SETS.items()},
                  "metric": "mask AP at IoU 0.5, COCO 101-point; map50 = mean over classes present",
                  "machine": "2 shared CPU cores (other jobs running), torch threads = 1", "networks": {}}
+    for task in TEST_SETS:  # keep entries of networks not re-evaluated this time
+        out[task] = dict(old.get(task, {}))
+    out["networks"] = dict(old.get("networks", {}))
+    if "learning_curve" in old:
+        out["learning_curve"] = old["learning_curve"]
     classical = make_segmenter(None, True)
-    for task, d in TEST_SETS.items():
+    for task, d in ([] if args.no_classical else TEST_SETS.items()):
         # The classical segmenter expects the depth blanked outside the bin (its contract);
         # it has no classes, so it is scored class-agnostic. Also scored on the raw image.
         r = evaluate(classical, d, blank_outside_bin=True)
@@ -61,10 +76,13 @@ def main() -> int:
         for a in ABLATION:
             nets[a] = REPO / f"runs/perception/abl_{a}/last.pt"
     for net, path in nets.items():
+        if args.nets is not None and net not in args.nets:
+            continue
         if not path.exists():
             print(f"skip {net}: {path} not found")
             continue
         seg = make_segmenter(str(path), False)
+        seg_fx = make_segmenter(str(path), False, fx=SCENE_FX)
         run = REPO / ("runs/perception/default" if net == "default" else f"runs/perception/abl_{net}")
         s = _summary(run)
         info = {"model": str(path.relative_to(REPO)), "train_images": s.get("train_images"),
@@ -73,11 +91,16 @@ def main() -> int:
                 "schedule_complete": s.get("done")}
         for task, d in TEST_SETS.items():
             r = evaluate(seg, d)
+            rf = evaluate(seg_fx, d)
             out[task][net] = {"map50": r["map50"], "ap50_per_class": r["ap50_per_class"],
-                              "ap50_class_agnostic": r["ap50_class_agnostic"]}
+                              "ap50_class_agnostic": r["ap50_class_agnostic"],
+                              "map50_scale_matched": rf["map50"],
+                              "ap50_per_class_scale_matched": rf["ap50_per_class"]}
             info.setdefault("s_per_image", []).append(r["seconds_per_image"])
-            print(task, net, r["map50"], r["ap50_per_class"], flush=True)
+            info.setdefault("s_per_image_scale_matched", []).append(rf["seconds_per_image"])
+            print(task, net, r["map50"], r["ap50_per_class"], "scale-matched", rf["map50"], flush=True)
         info["inference_s_per_image"] = round(sum(info.pop("s_per_image")) / 2, 3)
+        info["inference_s_per_image_scale_matched"] = round(sum(info.pop("s_per_image_scale_matched")) / 2, 3)
         out["networks"][net] = info
     if "default" in out["networks"]:
         dflt = out["networks"]["default"]
@@ -88,11 +111,29 @@ def main() -> int:
         out["input"] = dflt["input"]
     if args.curve:
         out["learning_curve"] = learning_curve(args.curve_images)
-    res = REPO / "bench/results/perception.json"
     res.parent.mkdir(parents=True, exist_ok=True)
     res.write_text(json.dumps(out, indent=1))
     print(f"wrote {res}")
+    print(markdown(out))
     return 0
+
+
+def markdown(out: dict) -> str:
+    """The results as markdown tables (pasted into docs/perception.md)."""
+    lines = ["| network | input | train iters x batch | train min | insole map50 | pump map50 (housing / cover / vane) | insole, scale-matched | pump, scale-matched | s/image |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for net, info in out.get("networks", {}).items():
+        i, p = out["insole"].get(net, {}), out["pump"].get(net, {})
+        pc = p.get("ap50_per_class", {})
+        per = " / ".join(f"{pc.get(k, float('nan')):.3f}" for k in ("pump_base_housing", "pump_top_cover", "pump_vane"))
+        lines.append(f"| {net} | {info.get('input')} | {info.get('train_iterations')} x {info.get('batch')} | "
+                     f"{60 * (info.get('train_hours') or 0):.0f} | {i.get('map50', float('nan')):.3f} | "
+                     f"{p.get('map50', float('nan')):.3f} ({per}) | {i.get('map50_scale_matched', float('nan')):.3f} | "
+                     f"{p.get('map50_scale_matched', float('nan')):.3f} | {info.get('inference_s_per_image')} |")
+    lines.append(f"| classical (bin blanked) | depth + grey | - | - | {out['insole'].get('classical_map50', float('nan')):.3f} | "
+                 f"{out['pump'].get('classical_map50', float('nan')):.3f} (class-agnostic) | - | - | "
+                 f"{out['insole'].get('classical_s_per_image')} |")
+    return "\n".join(lines)
 
 
 def learning_curve(n_images: int) -> list[dict]:
@@ -107,17 +148,26 @@ def learning_curve(n_images: int) -> list[dict]:
 
     run = REPO / "runs/perception/default"
     snaps = sorted(run.glob("snap_*.pt")) + [run / "last.pt"]
+    cache_path = run / "curve_cache.json"  # snapshots never change: evaluate each once
+    cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
     pts = []
     for sp in snaps:
         if not sp.exists():
             continue
         t = torch.load(sp, map_location="cpu", weights_only=False)["train_s"]
-        seg = make_segmenter(str(sp), False)
-        row = {"snapshot": sp.name, "train_min": round(t / 60, 1)}
-        for task, d in TEST_SETS.items():
-            row[task] = evaluate(seg, d, limit=n_images)["map50"]
+        key = f"{sp.name}@{t:.1f}/{n_images}"
+        if key in cache:
+            row = cache[key]
+        else:
+            seg = make_segmenter(str(sp), False)
+            row = {"snapshot": sp.name, "train_min": round(t / 60, 1)}
+            for task, d in TEST_SETS.items():
+                row[task] = evaluate(seg, d, limit=n_images)["map50"]
+            cache[key] = row
+            cache_path.write_text(json.dumps(cache, indent=1))
         pts.append(row)
         print("curve", row, flush=True)
+    pts.sort(key=lambda r: r["train_min"])
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
     for task in TEST_SETS:
         ax.plot([p["train_min"] for p in pts], [p[task] for p in pts], "o-", label=f"{task} test set")

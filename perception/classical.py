@@ -37,6 +37,7 @@ class ClassicalParams:
     ransac_iters: int = 200
     floor_tolerance_m: float = 0.0015
     seed: int = 0
+    normal_step_deg: float = 14.0  # a surface crease this sharp (two tilted parts meeting) is an edge
 
 
 class ClassicalSegmenter:
@@ -91,11 +92,15 @@ class ClassicalSegmenter:
         d = np.where(valid, depth, floor)
         foreground = valid & (floor - d > p.min_height_m)
 
-        # depth-step edges: max absolute difference to the 4 neighbours
+        # depth-step edges on a median-filtered depth (a stereo camera's per-pixel noise at 1-1.5 m is
+        # a few mm, as large as the rim of an overlapping part): max difference to the 4 neighbours
+        d = cv2.medianBlur(d.astype(np.float32), 5)
         step = np.zeros_like(d)
         step[:, 1:] = np.maximum(step[:, 1:], np.abs(np.diff(d, axis=1)))
         step[1:, :] = np.maximum(step[1:, :], np.abs(np.diff(d, axis=0)))
         edges = step > p.depth_step_m
+        if p.normal_step_deg > 0:
+            edges |= self._crease_edges(d, p.normal_step_deg)
         if p.use_grey_edges:
             g = cv2.GaussianBlur(grey, (5, 5), 0)
             edges |= cv2.Canny(g, p.canny_low, p.canny_high) > 0
@@ -121,6 +126,28 @@ class ClassicalSegmenter:
             instances.append(Instance.from_mask(mask, score=0.5 + 0.5 * solidity, label=self.label))
         instances.sort(key=lambda i: (-i.score, -i.area))
         return instances
+
+    @staticmethod
+    def _crease_edges(d: np.ndarray, threshold_deg: float) -> np.ndarray:
+        """Pixels where the surface normal turns sharply: where two touching parts at the same
+        height meet at different tilts. Normals from the gradient of the smoothed depth, with the
+        pixel footprint (depth / focal length) cancelling out to first order: use relative slope."""
+        ds = cv2.GaussianBlur(d, (7, 7), 1.5)
+        gx = cv2.Sobel(ds, cv2.CV_32F, 1, 0, ksize=5) / 128.0
+        gy = cv2.Sobel(ds, cv2.CV_32F, 0, 1, ksize=5) / 128.0
+        # slope in metres of depth per metre across: pixel pitch ~ depth / f; f ~ 1.2 * width
+        pitch = np.maximum(ds, 1e-3) / (1.2 * d.shape[1])
+        nx, ny = -gx / pitch, -gy / pitch
+        norm = np.sqrt(nx * nx + ny * ny + 1.0)
+        n = np.stack([nx / norm, ny / norm, 1.0 / norm], axis=-1)
+        cos_lim = np.cos(np.radians(threshold_deg))
+        step = 3  # compare normals 3 px apart
+        crease = np.zeros(d.shape, bool)
+        dot_x = np.sum(n[:, step:] * n[:, :-step], axis=-1)
+        dot_y = np.sum(n[step:, :] * n[:-step, :], axis=-1)
+        crease[:, step:] |= dot_x < cos_lim
+        crease[step:, :] |= dot_y < cos_lim
+        return crease
 
     def _split_necks(self, core: np.ndarray) -> np.ndarray:
         """Label connected blobs; split a blob with a narrow neck by watershed on its distance map."""

@@ -108,17 +108,21 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--blank-outside-bin", action="store_true",
                    help="NaN the depth outside the bin opening first (as Localize does)")
     p.add_argument("--json", help="also write the results here")
+    p.add_argument("--fx", type=float, default=None,
+                   help="camera focal length (px): rescale images to the training pixel scale "
+                        "(the synthetic sets' camera has fx = 500)")
     p.set_defaults(func=_run)
 
 
-def make_segmenter(model: str | None, classical: bool, score: float = 0.05) -> Segmenter:
+def make_segmenter(model: str | None, classical: bool, score: float = 0.05,
+                   fx: float | None = None) -> Segmenter:
     if classical:
         from perception.classical import ClassicalSegmenter
 
         return ClassicalSegmenter()
     from perception.segmenter import MaskRCNNSegmenter
 
-    return MaskRCNNSegmenter(model, score_threshold=score)
+    return MaskRCNNSegmenter(model, score_threshold=score, fx=fx)
 
 
 def _run(args) -> int:
@@ -126,7 +130,7 @@ def _run(args) -> int:
 
     torch.set_num_threads(args.threads)
     try:
-        seg = make_segmenter(args.model, args.classical, args.score)
+        seg = make_segmenter(args.model, args.classical, args.score, args.fx)
         out = {d: evaluate(seg, d, blank_outside_bin=args.blank_outside_bin) for d in args.data}
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}")

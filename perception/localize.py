@@ -34,7 +34,7 @@ class LocalizeParams:
     outlier_neighbors: int = 20
     outlier_std_ratio: float = 2.0
     normal_radius_m: float = 0.01
-    flatness_tol_m: float = 0.003  # RMS plane residual over the cup footprint
+    flatness_tol_m: float = 0.0015  # max deviation from a plane over the cup footprint (lip ~2 mm)
     max_tilt_rad: float = 0.6  # normals steeper than this are not picked along the normal
     wall_margin_m: float = 0.01
     max_height_above_floor_m: float = 0.12
@@ -53,14 +53,16 @@ class PartCandidate:
     score: float
     pickable: bool
     reasons: list[str] = field(default_factory=list)  # why it is not pickable
+    major_axis: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0]))  # long axis, world
 
     @property
     def pick_pose(self) -> Pose:
-        """Tool pose at the pick point: tool +Z along -normal (the cup pushes into the surface)."""
+        """Tool pose at the pick point: tool +Z along -normal (the cup pushes into the surface) and
+        tool +X along the part's long axis, so the part's orientation in the cup is known."""
         z = -self.normal / np.linalg.norm(self.normal)
-        x = np.cross([0.0, 1.0, 0.0], z)
+        x = np.asarray(self.major_axis, float) - (np.asarray(self.major_axis, float) @ z) * z
         if np.linalg.norm(x) < 1e-6:
-            x = np.cross([1.0, 0.0, 0.0], z)
+            x = np.cross([0.0, 1.0, 0.0], z)
         x /= np.linalg.norm(x)
         y = np.cross(z, x)
         m = np.eye(4)
@@ -127,15 +129,25 @@ def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str]
         if floor_z is not None and centroid[2] - floor_z > params.max_height_above_floor_m:
             reasons.append("floating above the pile (implausible height)")
         if flat_rms > params.flatness_tol_m:
-            reasons.append(f"no flat patch for the cup (rms {flat_rms * 1000:.1f} mm)")
+            reasons.append(f"no flat patch for the cup (deviation {flat_rms * 1000:.1f} mm)")
         if area < params.min_area_factor * cup_area:
             reasons.append(f"exposed area {area * 1e4:.1f} cm2 below {params.min_area_factor:.0f} cups")
         if np.arccos(np.clip(n[2], -1, 1)) > params.max_tilt_rad:
             reasons.append("top surface too steep")
         out.append(PartCandidate(i, centroid, n, pick, area, len(pts), labels[i], float(scores[i]),
-                                 not reasons, reasons))
+                                 not reasons, reasons, major_axis=_major_axis(pts)))
     out.sort(key=lambda c: (not c.pickable, -c.exposed_area_m2))
     return out
+
+
+def _major_axis(pts: np.ndarray) -> np.ndarray:
+    """Unit long axis of the visible part in the XY plane (sign: +x half-plane)."""
+    xy = pts[:, :2] - pts[:, :2].mean(axis=0)
+    _, vecs = np.linalg.eigh(xy.T @ xy)
+    a = vecs[:, -1]
+    if a[0] < 0 or (abs(a[0]) < 1e-9 and a[1] < 0):
+        a = -a
+    return np.array([a[0], a[1], 0.0])
 
 
 def _plane_normal(pts: np.ndarray) -> np.ndarray:
@@ -149,24 +161,43 @@ def _plane_rms(pts: np.ndarray) -> float:
     return float(np.sqrt(np.mean((c @ _plane_normal(pts)) ** 2)))
 
 
+def _non_flatness(pts: np.ndarray, centre_xy: np.ndarray, r: float) -> float:
+    """Largest deviation from a plane of the surface under a cup footprint, robust to depth noise:
+    fit a quadric to the (noisy) points, then measure the fitted surface's deviation from its own
+    best plane over the disc. Per-pixel noise of a few mm averages out over hundreds of points."""
+    x, y, z = pts[:, 0] - centre_xy[0], pts[:, 1] - centre_xy[1], pts[:, 2]
+    A = np.column_stack([x * x, x * y, y * y, x, y, np.ones_like(x)])
+    coef, *_ = np.linalg.lstsq(A, z, rcond=None)
+    g = np.linspace(-r, r, 9)
+    gx, gy = np.meshgrid(g, g)
+    inside = gx ** 2 + gy ** 2 <= r * r
+    gx, gy = gx[inside], gy[inside]
+    gz = np.column_stack([gx * gx, gx * gy, gy * gy, gx, gy, np.ones_like(gx)]) @ coef
+    P = np.column_stack([gx, gy, np.ones_like(gx)])
+    plane, *_ = np.linalg.lstsq(P, gz, rcond=None)
+    return float(np.max(np.abs(gz - P @ plane)))
+
+
 def _best_patch(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams
                 ) -> tuple[np.ndarray, float]:
-    """Among patch centres on a small grid around the centroid, the flattest one with full support."""
+    """Among patch centres on a small grid around the centroid, the flattest one whose whole cup
+    footprint (and a little more) lies on the part: points in all 8 sectors of the rim annulus."""
     r = params.cup_radius_m
     best, best_rms = centroid, np.inf
     xy = pts[:, :2]
-    for dx in (-1.5 * r, 0.0, 1.5 * r):
-        for dy in (-1.5 * r, 0.0, 1.5 * r):
+    for dx in (-0.8 * r, 0.0, 0.8 * r):
+        for dy in (-0.8 * r, 0.0, 0.8 * r):
             c = centroid[:2] + (dx, dy)
-            sel = np.linalg.norm(xy - c, axis=1) < r
+            dist = np.linalg.norm(xy - c, axis=1)
+            sel = dist < 1.1 * r
             if sel.sum() < 15:
                 continue
-            # the patch must be covered all round (not hanging over an edge)
-            ang = np.arctan2(*(xy[sel] - c).T[::-1])
-            if len(np.unique(np.floor((ang + np.pi) / (np.pi / 4)))) < 7:
+            rim = (dist > 0.6 * r) & sel
+            ang = np.arctan2(xy[rim, 1] - c[1], xy[rim, 0] - c[0])
+            if len(np.unique(np.floor((ang + np.pi) / (np.pi / 4)).astype(int) % 8)) < 8:
                 continue
-            rms = _plane_rms(pts[sel]) + 0.1 * np.hypot(dx, dy) * 0.01  # prefer the centre on ties
+            rms = _non_flatness(pts[sel], c, r) + 1e-5 * np.hypot(dx, dy) / r  # prefer the centre
             if rms < best_rms:
                 best_rms = rms
-                best = np.array([c[0], c[1], float(np.median(pts[sel, 2]))])
+                best = np.array([c[0], c[1], float(np.median(pts[dist < r, 2]))])
     return best, best_rms
