@@ -47,6 +47,15 @@ class Safety(_Strict):
     max_tcp_speed: float = Field(1.0, gt=0, le=5.0, description="m/s")
     max_contact_force: float = Field(150.0, gt=0, le=2000.0, description="N")
     vacuum_loss: Literal["stop", "continue", "retract"] = "stop"
+    # driver-layer monitors (drivers/safety.py)
+    estop_input: Optional[str] = Field("estop", description="DigitalIO input of the e-stop")
+    watchdog_s: dict[str, float] = Field(
+        default_factory=lambda: {"default": 60.0, "camera": 10.0},
+        description="longest a device job may run (s), per device name or kind, or `default`")
+    ft_max_zero_drift: float = Field(10.0, gt=0, le=500, description="N between tares")
+    camera_min_valid: float = Field(0.2, ge=0, le=1, description="share of valid depth pixels")
+    camera_max_noise: float = Field(0.006, gt=0, le=0.1, description="m, pixel-to-pixel depth noise")
+    retract_m: float = Field(0.05, ge=0, le=0.3, description="vacuum_loss: retract lift (m)")
 
 
 class DeviceEntry(_Strict):

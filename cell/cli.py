@@ -25,6 +25,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "patterns": ("tactile.cli:add_subcommand", "tactile pattern library: generate (SA + Hu dispersion), augment a part"),
     "identify": ("tactile.cli:add_identify_subcommand", "identify a tactile imprint (IoU, eq 6.1) and refine its pose"),
     "fcso": ("design.cli:add_subcommand", "design custom fingerpads"),
+    "campaign": ("cell.campaign:add_subcommand", "fault-injection campaign: many simulated runs, one report"),
+    "resume": ("cell.resume:add_subcommand", "continue a killed run from what its journal knows"),
     "emulate": ("sim_drivers.emulators.cli:add_subcommand", "serve a UR (RTDE/dashboard) or Denso (b-CAP) arm emulator"),
     "probe": ("drivers.probe:add_subcommand", "bring-up: connect one device through its adapter and read it"),
 }

@@ -76,6 +76,7 @@ class RunResult:
     journal_path: str | None = None
     problems: Problems | None = None
     swaps: int = 0
+    accounting: dict | None = None   # cell/accounting.py PartAccounting.finish()
 
     @property
     def ok(self) -> bool:
@@ -309,8 +310,15 @@ def run_tree(tree_path: str | Path, cell_path: str | Path, seed: int | None = No
     run: Run | None = None
     old_handlers: dict[int, Any] = {}
     try:
+        # driver-layer safety (drivers/safety.py) wraps every device last, outside any fault
+        # injection wrapper; part accounting watches every part_state event (cell/accounting.py)
+        from drivers.safety import SafetySupervisor
+        from .accounting import PartAccounting
+        supervisor = SafetySupervisor(config.safety)
+        accounting = PartAccounting()
         try:
-            devices, resources = build_cell(config, clock, list(device_wrappers), seed=seed)
+            devices, resources = build_cell(config, clock, list(device_wrappers) + [accounting.device_wrapper,
+                                                                                  supervisor.wrap], seed=seed)
         except ValidationFailed as e:
             result.exit_code, result.exit_reason, result.problems = EXIT_INVALID, "invalid cell config", e.problems
             return result
@@ -329,6 +337,10 @@ def run_tree(tree_path: str | Path, cell_path: str | Path, seed: int | None = No
                 recorder.log_event(kind, data)
         context = RunContext(devices, clock, stations=dict(config.stations), config=config, seed=seed,
                              event_sink=sink, recorder=recorder)
+        supervisor.attach(context)
+        accounting.attach(context)
+        pre_tick_hooks = [supervisor.pre_tick, *pre_tick_hooks]
+        tick_hooks = [*tick_hooks, supervisor.post_tick]
         py_trees.blackboard.Blackboard.clear()  # one blackboard per run (runs may share a process)
         for key, value in spec.blackboard.items():
             py_trees.blackboard.Blackboard.set(key, value)
@@ -368,6 +380,12 @@ def run_tree(tree_path: str | Path, cell_path: str | Path, seed: int | None = No
                                             "traceback": traceback.format_exc()})
             result.cycles, result.outcomes = len(run.outcomes), list(run.outcomes)
             result.ticks, result.swaps = run.tick_count, run.swaps
+            try:
+                result.accounting = accounting.finish()
+            except Exception as e:  # noqa: BLE001 -- the report must not hide the run's outcome
+                if journal is not None:
+                    journal.event("error", {"message": f"part accounting failed: {e}",
+                                            "traceback": traceback.format_exc()})
         errors = close_cell(devices, resources)
         if errors and journal is not None:
             journal.event("error", {"message": "closing devices: " + "; ".join(errors)})

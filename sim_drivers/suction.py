@@ -21,7 +21,8 @@ Per physics step (a world controller):
 
 Ground truth (which body is held) is on the world (`world.attached`, `SuctionCup.held`), never
 in the device interface. Faults read from world.faults: `seal_loss` (True: the cup leaks),
-`vacuum_supply_kpa` (a weaker pump), `vacuum_stuck` (the level reading freezes).
+`vacuum_supply_kpa` (a weaker pump), `vacuum_stuck` (the level reading freezes), `part_slip`
+((dx, dy, dz) m: the held part slips out of the cup by that offset; consumed once).
 """
 from __future__ import annotations
 
@@ -186,6 +187,16 @@ class SuctionCup:
                     self._attach(self.seal_body)
             return
         if self.constraint is None:
+            return
+        slip = world.faults.pop("part_slip", None)
+        if slip is not None:
+            # fault campaign: the part slips out of the cup sideways (cell.faults `part_slip`)
+            body = self.held
+            self.release()
+            self.drops += 1
+            pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=world.client)
+            p.resetBasePositionAndOrientation(body, [a + b for a, b in zip(pos, slip)], orn,
+                                              physicsClientId=world.client)
             return
         load = self.load()
         self.last_load = load

@@ -1,0 +1,320 @@
+"""`cell campaign FAULTS... --runs N --seed S --jobs 2 [--ray ADDRESS]`: many simulated runs with
+injected faults, in parallel, and one report (text, JSON, PNG).
+
+Each (scenario, run index) is one job: the tree runs on the cell with a FaultInjector for that
+scenario and seed S + index, journaled to its own SQLite file (no writer contention), then
+analysed from the journal (cell/faults/match.py). `--baseline K` adds K runs without faults
+(the cycle-time reference). Jobs run in local processes (`--jobs`, spawn: one pybullet world per
+process) or on a Ray cluster (`--ray ADDRESS`, `--ray local` starts a local instance), so a
+campaign of thousands of runs scales past one machine.
+
+The report: faults injected, detected, recovered by type; parts lost (the simulator's ground
+truth: a part off every station) and journal/truth mismatches; mean time to detect; cycle time
+with and without faults; node coverage per tree and the recovery branches (fallback alternatives)
+the campaign never ran.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+from typing import Any
+
+
+def run_job(job: dict) -> dict:
+    """One campaign run (in a worker process or a Ray task). Never raises: errors are results."""
+    import traceback
+
+    from cell.faults.injector import FaultInjector
+    from cell.faults.match import analyse_run
+    from cell.faults.spec import load_scenario
+    from cell.runner import run_tree
+    try:
+        import behaviors  # noqa: F401 -- registers the behaviours in this process
+        scenarios = [load_scenario(p) for p in job["scenarios"]]
+        inj = FaultInjector(scenarios, seed=job["seed"], detect_window_s=job.get("window_s", 60.0))
+        Path(job["journal"]).parent.mkdir(parents=True, exist_ok=True)
+        res = run_tree(job["tree"], job["cell"], seed=job["seed"], cycles=job.get("cycles"),
+                       params=job.get("params") or {}, journal_path=job["journal"],
+                       device_wrappers=[inj.device_wrapper], pre_tick_hooks=[inj.pre_tick],
+                       tick_hooks=[inj.tick_hook], on_run=inj.on_run,
+                       max_sim_s=job.get("max_sim_s"), max_ticks=job.get("max_ticks"))
+        if res.run_id is None:
+            return {"job": job, "error": f"run did not start: {res.exit_reason}"}
+        out = analyse_run(job["journal"], res.run_id)
+        out["job"] = job
+        return out
+    except Exception as e:  # noqa: BLE001 -- one broken run must not end the campaign
+        return {"job": job, "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()}
+
+
+def make_jobs(scenarios: list[str], tree: str, cell: str, runs: int, seed: int, out: Path,
+              baseline: int = 0, **common: Any) -> list[dict]:
+    jobs = []
+    k = 0
+    for i in range(baseline):
+        jobs.append({"label": "baseline", "scenarios": [], "tree": tree, "cell": cell,
+                     "seed": seed + i, "journal": str(out / "journals" / f"baseline_{i}.db"), **common})
+    for sc in scenarios:
+        name = Path(sc).stem
+        for i in range(runs):
+            jobs.append({"label": name, "scenarios": [sc], "tree": tree, "cell": cell, "seed": seed + i,
+                         "journal": str(out / "journals" / f"{name}_{i}.db"), **common})
+            k += 1
+    return jobs
+
+
+def run_jobs(jobs: list[dict], n_jobs: int = 2, ray_address: str | None = None,
+             progress: Any = None) -> list[dict]:
+    if ray_address:
+        import ray
+        ray.init(address=None if ray_address == "local" else ray_address,
+                 include_dashboard=False, ignore_reinit_error=True, log_to_driver=False,
+                 **({"num_cpus": n_jobs} if ray_address == "local" else {}))
+        try:
+            task = ray.remote(num_cpus=1)(run_job)
+            refs = [task.remote(j) for j in jobs]
+            results = []
+            pending = list(refs)
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                results.extend(ray.get(done))
+                if progress:
+                    progress(len(results), len(jobs))
+            return results
+        finally:
+            ray.shutdown()
+    if n_jobs <= 1:
+        results = []
+        for j in jobs:
+            results.append(run_job(j))
+            if progress:
+                progress(len(results), len(jobs))
+        return results
+    import multiprocessing as mp
+    ctx = mp.get_context("spawn")
+    results = []
+    with ctx.Pool(n_jobs, maxtasksperchild=4) as pool:
+        for r in pool.imap_unordered(run_job, jobs):
+            results.append(r)
+            if progress:
+                progress(len(results), len(jobs))
+    return results
+
+
+def summarize(results: list[dict]) -> dict:
+    by_type: dict[str, Counter] = defaultdict(Counter)
+    latencies: dict[str, list[float]] = defaultdict(list)
+    cyc_fault, cyc_base = [], []
+    trees: dict[str, dict] = {}
+    parts_total = parts_lost = misplaced = violations = 0
+    errors = []
+    for r in results:
+        if "error" in r:
+            errors.append({"label": r["job"].get("label"), "seed": r["job"].get("seed"), "error": r["error"]})
+            continue
+        base = r["job"].get("label") == "baseline"
+        for c in r["cycles"]:
+            (cyc_base if base else cyc_fault).append(c["duration_s"])
+        for f in r["faults"]:
+            c = by_type[f["type"]]
+            c["injected"] += 1
+            c["detected"] += "detected_at" in f
+            c[f["outcome"]] += 1
+            if f.get("latency_s") is not None:
+                latencies[f["type"]].append(float(f["latency_s"]))
+        parts_total += r.get("parts_total") or 0
+        parts_lost += r.get("parts_lost") or 0
+        misplaced += r.get("misplaced") or 0
+        violations += len(r.get("violations") or [])
+        if r.get("tree_name"):
+            t = trees.setdefault(r["tree_name"], {"nodes": {}, "recovery": set(), "visited": set()})
+            t["nodes"].update({p: ty for p, ty in r["nodes"]})
+            t["recovery"].update(r["recovery"])
+            t["visited"].update(r["visited"])
+    types = {}
+    for name, c in sorted(by_type.items()):
+        lat = latencies.get(name, [])
+        types[name] = {"injected": c["injected"], "detected": c["detected"],
+                       "recovered": c["recovered"], "rejected": c["rejected"], "stopped": c["stopped"],
+                       "unrecovered": c["unrecovered"], "undetected": c["undetected"],
+                       "mean_time_to_detect_s": (sum(lat) / len(lat)) if lat else None}
+    injected = sum(t["injected"] for t in types.values())
+    detected = sum(t["detected"] for t in types.values())
+    recovered = sum(t["recovered"] for t in types.values())
+    all_lat = [v for vs in latencies.values() for v in vs]
+    coverage = {}
+    n_all = n_vis = 0
+    for name, t in trees.items():
+        nodes = t["nodes"]
+        vis = [p for p in nodes if p in t["visited"]]
+        n_all += len(nodes)
+        n_vis += len(vis)
+        coverage[name] = {"nodes": len(nodes), "visited": len(vis),
+                          "pct": 100.0 * len(vis) / len(nodes) if nodes else 0.0,
+                          "never_run": sorted(p for p in nodes if p not in t["visited"]),
+                          "recovery_never_exercised": sorted(p for p in t["recovery"] if p not in t["visited"]),
+                          "recovery_exercised": sorted(p for p in t["recovery"] if p in t["visited"])}
+    mean = (lambda xs: sum(xs) / len(xs) if xs else None)
+    return {
+        "runs": len(results), "run_errors": errors,
+        "faults_injected": injected, "fault_types": len(types), "faults_detected": detected,
+        "faults_recovered": recovered,
+        "detection_rate": detected / injected if injected else None,
+        "recovery_rate": recovered / injected if injected else None,
+        "mean_time_to_detect_s": mean(all_lat),
+        "parts_total": parts_total, "parts_lost": parts_lost, "parts_misplaced": misplaced,
+        "accounting_violations": violations,
+        "cycle_time_s": {"with_faults_mean": mean(cyc_fault), "baseline_mean": mean(cyc_base),
+                         "with_faults_n": len(cyc_fault), "baseline_n": len(cyc_base)},
+        "node_coverage_pct": 100.0 * n_vis / n_all if n_all else 0.0,
+        "coverage": coverage, "by_type": types,
+    }
+
+
+def format_report(s: dict) -> str:
+    lines = [f"fault campaign: {s['runs']} runs, {s['faults_injected']} faults injected over "
+             f"{s['fault_types']} types",
+             f"  detected {s['faults_detected']}/{s['faults_injected']}"
+             + (f" ({100 * s['detection_rate']:.1f} %)" if s["detection_rate"] is not None else "")
+             + f", recovered {s['faults_recovered']}"
+             + (f" ({100 * s['recovery_rate']:.1f} %)" if s["recovery_rate"] is not None else ""),
+             f"  mean time to detect: " + (f"{s['mean_time_to_detect_s']:.3f} s"
+                                           if s["mean_time_to_detect_s"] is not None else "n/a"),
+             f"  parts: {s['parts_total']} in all runs, lost {s['parts_lost']}, journal/truth "
+             f"mismatches {s['parts_misplaced']}, accounting violations {s['accounting_violations']}"]
+    ct = s["cycle_time_s"]
+    f = (lambda v: "n/a" if v is None else f"{v:.2f} s")
+    lines.append(f"  cycle time: with faults {f(ct['with_faults_mean'])} (n={ct['with_faults_n']}), "
+                 f"baseline {f(ct['baseline_mean'])} (n={ct['baseline_n']})")
+    lines.append("")
+    hdr = f"  {'type':30s} {'inj':>4s} {'det':>4s} {'rec':>4s} {'rej':>4s} {'stop':>4s} {'unrec':>5s} {'ttd s':>7s}"
+    lines.append(hdr)
+    for name, t in s["by_type"].items():
+        ttd = "-" if t["mean_time_to_detect_s"] is None else f"{t['mean_time_to_detect_s']:.3f}"
+        lines.append(f"  {name:30s} {t['injected']:4d} {t['detected']:4d} {t['recovered']:4d} "
+                     f"{t['rejected']:4d} {t['stopped']:4d} {t['unrecovered']:5d} {ttd:>7s}")
+    for tree, c in s["coverage"].items():
+        lines += ["", f"  node coverage of tree {tree!r}: {c['visited']}/{c['nodes']} nodes ({c['pct']:.1f} %)"]
+        if c["recovery_never_exercised"]:
+            lines.append("  recovery branches never exercised:")
+            lines += [f"    - {p}" for p in c["recovery_never_exercised"]]
+        if c["never_run"]:
+            lines.append("  nodes never run:")
+            lines += [f"    - {p}" for p in c["never_run"]]
+    if s["run_errors"]:
+        lines += ["", f"  {len(s['run_errors'])} runs failed to run:"]
+        lines += [f"    - {e['label']} seed {e['seed']}: {e['error']}" for e in s["run_errors"][:10]]
+    return "\n".join(lines)
+
+
+def write_png(s: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    names = list(s["by_type"])
+    if not names:
+        return
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 0.45 * len(names) + 2.2),
+                                  gridspec_kw={"width_ratios": [3, 1.4]})
+    y = range(len(names))
+    inj = [s["by_type"][n]["injected"] for n in names]
+    det = [s["by_type"][n]["detected"] for n in names]
+    rec = [s["by_type"][n]["recovered"] for n in names]
+    ax.barh([v + 0.27 for v in y], inj, height=0.27, label="injected", color="#999999")
+    ax.barh(list(y), det, height=0.27, label="detected", color="#3173b5")
+    ax.barh([v - 0.27 for v in y], rec, height=0.27, label="recovered", color="#2a9d52")
+    ax.set_yticks(list(y), names)
+    ax.invert_yaxis()
+    ax.set_xlabel("faults")
+    ax.legend(loc="lower right")
+    ax.set_title(f"{s['faults_injected']} faults, {s['fault_types']} types; parts lost {s['parts_lost']}")
+    ttd = [s["by_type"][n]["mean_time_to_detect_s"] or 0.0 for n in names]
+    ax2.barh(list(y), ttd, color="#c77d2e")
+    ax2.set_yticks(list(y), [""] * len(names))
+    ax2.invert_yaxis()
+    ax2.set_xlabel("mean time to detect (s, sim)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def add_subcommand(subparsers: Any) -> None:
+    p = subparsers.add_parser("campaign", help="run many simulated runs with injected faults",
+                              description="Run each fault scenario N times (seeds S..S+N-1) on the "
+                                          "tree and cell, in parallel, and write a report.")
+    p.add_argument("faults", nargs="+", help="fault scenario files (faults/*.yaml)")
+    p.add_argument("--tree", default="trees/decaking.yaml")
+    p.add_argument("--cell", default="cells/sim_fault_small.yaml")
+    p.add_argument("--runs", type=int, default=1, help="runs per scenario")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--jobs", type=int, default=2, help="parallel local processes")
+    p.add_argument("--ray", metavar="ADDRESS", default=None,
+                   help="run on a Ray cluster (ADDRESS, or 'local' to start one here)")
+    p.add_argument("--baseline", type=int, default=0, help="runs without faults (cycle-time reference)")
+    p.add_argument("--cycles", type=int, default=None)
+    p.add_argument("--max-sim-s", type=float, default=60.0, help="clock limit per run (s)")
+    p.add_argument("-p", dest="params", action="append", metavar="NAME=VALUE", help="tree parameter")
+    p.add_argument("--out", default="out/campaign", help="report folder")
+    p.set_defaults(func=cmd_campaign)
+
+
+def validate_inputs(faults: list[str], tree: str, cell: str) -> list[str]:
+    """Every problem with the inputs, as printable lines (empty: all good). Nothing runs otherwise."""
+    from cell.cellconfig import check_cell_config
+    from cell.faults.spec import check_against_cell, check_scenario
+    from cell.treeload import load_tree
+    msgs = []
+    cfg, probs = check_cell_config(cell)
+    msgs += [str(p) for p in probs.errors]
+    for f in faults:
+        if not Path(f).is_file():
+            msgs.append(f"{f}: fault file not found")
+            continue
+        sc, probs = check_scenario(f)
+        msgs += [str(p) for p in probs.errors]
+        if sc is not None and cfg is not None:
+            msgs += [str(p) for p in check_against_cell(sc, cfg.device_kinds).errors]
+    if not Path(tree).is_file():
+        msgs.append(f"{tree}: tree file not found")
+    elif cfg is not None:
+        spec = load_tree(tree, {}, device_kinds=cfg.device_kinds, cell_file=cell)
+        msgs += [str(p) for p in spec.problems.errors]
+    return msgs
+
+
+def cmd_campaign(args: Any) -> int:
+    from cell.runner import parse_params
+    try:
+        params = parse_params(args.params)
+    except ValueError as e:
+        print(f"cell campaign: {e}", file=sys.stderr)
+        return 2
+    if args.runs < 1 or args.jobs < 1 or args.baseline < 0:
+        print("cell campaign: --runs and --jobs must be >= 1, --baseline >= 0", file=sys.stderr)
+        return 2
+    msgs = validate_inputs(args.faults, args.tree, args.cell)
+    if msgs:
+        print("\n".join(msgs), file=sys.stderr)
+        print(f"cell campaign: {len(msgs)} problem(s); nothing was run", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = make_jobs(args.faults, args.tree, args.cell, args.runs, args.seed, out,
+                     baseline=args.baseline, params=params, cycles=args.cycles,
+                     max_sim_s=args.max_sim_s)
+    t0 = time.monotonic()
+    results = run_jobs(jobs, args.jobs, args.ray,
+                       progress=lambda k, n: print(f"  {k}/{n} runs done", file=sys.stderr, flush=True))
+    s = summarize(results)
+    s["wall_s"] = time.monotonic() - t0
+    s["command"] = " ".join(sys.argv)
+    text = format_report(s)
+    (out / "report.txt").write_text(text + "\n")
+    (out / "report.json").write_text(json.dumps({"summary": s, "runs": results}, indent=1, default=str))
+    write_png(s, out / "report.png")
+    print(text)
+    print(f"\nreport: {out / 'report.txt'}, {out / 'report.json'}, {out / 'report.png'}")
+    return 0 if not s["run_errors"] else 1

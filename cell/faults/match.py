@@ -1,0 +1,81 @@
+"""What a run's journal says about its faults: injected, detected (when, by which node), what the
+cell did next, which tree nodes ran. Works on any journal (offline), used by `cell campaign`.
+
+Outcome of one injected fault:
+- `undetected`: no event matched it within the window (cell.faults.injector);
+- `recovered`: after the detection the node that detected it later succeeded, or a part was
+  stowed, or a cycle succeeded (the cell went back to production);
+- `rejected`: the affected part went to the reject bin;
+- `stopped`: the run ended by a stop (StopRun for the operator, safe stop) without recovering;
+- `unrecovered`: none of these before the run ended.
+"""
+from __future__ import annotations
+
+import json
+import sqlite3
+from typing import Any
+
+
+def _rows(db: sqlite3.Connection, sql: str, args: tuple) -> list:
+    return list(db.execute(sql, args))
+
+
+def analyse_run(journal: str, run_id: int) -> dict[str, Any]:
+    db = sqlite3.connect(journal, timeout=30)
+    try:
+        run = db.execute("SELECT tree_file, config_file, seed, exit_reason, exit_code, sim_end, "
+                         "start_wall, end_wall FROM runs WHERE id=?", (run_id,)).fetchone()
+        events = [(k, t, n, json.loads(d or "{}")) for k, t, n, d in _rows(
+            db, "SELECT kind, sim_t, node, data FROM events WHERE run=? ORDER BY rowid", (run_id,))]
+        status = _rows(db, "SELECT path, new, sim_t FROM node_status WHERE run=?", (run_id,))
+        cycles = _rows(db, "SELECT idx, start_sim, end_sim, outcome FROM cycles WHERE run=? ORDER BY idx",
+                       (run_id,))
+    finally:
+        db.close()
+    exit_reason = run[3] if run else ""
+    injected = {d["fault"]: {"fault": d["fault"], "type": d["type"], "t": t, "device": d.get("device"),
+                             "trigger": d.get("trigger"), "part": d.get("part")}
+                for k, t, n, d in events if k == "fault_injected"}
+    for k, t, n, d in events:
+        if k == "fault_detected" and d["fault"] in injected:
+            injected[d["fault"]].update(detected_at=t, by=n or d.get("by"), latency_s=d.get("latency_s"),
+                                        evidence=d.get("evidence"))
+    stowed_t = [t for k, t, n, d in events if k == "part_state" and d.get("state") == "stowed"]
+    rejected_t = [t for k, t, n, d in events if k == "part_state" and d.get("state") == "rejected"]
+    success_t = [e for _, s, e, o in cycles if o == "SUCCESS"]
+    stopped = bool(exit_reason) and not exit_reason.endswith("cycles completed") and \
+        "limit" not in exit_reason
+    for f in injected.values():
+        if "detected_at" not in f:
+            f["outcome"] = "undetected"
+            continue
+        td = f["detected_at"]
+        node_ok = any(p == f["by"] and new == "SUCCESS" and t > td + 1e-9 for p, new, t in status)
+        if node_ok or any(t > td for t in stowed_t) or any(t > td for t in success_t):
+            f["outcome"] = "recovered"
+        elif any(t > td for t in rejected_t):
+            f["outcome"] = "rejected"
+        elif stopped:
+            f["outcome"] = "stopped"
+        else:
+            f["outcome"] = "unrecovered"
+    tree_nodes = next((d for k, t, n, d in events if k == "tree_nodes"), None)
+    visited = sorted({p for p, new, t in status})
+    acc = next((d for k, t, n, d in reversed(events) if k == "accounting"), {})
+    return {
+        "run_id": run_id, "journal": journal, "tree": run[0] if run else None,
+        "seed": run[2] if run else None, "exit_reason": exit_reason,
+        "exit_code": run[4] if run else None, "sim_s": run[5] if run else None,
+        "wall_s": (run[7] - run[6]) if run and run[7] else None,
+        "faults": list(injected.values()),
+        "cycles": [{"idx": i, "duration_s": e - s, "outcome": o} for i, s, e, o in cycles],
+        "tree_name": tree_nodes.get("tree") if tree_nodes else None,
+        "nodes": tree_nodes.get("nodes", []) if tree_nodes else [],
+        "recovery": tree_nodes.get("recovery", []) if tree_nodes else [],
+        "visited": visited,
+        "parts_total": acc.get("parts_total"), "parts_lost": len(acc.get("lost") or []),
+        "misplaced": len(acc.get("misplaced") or []), "flagged": acc.get("flagged", []),
+        "violations": acc.get("violations", []), "stowed": acc.get("stowed", 0),
+        "rejected": acc.get("rejected", 0),
+        "safety": [d for k, t, n, d in events if k == "safety"],
+    }

@@ -1,0 +1,64 @@
+"""Part accounting: the invariant on every event, the end-of-run flags."""
+from __future__ import annotations
+
+from cell.accounting import PartAccounting
+from cell.clock import SimClock
+from cell.context import RunContext
+
+
+def setup():
+    ctx = RunContext({}, SimClock())
+    acc = PartAccounting()
+    acc.attach(ctx)
+    return acc, ctx
+
+
+def violations(ctx):
+    return [d["message"] for k, d in ctx.events if k == "accounting_violation"]
+
+
+def test_a_full_decaking_path_is_clean():
+    acc, ctx = setup()
+    for state, place in [("in_cup", "cup"), ("on_brush", "brush"), ("in_flipper", "flipper_entrance"),
+                         ("in_cup", "cup"), ("on_brush", "brush"), ("stowed", "destination_bin")]:
+        ctx.emit("part_state", node="n", part="part-1", state=state, place=place)
+    ctx.emit("part_state", node="n", part="part-2", state="in_cup", place="cup")
+    ctx.emit("part_state", node="n", part="part-2", state="lost", place="brush")
+    ctx.emit("part_state", node="n", part="part-2", state="in_cup", place="cup")
+    ctx.emit("part_state", node="n", part="part-2", state="rejected", place="reject_bin")
+    assert violations(ctx) == []
+    out = acc.finish()
+    assert out["stowed"] == 1 and out["rejected"] == 1 and out["flagged"] == []
+
+
+def test_illegal_moves_are_caught_on_the_event():
+    acc, ctx = setup()
+    ctx.emit("part_state", node="n", part="part-1", state="in_cup", place="cup")
+    ctx.emit("part_state", node="n", part="part-1", state="in_flipper", place="flipper_entrance")
+    ctx.emit("part_state", node="n", part="part-1", state="rejected", place="reject_bin")
+    assert any("cannot go from in_flipper" in v for v in violations(ctx))
+    ctx.emit("part_state", node="n", part="part-2", state="in_cup", place="cup")
+    ctx.emit("part_state", node="n", part="part-3", state="in_cup", place="cup")
+    assert any("cup holds part-2 already" in v for v in violations(ctx))
+    ctx.emit("part_state", node="n", part="part-4", state="teleported", place="moon")
+    ctx.emit("part_state", node="n", part="part-5", state="in_cup")
+    msgs = violations(ctx)
+    assert any("unknown state" in v for v in msgs) and any("no place" in v for v in msgs)
+    ctx.emit("part_state", node="n", part="part-1", state="in_cup", place="cup")
+    assert any("cannot go from rejected" in v for v in violations(ctx))   # final is final
+
+
+def test_unfinished_parts_are_flagged_with_their_place():
+    acc, ctx = setup()
+    ctx.emit("part_state", node="n", part="part-1", state="in_cup", place="cup")
+    ctx.emit("part_state", node="n", part="part-1", state="lost", place="brush")
+    out = acc.finish()
+    assert out["flagged"] == [{"part": "part-1", "state": "lost", "place": "brush"}]
+    assert [d for k, d in ctx.events if k == "part_flagged"][0]["place"] == "brush"
+
+
+def test_preload_continues_an_earlier_run():
+    acc, ctx = setup()
+    acc.preload({"part-1": {"state": "stowed", "place": "destination_bin", "t": 3.0}})
+    ctx.emit("part_state", node="n", part="part-1", state="in_cup", place="cup")
+    assert any("cannot go from stowed" in v for v in violations(ctx))
