@@ -1,0 +1,163 @@
+"""Collision model, planner and timing on the decaking cell (cells/sim.yaml)."""
+from __future__ import annotations
+
+import numpy as np
+import pybullet as p
+import pytest
+
+from cell.cellconfig import load_cell_config
+from drivers.errors import DriverError
+from drivers.types import Pose
+from planning.cell_moves import INSOLE_HALF, decaking_moves
+from planning.collision import CollisionModel
+from planning.errors import GoalInCollision, IKFailed, StartInCollision
+from planning.planner import Planner, PlanningConfig
+from planning.timing import time_parametrize
+
+MARGIN = 0.01
+
+
+@pytest.fixture(scope="module")
+def cell():
+    return load_cell_config("cells/sim.yaml", check_adapters=False)
+
+
+@pytest.fixture(scope="module")
+def model(cell):
+    m = CollisionModel(cell.world, margin=MARGIN)
+    yield m
+    m.close()
+
+
+@pytest.fixture(scope="module")
+def planner(model):
+    return Planner(model, PlanningConfig(margin_m=MARGIN, time_limit_s=5.0))
+
+
+@pytest.fixture
+def empty_hand(model):
+    model.detach()
+    yield model
+    model.detach()
+
+
+def _moves(cell):
+    return {m.name: m for m in decaking_moves(cell.stations)}
+
+
+def _limits_ok(planner, timed):
+    t, P, V, A = timed.times, timed.positions, timed.velocities, timed.accelerations
+    assert np.all(P >= planner.lower - 1e-9) and np.all(P <= planner.upper + 1e-9)
+    dt = np.diff(t)
+    assert np.all(dt > 0)
+    fd_v = np.abs(np.diff(P, axis=0)) / dt[:, None]
+    assert np.all(fd_v <= planner.vmax * 1.001), "finite-difference speed above a joint limit"
+    assert np.all(np.abs(V) <= planner.vmax * 1.001)
+    assert np.all(np.abs(A) <= planner.amax * 1.001)
+    jerk = np.abs(np.diff(A, axis=0)) / dt[:, None]
+    assert np.all(jerk <= planner.jmax * 1.02), "jerk above the limit"
+
+
+def _fine_clear(model, P, step=0.0025):
+    """Independent re-check: every executed segment at a quarter of the planner's resolution."""
+    for a, b in zip(P[:-1], P[1:]):
+        n = max(1, int(np.ceil(np.max(np.abs(b - a)) / step)))
+        for s in np.linspace(0.0, 1.0, n + 1):
+            hit = model.check(a + s * (b - a))
+            assert hit is None, f"collision {hit} at s={s:.3f}"
+
+
+def test_grown_shapes_agree_with_closest_points(cell, empty_hand):
+    """The one-pass broad-phase check must find every pair pybullet's exact closest-point query
+    finds within the margin on the plain (not grown) geometry."""
+    plain = CollisionModel(cell.world, margin=0.0)
+    rng = np.random.default_rng(3)
+    missed = 0
+    try:
+        for q in rng.uniform(plain.spec.lower, plain.spec.upper, (150, 6)):
+            plain.set_joints(q)
+            exact = False
+            for body, name in plain.obstacles.items():
+                for c in p.getClosestPoints(plain.arm, body, MARGIN, physicsClientId=plain.client):
+                    if not (name == "table" and c[3] == -1):
+                        exact = True
+            for a, b in empty_hand._self_pairs:
+                if p.getClosestPoints(plain.arm, plain.arm, 2 * MARGIN, linkIndexA=a, linkIndexB=b,
+                                      physicsClientId=plain.client):
+                    exact = True
+            if exact and empty_hand.check(q) is None:
+                missed += 1
+    finally:
+        plain.close()
+    assert missed == 0
+
+
+def test_carry_to_brush_is_collision_free_within_limits(cell, model, planner):
+    moves = _moves(cell)
+    q_pick = planner.ik(moves["pick_0"].goal, model.home)
+    model.attach_box("part", INSOLE_HALF)
+    try:
+        goal = moves["brush_0"].goal
+        move = planner.plan_move(q_pick, goal, retreat=0.06)
+        _fine_clear(model, move.timed.positions)
+    finally:
+        model.detach()
+    _limits_ok(planner, move.timed)
+    end = model.kinematics.fk(move.timed.positions[-1])
+    assert np.linalg.norm(end[:3, 3] - goal[:3, 3]) < 1e-3
+    assert np.linalg.norm(Pose.from_matrix(end).rotation_to(Pose.from_matrix(goal))) < 1e-3 \
+        if hasattr(Pose, "rotation_to") else np.allclose(end[:3, :3], goal[:3, :3], atol=2e-3)
+    assert np.allclose(move.timed.velocities[-1], 0.0, atol=1e-6)
+
+
+def test_blocked_straight_move_is_planned_around(cell, model, planner, empty_hand):
+    """Pick in the origin bin -> flipper exit tray: the straight joint line sweeps through the
+    flipper; the planner must go around it."""
+    moves = _moves(cell)
+    q_a = planner.ik(moves["pick_0"].goal, model.home)
+    q_b = planner.ik(moves["flipper_exit_0"].goal, q_a)
+    straight_clear = model.segment_clear(q_a, q_b, 0.01)[0]
+    move = planner.plan_move(q_a, q_b, goal_is_pose=False)
+    assert not straight_clear and "rrt_connect" in move.method
+    _fine_clear(model, move.timed.positions)
+    _limits_ok(planner, move.timed)
+    assert np.max(np.abs(move.timed.positions[-1] - q_b)) < 1e-6
+
+
+def test_goal_inside_bin_wall_fails_with_the_wall_named(cell, model, planner, empty_hand):
+    ob = cell.stations["origin_bin"]
+    inner_x = 0.30  # world.scene origin_bin inner_mm[0]
+    wall = Pose.from_xyz_rpy(ob.position[0] + inner_x / 2 + 0.004, ob.position[1], 0.05,
+                             np.pi, 0.0, 0.0).as_matrix()
+    with pytest.raises(GoalInCollision) as err:
+        planner.plan_move(model.home, wall)
+    assert "origin_bin" in str(err.value) and "goal" in str(err.value)
+    assert isinstance(err.value, DriverError)
+
+
+def test_start_in_collision_and_unreachable_goal(cell, model, planner, empty_hand):
+    bad = planner.ik(Pose.from_xyz_rpy(0.36, -0.18, -0.01, np.pi, 0, 0).as_matrix(), model.home)
+    with pytest.raises(StartInCollision) as err:
+        planner.plan_move(bad, model.home, goal_is_pose=False)
+    assert "origin_bin" in str(err.value) or "table" in str(err.value)
+    with pytest.raises(IKFailed) as err:
+        planner.plan_move(model.home, Pose.from_xyz_rpy(1.5, 0, 0.3, np.pi, 0, 0).as_matrix())
+    assert "reach" in str(err.value)
+
+
+def test_rest_to_rest_timing_stays_on_the_segments(planner):
+    W = np.array([[0, 0, 0, 0, 0, 0], [1.0, 0.5, 0, 0, 0, 0], [2.0, -0.5, 0.8, 0, 0, 0]], float)  # joint 1 keeps going
+    timed = time_parametrize(W, planner.vmax, planner.amax, planner.jmax, blend=False)
+    _limits_ok(planner, timed)
+    assert not timed.blended
+    # every sample lies on one of the two straight segments
+    for q in timed.positions:
+        on = []
+        for a, b in zip(W[:-1], W[1:]):
+            d = b - a
+            s = np.clip((q - a) @ d / (d @ d), 0, 1)
+            on.append(np.linalg.norm(a + s * d - q))
+        assert min(on) < 1e-6
+    blended = time_parametrize(W, planner.vmax, planner.amax, planner.jmax, blend=True)
+    _limits_ok(planner, blended)
+    assert blended.blended and blended.duration < timed.duration
