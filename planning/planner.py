@@ -110,9 +110,9 @@ class Planner:
         ss = og.SimpleSetup(self.space)
         ss.setStateValidityChecker(lambda s: self.model.is_valid([s[i] for i in range(self.dof)]))
         si = ss.getSpaceInformation()
-        # OMPL's resolution is a fraction of the space's extent; during the search a coarser
-        # step (x2) keeps the tree cheap, the result is re-checked at the fine step below
-        si.setStateValidityCheckingResolution(2 * self.cfg.resolution_rad / self.space.getMaximumExtent())
+        # OMPL's resolution is a fraction of the space's extent and it steps by the Euclidean
+        # joint distance, which is never less than our max-joint step: at least as dense
+        si.setStateValidityCheckingResolution(self.cfg.resolution_rad / self.space.getMaximumExtent())
         start, goal = self.space.allocState(), self.space.allocState()
         for i in range(self.dof):
             start[i], goal[i] = float(q0[i]), float(q1[i])
@@ -143,8 +143,8 @@ class Planner:
         return all(self.model.segment_clear(path[i], path[i + 1], r)[0] for i in range(len(path) - 1))
 
     def _shortcut(self, path: np.ndarray, tries: int = 30) -> np.ndarray:
-        """Random shortcuts at the fine resolution (after OMPL's own simplification, which
-        checked at the coarse one): fewer vertices = fewer direction changes to time."""
+        """Random shortcuts after OMPL's own simplification: fewer vertices = fewer direction
+        changes to time."""
         P = [np.asarray(q) for q in path]
         for _ in range(tries):
             if len(P) <= 2:
