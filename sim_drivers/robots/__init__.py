@@ -268,11 +268,19 @@ class Kinematics:
                max_iter: int) -> np.ndarray | None:
         q = q0.astype(float).copy()
         lam = 1e-3
+        best, stall = float("inf"), 0
         for _ in range(max_iter):
             J, tcp = self.jacobian(q)
             e = self.pose_error(tcp, target)
             if np.linalg.norm(e[:3]) < tol_pos and np.linalg.norm(e[3:]) < tol_rot:
                 return q
+            err = float(np.linalg.norm(e))
+            if err < 0.99 * best:
+                best, stall = err, 0
+            else:
+                stall += 1
+                if stall > 15:  # stuck on a joint limit or out of reach: try another start
+                    return None
             JJt = J @ J.T
             dq = J.T @ np.linalg.solve(JJt + lam * np.eye(6), e)
             step = float(np.max(np.abs(dq)))
