@@ -54,27 +54,44 @@ def vhacd(mesh: trimesh.Trimesh, resolution: int = 200000, tag: str = "m") -> st
     return str(out)
 
 
-def octree_pieces(mesh: trimesh.Trimesh, min_cell: float = 2.0e-3, fill: float = 0.92,
-                  max_pieces: int = 3000) -> list[np.ndarray]:
+def octree_pieces(mesh: trimesh.Trimesh, min_cell: float = 3.0e-3, max_dev: float = 0.1e-3,
+                  max_pieces: int = 4000, fill_depth: float | None = None) -> list[np.ndarray]:
     """Our own approximate convex decomposition: split the solid (manifold3d) into octree cells
-    until each cell's piece fills >= `fill` of its convex hull or the cell is `min_cell` small;
-    each piece's hull is one convex collision shape. The error is bounded by the cell size
-    (about min_cell^2 / 8r on a curved concave wall of radius r), unlike VHACD's voxel hulls."""
+    until the convex hull of the part inside a cell deviates from it by at most `max_dev` on
+    average over the cell's face ((V_hull - V_piece) / side^2), or the cell is `min_cell` small.
+    Solid interior cells and flat faces are kept whole; curved concave walls are cut finely.
+    Each piece's hull becomes one convex child of the collision compound.
+    `fill_depth`: fill everything deeper than this below the bounding box's faces (internal
+    cavities a finger can never touch), which keeps the compound small enough to simulate."""
     solid = to_manifold(mesh)
     lo, hi = np.asarray(mesh.bounds, float)
+    if fill_depth is not None and np.all(hi - lo > 2 * fill_depth):
+        solid = solid + box(lo + fill_depth, hi - fill_depth)
     out: list[np.ndarray] = []
     stack = [(lo - 1e-6, hi + 1e-6)]
     while stack:
-        if len(out) >= max_pieces:
+        if len(out) > max_pieces:
             raise RuntimeError(f"octree decomposition needs more than {max_pieces} pieces")
-        a, b = stack.pop(0)  # breadth first
-        piece = solid ^ box(a, b)
-        if piece.is_empty() or piece.volume() < 1e-12:
+        a, b = stack.pop()
+        cut = solid ^ box(a, b)
+        if cut.is_empty():
             continue
-        hull = piece.hull()
-        if piece.volume() >= fill * hull.volume() or np.max(b - a) <= min_cell:
-            v = np.asarray(hull.to_mesh().vert_properties, float)[:, :3]
-            out.append(v)
+        side = float(np.max(b - a))
+        comps = cut.decompose()  # a cell can hold separate bits: never hull across a gap
+        ok = []
+        for piece in comps:
+            if piece.volume() < 1e-13:
+                continue
+            hull = piece.hull()
+            # mean gap between hull and piece over the hull surface
+            if (hull.volume() - piece.volume()) / hull.surface_area() <= max_dev \
+                    or side <= min_cell:
+                ok.append(hull)
+            else:
+                ok = None
+                break
+        if ok is not None:
+            out += [np.asarray(h.to_mesh().vert_properties, float)[:, :3] for h in ok]
             continue
         m = (a + b) / 2
         for ix in range(2):
@@ -85,16 +102,18 @@ def octree_pieces(mesh: trimesh.Trimesh, min_cell: float = 2.0e-3, fill: float =
     return out
 
 
-def _mesh_shape(mesh: trimesh.Trimesh, tag: str, cid: int, method: str = "octree") -> int:
+def _mesh_shape(mesh: trimesh.Trimesh, tag: str, cid: int, method: str = "octree",
+                fill_depth: float | None = None) -> int:
     if method == "vhacd":
         return pb.createCollisionShape(pb.GEOM_MESH, fileName=vhacd(mesh, tag=tag),
                                        meshScale=[1e-3] * 3, physicsClientId=cid)
-    key = hashlib.sha1(np.round(mesh.vertices, 7).tobytes() + mesh.faces.tobytes()).hexdigest()
+    key = hashlib.sha1(np.round(mesh.vertices, 7).tobytes() + mesh.faces.tobytes()
+                       + str(fill_depth).encode()).hexdigest()
     path = CACHE / f"{tag}_{key[:16]}_octree.obj"
     if not path.exists():
         CACHE.mkdir(parents=True, exist_ok=True)
         lines, base = [], 1
-        for k, v in enumerate(octree_pieces(mesh)):
+        for k, v in enumerate(octree_pieces(mesh, fill_depth=fill_depth)):
             hull = trimesh.convex.convex_hull(v * 1000.0)
             lines.append(f"o piece{k}")
             lines += [f"v {x:.5f} {y:.5f} {z:.5f}" for x, y, z in hull.vertices]
@@ -114,8 +133,11 @@ class RigSpec:
     mu: float = 0.3              # PA12 on PA12 (dry nylon pairs: ~0.2..0.4)
     mu_table: float = 0.4
     density: float = 1010.0      # PA12 [kg/m^3]
-    dt: float = 1.0 / 480.0
+    dt: float = 1.0 / 240.0
+    gear_ratio: float = -1.0     # pybullet sign convention: -1 makes both slides close together
     palm_height: float = 0.070   # palm above the fingertips [m]
+    margin: float = 1e-4         # collision margin of part and fingers [m]
+    fill_depth: float | None = 6e-3  # part interior deeper than this is solid in the collision model
 
 
 @dataclass
@@ -136,20 +158,23 @@ class Sim:
         self.cid = pb.connect(pb.DIRECT)
         c = self.cid
         pb.setGravity(0, 0, -9.81, physicsClientId=c)
-        pb.setPhysicsEngineParameter(fixedTimeStep=rig.dt, numSolverIterations=150,
+        pb.setPhysicsEngineParameter(fixedTimeStep=rig.dt, numSolverIterations=60,
                                      physicsClientId=c)
         plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c)
         self.table = pb.createMultiBody(0, plane, physicsClientId=c)
         pb.changeDynamics(self.table, -1, lateralFriction=rig.mu_table, physicsClientId=c)
         # part: body frame = world frame of its resting pose, COM as inertial frame
         part = plan.part
-        col = _mesh_shape(part, "part", c)
+        col = _mesh_shape(part, "part", c, fill_depth=rig.fill_depth)
         self.com = np.asarray(part.center_mass)
         self.part_col = col
         self.part = pb.createMultiBody(rig.density * part.volume, col,
                                        baseInertialFramePosition=self.com.tolist(),
                                        physicsClientId=c)
-        pb.changeDynamics(self.part, -1, lateralFriction=rig.mu, physicsClientId=c)
+        # pybullet gives mesh hulls a 1 mm collision margin; at fingerpad scale that hides the
+        # 4 mm deep features, so it is set to 0.1 mm on the part and the fingers
+        pb.changeDynamics(self.part, -1, lateralFriction=rig.mu, collisionMargin=rig.margin,
+                          physicsClientId=c)
         # rig
         pw = 0.03
         palm_col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[0.05, pw / 2, 0.01],
@@ -172,8 +197,14 @@ class Sim:
             physicsClientId=c)
         for j in range(2):
             pb.changeDynamics(self.gripper, j, lateralFriction=rig.mu, jointLowerLimit=0.0,
+                              collisionMargin=rig.margin,
                               jointUpperLimit=rig.opening / 2, physicsClientId=c)
         pb.setCollisionFilterPair(self.gripper, self.gripper, 0, 1, 0, physicsClientId=c)
+        # the Hand-E's fingers are synchronised (rack and pinion): couple the two slides
+        gear = pb.createConstraint(self.gripper, 0, self.gripper, 1, pb.JOINT_GEAR, [0, 1, 0],
+                                   [0, 0, 0], [0, 0, 0], physicsClientId=c)
+        pb.changeConstraint(gear, gearRatio=rig.gear_ratio, maxForce=2000, erp=0.2,
+                            physicsClientId=c)
         self.yaw = 0.0 if plan.axis == 0 else np.pi / 2
         self.palm_orn = pb.getQuaternionFromEuler([0, 0, self.yaw])
         self.cons = pb.createConstraint(self.gripper, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0],
@@ -181,6 +212,11 @@ class Sim:
                                         physicsClientId=c)
         self.target = 0.0  # finger closure [m]
         self._motors(0.0)
+
+    def closure(self) -> tuple[float, float]:
+        """The two fingers' closing travel [m]."""
+        return tuple(pb.getJointState(self.gripper, j, physicsClientId=self.cid)[0]
+                     for j in range(2))
 
     def close(self) -> None:
         pb.disconnect(self.cid)

@@ -137,3 +137,38 @@ def test_cli_bad_config_exit_code(tmp_path, capsys):
     assert cli.main([str(p)]) == 2
     err = capsys.readouterr().err
     assert "bad.yaml:4" in err and "Traceback" not in err
+
+
+def test_octree_pieces_do_not_bridge_gaps_and_keep_volume():
+    import trimesh
+    from design import grasp_test as gt
+    two = setops.box(np.zeros(3), np.array([10, 10, 10]) * MM) + setops.box(
+        np.array([0, 0, 10]) * MM, np.array([3, 10, 20]) * MM)   # an L, non-convex
+    two = two + setops.box(np.array([20, 0, 0]) * MM, np.array([25, 10, 10]) * MM)  # apart
+    mesh = setops.to_trimesh(two)
+    pieces = gt.octree_pieces(mesh, min_cell=1e-3, max_dev=1e-6)
+    vol = sum(trimesh.convex.convex_hull(p).volume for p in pieces)
+    assert vol == pytest.approx(two.volume(), rel=0.02)
+    gap = np.array([[15 * MM, 5 * MM, 5 * MM], [8 * MM, 5 * MM, 15 * MM]])  # air points
+    assert not any(trimesh.convex.convex_hull(p).contains(gap).any() for p in pieces)
+
+
+def test_rig_fingers_are_synchronised():
+    pytest.importorskip("pybullet")
+    import pybullet as pb
+    from design import grasp_test as gt
+    finger = gt.flat_pad_finger(parts.flat_finger(), L, W, T, D)
+    part = parts.intricate_cube()
+    part.apply_translation([0.2, 0, 0.015])  # far away: the fingers close on nothing
+    sim = gt.Sim(gt.Plan(part, np.zeros(3), 0, {-1: finger, 1: finger}), gt.RigSpec())
+    try:
+        sim.palm_at(np.array([0, 0, 0.2]))
+        pb.setJointMotorControlArray(sim.gripper, [0], pb.POSITION_CONTROL, targetPositions=[0.015],
+                                     forces=[20], physicsClientId=sim.cid)
+        pb.setJointMotorControlArray(sim.gripper, [1], pb.VELOCITY_CONTROL, targetVelocities=[0],
+                                     forces=[0], physicsClientId=sim.cid)
+        sim.step(240)
+        q0, q1 = sim.closure()
+        assert q0 == pytest.approx(0.015, abs=1e-3) and q1 == pytest.approx(q0, abs=2e-4)
+    finally:
+        sim.close()
