@@ -46,6 +46,9 @@ class MovesMixin:
     params: Any
 
     def transit_to(self, arm: Arm, target: Pose, approach: float = 0.0):
+        planned = yield from self._planned_transit(arm, target, approach)
+        if planned:
+            return
         p = self.params
         state = arm.state()
         x, y, z = state.tcp_pose.position
@@ -61,6 +64,37 @@ class MovesMixin:
         if over.position[2] - tz > 1e-3:
             yield from self.wait(arm.move_linear(target.translated(0, 0, approach) if approach else target,
                                                  p.transit_speed, p.transit_accel))
+
+    def _planned_transit(self, arm: Arm, target: Pose, approach: float):
+        """With `planning:` in the cell config: one collision-free planned move (short straight
+        lift, RRT-Connect path, straight descent) on the shared planner service; the held part
+        (vacuum seal on) is carried in the plan. Returns False when planning is off."""
+        from planning.service import planner_service
+
+        svc = planner_service(self.context)
+        if svc is None:
+            return False
+        state = arm.state()
+        z = state.tcp_pose.position[2]
+        final = target.translated(0, 0, approach) if approach else target
+        lift = svc.config.transit_z or self.params.transit_z
+        retreat = float(min(0.06, max(0.0, lift - z))) if z < lift - 0.005 else 0.0
+        descent = float(min(0.06, max(0.0, lift - final.position[2])))
+        held = None
+        try:
+            if "vacuum" in self.devices and self.device("vacuum").state().seal_ok:
+                held = self.read("held") or "part"
+        except Exception:  # noqa: BLE001 -- a node without a readable `held` port
+            held = "part" if held is None and self.device("vacuum").state().seal_ok else held
+        fut = svc.submit(state.joint_positions, final.as_matrix(), held=held, approach=descent,
+                         retreat=retreat, goal_is_pose=True)
+        while not fut.done():
+            yield
+        move = fut.result()  # typed PlanningError -> FAILURE with the reason
+        self.emit("planned", target=np.round(final.position, 3).tolist(), method=move.method,
+                  plan_ms=round(move.plan_time_s * 1e3, 1), duration_s=round(move.timed.duration, 3))
+        yield from self.wait(arm.execute_trajectory(move.trajectory))
+        return True
 
     def lift_to_transit(self, arm: Arm, watch=None):
         p = self.params

@@ -69,6 +69,8 @@ class CellConfig(_Strict):
     clock: Literal["sim", "wall"] = "sim"
     seed: int = 0
     world: Optional[dict] = None
+    # optional motion planning (planning/planner.py PlanningConfig; validated when first used)
+    planning: Optional[dict] = None
     stations: dict[str, Station] = Field(default_factory=dict)
     safety: Safety = Field(default_factory=Safety)
     devices: dict[str, DeviceEntry] = Field(default_factory=dict)

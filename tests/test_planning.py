@@ -161,3 +161,30 @@ def test_rest_to_rest_timing_stays_on_the_segments(planner):
     blended = time_parametrize(W, planner.vmax, planner.amax, planner.jmax, blend=True)
     _limits_ok(planner, blended)
     assert blended.blended and blended.duration < timed.duration
+
+
+def test_planner_service_from_cell_config(cell):
+    """`planning:` absent or disabled -> no service (straight moves stay); a bad key -> a clear
+    message naming the key; enabled -> plans on its worker thread."""
+    from types import SimpleNamespace
+
+    from cell.context import RunContext
+    from planning.service import planner_service
+
+    def ctx(planning):
+        return RunContext({}, clock=None, config=SimpleNamespace(world=cell.world, planning=planning))
+
+    assert planner_service(ctx(None)) is None
+    assert planner_service(ctx({"enabled": False})) is None
+    with pytest.raises(DriverError) as err:
+        planner_service(ctx({"margin": 0.01}))
+    assert "planning.margin" in str(err.value)
+    c = ctx({"margin_m": 0.01})
+    svc = planner_service(c)
+    try:
+        assert planner_service(c) is svc
+        fut = svc.submit(svc.model.home, _moves(cell)["pick_0"].goal, approach=0.06)
+        move = fut.result(timeout=30)
+        assert move.method.endswith("approach") and move.timed.duration > 0
+    finally:
+        svc.close()

@@ -1,0 +1,179 @@
+"""Planning benchmark: the decaking cell's station-to-station moves (cells/sim.yaml).
+
+For each of N decaking cycles (each with a different pick point in the origin bin) it plans every
+move of the cycle (planning/cell_moves.py: pick, brush, flipper entrance, flipper exit pick, brush,
+destination bin, then the reject bin) with the held insole attached while carrying, and records:
+
+- planning time per move (wall clock, this process; IK, Cartesian lines, RRT-Connect, shortcut,
+  timing, blended-trajectory check), p50 / p95,
+- success rate, and collisions found by an independent re-check of every executed trajectory at a
+  quarter of the planner's resolution,
+- executed duration of the timed trajectory vs a straight joint interpolation (the old
+  lift -> straight joint move -> descend, same ruckig limits) where that one is collision-free.
+
+    .venv/bin/python bench/planning.py               # 5 cycles -> bench/results/planning.json
+    .venv/bin/python bench/planning.py --cycles 10 --time-limit 2.0
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from cell.cellconfig import load_cell_config  # noqa: E402
+from planning.cell_moves import INSOLE_HALF, decaking_moves  # noqa: E402
+from planning.collision import CollisionModel  # noqa: E402
+from planning.errors import PlanningError  # noqa: E402
+from planning.planner import Planner, PlanningConfig  # noqa: E402
+from planning.timing import time_parametrize  # noqa: E402
+
+
+def _recheck(model: CollisionModel, P: np.ndarray, step: float) -> int:
+    """Segments of the executed trajectory with a configuration inside the margin. A part picked
+    off a support (flipper tray) starts touching it: that one pair is allowed until the first
+    configuration clear of it, as the planner allows it along the retreat line."""
+    hits = 0
+    first = model.check(P[0])
+    if first is not None and "held part" in str(first):
+        model.allowed = {frozenset((first.a, first.b))}
+    try:
+        for a, b in zip(P[:-1], P[1:]):
+            n = max(1, int(np.ceil(np.max(np.abs(b - a)) / step)))
+            for s in np.linspace(0.0, 1.0, n + 1)[1:]:
+                q = a + s * (b - a)
+                if model.allowed:
+                    allowed, model.allowed = model.allowed, set()
+                    touching = model.check(q) is not None
+                    model.allowed = allowed if touching else set()
+                if model.check(q) is not None:
+                    hits += 1
+                    break
+    finally:
+        model.allowed = set()
+    return hits
+
+
+def _straight(planner: Planner, model: CollisionModel, q0: np.ndarray, move) -> float | None:
+    """Duration of the straight alternative (retreat line, straight joint move to the goal or to
+    the point above it, approach line) when every part of it is collision-free; else None."""
+    try:
+        pieces = []
+        q = q0
+        if move.retreat > 0:
+            T = planner.kin.fk(q)
+            T[2, 3] += move.retreat
+            line = planner.cartesian_line(q, T, "retreat")
+            pieces.append(line)
+            q = line[-1]
+        goal = move.goal.copy()
+        if move.approach > 0:
+            goal[2, 3] += move.approach
+        qg = planner.ik(goal, q)
+        if not model.segment_clear(q, qg, planner.cfg.resolution_rad)[0]:
+            return None
+        pieces.append(np.array([q, qg]))
+        if move.approach > 0:
+            pieces.append(planner.cartesian_line(qg, move.goal, "approach"))
+    except PlanningError:
+        return None
+    total = 0.0
+    for piece in pieces:  # rest between the pieces, like the old straight moves
+        total += time_parametrize(piece, planner.vmax, planner.amax, planner.jmax,
+                                  blend=False).duration
+    return total
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cell", default="cells/sim.yaml")
+    ap.add_argument("--cycles", type=int, default=5)
+    ap.add_argument("--time-limit", type=float, default=2.0)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out", default=str(ROOT / "bench/results/planning.json"))
+    args = ap.parse_args(argv)
+    cfg = load_cell_config(ROOT / args.cell, check_adapters=False)
+    pcfg = PlanningConfig.model_validate({**(getattr(cfg, "planning", None) or {}),
+                                          "time_limit_s": args.time_limit, "seed": args.seed})
+    t_build = time.perf_counter()
+    model = CollisionModel(cfg.world, margin=pcfg.margin_m)
+    build_s = time.perf_counter() - t_build
+    planner = Planner(model, pcfg)
+    rng = np.random.default_rng(args.seed)
+    # pick points spread over the bin's middle (a 250 mm insole along x in a 300 x 280 mm bin)
+    offsets = [(float(rng.uniform(-0.01, 0.01)), float(rng.uniform(-0.05, 0.05)))
+               for _ in range(args.cycles)]
+    moves = decaking_moves(cfg.stations, offsets)
+    q = np.asarray(model.home, float)
+    rows, times = [], []
+    collisions = 0
+    for mv in moves:
+        if mv.holding:
+            model.attach_box("insole", INSOLE_HALF)
+        else:
+            model.detach()
+        row = {"move": mv.name, "holding": mv.holding}
+        try:
+            res = planner.plan_move(q, mv.goal, retreat=mv.retreat, approach=mv.approach)
+        except PlanningError as e:
+            row.update(ok=False, error=f"{type(e).__name__}: {e}")
+            rows.append(row)
+            print(f"{mv.name:22s} FAILED {e}")
+            try:
+                q = planner.ik(mv.goal, q)
+            except PlanningError:
+                pass
+            continue
+        hits = _recheck(model, res.timed.positions, pcfg.resolution_rad / 4)
+        collisions += hits
+        straight = _straight(planner, model, q, mv)
+        times.append(res.plan_time_s)
+        row.update(ok=True, method=res.method, plan_ms=round(res.plan_time_s * 1e3, 1),
+                   checks=res.checks, vertices=len(res.path), duration_s=round(res.timed.duration, 3),
+                   blended=res.timed.blended, collisions=hits,
+                   straight_duration_s=None if straight is None else round(straight, 3))
+        rows.append(row)
+        print(f"{mv.name:22s} {res.method:32s} {row['plan_ms']:8.1f} ms  {res.checks:5d} checks  "
+              f"{res.timed.duration:5.2f} s  (straight: "
+              f"{'blocked' if straight is None else f'{straight:.2f} s'})")
+        q = res.timed.positions[-1]
+    model.detach()
+    ok = [r for r in rows if r["ok"]]
+    both = [r for r in ok if r["straight_duration_s"] is not None]
+    result = {
+        "cell": args.cell,
+        "moves": len(rows),
+        "success_rate": round(len(ok) / max(1, len(rows)), 4),
+        "collisions": collisions,
+        "plan_time_p50_ms": round(float(np.percentile(times, 50)) * 1e3, 1) if times else None,
+        "plan_time_p95_ms": round(float(np.percentile(times, 95)) * 1e3, 1) if times else None,
+        "plan_time_max_ms": round(float(np.max(times)) * 1e3, 1) if times else None,
+        "rrt_moves": sum("rrt_connect" in r.get("method", "") for r in ok),
+        "straight_blocked_moves": sum(r["straight_duration_s"] is None for r in ok),
+        "executed_duration_s": round(sum(r["duration_s"] for r in both), 3),
+        "straight_duration_s": round(sum(r["straight_duration_s"] for r in both), 3),
+        "compared_moves": len(both),
+        "collision_model_build_s": round(build_s, 3),
+        "margin_m": pcfg.margin_m,
+        "resolution_rad": pcfg.resolution_rad,
+        "time_limit_s": pcfg.time_limit_s,
+        "cycles": args.cycles,
+        "seed": args.seed,
+        "per_move": rows,
+        "note": "wall-clock on the shared 2-core dev machine (up to 9 agents at once)",
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+    print(json.dumps({k: v for k, v in result.items() if k != "per_move"}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,93 @@
+"""The planner as a shared run service: one collision model + planner per run, one worker thread.
+
+Behaviours get it with `planner_service(context)` (None when the cell config has no `planning:`
+section or `planning: {enabled: false}`, so callers keep their straight moves). All planning runs
+on the service's single worker thread (the pybullet client is not thread-safe), so a behaviour can
+submit a plan, keep ticking, and plan the next move while the current one executes (`prefetch`).
+"""
+from __future__ import annotations
+
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+from pydantic import ValidationError
+
+from drivers.errors import InvalidCommand
+
+from .cell_moves import INSOLE_HALF
+from .collision import CollisionModel
+from .planner import PlannedMove, Planner, PlanningConfig
+
+
+class PlannerService:
+    def __init__(self, cell_config: Any, planning: PlanningConfig):
+        world = getattr(cell_config, "world", None) or {}
+        self.config = planning
+        self.model = CollisionModel(world, margin=planning.margin_m)
+        scale = float(((world.get("limits") or {}).get("joint_accel_scale", 1.0))
+                      if isinstance(world, dict) else 1.0)
+        self.planner = Planner(self.model, planning, accel_scale=scale)
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner")
+        self._prefetched: dict[str, tuple[np.ndarray, Future]] = {}
+        self.holding: str | None = None
+
+    def _set_held(self, held: str | None, half_extents=INSOLE_HALF) -> None:
+        if held == self.holding:
+            return
+        if held:
+            self.model.attach_box(held, half_extents)
+        else:
+            self.model.detach()
+        self.holding = held
+
+    def submit(self, q_start, goal: np.ndarray, *, held: str | None = None, approach: float = 0.0,
+               retreat: float = 0.0, goal_is_pose: bool | None = None) -> "Future[PlannedMove]":
+        q0 = np.asarray(q_start, float).copy()
+        g = np.asarray(goal, float).copy()
+
+        def run() -> PlannedMove:
+            self._set_held(held)
+            return self.planner.plan_move(q0, g, approach=approach, retreat=retreat,
+                                          goal_is_pose=goal_is_pose)
+        return self._pool.submit(run)
+
+    def prefetch(self, key: str, q_start, goal: np.ndarray, **kw: Any) -> None:
+        """Plan a later move now (from where the current one will end)."""
+        self._prefetched[key] = (np.asarray(q_start, float).copy(), self.submit(q_start, goal, **kw))
+
+    def take(self, key: str, q_now) -> "Future[PlannedMove] | None":
+        """A prefetched plan for `key` if it starts where the arm now is (else None)."""
+        item = self._prefetched.pop(key, None)
+        if item is None:
+            return None
+        q0, fut = item
+        if float(np.max(np.abs(q0 - np.asarray(q_now, float)))) > 0.01:
+            fut.cancel()
+            return None
+        return fut
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        self.model.close()
+
+
+def planning_config(context: Any) -> PlanningConfig | None:
+    raw = getattr(getattr(context, "config", None), "planning", None)
+    if raw is None:
+        return None
+    try:
+        cfg = PlanningConfig.model_validate(raw)
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(x) for x in first["loc"])
+        raise InvalidCommand(f"cell config planning.{where}: {first['msg']}", device="planner") from None
+    return cfg if cfg.enabled else None
+
+
+def planner_service(context: Any) -> PlannerService | None:
+    """The run's planner service, or None when planning is off in the cell config."""
+    cfg = planning_config(context)
+    if cfg is None:
+        return None
+    return context.service("planner", lambda: PlannerService(context.config, cfg))
