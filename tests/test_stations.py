@@ -3,7 +3,6 @@ ground truth, brushing removes powder through the physics contacts, the flipper 
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,17 @@ from sim_drivers import stations as st
 from sim_drivers.scene import SceneConfig, build_scene, build_stations
 from test_stations_fakeworld import FakeWorld
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+
+def _bench_flip():
+    """bench/flip.py loaded by path: putting bench/ on sys.path would shadow packages (bench has
+    its own planning.py etc.)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "flip.py"
+    spec = importlib.util.spec_from_file_location("bench_flip", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 ONLY_BRUSH = {"origin_bin": None, "flipper": None, "destination_bin": None, "reject_bin": None,
               "table": None}
@@ -122,7 +131,7 @@ def test_brushing_through_physics_contacts_removes_powder_and_tracks_mass():
 
 
 def test_dropped_insole_comes_out_flipped():
-    from flip import flip_trial
+    flip_trial = _bench_flip().flip_trial
 
     for seed in (3, 4):
         res = flip_trial(seed)
