@@ -242,6 +242,8 @@ def main(argv: list[str] | None = None) -> int:
           f"({np.median(cpu_factors):.1f}x per CPU second; median of {len(factors)}; "
           f"scene built: {last['scene']})")
     data = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    for stale in ("realtime_factor_command", "realtime_factor_host"):  # earlier key names
+        data.pop(stale, None)
     figures = {
         "realtime_factor": round(rtf, 2),
         "realtime_factor_runs": [round(f, 2) for f in factors],
@@ -249,6 +251,7 @@ def main(argv: list[str] | None = None) -> int:
         "decaking_sim_seconds": round(float(np.mean(sims)), 2),
         "physics_steps": last["steps"],
         "all_jobs_succeeded": all(s == "succeeded" for _, s, _, _ in last["log"]),
+        "first_failure": next((f"{n}: {e}" for n, s, _, e in last["log"] if s != "succeeded"), None),
         "command": "nice -n 10 .venv/bin/python bench/simcell.py " + " ".join(argv or sys.argv[1:]),
         "host": f"{platform.node()} {platform.machine()}, 2 cores shared with other agents "
                 f"(load average {os.getloadavg()[0]:.1f} at the end)",
