@@ -153,7 +153,12 @@ class SuctionCup:
         supply = float(world.faults.get("vacuum_supply_kpa", cfg.supply_kpa))
         if self.relay:
             every = self._check_every * (5 if self.held is not None else 1)
-            if self._count % every == 0:
+            if self.held is not None:
+                # a part held by the constraint stays sealed: the lip geometry changes as the
+                # bellows extends under the part's weight, and a real cup does not unseal from
+                # that; overload (below) and the seal_loss fault are what release it
+                body, quality = self.held, self.quality
+            elif self._count % every == 0:
                 body, quality, _ = self.check_seal()
             else:
                 body, quality = self.seal_body, self.quality
