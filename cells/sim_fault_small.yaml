@@ -1,4 +1,5 @@
-# Small decaking cell for fault campaigns: 3 parts, coarser powder update (faster). Otherwise cells/sim.yaml.
+# Small decaking cell for fault campaigns (cell campaign, bench/faults.py): cells/sim.yaml with 3 parts,
+# a coarser powder update and a 3 s camera watchdog. bench/faults.py regenerates it from cells/sim.yaml.
 # Decaking cell, simulated (thesis chapter 3): Denso VS060-like arm, 40 mm suction cup on an
 # ATI Gamma-like wrist F/T sensor, Ensenso-like depth camera, brush station, passive flipping
 # station, origin / destination / reject bins.
@@ -14,7 +15,7 @@ world:
   arm:
     model: vs060
     base: {position: [0.0, 0.0, 0.0], rpy_deg: [0, 0, 0]}
-    home_deg: [0, -10, 110, 0, 80, 0]
+    home_deg: [120, -10, 110, 0, 80, 0]   # parked over the destination side, clear of the camera's view of the bin
     tool:
       type: suction
       cup_diameter_mm: 50        # bellows cup sized for a 250 mm insole held while brushing
@@ -53,6 +54,7 @@ stations:
   destination_bin:  {position: [-0.35, 0.0, 0.0], size: [0.30, 0.30, 0.10]}
   reject_bin:       {position: [0.0, -0.42, 0.0], size: [0.26, 0.22, 0.08]}
   home:             {position: [0.30, 0.00, 0.35], rpy_deg: [180, 0, 0]}
+  park:             {position: [-0.02, -0.28, 0.35], rpy_deg: [180, 0, 0]}   # clear of the camera view of the bin and of the flipper
 
 safety:
   workspace_min: [-0.35, -0.65, -0.02]
@@ -60,6 +62,7 @@ safety:
   max_tcp_speed: 1.0
   max_contact_force: 150
   vacuum_loss: stop
+  watchdog_s: {default: 60.0, camera: 3.0}   # a capture takes < 1 s: a hung camera is caught fast
 
 devices:
   arm:    {driver: sim.arm}

@@ -11,7 +11,8 @@ command past it whatever adapter serves the device:
   tare is a DeviceFault (a drifting or knocked sensor).
 - `SafeCamera`: frames with less than `camera_min_valid` valid depth pixels ('empty frame') or a
   pixel-to-pixel depth noise above `camera_max_noise` fail the capture with DeviceFault.
-- `SafetySupervisor` (runner pre/post-tick hooks): the e-stop input (a DigitalIO input named
+- `SafetySupervisor` (runner pre/post-tick hooks): every tick the F/T stream is read: a force
+  above `max_contact_force` or a stream that stopped stops every arm; the e-stop input (a DigitalIO input named
   `estop_input`) stops every arm in the tick it is seen; the vacuum-loss policy (`stop`,
   `retract`, `continue`) runs when the seal of a commanded vacuum is lost; the watchdog
   safe-stops the cell (arms stopped, run ended) when a device job runs past its deadline
@@ -335,7 +336,12 @@ class SafetySupervisor:
             if self.kinds.get(n) == "io" and self.estop_input:
                 try:
                     pressed = bool(d.read(self.estop_input))
-                except DriverError:
+                except DriverError as e:
+                    # an e-stop that cannot be read is a pressed e-stop
+                    if not self.halted:
+                        self.event("estop_unreadable", device=n,
+                                   message=f"e-stop input unreadable ({e.kind}): {e}")
+                    self.safe_stop(f"e-stop input {self.estop_input!r} on {n} unreadable")
                     continue
                 if pressed and not self.estop_pressed:
                     self.estop_pressed = True
@@ -348,8 +354,12 @@ class SafetySupervisor:
             if self.kinds.get(n) != "ft":
                 continue
             try:
-                d._inner.wrench()
+                w = d._inner.wrench()
                 self._ft_ok[n] = True
+                f = math.sqrt(sum(c * c for c in w.force))
+                if self.max_contact_force is not None and f > self.max_contact_force:
+                    self.stop_arms(f"F/T reads {f:.0f} N above the contact force limit "
+                                   f"{self.max_contact_force:.0f} N", device=n)
             except DriverError as e:
                 if self._ft_ok.get(n):
                     self._ft_ok[n] = False

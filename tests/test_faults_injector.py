@@ -191,3 +191,25 @@ def test_disconnect_raises_typed_error():
     with pytest.raises(DriverError) as e:
         dev["vacuum"].state()
     assert e.value.kind == "disconnected"
+
+
+def test_protocol_timeout_drives_the_emulator_hooks():
+    from sim_drivers.emulators.faults import FaultHooks
+
+    class HilDevice(FakeVacuum):
+        def __init__(self):
+            super().__init__()
+            self.emulator = SimpleNamespace(faults=FaultHooks())
+    dev = HilDevice()
+    inj, ctx, d, run, clock = harness(scenario(
+        {"type": "protocol_timeout", "device": "vacuum", "when": {"at_s": 0.1}, "duration_s": 0.5}),
+        {"vacuum": dev})
+    clock.wait_tick(0.1)
+    inj.pre_tick(run)
+    assert dev.emulator.faults.silent
+    ctx.fault("tree/pick", __import__("drivers.errors", fromlist=["DeviceTimeout"]).DeviceTimeout(
+        "no Modbus reply within 0.2 s", device="vacuum"))
+    assert kinds(ctx, "fault_detected")[0]["type"] == "protocol_timeout"
+    clock.wait_tick(0.6)
+    inj.pre_tick(run)
+    assert not dev.emulator.faults.silent

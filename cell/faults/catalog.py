@@ -5,7 +5,10 @@ Three layers:
   devices and the scene read it: seal loss, F/T dropout and bias, part slip, flipper jam, e-stop);
 - `device`: the injector's wrapper around a device changes what one driver call does or returns
   (relay stuck, F/T spike, camera frames, protective stop, disconnect, a hung device);
-- `service`: the injector wraps an algorithm service of the run (the instance segmenter).
+- `service`: the injector wraps an algorithm service of the run (the instance segmenter);
+- `emulator`: the protocol emulator behind a hardware-in-the-loop adapter (`device.emulator.faults`,
+  sim_drivers/emulators/faults.py FaultHooks) goes silent or slow: the real adapter's Modbus /
+  CAN / RTDE / b-CAP client must time out.
 
 `signature` is a regular expression matched against the journal events that behaviours and the
 driver-layer monitors emit (`failure`, `fault`, `part_state`, `safety`): the first matching event
@@ -17,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-Layer = Literal["world", "device", "service"]
+Layer = Literal["world", "device", "service", "emulator"]
 
 
 @dataclass(frozen=True)
@@ -89,4 +92,8 @@ FAULT_TYPES: dict[str, FaultType] = {t.name: t for t in [
     FaultType("estop", "world", None,
               "the operator presses the e-stop",
               r"emergency stop|e-stop", 0.5),
+    FaultType("protocol_timeout", "emulator", None,
+              "the device's protocol emulator stops answering (HIL cells): requests time out",
+              r"timeout|timed out|no reply|not within|does not answer", 1.0,
+              {"delay_s": (0.0, "0: silent; > 0: every reply this late instead")}),
 ]}

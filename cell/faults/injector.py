@@ -167,6 +167,7 @@ class FaultInjector:
         inj.t_clear = None if d is None else now + d
         inj.t0_ramp = now
         self._apply_world(inj, True)
+        self._apply_emulator(inj, True)
         if inj.type.name == "arm_protective_stop" and inj.device in self.devices:
             inj.latched = True
             try:
@@ -182,6 +183,7 @@ class FaultInjector:
             return
         inj.state = "done"
         self._apply_world(inj, False)
+        self._apply_emulator(inj, False)
         self._emit("fault_cleared", fault=inj.id, type=inj.type.name, reason=why)
 
     def pre_tick(self, run: Any) -> None:
@@ -235,6 +237,20 @@ class FaultInjector:
                 inj.id = f"{inj.base_id}.{inj.fired}"
                 inj.detected_at = inj.detected_by = None
                 self._trigger(inj, f"p={w.probability:g} on call {n} of {target}")
+
+    # --- emulator-level faults (HIL adapters expose `emulator.faults`: FaultHooks) -------------
+    def _apply_emulator(self, inj: Injection, on: bool) -> None:
+        if inj.type.layer != "emulator":
+            return
+        dev = self.devices.get(inj.device)
+        hooks = getattr(getattr(dev, "emulator", None), "faults", None)
+        if hooks is None:
+            return
+        delay = float(inj.spec.param("delay_s"))
+        if delay > 0:
+            hooks.delay_s = delay if on else 0.0
+        else:
+            hooks.silent = bool(on)
 
     # --- world-level faults -------------------------------------------------------------------
     def _apply_world(self, inj: Injection, on: bool) -> None:

@@ -195,7 +195,7 @@ def check_against_cell(sc: Scenario, device_kinds: dict[str, str]) -> Problems:
             if t.device_kind not in device_kinds.values():
                 problems.add(src, f"fault {i} ({f.type}): the cell has no {t.device_kind} device",
                              f"faults.{i}")
-        elif f.device is None and t.layer == "device" and t.device_kind is None:
+        elif f.device is None and t.layer in ("device", "emulator") and t.device_kind is None:
             problems.add(src, f"fault {i} ({f.type}): say which device (`device:`)", f"faults.{i}")
         for key in ("on_call", "per"):
             target = getattr(f.when, key)
