@@ -6,8 +6,9 @@ destination bin, then the reject bin) with the held insole attached while carryi
 
 - planning time per move (wall clock, this process; IK, Cartesian lines, RRT-Connect, shortcut,
   timing, blended-trajectory check), p50 / p95,
-- success rate, and collisions found by an independent re-check of every executed trajectory at a
-  quarter of the planner's resolution,
+- success rate; an independent re-check of every executed trajectory at a quarter of the
+  planner's resolution counts `collisions` (configurations in real contact) and
+  `margin_violations` (configurations closer than the clearance margin to a body),
 - executed duration of the timed trajectory vs a straight joint interpolation (the old
   lift -> straight joint move -> descend, same ruckig limits) where that one is collision-free.
 
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -36,11 +38,14 @@ from planning.planner import Planner, PlanningConfig  # noqa: E402
 from planning.timing import time_parametrize  # noqa: E402
 
 
-def _recheck(model: CollisionModel, P: np.ndarray, step: float) -> int:
-    """Segments of the executed trajectory with a configuration inside the margin. A part picked
-    off a support (flipper tray) starts touching it: that one pair is allowed until the first
-    configuration clear of it, as the planner allows it along the retreat line."""
-    hits = 0
+def _recheck(model: CollisionModel, P: np.ndarray, step: float) -> tuple[int, int, float]:
+    """Re-check the executed trajectory (linear between samples) every `step` rad: returns
+    (configurations in real contact, configurations inside the clearance margin, smallest
+    distance seen among those inside the margin). A part picked off a support (flipper tray)
+    starts touching it: that one pair is allowed until the first configuration clear of it, as
+    the planner allows it along the retreat line."""
+    contacts = inside = 0
+    closest = float("inf")
     first = model.check(P[0])
     if first is not None and "held part" in str(first):
         model.allowed = {frozenset((first.a, first.b))}
@@ -53,12 +58,14 @@ def _recheck(model: CollisionModel, P: np.ndarray, step: float) -> int:
                     allowed, model.allowed = model.allowed, set()
                     touching = model.check(q) is not None
                     model.allowed = allowed if touching else set()
-                if model.check(q) is not None:
-                    hits += 1
-                    break
+                hit = model.check(q)
+                if hit is not None:
+                    inside += 1
+                    contacts += hit.distance <= 0.0
+                    closest = min(closest, hit.distance)
     finally:
         model.allowed = set()
-    return hits
+    return contacts, inside, closest
 
 
 def _straight(planner: Planner, model: CollisionModel, q0: np.ndarray, move) -> float | None:
@@ -112,8 +119,9 @@ def main(argv: list[str] | None = None) -> int:
                for _ in range(args.cycles)]
     moves = decaking_moves(cfg.stations, offsets)
     q = np.asarray(model.home, float)
-    rows, times = [], []
-    collisions = 0
+    rows, times, cpu = [], [], []
+    collisions = margin_violations = 0
+    min_distance = float("inf")
     for mv in moves:
         if mv.holding:
             model.attach_box("insole", INSOLE_HALF)
@@ -131,13 +139,18 @@ def main(argv: list[str] | None = None) -> int:
             except PlanningError:
                 pass
             continue
-        hits = _recheck(model, res.timed.positions, pcfg.resolution_rad / 4)
+        hits, inside, closest = _recheck(model, res.timed.positions, pcfg.resolution_rad / 4)
         collisions += hits
+        margin_violations += inside
+        if inside:
+            min_distance = min(min_distance, closest)
         straight = _straight(planner, model, q, mv)
         times.append(res.plan_time_s)
+        cpu.append(res.cpu_time_s)
         row.update(ok=True, method=res.method, plan_ms=round(res.plan_time_s * 1e3, 1),
+                   plan_cpu_ms=round(res.cpu_time_s * 1e3, 1),
                    checks=res.checks, vertices=len(res.path), duration_s=round(res.timed.duration, 3),
-                   blended=res.timed.blended, collisions=hits,
+                   blended=res.timed.blended, collisions=hits, margin_violations=inside,
                    straight_duration_s=None if straight is None else round(straight, 3))
         rows.append(row)
         print(f"{mv.name:22s} {res.method:32s} {row['plan_ms']:8.1f} ms  {res.checks:5d} checks  "
@@ -152,9 +165,16 @@ def main(argv: list[str] | None = None) -> int:
         "moves": len(rows),
         "success_rate": round(len(ok) / max(1, len(rows)), 4),
         "collisions": collisions,
+        "margin_violations": margin_violations,
+        "min_distance_inside_margin_m": None if margin_violations == 0 else round(min_distance, 4),
+        "recheck_resolution_rad": pcfg.resolution_rad / 4,
         "plan_time_p50_ms": round(float(np.percentile(times, 50)) * 1e3, 1) if times else None,
         "plan_time_p95_ms": round(float(np.percentile(times, 95)) * 1e3, 1) if times else None,
         "plan_time_max_ms": round(float(np.max(times)) * 1e3, 1) if times else None,
+        "plan_cpu_p50_ms": round(float(np.percentile(cpu, 50)) * 1e3, 1) if cpu else None,
+        "plan_cpu_p95_ms": round(float(np.percentile(cpu, 95)) * 1e3, 1) if cpu else None,
+        "load_average_1min": round(os.getloadavg()[0], 1),
+        "cpu_count": os.cpu_count(),
         "rrt_moves": sum("rrt_connect" in r.get("method", "") for r in ok),
         "straight_blocked_moves": sum(r["straight_duration_s"] is None for r in ok),
         "executed_duration_s": round(sum(r["duration_s"] for r in both), 3),
@@ -167,7 +187,9 @@ def main(argv: list[str] | None = None) -> int:
         "cycles": args.cycles,
         "seed": args.seed,
         "per_move": rows,
-        "note": "wall-clock on the shared 2-core dev machine (up to 9 agents at once)",
+        "note": "plan_time_*: wall clock on the shared dev machine (see load_average_1min and "
+                "cpu_count); plan_cpu_*: CPU time of the planning thread, what one free core "
+                "would take",
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")

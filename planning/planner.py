@@ -49,6 +49,12 @@ class PlanningConfig(BaseModel):
     timing_dt_s: float = Field(0.008, gt=0, le=0.05, description="trajectory sample period")
     blend: bool = True
     transit_z: float | None = Field(None, description="decaking: lift/approach height override")
+    via_height_m: float | None = Field(0.35, ge=0.0, le=1.5,
+                                       description="before RRT: try the lift-over path through the "
+                                                   "poses this high (world z) above start and goal")
+    search_window_rad: float = Field(1.5, gt=0, le=6.3,
+                                     description="RRT samples within the start-goal joint span "
+                                                 "widened by this (then the full limits)")
     seed: int = 1
 
 
@@ -57,8 +63,9 @@ class PlannedMove:
     path: np.ndarray                    # (N, 6) collision-checked vertices
     timed: TimedPath
     method: str                         # "direct" or "rrt_connect" (+ "+lines")
-    plan_time_s: float
+    plan_time_s: float                  # wall clock
     checks: int
+    cpu_time_s: float = 0.0             # CPU time of the planning thread (load-independent)
     segments: dict = field(default_factory=dict)
 
     @property
@@ -103,10 +110,25 @@ class Planner:
         self.space = space
         self.dof = dof
 
-    def _rrt(self, q0: np.ndarray, q1: np.ndarray, time_limit: float) -> np.ndarray:
+    def _space(self, q0: np.ndarray, q1: np.ndarray, window: float | None):
+        ob = self._ob
+        space = ob.RealVectorStateSpace(self.dof)
+        bounds = ob.RealVectorBounds(self.dof)
+        for i in range(self.dof):
+            lo, hi = float(self.lower[i]), float(self.upper[i])
+            if window is not None:  # most cell moves need no wrist excursion beyond the window
+                lo = max(lo, min(q0[i], q1[i]) - window)
+                hi = min(hi, max(q0[i], q1[i]) + window)
+            bounds.setLow(i, lo)
+            bounds.setHigh(i, hi)
+        space.setBounds(bounds)
+        return space
+
+    def _rrt(self, q0: np.ndarray, q1: np.ndarray, time_limit: float,
+             window: float | None = None) -> np.ndarray:
         from ompl import geometric as og
 
-        ob = self._ob
+        self.space = self._space(q0, q1, window)
         ss = og.SimpleSetup(self.space)
         ss.setStateValidityChecker(lambda s: self.model.is_valid([s[i] for i in range(self.dof)]))
         si = ss.getSpaceInformation()
@@ -142,7 +164,7 @@ class Planner:
         r = resolution or self.cfg.resolution_rad
         return all(self.model.segment_clear(path[i], path[i + 1], r)[0] for i in range(len(path) - 1))
 
-    def _shortcut(self, path: np.ndarray, tries: int = 30) -> np.ndarray:
+    def _shortcut(self, path: np.ndarray, tries: int = 15) -> np.ndarray:
         """Random shortcuts after OMPL's own simplification: fewer vertices = fewer direction
         changes to time."""
         P = [np.asarray(q) for q in path]
@@ -168,18 +190,51 @@ class Planner:
         self._check_ends(a, b)
         if self.model.segment_clear(a, b, self.cfg.resolution_rad)[0]:
             return np.array([a, b]), "direct"
+        via = self._lift_over(a, b)
+        if via is not None:
+            return via, "lift_over"
         limit = time_limit or self.cfg.time_limit_s
         deadline = time.perf_counter() + limit
         for attempt in range(3):  # a path that fails the fine re-check is planned again
             left = deadline - time.perf_counter()
             if left <= 0:
                 break
-            path = self._rrt(a, b, left)
+            try:  # first within the window around the start-goal span, then the whole space
+                window = self.cfg.search_window_rad if attempt == 0 else None
+                path = self._rrt(a, b, left / 2 if attempt == 0 else left, window)
+            except NoPathFound:
+                if attempt > 0:
+                    raise
+                continue
             path[0], path[-1] = a, b
             path = self._densify_failures(path)
             if path is not None:
                 return self._shortcut(path), "rrt_connect"
         raise NoPathFound(limit, "paths found failed the fine-resolution re-check")
+
+    def _lift_over(self, a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+        """The integrator's usual transit as candidates before any search: lift to a safe height,
+        cross, descend (start -> above start -> above goal -> goal), then the same through the
+        home configuration (the cell's central safe pose); each a straight joint segment, all
+        checked. Much cheaper than a search when clear; None when every candidate collides."""
+        h = self.cfg.via_height_m
+        if h is None:
+            return None
+        ups = []
+        for q in (a, b):
+            T = self.kin.fk(q)
+            if T[2, 3] >= h - 1e-3:
+                ups.append([])
+                continue
+            T[2, 3] = h
+            qu = self.kin.ik(T, seed=q, restarts=0)
+            ups.append([] if qu is None or float(np.max(np.abs(qu - q))) > 1.0 else [qu])
+        home = np.asarray(self.model.home, float)
+        for middle in ([], [home]):
+            path = np.array([a, *ups[0], *middle, *ups[1], b])
+            if self.path_clear(path):
+                return path
+        return None
 
     def _densify_failures(self, path: np.ndarray) -> np.ndarray | None:
         """Fine re-check of a coarse-checked path; None if a segment collides."""
@@ -236,7 +291,7 @@ class Planner:
         """Plan start -> goal (joint vector, or 4x4 TCP pose in the world). `retreat` (m): first a
         straight line that far up (world +z); `approach` (m): the goal is reached by a straight
         line from that far above it. Returns the checked path and its jerk-limited timing."""
-        t0 = time.perf_counter()
+        t0, t0_cpu = time.perf_counter(), time.thread_time()
         c0 = self.model.checks
         q0 = np.asarray(q_start, float)
         g = np.asarray(goal, float)
@@ -295,7 +350,7 @@ class Planner:
                                  blend=self.cfg.blend, validate=self._samples_clear,
                                  lower=self.lower, upper=self.upper)
         return PlannedMove(path, timed, "+".join(method), time.perf_counter() - t0,
-                           self.model.checks - c0)
+                           self.model.checks - c0, time.thread_time() - t0_cpu)
 
     def _samples_clear(self, positions: np.ndarray) -> bool:
         """Dense check of a blended trajectory as executed (linear between its samples): the
