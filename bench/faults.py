@@ -37,6 +37,36 @@ def small_cell(work: Path) -> str:
     return str(path)
 
 
+def _finished(journal: str) -> bool:
+    import sqlite3
+    if not Path(journal).is_file():
+        return False
+    try:
+        con = sqlite3.connect(journal, timeout=5)
+        row = con.execute("SELECT end_wall FROM runs WHERE id=1").fetchone()
+        con.close()
+    except sqlite3.Error:
+        return False
+    return row is not None and row[0] is not None
+
+
+def run_round(jobs: list[dict], n_jobs: int) -> list[dict]:
+    """Runs whose journal already holds a finished run are analysed again, not rerun (a longer
+    benchmark can extend an earlier one); unfinished journals are removed and rerun."""
+    from cell.faults.match import analyse_run
+    done, todo = [], []
+    for j in jobs:
+        if _finished(j["journal"]):
+            r = analyse_run(j["journal"], 1)
+            r["job"] = j
+            done.append(r)
+        else:
+            for suffix in ("", "-wal", "-shm"):
+                Path(j["journal"] + suffix).unlink(missing_ok=True)
+            todo.append(j)
+    return done + (run_jobs(todo, n_jobs) if todo else [])
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--rounds", type=int, default=10)
@@ -60,7 +90,7 @@ def main() -> int:
     for r in range(args.rounds):
         jobs = make_jobs(scenarios, tree, cell, 1, args.seed + r, work / f"round_{r}",
                          baseline=args.baseline if r == 0 else 0, **common)
-        results += run_jobs(jobs, args.jobs)
+        results += run_round(jobs, args.jobs)
         s = summarize(results)
         s.update(complete=r == args.rounds - 1, rounds_done=r + 1, wall_s=round(time.monotonic() - t0, 1),
                  command=" ".join(["nice -n 10 .venv/bin/python bench/faults.py"] + sys.argv[1:]),

@@ -1,7 +1,7 @@
 """Part accounting: where every part is, from the `part_state` events the behaviours emit.
 
 States (behaviors/decaking.py): in_bin (before its first pick), in_cup, on_brush, lost (with the
-place it was lost at), in_flipper, stowed, rejected. The invariant "every part is somewhere known"
+place it was lost at), dropped (fell from the cup while lifting), in_flipper, stowed, rejected. The invariant "every part is somewhere known"
 is checked on every event: the event names a part, a known state and a place; the move is one a
 part can make (a part in the flipper or on the floor cannot be stowed without being picked
 again; stowed and rejected are final); the cup holds at most one part. A violation is journaled
@@ -18,15 +18,16 @@ from __future__ import annotations
 
 from typing import Any
 
-STATES = ("in_bin", "in_cup", "on_brush", "lost", "in_flipper", "stowed", "rejected")
+STATES = ("in_bin", "in_cup", "on_brush", "lost", "dropped", "in_flipper", "stowed", "rejected")
 FINAL = ("stowed", "rejected")
 HELD = ("in_cup", "on_brush")
 # state -> states it may go to
 MOVES: dict[str, set[str]] = {
     "in_bin": {"in_cup"},
-    "in_cup": {"in_cup", "on_brush", "lost", "in_flipper", "stowed", "rejected"},
-    "on_brush": {"on_brush", "in_cup", "lost", "in_flipper", "stowed", "rejected"},
-    "lost": {"in_cup", "lost"},
+    "in_cup": {"in_cup", "on_brush", "lost", "dropped", "in_flipper", "stowed", "rejected"},
+    "on_brush": {"on_brush", "in_cup", "lost", "dropped", "in_flipper", "stowed", "rejected"},
+    "lost": {"in_cup", "lost", "dropped"},
+    "dropped": {"in_cup", "lost", "dropped"},   # fell from the cup (Pick lift): place = below where
     "in_flipper": {"in_cup", "lost"},
     "stowed": set(),
     "rejected": set(),
@@ -153,7 +154,7 @@ class PartAccounting:
                 continue
             st = self.parts.get(tag, {}).get("state")
             ok = TRUTH_PLACES.get(st)
-            if st == "lost":
+            if st in ("lost", "dropped"):
                 ok = {self.parts[tag].get("place"), "table", "origin_bin", "brush"}
             if ok is not None and loc not in ok:
                 misplaced.append({"sim_part": pid, "part": tag, "truth": loc, "journal": st})

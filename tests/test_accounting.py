@@ -62,3 +62,13 @@ def test_preload_continues_an_earlier_run():
     acc.preload({"part-1": {"state": "stowed", "place": "destination_bin", "t": 3.0}})
     ctx.emit("part_state", node="n", part="part-1", state="in_cup", place="cup")
     assert any("cannot go from stowed" in v for v in violations(ctx))
+
+
+def test_dropped_while_lifting_then_repicked():
+    acc, ctx = setup()
+    ctx.emit("part_state", node="n", part="part-1", state="in_cup", place="cup")
+    ctx.emit("part_state", node="n", part="part-1", state="dropped", place="below [0.4, -0.2, 0.1]")
+    ctx.emit("part_state", node="n", part="part-2", state="in_cup", place="cup")   # cup is free again
+    assert violations(ctx) == []
+    out = acc.finish()
+    assert {"part": "part-1", "state": "dropped", "place": "below [0.4, -0.2, 0.1]"} in out["flagged"]

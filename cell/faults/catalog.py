@@ -37,7 +37,7 @@ class FaultType:
 FAULT_TYPES: dict[str, FaultType] = {t.name: t for t in [
     FaultType("vacuum_seal_loss", "world", "vacuum",
               "the cup leaks (torn lip, powder under the lip): the seal cannot hold",
-              r"no vacuum seal|dropped while lifting|lost from the cup|part_state lost|vacuum lost",
+              r"no vacuum seal|dropped while lifting|lost from the cup|part_state (lost|dropped)|vacuum lost",
               1.0),
     FaultType("vacuum_relay_stuck_off", "device", "vacuum",
               "the vacuum generator's relay does not close: set_vacuum(True) has no effect",
@@ -85,7 +85,7 @@ FAULT_TYPES: dict[str, FaultType] = {t.name: t for t in [
               r"watchdog", None),
     FaultType("part_slip", "world", "vacuum",
               "the held part slips out of the cup (sideways) while brushing",
-              r"lost from the cup|part_state lost|dropped while lifting", 0.0),
+              r"lost from the cup|part_state (lost|dropped)|dropped while lifting", 0.0),
     FaultType("flipper_jam", "world", None,
               "the part jams in the passive flipping station and never reaches the exit tray",
               r"no part seen in flipper_exit|no pickable part in flipper_exit", 8.0),

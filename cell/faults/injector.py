@@ -349,7 +349,7 @@ class FaultInjector:
     def observe(self, kind: str, data: dict) -> None:
         if kind not in DETECTING_KINDS:
             return
-        if kind == "part_state" and data.get("state") != "lost":
+        if kind == "part_state" and data.get("state") not in ("lost", "dropped"):
             return
         text = " ".join(str(x) for x in (
             kind, data.get("state", ""), data.get("error_kind", ""),
