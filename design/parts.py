@@ -41,13 +41,15 @@ def bunny(size_mm: tuple[float, float, float] = (65.0, 50.0, 65.0)) -> trimesh.T
     return mesh
 
 
-def intricate_cube(size_mm: float = 30.0, channel_mm: float = 10.0, sink_mm: float = 20.0,
-                   cavity_mm: float = 18.0) -> trimesh.Trimesh:
+def intricate_cube(size_mm: float = 30.0, channel_mm: float = 10.0, sink_mm: float = 22.0,
+                   cavity_mm: float = 18.0, sink_sides: int = 4) -> trimesh.Trimesh:
     """A cube with internal channels and a central cavity, open on every face through a
-    45-degree countersink (outer diameter `sink_mm`, narrowing to `channel_mm`).
+    countersink (a pyramid with `sink_sides` sides, circumscribed diameter `sink_mm` at the
+    face, narrowing to `channel_mm`; 0 = a round 45-degree cone).
 
-    The channels do not undercut along any face normal, so a pad closing along an axis can
-    enter the countersink.
+    A pyramidal countersink also locks the rotation about the face normal, which a round one
+    leaves free. The channels do not undercut along any face normal, so a pad closing along an
+    axis can enter the countersink.
     """
     s = size_mm * MM
     r_ch, r_sk = channel_mm * MM / 2, sink_mm * MM / 2
@@ -56,9 +58,10 @@ def intricate_cube(size_mm: float = 30.0, channel_mm: float = 10.0, sink_mm: flo
     sink_h = r_sk - r_ch  # 45 degrees
     for rot in ((0, 0, 0), (90, 0, 0), (0, 90, 0)):
         ch = mf.Manifold.cylinder(s + 2 * MM, r_ch, r_ch, 48, center=True)
-        top = mf.Manifold.cylinder(sink_h + 1e-4, r_ch, r_sk + 1e-4, 64).translate(
+        seg = sink_sides or 64
+        top = mf.Manifold.cylinder(sink_h + 1e-4, r_ch, r_sk + 1e-4, seg).translate(
             (0, 0, s / 2 - sink_h))
-        bot = mf.Manifold.cylinder(sink_h + 1e-4, r_sk + 1e-4, r_ch, 64).translate(
+        bot = mf.Manifold.cylinder(sink_h + 1e-4, r_sk + 1e-4, r_ch, seg).translate(
             (0, 0, -s / 2 - 1e-4))
         cut = cut + (ch + top + bot).rotate(rot)
     return to_trimesh(body - cut).process(validate=True)
