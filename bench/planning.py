@@ -35,7 +35,6 @@ from planning.cell_moves import INSOLE_HALF, decaking_moves  # noqa: E402
 from planning.collision import CollisionModel  # noqa: E402
 from planning.errors import PlanningError  # noqa: E402
 from planning.planner import Planner, PlanningConfig  # noqa: E402
-from planning.timing import time_parametrize  # noqa: E402
 
 
 def _recheck(model: CollisionModel, P: np.ndarray, step: float) -> tuple[int, int, float]:
@@ -92,9 +91,13 @@ def _straight(planner: Planner, model: CollisionModel, q0: np.ndarray, move) -> 
     except PlanningError:
         return None
     total = 0.0
-    for piece in pieces:  # rest between the pieces, like the old straight moves
-        total += time_parametrize(piece, planner.vmax, planner.amax, planner.jmax,
-                                  blend=False).duration
+    blend = planner.cfg.blend
+    planner.cfg.blend = False  # rest between and inside the pieces, like the old straight moves
+    try:
+        for piece in pieces:
+            total += planner.time(piece).duration
+    finally:
+        planner.cfg.blend = blend
     return total
 
 
@@ -112,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     t_build = time.perf_counter()
     model = CollisionModel(cfg.world, margin=pcfg.margin_m)
     build_s = time.perf_counter() - t_build
-    planner = Planner(model, pcfg)
+    planner = Planner(model, pcfg, max_tcp_speed=cfg.safety.max_tcp_speed)
     rng = np.random.default_rng(args.seed)
     # pick points spread over the bin's middle (a 250 mm insole along x in a 300 x 280 mm bin)
     offsets = [(float(rng.uniform(-0.01, 0.01)), float(rng.uniform(-0.05, 0.05)))

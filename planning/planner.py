@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from drivers.types import JointTrajectory
 
 from .collision import CollisionModel
-from .errors import GoalInCollision, IKFailed, NoPathFound, StartInCollision
+from .errors import GoalInCollision, IKFailed, LimitViolation, NoPathFound, StartInCollision
 from .timing import TimedPath, time_parametrize
 
 
@@ -48,6 +48,9 @@ class PlanningConfig(BaseModel):
                                               "neither data sheet gives one")
     timing_dt_s: float = Field(0.008, gt=0, le=0.05, description="trajectory sample period")
     blend: bool = True
+    max_tcp_speed: float | None = Field(None, gt=0, le=5.0,
+                                        description="m/s TCP speed cap (default: the cell's "
+                                                    "safety.max_tcp_speed, 90 % of it)")
     transit_z: float | None = Field(None, description="decaking: lift/approach height override")
     via_height_m: float | None = Field(0.35, ge=0.0, le=1.5,
                                        description="before RRT: try the lift-over path through the "
@@ -77,7 +80,7 @@ class Planner:
     """RRT-Connect + shortcutting in joint space over a CollisionModel."""
 
     def __init__(self, model: CollisionModel, config: PlanningConfig | dict | None = None,
-                 accel_scale: float = 1.0):
+                 accel_scale: float = 1.0, max_tcp_speed: float | None = None):
         self.model = model
         self.cfg = config if isinstance(config, PlanningConfig) else PlanningConfig.model_validate(config or {})
         spec = model.spec
@@ -86,6 +89,7 @@ class Planner:
         self.vmax = spec.max_velocity * self.cfg.velocity_scale
         self.amax = spec.max_acceleration * self.cfg.acceleration_scale * accel_scale
         self.jmax = self.amax * self.cfg.jerk_per_accel
+        self.max_tcp_speed = self.cfg.max_tcp_speed or (0.9 * max_tcp_speed if max_tcp_speed else None)
         self._rng = np.random.default_rng(self.cfg.seed)
         self._setup_ompl()
 
@@ -346,11 +350,32 @@ class Planner:
         path = pieces[0]
         for piece in pieces[1:]:
             path = np.vstack([path, piece[1:]])
-        timed = time_parametrize(path, self.vmax, self.amax, self.jmax, self.cfg.timing_dt_s,
-                                 blend=self.cfg.blend, validate=self._samples_clear,
-                                 lower=self.lower, upper=self.upper)
+        timed = self.time(path)
         return PlannedMove(path, timed, "+".join(method), time.perf_counter() - t0,
                            self.model.checks - c0, time.thread_time() - t0_cpu)
+
+    def tcp_speed(self, timed: TimedPath) -> np.ndarray:
+        """TCP speed (m/s) at each sample: |J_v(q) qdot|."""
+        return np.array([np.linalg.norm(self.kin.jacobian(q)[0][:3] @ v)
+                         for q, v in zip(timed.positions, timed.velocities)])
+
+    def time(self, path: np.ndarray) -> TimedPath:
+        """Jerk-limited timing; where the TCP would exceed the speed cap, the same path is timed
+        again with the joint limits scaled (v by k, a by k^2, j by k^3: a slower copy in time)."""
+        k = 1.0
+        for _ in range(4):
+            timed = time_parametrize(path, self.vmax * k, self.amax * k * k, self.jmax * k ** 3,
+                                     self.cfg.timing_dt_s, blend=self.cfg.blend,
+                                     validate=self._samples_clear, lower=self.lower,
+                                     upper=self.upper)
+            if self.max_tcp_speed is None:
+                return timed
+            peak = float(np.max(self.tcp_speed(timed)))
+            if peak <= self.max_tcp_speed:
+                return timed
+            k *= 0.97 * self.max_tcp_speed / peak
+        raise LimitViolation(f"TCP speed {peak:.2f} m/s above the cap {self.max_tcp_speed:.2f} m/s "
+                             f"after re-timing")
 
     def _samples_clear(self, positions: np.ndarray) -> bool:
         """Dense check of a blended trajectory as executed (linear between its samples): the

@@ -27,7 +27,9 @@ class PlannerService:
         self.model = CollisionModel(world, margin=planning.margin_m)
         scale = float(((world.get("limits") or {}).get("joint_accel_scale", 1.0))
                       if isinstance(world, dict) else 1.0)
-        self.planner = Planner(self.model, planning, accel_scale=scale)
+        safety = getattr(cell_config, "safety", None)
+        self.planner = Planner(self.model, planning, accel_scale=scale,
+                               max_tcp_speed=getattr(safety, "max_tcp_speed", None))
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner")
         self._prefetched: dict[str, tuple[np.ndarray, Future]] = {}
         self.holding: str | None = None
