@@ -133,6 +133,10 @@ PART_RGBA = (0.3, 0.3, 0.32, 1.0)         # printed PA12: dark grey
 def part_body(client: int, model: Any, pose: Pose, mass: float | None = None,
               rgba=PART_RGBA, friction: float = 0.5) -> int:
     """A pybullet body for a PartModel: compound of its convex pieces, visual mesh, COM/inertia."""
+    if len(model.collision_paths) > 16:
+        # createCollisionShapeArray silently keeps only the first 16 children
+        raise ValueError(f"{model.name}: {len(model.collision_paths)} collision pieces, pybullet "
+                         "keeps at most 16 per compound shape")
     col = p.createCollisionShapeArray([p.GEOM_MESH] * len(model.collision_paths),
                                       fileNames=[str(f) for f in model.collision_paths],
                                       physicsClientId=client)
@@ -265,8 +269,11 @@ class Scene:
             jams = self._jams = {}
         if not world.faults.get("flipper_jam"):
             if jams:
-                for cid in jams.values():
+                for body, cid in jams.items():
                     p.removeConstraint(cid, physicsClientId=self.client)
+                    # a removed constraint does not wake a sleeping body: wake it to fall on
+                    p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP,
+                                     physicsClientId=self.client)
                 jams.clear()
             return
         self._jam_sub = getattr(self, "_jam_sub", 0) + 1

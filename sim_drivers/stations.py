@@ -239,7 +239,7 @@ class FlipperParams:
     tray_length: float = 0.30           # flat pick-up area at the exit
     side_height: float = 0.06
     friction: float = 0.25              # smooth sheet metal / PTFE on PA12
-    tray_friction: float = 1.0          # rubber mat in the pick-up tray (x part 0.5 in bullet)
+    tray_friction: float = 0.6          # rubber mat in the pick-up tray (x part 0.5 in bullet)
     thickness: float = 0.006
 
 

@@ -122,3 +122,33 @@ def test_collision_pieces_load_in_pybullet_and_part_rests_on_plane():
         assert up[2] > 0.95                     # stays right side up
     finally:
         p.disconnect(cid)
+
+
+@pytest.mark.parametrize("name", workpieces.names())
+def test_collision_geometry_covers_the_part_in_pybullet(name):
+    """pybullet keeps at most 16 children per compound: every piece must be there, and a grid of
+    downward rays over the footprint hits the collision body wherever it hits the visual mesh."""
+    import pybullet as p
+
+    from drivers.types import Pose
+    from sim_drivers.scene import part_body
+
+    m = workpieces.get(name)
+    assert len(m.collision_paths) <= 16
+    cid = p.connect(p.DIRECT)
+    try:
+        body = part_body(cid, m, Pose((0, 0, 0)), mass=0.0)
+        assert len(p.getCollisionShapeData(body, -1, physicsClientId=cid)) == len(m.collision_paths)
+        mesh = trimesh.load(m.mesh_path)
+        lo, hi = mesh.bounds
+        xs = np.linspace(lo[0], hi[0], 21)[1:-1]
+        ys = np.linspace(lo[1], hi[1], 9)[1:-1]
+        starts = np.array([(x, y, hi[2] + 0.05) for x in xs for y in ys])
+        dirs = np.tile([0.0, 0.0, -1.0], (len(starts), 1))
+        on_mesh = mesh.ray.intersects_any(starts, dirs)
+        hits = p.rayTestBatch(starts.tolist(), (starts + dirs * (hi[2] + 0.1)).tolist(),
+                              physicsClientId=cid)
+        on_col = np.array([h[0] == body for h in hits])
+        assert on_col[on_mesh].mean() > 0.97
+    finally:
+        p.disconnect(cid)

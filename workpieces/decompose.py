@@ -4,11 +4,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
 import trimesh
 
 
 def vhacd_pieces(mesh: trimesh.Trimesh, stem: Path, resolution: int = 200_000,
-                 max_hulls: int = 32) -> list[trimesh.Trimesh]:
+                 max_hulls: int = 16) -> list[trimesh.Trimesh]:
     """Decompose `mesh` with VHACD; return one convex Trimesh per hull.
 
     pybullet writes all hulls into one OBJ; we split it into separate convex pieces so the caller
@@ -37,7 +38,15 @@ def vhacd_pieces(mesh: trimesh.Trimesh, stem: Path, resolution: int = 200_000,
     hulls = [trimesh.convex.convex_hull(part.vertices) for part in parts if len(part.vertices) >= 4]
     hulls = [h for h in hulls if h.volume > 1e-10]
     hulls.sort(key=lambda h: -h.volume)
+    # pybullet keeps at most 16 children per compound shape: merge the smallest hulls into
+    # their nearest neighbours' hulls until 16 remain (each merge is again convex: the hull of both)
+    while len(hulls) > max_hulls:
+        small = hulls.pop()
+        c = small.centroid
+        k = min(range(len(hulls)), key=lambda i: np.linalg.norm(hulls[i].centroid - c))
+        hulls[k] = trimesh.convex.convex_hull(np.vstack([hulls[k].vertices, small.vertices]))
+    hulls.sort(key=lambda h: -h.volume)
     if not hulls:
         raise RuntimeError(f"VHACD produced no hulls for {src}")
     src.unlink(missing_ok=True)
-    return hulls[:max_hulls]
+    return hulls

@@ -147,11 +147,12 @@ def insole(length: float = INSOLE_LENGTH) -> Shape:
                         "length_m": length})
 
 
-def insole_patches(mesh: trimesh.Trimesh, nx: int = 10, ny: int = 3) -> list[np.ndarray]:
+def insole_patches(mesh: trimesh.Trimesh, nx: int = 8, ny: int = 2) -> list[np.ndarray]:
     """Convex pieces for a thin shell: a grid of patches (by x, y), each patch's vertices hulled.
 
     Neighbouring patches share the vertices on their common boundary so the pieces overlap by one
-    grid row and leave no gap.
+    grid row and leave no gap. 8 x 2 = 16 pieces: pybullet keeps at most 16 children in a
+    compound collision shape (`createCollisionShapeArray` silently drops the rest).
     """
     v = mesh.vertices
     x0, y0 = v[:, 0].min(), v[:, 1].min()
@@ -302,9 +303,11 @@ def _shadow_box_rect(hole_l: float, hole_w: float, fits: str, kind: str) -> Shap
                  f"{hole_l / MM:.1f} x {hole_w / MM:.1f} mm, {d / MM:.0f} mm deep")
 
 
-def _shadow_box_round(diameter: float, fits: str, n: int = 32) -> Shape:
+def _shadow_box_round(diameter: float, fits: str, n: int = 15) -> Shape:
     """Round hole: the hole is a regular n-gon whose *inscribed* circle has the hole diameter, so
-    the collision pieces (one convex wedge per polygon edge) never intrude into the nominal hole."""
+    the collision pieces (one convex wedge per polygon edge) never intrude into the nominal hole.
+    n = 15 wedges + the floor = 16 pieces, pybullet's limit per compound shape; the clearance at
+    the flats is the nominal one, the corners add 0.35 mm."""
     bx, by, bz = SHADOW_BLOCK
     d = SHADOW_DEPTH
     zf = bz - d
