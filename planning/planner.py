@@ -289,6 +289,49 @@ class Planner:
             raise IKFailed(f"{what} at {np.round(T[:3, 3], 3).tolist()}")
         return q
 
+    def ik_candidates(self, T: np.ndarray, seed: Sequence[float], what: str = "the goal",
+                      n_seeds: int = 16) -> list[np.ndarray]:
+        """Collision-free IK solutions of T, closest to `seed` first. The seed's own branch is
+        tried first; when it collides, other branches (elbow/wrist flips) from further seeds:
+        one IK branch often clears a station the other one hits."""
+        s = np.asarray(seed, float)
+        first = self.ik(T, s, f"{what} pose")
+        hit = self.model.check(first)
+        if hit is None:
+            return [first]
+        found = []
+        rng = np.random.default_rng(7)  # fixed: the same problem gives the same plan
+        toward = np.array(self.model.home, float)
+        b = np.linalg.inv(self.kin.base) @ T
+        toward[0] = math.atan2(b[1, 3], b[0, 3])
+        seeds = [toward, np.asarray(self.model.home, float)]
+        seeds += [rng.uniform(np.maximum(self.lower, -math.pi), np.minimum(self.upper, math.pi))
+                  for _ in range(n_seeds)]
+        for sd in seeds:
+            # the solver from this seed alone (ik() would fall back to its own home start)
+            q = self.kin._solve(T, np.clip(sd, self.lower, self.upper), 1e-5, 1e-4, 200)
+            if q is None or any(np.max(np.abs(q - f)) < 1e-3 for f in found):
+                continue
+            if self.model.check(q) is None:
+                found.append(q)
+        if not found:
+            raise GoalInCollision(str(hit), hit.distance, self.model.margin, where=what)
+        return sorted(found, key=lambda q: float(np.max(np.abs(q - s))))
+
+    def _approach(self, T_goal: np.ndarray, approach: float, seed: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """(configuration above the goal, joint path of the straight descent onto it)."""
+        T_above = T_goal.copy()
+        T_above[2, 3] += approach
+        error: Exception | None = None
+        for q_above in self.ik_candidates(T_above, seed, "the point above the goal"):
+            try:
+                return q_above, self.cartesian_line(q_above, T_goal, "approach")
+            except (GoalInCollision, IKFailed) as e:
+                error = e
+        assert error is not None
+        raise error
+
     def plan_move(self, q_start: Sequence[float], goal: np.ndarray | Sequence[float], *,
                   goal_is_pose: bool | None = None, approach: float = 0.0, retreat: float = 0.0,
                   time_limit: float | None = None) -> PlannedMove:
@@ -324,21 +367,9 @@ class Planner:
         if is_pose:
             T_goal = g
             if approach > 0:
-                T_above = T_goal.copy()
-                T_above[2, 3] += approach
-                q_above = self.ik(T_above, q0, "the point above the goal")
-                hit = self.model.check(q_above)
-                if hit is not None:
-                    raise GoalInCollision(str(hit), hit.distance, self.model.margin,
-                                          where="the point above the goal")
-                q_goal_seed = self.ik(T_goal, q_above)
-                hit = self.model.check(q_goal_seed)
-                if hit is not None:
-                    raise GoalInCollision(str(hit), hit.distance, self.model.margin)
-                approach_line = self.cartesian_line(q_above, T_goal, "approach")
-                q_free_goal = q_above
+                q_free_goal, approach_line = self._approach(T_goal, approach, q0)
             else:
-                q_free_goal = self.ik(T_goal, q0)
+                q_free_goal = self.ik_candidates(T_goal, q0, "the goal")[0]
         else:
             q_free_goal = g
         free, how = self.joint_path(q0, q_free_goal, time_limit)

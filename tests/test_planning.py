@@ -120,11 +120,14 @@ def test_blocked_straight_move_is_planned_around(cell, model, planner, empty_han
     q_a = planner.ik(moves["pick_0"].goal, model.home)
     q_b = planner.ik(moves["flipper_exit_0"].goal, q_a)
     straight_clear = model.segment_clear(q_a, q_b, 0.01)[0]
-    move = planner.plan_move(q_a, q_b, goal_is_pose=False)
-    assert not straight_clear and "rrt_connect" in move.method
-    _fine_clear(model, move.timed.positions)
-    _limits_ok(planner, move.timed)
-    assert np.max(np.abs(move.timed.positions[-1] - q_b)) < 1e-6
+    assert not straight_clear
+    rrt_only = Planner(model, PlanningConfig(margin_m=MARGIN, time_limit_s=5.0, via_height_m=None))
+    for pl, how in ((planner, ("lift_over", "rrt_connect")), (rrt_only, ("rrt_connect",))):
+        move = pl.plan_move(q_a, q_b, goal_is_pose=False)
+        assert move.method in how
+        _fine_clear(model, move.timed.positions)
+        _limits_ok(pl, move.timed)
+        assert np.max(np.abs(move.timed.positions[-1] - q_b)) < 1e-6
 
 
 def test_goal_inside_bin_wall_fails_with_the_wall_named(cell, model, planner, empty_hand):

@@ -54,3 +54,55 @@ def test_sim_arm_executes_planned_moves_without_touching_stations(setup):
         assert np.linalg.norm(tcp[:3, 3] - mv.goal[:3, 3]) < 0.005, name
     assert peak_force < 1.0, f"the arm touched something ({peak_force:.1f} N)"
     assert worst_track < 0.05
+
+
+def test_decaking_transit_uses_the_planner_when_enabled(setup):
+    """MovesMixin.transit_to with `planning:` in the cell config: one planned trajectory per
+    transit on sim.arm (no straight joint move), ending on the target."""
+    import py_trees
+    from py_trees.common import Status
+
+    from behaviors.common import ProcessBehaviour, tool_down
+    from behaviors.decaking import MotionParams, MovesMixin
+    from cell.context import RunContext
+
+    cell, clock, arm, world, _ = setup
+
+    class Transit(MovesMixin, ProcessBehaviour):
+        Params = MotionParams
+        devices = {"arm": object}
+        ports = {}
+
+        def process(self):
+            for target in self.targets:
+                yield from self.transit_to(self.device("arm"), target)
+            return Status.SUCCESS
+
+    py_trees.blackboard.Blackboard.clear()
+    config = cell.model_copy(update={"planning": {"margin_m": 0.01}})
+    ctx = RunContext({"arm": arm}, clock, stations={k: v.model_dump() for k, v in cell.stations.items()},
+                     config=config, seed=1)
+    calls = []
+    straight = arm.move_joints
+    arm.move_joints = lambda *a, **k: calls.append("move_joints") or straight(*a, **k)
+    node = Transit("Transit", MotionParams(), ctx)
+    br = cell.stations["brush"].position
+    rb = cell.stations["reject_bin"].position
+    node.targets = [tool_down((br[0], br[1], br[2] + 0.10)), tool_down((rb[0], rb[1], rb[2] + 0.06))]
+    try:
+        t0 = clock.now()
+        status = Status.RUNNING
+        while status == Status.RUNNING and clock.now() - t0 < 30.0:
+            node.tick_once()
+            status = node.status
+            clock.wait_tick(0.02)
+    finally:
+        arm.move_joints = straight
+        ctx.services["planner"].close()
+    assert status == Status.SUCCESS, node.failure_reason
+    assert not calls
+    planned = [d for k, d in ctx.events if k == "planned"]
+    assert len(planned) == 2
+    end = arm.state().tcp_pose.position
+    assert np.allclose(end, (rb[0], rb[1], rb[2] + 0.06), atol=0.005)
+    assert world.contact_force() < 1.0
