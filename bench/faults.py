@@ -92,6 +92,7 @@ def main() -> int:
                          baseline=args.baseline if r == 0 else 0, **common)
         results += run_round(jobs, args.jobs)
         s = summarize(results)
+        s["code_versions"] = sorted({str(x.get("code_version")) for x in results if "error" not in x})
         s.update(complete=r == args.rounds - 1, rounds_done=r + 1, wall_s=round(time.monotonic() - t0, 1),
                  command=" ".join(["nice -n 10 .venv/bin/python bench/faults.py"] + sys.argv[1:]),
                  tree=tree, cell=cell, scenarios=scenarios, **common)

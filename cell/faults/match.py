@@ -24,7 +24,7 @@ def analyse_run(journal: str, run_id: int) -> dict[str, Any]:
     db = sqlite3.connect(journal, timeout=30)
     try:
         run = db.execute("SELECT tree_file, config_file, seed, exit_reason, exit_code, sim_end, "
-                         "start_wall, end_wall FROM runs WHERE id=?", (run_id,)).fetchone()
+                         "start_wall, end_wall, code_version FROM runs WHERE id=?", (run_id,)).fetchone()
         events = [(k, t, n, json.loads(d or "{}")) for k, t, n, d in _rows(
             db, "SELECT kind, sim_t, node, data FROM events WHERE run=? ORDER BY rowid", (run_id,))]
         status = _rows(db, "SELECT path, new, sim_t FROM node_status WHERE run=?", (run_id,))
@@ -67,6 +67,7 @@ def analyse_run(journal: str, run_id: int) -> dict[str, Any]:
         "seed": run[2] if run else None, "exit_reason": exit_reason,
         "exit_code": run[4] if run else None, "sim_s": run[5] if run else None,
         "wall_s": (run[7] - run[6]) if run and run[7] else None,
+        "code_version": run[8] if run else None,
         "faults": list(injected.values()),
         "cycles": [{"idx": i, "duration_s": e - s, "outcome": o} for i, s, e, o in cycles],
         "tree_name": tree_nodes.get("tree") if tree_nodes else None,
