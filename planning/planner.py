@@ -391,20 +391,33 @@ class Planner:
                          for q, v in zip(timed.positions, timed.velocities)])
 
     def time(self, path: np.ndarray) -> TimedPath:
-        """Jerk-limited timing; where the TCP would exceed the speed cap, the same path is timed
-        again with the joint limits scaled (v by k, a by k^2, j by k^3: a slower copy in time)."""
-        k = 1.0
-        for _ in range(4):
-            timed = time_parametrize(path, self.vmax * k, self.amax * k * k, self.jmax * k ** 3,
-                                     self.cfg.timing_dt_s, blend=self.cfg.blend,
-                                     validate=self._samples_clear, lower=self.lower,
-                                     upper=self.upper)
+        """Jerk-limited timing; each segment on which the TCP would exceed the speed cap is timed
+        again slower (its limits v*k, a*k^2, j*k^3), the others keep the arm's full limits."""
+        n = max(1, len(path) - 1)
+        k = np.ones(n)
+        peak = 0.0
+        for _ in range(6):
+            timed = time_parametrize(path, self.vmax, self.amax, self.jmax, self.cfg.timing_dt_s,
+                                     blend=self.cfg.blend, validate=self._samples_clear,
+                                     lower=self.lower, upper=self.upper, scale=k)
             if self.max_tcp_speed is None:
                 return timed
-            peak = float(np.max(self.tcp_speed(timed)))
+            speed = self.tcp_speed(timed)
+            peak = float(np.max(speed))
             if peak <= self.max_tcp_speed:
                 return timed
-            k *= 0.97 * self.max_tcp_speed / peak
+            seg = timed.segment
+            kept = [0] + [i for i in range(1, len(path))
+                          if np.max(np.abs(path[i] - path[i - 1])) > 1e-9]
+            index = np.array(kept[1:]) - 1 if len(kept) > 1 else np.array([0])
+            for s in np.unique(seg):  # segment s of the timed path = path segment index[s]
+                top = float(np.max(speed[seg == s]))
+                if top > self.max_tcp_speed:
+                    k[index[s]] *= 0.97 * self.max_tcp_speed / top
+                    # blending couples neighbours: slow them a little as well
+                    for nb in (index[s] - 1, index[s] + 1):
+                        if 0 <= nb < n:
+                            k[nb] = min(k[nb], k[index[s]] ** 0.5)
         raise LimitViolation(f"TCP speed {peak:.2f} m/s above the cap {self.max_tcp_speed:.2f} m/s "
                              f"after re-timing")
 

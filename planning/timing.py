@@ -38,6 +38,7 @@ class TimedPath:
     velocities: np.ndarray
     accelerations: np.ndarray
     blended: bool
+    segment: np.ndarray | None = None   # index of the path segment each sample belongs to
 
     @property
     def duration(self) -> float:
@@ -66,7 +67,7 @@ def _profile(q0, v0, q1, v1, vmax, amax, jmax, lower, upper, phase: bool) -> ruc
 
 
 def _sample(segments: list[ruckig.Trajectory], dt: float) -> tuple[np.ndarray, ...]:
-    T, P, V, A = [], [], [], []
+    T, P, V, A, S = [], [], [], [], []
     t0 = 0.0
     for k, traj in enumerate(segments):
         d = traj.duration
@@ -78,8 +79,9 @@ def _sample(segments: list[ruckig.Trajectory], dt: float) -> tuple[np.ndarray, .
             P.append(pos)
             V.append(vel)
             A.append(acc)
+            S.append(k)
         t0 += d
-    return np.array(T), np.array(P), np.array(V), np.array(A)
+    return np.array(T), np.array(P), np.array(V), np.array(A), np.array(S)
 
 
 def via_velocities(waypoints: np.ndarray, durations: Sequence[float], vmax: np.ndarray
@@ -100,26 +102,34 @@ def via_velocities(waypoints: np.ndarray, durations: Sequence[float], vmax: np.n
 def time_parametrize(waypoints: np.ndarray, vmax: np.ndarray, amax: np.ndarray, jmax: np.ndarray,
                      dt: float = 0.008, blend: bool = True,
                      validate: Callable[[np.ndarray], bool] | None = None,
-                     lower: np.ndarray | None = None, upper: np.ndarray | None = None
-                     ) -> TimedPath:
-    """Jerk-limited timing of a piecewise-linear joint path; samples every `dt` s."""
+                     lower: np.ndarray | None = None, upper: np.ndarray | None = None,
+                     scale: Sequence[float] | None = None) -> TimedPath:
+    """Jerk-limited timing of a piecewise-linear joint path; samples every `dt` s. `scale` (one
+    factor <= 1 per segment) slows single segments: limits v*k, a*k^2, j*k^3 there."""
     W = np.asarray(waypoints, float)
     if len(W) < 2:
         W = np.vstack([W, W])
     # drop repeated vertices (zero-length segments have nothing to time)
     keep = [0] + [i for i in range(1, len(W)) if np.max(np.abs(W[i] - W[i - 1])) > 1e-9]
+    if scale is not None and len(keep) > 1:
+        scale = [scale[i - 1] for i in keep[1:]]
     W = W[keep] if len(keep) > 1 else W[:2]
+    n = len(W) - 1
+    k = np.ones(n) if scale is None or len(scale) != n else np.asarray(scale, float)
+    lim = [(vmax * k[i], amax * k[i] ** 2, jmax * k[i] ** 3) for i in range(n)]
     zero = np.zeros(W.shape[1])
-    rest = [_profile(W[i], zero, W[i + 1], zero, vmax, amax, jmax, lower, upper, True)
-            for i in range(len(W) - 1)]
+    rest = [_profile(W[i], zero, W[i + 1], zero, *lim[i], lower, upper, True) for i in range(n)]
     if blend and len(W) > 2:
         V = via_velocities(W, [t.duration for t in rest], vmax)
+        for i in range(1, n):  # a through-velocity within both neighbours' (scaled) limits
+            V[i] = np.clip(V[i], -np.minimum(lim[i - 1][0], lim[i][0]), np.minimum(lim[i - 1][0], lim[i][0]))
         try:
-            segs = [_profile(W[i], V[i], W[i + 1], V[i + 1], vmax, amax, jmax, lower, upper, False)
-                    for i in range(len(W) - 1)]
+            segs = [_profile(W[i], V[i], W[i + 1], V[i + 1], *lim[i], lower, upper, False)
+                    for i in range(n)]
             out = _sample(segs, dt)
             if validate is None or validate(out[1]):
-                return TimedPath(*out, blended=True)
+                return TimedPath(*out[:4], blended=True, segment=out[4])
         except LimitViolation:
             pass  # a through-velocity was not reachable: stop at the vertices instead
-    return TimedPath(*_sample(rest, dt), blended=False)
+    out = _sample(rest, dt)
+    return TimedPath(*out[:4], blended=False, segment=out[4])
