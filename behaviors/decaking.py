@@ -45,8 +45,8 @@ class MovesMixin:
 
     params: Any
 
-    def transit_to(self, arm: Arm, target: Pose, approach: float = 0.0):
-        planned = yield from self._planned_transit(arm, target, approach)
+    def transit_to(self, arm: Arm, target: Pose, approach: float = 0.0, watch=None):
+        planned = yield from self._planned_transit(arm, target, approach, watch=watch)
         if planned:
             return
         p = self.params
@@ -54,18 +54,30 @@ class MovesMixin:
         x, y, z = state.tcp_pose.position
         if z < p.transit_z - 0.005:
             up = Pose((x, y, p.transit_z), state.tcp_pose.quaternion)
-            yield from self.wait(arm.move_linear(up, p.transit_speed, p.transit_accel))
+            yield from self.wait(arm.move_linear(up, p.transit_speed, p.transit_accel), watch=watch)
         tx, ty, tz = target.position
         over = Pose((tx, ty, max(p.transit_z, tz + approach)), target.quaternion)
         q = arm.inverse_kinematics(over, seed=arm.state().joint_positions)
         if q is None:
             raise Failed(f"no IK solution above the target at {np.round(target.position, 3).tolist()}")
-        yield from self.wait(arm.move_joints(q, p.joint_speed, p.joint_accel))
+        yield from self.wait(arm.move_joints(q, p.joint_speed, p.joint_accel), watch=watch)
         if over.position[2] - tz > 1e-3:
             yield from self.wait(arm.move_linear(target.translated(0, 0, approach) if approach else target,
-                                                 p.transit_speed, p.transit_accel))
+                                                 p.transit_speed, p.transit_accel), watch=watch)
 
-    def _planned_transit(self, arm: Arm, target: Pose, approach: float):
+    def seal_watch(self, vac: Vacuum, arm: Arm, tag: Any, where: str):
+        """A watch for wait(): a part that falls off the cup in transit is reported, not carried on."""
+        def watch():
+            if not vac.state().seal_ok:
+                arm.stop()
+                vac.set_vacuum(False)
+                self.write("held", None)
+                at = np.round(arm.state().tcp_pose.position, 3).tolist()
+                self.emit("part_state", part=tag, state="lost", place=f"below {at}")
+                raise Failed(f"part lost from the cup {where}", part=tag)
+        return watch
+
+    def _planned_transit(self, arm: Arm, target: Pose, approach: float, watch=None):
         """With `planning:` in the cell config: one collision-free planned move (short straight
         lift, RRT-Connect path, straight descent) on the shared planner service; the held part
         (vacuum seal on) is carried in the plan. Returns False when planning is off."""
@@ -93,7 +105,7 @@ class MovesMixin:
         move = fut.result()  # typed PlanningError -> FAILURE with the reason
         self.emit("planned", target=np.round(final.position, 3).tolist(), method=move.method,
                   plan_ms=round(move.plan_time_s * 1e3, 1), duration_s=round(move.timed.duration, 3))
-        yield from self.wait(arm.execute_trajectory(move.trajectory))
+        yield from self.wait(arm.execute_trajectory(move.trajectory), watch=watch)
         return True
 
     def lift_to_transit(self, arm: Arm, watch=None):
@@ -110,6 +122,25 @@ def _next_part_tag(context: Any) -> str:
     return f"part-{next(counter)}"
 
 
+# --- Park ---------------------------------------------------------------------------------------
+
+class ParkParams(MotionParams):
+    station: str = param("park", doc="station pose to move to (tool pose)")
+
+
+@behavior("Park")
+class Park(MovesMixin, ProcessBehaviour):
+    """Move the arm to a named station pose at transit height, e.g. out of the camera's view of the
+    bin before a capture."""
+
+    Params = ParkParams
+    devices = {"arm": Arm}
+
+    def process(self):
+        yield from self.transit_to(self.device("arm"), station_pose(self.context, self.params.station))
+        return Status.SUCCESS
+
+
 # --- Localize -----------------------------------------------------------------------------------
 
 class LocalizeParamsModel(BehaviorParams):
@@ -121,8 +152,10 @@ class LocalizeParamsModel(BehaviorParams):
     retry_period: float = param(0.5, unit="s", gt=0, le=5, doc="time between captures when waiting")
     processing_time: float = param(0.35, unit="s", ge=0, le=5,
                                    doc="modelled perception compute time (simulation only)")
-    cup_radius: float = param(0.015, unit="m", gt=0, le=0.1, doc="suction cup radius")
+    cup_radius: float = param(0.025, unit="m", gt=0, le=0.1, doc="suction cup radius")
     min_area_factor: float = param(2.0, ge=1.0, le=50, doc="exposed area must exceed this many cups")
+    avoid_radius: float = param(0.04, unit="m", ge=0, le=0.3,
+                                doc="skip candidates this close to a pick point that just failed")
 
 
 @behavior("Localize")
@@ -135,7 +168,8 @@ class Localize(ProcessBehaviour):
     Params = LocalizeParamsModel
     ports = {"target": Port.output(PartCandidate, "best pickable part"),
              "candidates": Port.output(list, "all candidates, pickable first"),
-             "empty": Port.output(bool, "True when the region holds no part at all")}
+             "empty": Port.output(bool, "True when the region holds no part at all"),
+             "avoid": Port.input(list, "pick points that failed recently (skipped)", required=False)}
     devices = {"camera": DepthCamera}
 
     def _segmenter(self):
@@ -158,6 +192,11 @@ class Localize(ProcessBehaviour):
             compute = time.perf_counter() - started
             if self.context.clock.simulated and p.processing_time > 0:
                 yield from self.sleep(p.processing_time)
+            avoid = [np.asarray(a, float) for a in (self.read("avoid") or [])]
+            for c in candidates:
+                if c.pickable and any(np.linalg.norm(c.pick_point[:2] - a[:2]) < p.avoid_radius
+                                      for a in avoid):
+                    c.pickable, c.reasons = False, c.reasons + ["a pick failed here just now"]
             pickable = [c for c in candidates if c.pickable]
             self.write("candidates", candidates)
             self.write("empty", n_instances == 0)
@@ -218,9 +257,12 @@ class PickParams(MotionParams):
     approach_height: float = param(0.06, unit="m", ge=0.01, le=0.3,
                                    doc="start of the guarded descent, along the normal")
     approach_speed: float = param(0.08, unit="m/s", gt=0, le=0.3, doc="guarded descent speed")
-    contact_force: float = param(10.0, unit="N", gt=0.5, le=80, doc="force that means 'in contact'")
-    max_descent: float = param(0.10, unit="m", gt=0, le=0.3, doc="give up the descent after this")
+    contact_force: float = param(4.0, unit="N", gt=0.5, le=80, doc="force that means 'in contact' (the cup bellows compresses ~2.5 mm)")
+    overtravel: float = param(0.015, unit="m", gt=0, le=0.2,
+                              doc="travel past the expected contact height before giving up")
     seal_timeout: float = param(0.6, unit="s", gt=0, le=5, doc="time allowed for the seal to form")
+    press_depth: float = param(0.004, unit="m", ge=0, le=0.012,
+                               doc="press the cup this far past first contact (bellows compression)")
     height_tolerance: float = param(0.015, unit="m", gt=0, le=0.1,
                                     doc="contact height must match the expected part height")
     collision_force: float = param(60.0, unit="N", gt=1, le=300,
@@ -238,10 +280,23 @@ class Pick(MovesMixin, ProcessBehaviour):
     Params = PickParams
     ports = {"target": Port.input(PartCandidate, "part to pick (from Localize)"),
              "part_tag": Port.input(str, "tag of the part when re-picking it", required=False),
-             "held": Port.output(str, "tag of the part now in the cup")}
+             "held": Port.output(str, "tag of the part now in the cup"),
+             "failed_picks": Port.inout(list, "pick points that failed (Localize avoids them)")}
     devices = {"arm": Arm, "vacuum": Vacuum, "ft": ForceTorque}
 
     def process(self):
+        try:
+            result = yield from self._pick()
+        except Failed:
+            target = self.read("target")
+            if target is not None:
+                failed = list(self.read("failed_picks") or [])
+                self.write("failed_picks", failed[-9:] + [np.asarray(target.pick_point).tolist()])
+            raise
+        self.write("failed_picks", [])
+        return result
+
+    def _pick(self):
         p = self.params
         target: PartCandidate | None = self.read("target")
         if target is None:
@@ -252,14 +307,20 @@ class Pick(MovesMixin, ProcessBehaviour):
         above = Pose(tuple(np.asarray(target.pick_point) + n * p.approach_height), pick_pose.quaternion)
         yield from self.transit_to(arm, above)
         ft.tare()
+        vac.set_vacuum(True)  # suction on during the descent: the seal forms as the lip lands
         contact: ContactResult = yield from self.wait(
-            arm.guarded_move(tuple(-n), p.approach_speed, p.max_descent, p.contact_force))
+            arm.guarded_move(tuple(-n), p.approach_speed, p.approach_height + p.overtravel,
+                             p.contact_force))
         if not contact.contact:
+            vac.set_vacuum(False)
             raise Failed("no contact with the part within the descent limit",
                          travelled=contact.travelled)
         reached = np.asarray(contact.tcp_pose.position)
         height_error = float((reached - np.asarray(target.pick_point)) @ n)
-        vac.set_vacuum(True)
+        if p.press_depth > 0 and not vac.state().seal_ok:
+            # compress the bellows a little so the lip conforms to the surface
+            pressed = Pose(tuple(reached - n * p.press_depth), contact.tcp_pose.quaternion)
+            yield from self.wait(arm.move_linear(pressed, p.approach_speed / 2, p.transit_accel))
         try:
             yield from self.wait_until(lambda: vac.state().seal_ok, p.seal_timeout, "vacuum seal")
         except Exception:
@@ -277,6 +338,10 @@ class Pick(MovesMixin, ProcessBehaviour):
 
         def watch_lift():
             if not vac.state().seal_ok:
+                vac.set_vacuum(False)
+                self.write("held", None)
+                where = np.round(arm.state().tcp_pose.position, 3).tolist()
+                self.emit("part_state", part=tag, state="dropped", place=f"below {where}")
                 raise Failed("part dropped while lifting", part=tag)
             if ft.wrench().force_norm() - baseline > p.collision_force:
                 arm.stop()
@@ -298,7 +363,7 @@ class BrushParams(MotionParams):
     pattern: Literal["spiral", "rectangle", "spiral+rectangle"] = param(
         "spiral+rectangle", doc="cleaning path (thesis Fig 3.8)")
     time_limit: float = param(20.0, unit="s", gt=0, le=300, doc="brushing time for this side")
-    normal_force: float = param(15.0, unit="N", gt=0.5, le=100, doc="regulated brushing force")
+    normal_force: float = param(6.0, unit="N", gt=0.5, le=100, doc="regulated brushing force")
     brush_speed: float = param(0.08, unit="m/s", gt=0, le=0.5, doc="sliding speed along the path")
     max_radius: float = param(0.04, unit="m", gt=0, le=0.2, doc="spiral's outer radius")
     pitch: float = param(0.01, unit="m", gt=0, le=0.1, doc="spiral's radial step per turn")
@@ -307,8 +372,8 @@ class BrushParams(MotionParams):
     rect_direction_deg: float = param(0.0, unit="deg", ge=-180, le=180, doc="rectangle direction")
     spiral_share: float = param(0.6, ge=0, le=1, doc="share of the time on the spiral")
     hover: float = param(0.10, unit="m", gt=0, le=0.4, doc="start of the descent above the bristles")
-    contact_force: float = param(6.0, unit="N", gt=0.5, le=60, doc="force that means 'on the brush'")
-    approach_speed: float = param(0.10, unit="m/s", gt=0, le=0.3, doc="descent speed onto the brush")
+    contact_force: float = param(3.0, unit="N", gt=0.5, le=60, doc="force that means 'on the brush'")
+    approach_speed: float = param(0.05, unit="m/s", gt=0, le=0.3, doc="descent speed onto the brush")
     area_margin: float = param(0.01, unit="m", ge=0, le=0.1, doc="keep the path this far inside")
 
 
@@ -320,7 +385,7 @@ class Brush(MovesMixin, ProcessBehaviour):
     brushing at once with FAILURE ('part lost'), so the tree can recover instead of brushing air."""
 
     Params = BrushParams
-    ports = {"held": Port.input(str, "tag of the part in the cup"),
+    ports = {"held": Port.inout(str, "tag of the part in the cup (cleared if it is lost)"),
              "lost": Port.output(bool, "True when the part was lost from the cup while brushing")}
     devices = {"arm": Arm, "vacuum": Vacuum, "ft": ForceTorque}
 
@@ -340,9 +405,12 @@ class Brush(MovesMixin, ProcessBehaviour):
                 arm.stop()
                 vac.set_vacuum(False)
                 self.write("lost", True)
+                self.write("held", None)
                 self.emit("part_state", part=tag, state="lost", place=p.station)
                 raise Failed("part lost from the cup during brushing", part=tag)
 
+        if not vac.state().seal_ok:
+            raise Failed("nothing in the cup to brush")
         yield from self.transit_to(arm, start)
         watch_seal()
         ft.tare()
@@ -381,10 +449,13 @@ class Brush(MovesMixin, ProcessBehaviour):
 # --- DropInFlipper ------------------------------------------------------------------------------
 
 class DropParams(MotionParams):
-    station: str = param("flipper_entrance", doc="where the part is released")
+    station: str = param("flipper_entrance",
+                         doc="release point; its yaw (rpy_deg[2]) is the chute direction")
     release_timeout: float = param(0.8, unit="s", gt=0, le=5, doc="time for the vacuum to fall")
     release_level: float = param(5.0, unit="kPa", ge=0, le=80,
                                  doc="vacuum level under which the part counts as released")
+    approach_height: float = param(0.06, unit="m", ge=0, le=0.3,
+                                   doc="come over the entrance this far above the release point")
 
 
 @behavior("DropInFlipper")
@@ -393,7 +464,7 @@ class DropInFlipper(MovesMixin, ProcessBehaviour):
     it; the station flips it by gravity and impact. Verifies the release (vacuum level falls)."""
 
     Params = DropParams
-    ports = {"held": Port.input(str, "tag of the part in the cup"),
+    ports = {"held": Port.inout(str, "tag of the part in the cup (cleared once released)"),
              "in_flipper": Port.output(str, "tag of the part now in the flipping station")}
     devices = {"arm": Arm, "vacuum": Vacuum}
 
@@ -401,12 +472,23 @@ class DropInFlipper(MovesMixin, ProcessBehaviour):
         p = self.params
         arm, vac = self.device("arm"), self.device("vacuum")
         tag = self.read("held")
-        target = station_pose(self.context, p.station)
-        yield from self.transit_to(arm, target)
+        drop = station_pose(self.context, p.station)
+        # the part's long axis (the tool's X since Pick) along the chute, toe or heel first,
+        # whichever needs the smaller wrist turn
+        chute = drop.rpy()[2]
+        current = arm.state().tcp_pose.rpy()[2]
+        yaw = min((chute, chute + np.pi), key=lambda a: abs(np.angle(np.exp(1j * (a - current)))))
+        target = tool_down(drop.position, yaw)
+        watch = self.seal_watch(vac, arm, tag, f"on the way to {p.station}")
+        yield from self.lift_to_transit(arm, watch=watch)
+        # over the entrance from above (the chute's side walls stand up to the drop height)
+        yield from self.transit_to(arm, target.translated(0, 0, p.approach_height), watch=watch)
+        yield from self.wait(arm.move_linear(target, p.near_speed, p.transit_accel), watch=watch)
         vac.set_vacuum(False)
         yield from self.wait_until(lambda: vac.state().vacuum_level < p.release_level,
                                    p.release_timeout, "vacuum release")
         self.write("in_flipper", tag)
+        self.write("held", None)
         self.emit("part_state", part=tag, state="in_flipper", place=p.station)
         yield from self.lift_to_transit(arm)
         return Status.SUCCESS
@@ -449,7 +531,7 @@ class Place(MovesMixin, ProcessBehaviour):
         cy = (region.lo[1] + region.hi[1]) / 2 + offset[1]
         yaw = arm.state().tcp_pose.rpy()[2]
         over = tool_down((cx, cy, region.hi[2] + 0.05), yaw)
-        yield from self.transit_to(arm, over)
+        yield from self.transit_to(arm, over, watch=self.seal_watch(vac, arm, tag, f"on the way to {p.station}"))
         descent = max(0.0, over.position[2] - (region.lo[2] + p.drop_height))
         if descent > 0.005:
             yield from self.wait(arm.guarded_move((0, 0, -1), p.approach_speed, descent,

@@ -13,43 +13,57 @@ world:
   arm:
     model: vs060
     base: {position: [0.0, 0.0, 0.0], rpy_deg: [0, 0, 0]}
-    home_deg: [0, -10, 110, 0, 80, 0]
+    home_deg: [120, -10, 110, 0, 80, 0]   # parked over the destination side, clear of the camera's view of the bin
     tool:
       type: suction
-      cup_diameter_mm: 40
+      cup_diameter_mm: 50        # bellows cup sized for a 250 mm insole held while brushing
       tube_length_mm: 90
       bellows_stroke_mm: 12
       bellows_stiffness: 1500     # N/m
       vacuum:
         supply_kpa: 20.0          # Karcher NT 70/2-like vacuum cleaner (~208 mbar)
         switch_threshold_kpa: 10.0
-        normal_tolerance_deg: 15
-        flatness_mm: 2.0
+        normal_tolerance_deg: 20     # a 1.5-fold bellows cup conforms to ~20 deg of surface slope
+        flatness_mm: 3.0             # bellows lip conforms over ~3 mm
+        attach_distance_mm: 6.0      # lip rests ~2.2 mm off (contact margin) + up to 3 mm of curvature
         min_coverage: 0.92
   noise:
     ft_force_sigma: 0.06
     ft_torque_sigma: 0.003
     ft_bias_walk_force: 0.02
-  # scene content (sim_drivers/scene.py, docs/scene.md): stations at their default layout
-  # (origin bin (0.42, -0.22), brush (0.45, 0.12) tips at 60 mm, flipper drop (0.29, 0.42),
-  # destination bin (-0.25, 0.40), reject bin (-0.05, -0.45)); 10 caked insoles dropped as a pile
+  # scene content (sim_drivers/scene.py, docs/scene.md); 10 caked insoles dropped as a pile
   scene:
     layout: decaking
     parts: {insole: 10}
     powder: {enabled: true, update_every: 5}
+    # Laid out for the VS060's reach (~0.59 m from the base axis with the tool pointing down):
+    # every pick, brush and place point within 0.52 m. The cell `stations:` below must match.
+    stations:
+      origin_bin:      {position: [0.36, -0.18, 0.0], inner_mm: [300, 280], wall_height_mm: 100}
+      brush:           {position: [0.42, 0.16, 0.0], area_mm: [300, 200]}
+      # 40 mm lower than the default station so the arm can come over it from above (flips 10/10
+      # in bench/flip.py trials with these heights)
+      flipper:         {position: [-0.3031, 0.36, 0.0], rpy_deg: [0, 0, 180], lip_height_mm: 280, wall_height_mm: 360}
+      destination_bin: {position: [-0.35, 0.0, 0.0], inner_mm: [300, 300], wall_height_mm: 100}
+      reject_bin:      {position: [0.0, -0.42, 0.0], inner_mm: [260, 220], wall_height_mm: 80}
 
 stations:
-  origin_bin:   {position: [0.42, -0.22, 0.00], rpy_deg: [180, 0, 0]}
-  brush:        {position: [0.45, 0.12, 0.06], rpy_deg: [180, 0, 0]}
-  flip_entry:   {position: [0.20, 0.38, 0.22], rpy_deg: [180, 0, 0]}
-  flip_exit:    {position: [0.30, 0.42, 0.02], rpy_deg: [180, 0, 0]}
-  dest_bin:     {position: [-0.05, 0.45, 0.10], rpy_deg: [180, 0, 0]}
-  reject_bin:   {position: [-0.05, -0.45, 0.10], rpy_deg: [180, 0, 0]}
-  home:         {position: [0.30, 0.00, 0.35], rpy_deg: [180, 0, 0]}
+  origin_bin:       {position: [0.36, -0.18, 0.0], size: [0.30, 0.28, 0.10]}
+  brush:            {position: [0.42, 0.16, 0.06], size: [0.30, 0.20, 0.0]}
+  flipper_entrance: {position: [-0.0953, 0.36, 0.48], rpy_deg: [180, 0, 180]}
+  flipper_exit:     {position: [0.062, 0.36, 0.02], size: [0.144, 0.13, 0.05]}   # the open end of the tray (not under the upper chute)
+  destination_bin:  {position: [-0.35, 0.0, 0.0], size: [0.30, 0.30, 0.10]}
+  reject_bin:       {position: [0.0, -0.42, 0.0], size: [0.26, 0.22, 0.08]}
+  home:             {position: [0.30, 0.00, 0.35], rpy_deg: [180, 0, 0]}
+  park:             {position: [-0.02, -0.28, 0.35], rpy_deg: [180, 0, 0]}   # clear of the camera view of the bin and of the flipper
+
+# collision-free moves between stations (planning/, docs/planning.md): RRT-Connect + time-optimal timing
+planning:
+  enabled: true
 
 safety:
   workspace_min: [-0.35, -0.65, -0.02]
-  workspace_max: [0.75, 0.65, 0.90]
+  workspace_max: [0.75, 0.65, 1.00]
   max_tcp_speed: 1.0
   max_contact_force: 150
   vacuum_loss: stop
@@ -58,4 +72,5 @@ devices:
   arm:    {driver: sim.arm}
   vacuum: {driver: sim.vacuum}
   ft:     {driver: sim.ft}
+  camera: {driver: sim.camera, options: {position: [0.22, 0.08, 1.35], look_at: [0.22, 0.08, 0.0]}}
   io:     {driver: sim.io}

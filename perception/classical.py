@@ -37,7 +37,8 @@ class ClassicalParams:
     ransac_iters: int = 200
     floor_tolerance_m: float = 0.0015
     seed: int = 0
-    normal_step_deg: float = 14.0  # a surface crease this sharp (two tilted parts meeting) is an edge
+    normal_step_deg: float = 25.0  # a surface crease this sharp (two tilted parts meeting) is an edge
+    merge_area_px: int = 900  # fragments smaller than this join the neighbour they continue smoothly
 
 
 class ClassicalSegmenter:
@@ -113,6 +114,7 @@ class ClassicalSegmenter:
 
         # give cut pixels back to the nearest instance (within the foreground only)
         labels = self._grow(labels, foreground)
+        labels = self._merge_fragments(labels, d)
         instances = []
         for lab in range(1, labels.max() + 1):
             mask = labels == lab
@@ -176,6 +178,37 @@ class ClassicalSegmenter:
                 if part.sum() >= p.min_area_px // 2:
                     out[part] = next_label
                     next_label += 1
+        return out
+
+    def _merge_fragments(self, labels: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Join each small fragment to the neighbour it shares the most border with, if the depth
+        is continuous across that border (a curved part cut by a crease, not a part on a part)."""
+        p = self.params
+        out = labels.copy()
+        kernel = np.ones((3, 3), np.uint8)
+        for _ in range(3):
+            ids, areas = np.unique(out[out > 0], return_counts=True)
+            small = [i for i, a in zip(ids, areas) if a < p.merge_area_px]
+            changed = False
+            for lab in sorted(small, key=lambda i: areas[list(ids).index(i)]):
+                m = out == lab
+                if not m.any():
+                    continue
+                ring = (cv2.dilate(m.astype(np.uint8), kernel, iterations=2) > 0) & ~m
+                neigh = out[ring]
+                neigh = neigh[(neigh > 0) & (neigh != lab)]
+                if len(neigh) == 0:
+                    continue
+                best = np.bincount(neigh).argmax()
+                border_me = m & (cv2.dilate((out == best).astype(np.uint8), kernel, iterations=2) > 0)
+                border_it = (out == best) & ring
+                if border_me.sum() < 3 or border_it.sum() < 3:
+                    continue
+                if abs(float(np.median(d[border_me])) - float(np.median(d[border_it]))) < p.depth_step_m:
+                    out[m] = best
+                    changed = True
+            if not changed:
+                break
         return out
 
     @staticmethod

@@ -24,7 +24,9 @@ class Region:
     hi: tuple[float, float, float]
 
     def contains(self, p: np.ndarray, margin: float = 0.0) -> bool:
-        return bool(np.all(p >= np.asarray(self.lo) + margin) and np.all(p <= np.asarray(self.hi) - margin))
+        """Inside the box, at least `margin` from its side walls (XY); Z only within the box."""
+        m = np.array([margin, margin, 0.0])
+        return bool(np.all(p >= np.asarray(self.lo) + m) and np.all(p <= np.asarray(self.hi) - m))
 
 
 @dataclass
@@ -39,6 +41,8 @@ class LocalizeParams:
     wall_margin_m: float = 0.01
     max_height_above_floor_m: float = 0.12
     min_area_factor: float = 2.0  # exposed area must exceed this many cup areas
+    min_cup_coverage: float = 0.97  # share of the cup disc the visible part must cover
+    centre_preference: float = 0.01  # m of non-flatness traded per m away from the centroid
 
 
 @dataclass
@@ -118,7 +122,11 @@ def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str]
         n = normals.mean(axis=0)
         n = n / max(np.linalg.norm(n), 1e-9)
         # flattest cup-sized patch near the centroid (the centroid of a curved part can lie on a slope)
-        pick, flat_rms = _best_patch(pts, centroid, params)
+        axis = _major_axis(pts)
+        cam = np.asarray(frame.camera_pose.position)
+        rng_m = float(np.median(np.linalg.norm(pts - cam, axis=1)))
+        px_area = (rng_m / frame.intrinsics.fx) * (rng_m / frame.intrinsics.fy)
+        pick, flat_rms = _best_patch(pts, centroid, params, axis, px_area)
         patch = np.linalg.norm(pts[:, :2] - pick[:2], axis=1) < params.cup_radius_m
         if patch.sum() >= 10:
             pn = _plane_normal(pts[patch])
@@ -135,7 +143,7 @@ def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str]
         if np.arccos(np.clip(n[2], -1, 1)) > params.max_tilt_rad:
             reasons.append("top surface too steep")
         out.append(PartCandidate(i, centroid, n, pick, area, len(pts), labels[i], float(scores[i]),
-                                 not reasons, reasons, major_axis=_major_axis(pts)))
+                                 not reasons, reasons, major_axis=axis))
     out.sort(key=lambda c: (not c.pickable, -c.exposed_area_m2))
     return out
 
@@ -178,26 +186,39 @@ def _non_flatness(pts: np.ndarray, centre_xy: np.ndarray, r: float) -> float:
     return float(np.max(np.abs(gz - P @ plane)))
 
 
-def _best_patch(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams
+def _best_patch(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
+                axis: np.ndarray | None = None, pixel_area: float | None = None
                 ) -> tuple[np.ndarray, float]:
-    """Among patch centres on a small grid around the centroid, the flattest one whose whole cup
-    footprint (and a little more) lies on the part: points in all 8 sectors of the rim annulus."""
+    """The cup position near the centroid whose footprint lies fully on the part and is flattest.
+
+    Candidates run along the part's long axis (an insole is flat and wide at the forefoot, narrow at
+    the arch) and a little across it; a candidate counts only if the points inside the cup's disc
+    cover it (point count against the count the camera's pixel footprint predicts) and reach all 8
+    sectors of its rim. Among those, the flattest wins, with a small preference for staying near the
+    centroid (less peeling moment on the cup while brushing)."""
     r = params.cup_radius_m
-    best, best_rms = centroid, np.inf
     xy = pts[:, :2]
-    for dx in (-0.8 * r, 0.0, 0.8 * r):
-        for dy in (-0.8 * r, 0.0, 0.8 * r):
-            c = centroid[:2] + (dx, dy)
+    a = np.asarray(axis[:2] if axis is not None else (1.0, 0.0), float)
+    a = a / max(np.linalg.norm(a), 1e-9)
+    b = np.array([-a[1], a[0]])
+    best, best_score, best_flat = centroid, np.inf, np.inf
+    for along in np.linspace(-3 * r, 3 * r, 13):
+        for across in (-0.4 * r, 0.0, 0.4 * r):
+            c = centroid[:2] + along * a + across * b
             dist = np.linalg.norm(xy - c, axis=1)
-            sel = dist < 1.1 * r
-            if sel.sum() < 15:
+            inside = dist < r
+            if inside.sum() < 15:
                 continue
-            rim = (dist > 0.6 * r) & sel
+            if pixel_area:
+                if inside.sum() < params.min_cup_coverage * np.pi * r * r / pixel_area:
+                    continue
+            rim = (dist > 0.6 * r) & (dist < 1.1 * r)
             ang = np.arctan2(xy[rim, 1] - c[1], xy[rim, 0] - c[0])
             if len(np.unique(np.floor((ang + np.pi) / (np.pi / 4)).astype(int) % 8)) < 8:
                 continue
-            rms = _non_flatness(pts[sel], c, r) + 1e-5 * np.hypot(dx, dy) / r  # prefer the centre
-            if rms < best_rms:
-                best_rms = rms
-                best = np.array([c[0], c[1], float(np.median(pts[dist < r, 2]))])
-    return best, best_rms
+            flat = _non_flatness(pts[dist < 1.1 * r], c, r)
+            score = flat + params.centre_preference * np.hypot(along, across)
+            if score < best_score:
+                best_score, best_flat = score, flat
+                best = np.array([c[0], c[1], float(np.median(pts[inside, 2]))])
+    return best, best_flat

@@ -4,7 +4,7 @@ tree: brush_side
 params:
   side: {type: int, doc: "1 = first (under)side, 2 = the other side after flipping"}
   brush_time_s: {type: float, default: 20.0, doc: "brushing time for this side (s)"}
-  normal_force_n: {type: float, default: 15.0, doc: "regulated brushing force (N)"}
+  normal_force_n: {type: float, default: 6.0, doc: "regulated brushing force (N)"}
   brush_speed: {type: float, default: 0.08, doc: "sliding speed along the cleaning path (m/s)"}
   transit_speed: {type: float, default: 1.0, doc: "linear TCP speed between stations (m/s)"}
   joint_speed: {type: float, default: 2.0, doc: "joint speed between stations (rad/s)"}

@@ -8,7 +8,7 @@
 tree: decaking
 params:
   brush_time_s: {type: float, default: 20.0, doc: "brushing time per side (s); the thesis used 20"}
-  normal_force_n: {type: float, default: 15.0, doc: "regulated brushing force (N)"}
+  normal_force_n: {type: float, default: 6.0, doc: "regulated brushing force (N)"}
   brush_speed: {type: float, default: 0.08, doc: "sliding speed along the cleaning path (m/s)"}
   transit_speed: {type: float, default: 1.0, doc: "linear TCP speed between stations (m/s)"}
   joint_speed: {type: float, default: 2.0, doc: "joint speed between stations (rad/s)"}
@@ -20,6 +20,7 @@ blackboard:
   /bin_empty: false
   /held: null
   /failed_cycles: 0
+  /failed_picks: []
 root:
   selector:
     name: cycle
@@ -42,8 +43,13 @@ root:
                                 children:
                                   - CheckBlackboard: {name: have_prelocalized, key: /prelocalized, op: "true"}
                                   - SetBlackboard: {name: consume_prelocalized, key: /prelocalized, value: false}
-                            - Localize: {name: localize, region: origin_bin, segmenter: "${segmenter}",
-                                         ports: {empty: /bin_empty}}
+                            - sequence:
+                                name: look_at_bin
+                                children:
+                                  - Park: {name: clear_view, station: park, transit_speed: "${transit_speed}",
+                                           joint_speed: "${joint_speed}"}
+                                  - Localize: {name: localize, region: origin_bin, segmenter: "${segmenter}",
+                                               ports: {empty: /bin_empty, avoid: /failed_picks}}
                       - Pick: {name: pick, transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
             - include:
                 file: brush_side.yaml
@@ -87,11 +93,6 @@ root:
                       joint_speed: "${joint_speed}"}
             - SetBlackboard: {name: reset_failures, key: /failed_cycles, value: 0}
       - sequence:
-          name: bin_empty
-          children:
-            - CheckBlackboard: {name: is_bin_empty, key: /bin_empty, op: "true"}
-            - StopRun: {name: done, reason: "origin bin empty"}
-      - sequence:
           name: handle_failed_part
           children:
             - selector:
@@ -101,8 +102,13 @@ root:
                   - Place: {name: reject, station: reject_bin, final_state: rejected,
                             transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
             - selector:
-                name: stop_after_repeated_failures
+                name: stop_or_count
                 children:
+                  - sequence:
+                      name: bin_empty
+                      children:
+                        - CheckBlackboard: {name: is_bin_empty, key: /bin_empty, op: "true"}
+                        - StopRun: {name: done, reason: "origin bin empty"}
                   - Counter: {name: count_failure, fail_at: "${max_failed_cycles}", ports: {count: /failed_cycles}}
                   - StopRun: {name: operator_needed, reason: "too many failed parts in a row: operator needed"}
             - Fail: {name: part_failed, reason: "this part could not be decaked"}
