@@ -21,6 +21,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .accounting import FINAL
 
 
@@ -92,10 +94,20 @@ class ResumeWorld:
             reg = station.regions["area"]
             i = k[st["state"]]
             k[st["state"]] += 1
-            x = (reg.lo[0] + reg.hi[0]) / 2 + ((i % 3) - 1) * 0.06
-            y = (reg.lo[1] + reg.hi[1]) / 2 + (((i // 3) % 3) - 1) * 0.06
-            z = reg.lo[2] + 0.02 + 0.02 * (i // 9)
-            p.resetBasePositionAndOrientation(part.body, (x, y, z), (0, 0, 0, 1),
+            # lay the part flat, its long side along the bin's long side, side by side across
+            # the bin (3 per layer, layers 3 cm apart): no wall penetration that would eject it
+            ext = np.asarray(reg.hi[:2]) - np.asarray(reg.lo[:2])
+            along = 0 if ext[0] >= ext[1] else 1
+            dims = np.asarray(getattr(part.model, "dims", (0.1, 0.05, 0.02))[:2], float)
+            width = float(min(dims))
+            room = max(0.0, (ext[1 - along] - 3 * width) / 4)
+            c = (np.asarray(reg.lo[:2]) + np.asarray(reg.hi[:2])) / 2
+            offset = ((i % 3) - 1) * (width + room)
+            c[1 - along] += offset
+            z = reg.lo[2] + 0.03 + 0.03 * (i // 3)
+            yaw = (0.0 if dims[0] >= dims[1] else np.pi / 2) + (0.0 if along == 0 else np.pi / 2)
+            q = p.getQuaternionFromEuler((0.0, 0.0, yaw))
+            p.resetBasePositionAndOrientation(part.body, (float(c[0]), float(c[1]), z), q,
                                               physicsClientId=world.client)
             p.resetBaseVelocity(part.body, (0, 0, 0), (0, 0, 0), physicsClientId=world.client)
             self.moved.append((tag, pid))

@@ -97,7 +97,7 @@ def test_resume_world_moves_stowed_parts_into_the_destination_bin():
                                      "part-2": {"state": "in_cup", "place": "cup"}},
                            "truth": {"part-1": pid}})
         fix.apply(world)
-        for _ in range(100):
+        for _ in range(250):                                 # 1 s: it settles in the bin
             world.substep()
         assert scene.locate(pid) == "destination_bin"
         assert fix.moved == [("part-1", pid)]
