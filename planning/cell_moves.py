@@ -60,8 +60,9 @@ def decaking_moves(stations: dict, pick_offsets: list[tuple[float, float]] | Non
         fxp = fx["position"]
         moves.append(CellMove(f"flipper_exit_{k}", _tool_down(fxp[0], fxp[1], fxp[2] + 0.015),
                               False, approach=0.06))
+        # out of the flipper's tray over its 60 mm side walls (+ margin) before moving on
         moves.append(CellMove(f"brush2_{k}", _tool_down(bx, by, brush_top + 0.10), True,
-                              retreat=0.06))
+                              retreat=0.09))
         dx_, dy_, dz_ = db["position"]
         moves.append(CellMove(f"destination_{k}", _tool_down(dx_, dy_, dz_ + 0.06), True,
                               retreat=0.06, approach=0.08))

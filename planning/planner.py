@@ -363,6 +363,12 @@ class Planner:
                 method.append("retreat")
         finally:
             self.model.allowed = set()
+        if retreat > 0:
+            hit = self.model.check(q0)
+            if hit is not None:
+                raise GoalInCollision(str(hit), hit.distance, self.model.margin,
+                                      where=f"the end of the {retreat * 1000:.0f} mm retreat "
+                                            f"(change the lift height or the pick point)")
         approach_line = None
         if is_pose:
             T_goal = g
