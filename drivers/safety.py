@@ -85,6 +85,16 @@ class SafeArm(_Wrapper):
         if vmax is not None and speed > vmax + 1e-9:
             raise SafetyLimit(f"{what}: TCP speed {speed:g} m/s above the safety limit {vmax:g} m/s")
 
+    def _job(self, job: Any, what: str) -> Any:
+        self.motion = (what, job)
+        return super()._job(job, what)
+
+    def free_motion(self) -> bool:
+        """A transit move is running (no contact is expected: a force now is a collision or drift)."""
+        m = getattr(self, "motion", None)
+        return bool(m and m[0] in ("move_joints", "move_linear", "execute_trajectory")
+                    and isinstance(m[1], Job) and not m[1].done)
+
     def _gate(self, what: str) -> None:
         if self._sup.halted:
             raise ProtectiveStop(f"cell is safe-stopped ({self._sup.halted}); reset first")
@@ -283,6 +293,8 @@ class SafetySupervisor:
         self._jobs: list[tuple[str, Job, str, float]] = []
         self.trips: list[dict] = []
         self._ft_ok: dict[str, bool] = {}
+        self._drift_seen: dict[str, bool] = {}
+        self._lost: dict[str, str] = {}
 
     # --- wiring ---
     def wrap(self, name: str, device: Any) -> Any:
@@ -329,6 +341,10 @@ class SafetySupervisor:
         if self.context is not None:
             self.context.request_stop(f"safe stop: {reason}")
 
+    def _free_motion(self) -> bool:
+        return any(self.kinds.get(n) == "arm" and getattr(d, "free_motion", lambda: False)()
+                   for n, d in self.devices.items())
+
     # --- hooks ---
     def pre_tick(self, run: Any = None) -> None:
         """E-stop (read first: motion halts in the tick it is seen) and the watchdog."""
@@ -360,10 +376,38 @@ class SafetySupervisor:
                 if self.max_contact_force is not None and f > self.max_contact_force:
                     self.stop_arms(f"F/T reads {f:.0f} N above the contact force limit "
                                    f"{self.max_contact_force:.0f} N", device=n)
+                elif f > self.ft_max_zero_drift and self._free_motion():
+                    # in transit nothing touches the tool: the tared reading is payload and
+                    # inertia only (a few N); more is a drifting zero or a collision
+                    if not self._drift_seen.get(n):
+                        self._drift_seen[n] = True
+                        self.stop_arms(f"F/T zero drifted: reads {f:.1f} N in free motion (limit "
+                                       f"{self.ft_max_zero_drift:g} N)", device=n)
+                else:
+                    self._drift_seen[n] = False
             except DriverError as e:
                 if self._ft_ok.get(n):
                     self._ft_ok[n] = False
                     self.stop_arms(f"F/T stream lost: {e.message}", device=n)
+        for n, d in self.devices.items():   # arm and vacuum must answer every tick
+            kind = self.kinds.get(n)
+            if kind not in ("arm", "vacuum"):
+                continue
+            try:
+                d.state()
+                self._lost.pop(n, None)
+            except DriverError as e:
+                if n in self._lost:
+                    continue
+                self._lost[n] = str(e)
+                msg = f"{n} unreadable ({e.kind}): {e}"
+                if kind == "arm":
+                    self.event("device_lost", device=n, message=msg)
+                    self.safe_stop(f"arm {n} unreadable")
+                elif self.vacuum_loss != "continue":   # a held part's seal is unknown: stop
+                    self.stop_arms(msg, device=n)
+                else:
+                    self.event("device_lost", device=n, message=msg)
         now = self.now()
         keep = []
         for name, job, what, deadline in self._jobs:

@@ -213,3 +213,22 @@ def test_protocol_timeout_drives_the_emulator_hooks():
     clock.wait_tick(0.6)
     inj.pre_tick(run)
     assert not dev.emulator.faults.silent
+
+
+def test_missing_parts_blank_the_parts_the_simulator_knows():
+    class TruthCamera(FakeCamera):
+        def capture(self):
+            self.last = frame(0.0003)
+            return CompletedJob("capture", self.last)
+
+        def ground_truth(self, f):
+            assert f is self.last
+            body = np.full(f.depth.shape, 1, np.int64)
+            body[40:70, 50:100] = 5
+            return {"body_mask": body, "part_ids": {5: "insole_0"}, "frame": f}
+    inj, ctx, dev, run, clock = harness(scenario(
+        {"type": "camera_missing_parts", "when": {"on_call": "camera.capture"}}), {"camera": TruthCamera()})
+    job = dev["camera"].capture()
+    assert job.poll() is JobState.SUCCEEDED          # a plausible frame: only the part is gone
+    d = job.result.depth
+    assert np.isnan(d[40:70, 50:100]).all() and np.isfinite(d[:40]).all()

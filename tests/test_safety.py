@@ -206,3 +206,33 @@ def test_frame_checks():
     assert "empty frame" in frame_problem(np.full((100, 100), np.nan, np.float32), 0.2, 0.006)
     noisy = d + 0.015 * rng.standard_normal(d.shape).astype(np.float32)
     assert "depth noise" in frame_problem(noisy, 0.2, 0.006)
+
+
+def test_force_in_free_motion_means_drift_or_collision():
+    arm, ft = FakeArm(), FakeFT()
+    sup, dev, ctx, _ = cell(arm=arm, ft=ft)
+    ft.f = 14.0                                      # above ft_max_zero_drift (10 N)
+    sup.pre_tick()
+    assert arm.stops == 0                            # not moving: could be a held load
+    dev["arm"].move_linear(Pose((0.2, 0.0, 0.3), (1, 0, 0, 0)), 0.5, 1.0)
+    sup.pre_tick()
+    assert arm.stops == 1
+    assert any("zero drifted" in d.get("message", "") for k, d in ctx.events if k == "safety")
+    sup.pre_tick()
+    assert arm.stops == 1                            # once per episode
+    dev["arm"].guarded_move((0, 0, -1), 0.1, 0.1, 5.0)   # contact expected: no alarm
+    sup.pre_tick()
+    assert arm.stops == 1
+
+
+def test_a_vacuum_that_stops_answering_stops_the_arm():
+    from drivers.errors import Disconnected
+    arm, vac = FakeArm(), FakeVac()
+    sup, dev, ctx, _ = cell(arm=arm, vacuum=vac)
+    sup.pre_tick()
+    vac.state = lambda: (_ for _ in ()).throw(Disconnected("connection lost", device="vacuum"))
+    sup.pre_tick()
+    sup.pre_tick()
+    assert arm.stops == 1
+    msg = [d["message"] for k, d in ctx.events if k == "safety"][0]
+    assert "disconnected" in msg and "vacuum" in msg

@@ -338,7 +338,8 @@ class FaultInjector:
             inj.uses += 1
             if inj.uses >= int(inj.spec.param("captures")):
                 self._clear(inj, "captures used")
-            return MappedJob(result, functools.partial(_corrupt_frame, t, inj))
+            truth = getattr(self.devices.get(inj.device), "ground_truth", None)
+            return MappedJob(result, functools.partial(_corrupt_frame, t, inj, truth))
         return result
 
     # --- service-level faults (FaultySegmenter) ------------------------------------------------
@@ -429,7 +430,7 @@ class HungJob(Job):
         super().__init__(description, device=device)
 
 
-def _corrupt_frame(kind: str, inj: Injection, frame: Any) -> Any:
+def _corrupt_frame(kind: str, inj: Injection, truth: Callable | None, frame: Any) -> Any:
     depth = np.array(frame.depth, dtype=np.float32, copy=True)
     image = np.array(frame.image, copy=True)
     if kind == "camera_empty_frame":
@@ -439,8 +440,20 @@ def _corrupt_frame(kind: str, inj: Injection, frame: Any) -> Any:
         sigma = float(inj.spec.param("sigma_m"))
         depth = depth + (sigma * inj.rng.standard_normal(depth.shape)).astype(np.float32)
     elif kind == "camera_missing_parts":
-        # parts (dark, specular) return no depth: only the farthest surfaces (bin floors, table)
-        # keep it. Per 32-pixel block, anything more than 4 mm above the block's floor is lost.
+        # parts (dark, specular) return no depth and look like the background. In simulation the
+        # camera's own segmentation says which pixels are parts; elsewhere, per 32-pixel block,
+        # anything more than 4 mm above the block's farthest surface is lost.
+        gt = None
+        if truth is not None:
+            try:
+                gt = truth(frame)
+            except (KeyError, AttributeError):
+                gt = None
+        if gt is not None and gt.get("part_ids"):
+            parts = np.isin(gt["body_mask"], list(gt["part_ids"]))
+            depth[parts] = np.nan
+            image[parts] = int(np.median(image[~parts])) if (~parts).any() else 0
+            return dataclasses.replace(frame, depth=depth, image=image)
         h, w = depth.shape
         b = 32
         for y in range(0, h, b):
