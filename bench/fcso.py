@@ -69,6 +69,8 @@ def main() -> int:
             out[f"precision_spread_mm_{tag}"] = round(pr.spread_mm, 3)
             out[f"precision_spread_deg_{tag}"] = round(pr.spread_deg, 3)
             out[f"precision_held_{tag}"] = f"{pr.held}/{pr.trials}"
+            out[f"precision_final_positions_mm_{tag}"] = [[float(x) for x in p]
+                                                          for p in pr.final_positions_mm]
             out[f"holding_force_n_{tag}"] = round(st.holding_force_n, 2)
             out[f"holding_readings_n_{tag}"] = [round(x, 2) for x in st.readings_n]
             out[f"holding_slipped_{tag}"] = st.slipped
