@@ -109,6 +109,9 @@ def main() -> int:
         out["train_images"] = dflt["train_images"]
         out["train_hours"] = dflt["train_hours"]
         out["input"] = dflt["input"]
+    if "default" in out["networks"] and (args.nets is None or "default" in args.nets):
+        out["inference_timing"] = timing(REPO / "models/maskrcnn_default.pt")
+        out["inference_s_per_image"] = out["inference_timing"]["working_320x256_s"]
     if args.curve:
         out["learning_curve"] = learning_curve(args.curve_images)
     res.parent.mkdir(parents=True, exist_ok=True)
@@ -116,6 +119,35 @@ def main() -> int:
     print(f"wrote {res}")
     print(markdown(out))
     return 0
+
+
+def timing(model: Path, n: int = 20) -> dict:
+    """CPU time per image of the segmenter as Localize calls it (score >= 0.5): at the working
+    resolution 320 x 256, and on a 640 x 512 image (the cell camera's size; a test image upsampled
+    2x with fx doubled, so the segmenter rescales it back to the training pixel scale)."""
+    import cv2
+    import numpy as np
+
+    from perception.dataset import CocoScenes
+    from perception.segmenter import MaskRCNNSegmenter
+
+    ds = CocoScenes(TEST_SETS["pump"])
+    seg = MaskRCNNSegmenter(model, score_threshold=0.5, device="cpu")
+    seg2 = MaskRCNNSegmenter(model, score_threshold=0.5, device="cpu", fx=2 * SCENE_FX)
+    t1, t2 = [], []
+    for i in range(n):
+        g, d, *_ = ds.load(i % len(ds))
+        g2 = cv2.resize(g, (640, 512), interpolation=cv2.INTER_LINEAR)
+        d2 = cv2.resize(d, (640, 512), interpolation=cv2.INTER_NEAREST)
+        if i == 0:
+            seg.segment(g, d); seg2.segment(g2, d2)
+        t0 = time.perf_counter(); seg.segment(g, d); t1.append(time.perf_counter() - t0)
+        t0 = time.perf_counter(); seg2.segment(g2, d2); t2.append(time.perf_counter() - t0)
+    r = {"images": n, "score_threshold": 0.5, "load_average_1min": round(__import__("os").getloadavg()[0], 1),
+         "working_320x256_s": round(float(np.median(t1)), 3), "working_320x256_mean_s": round(float(np.mean(t1)), 3),
+         "camera_640x512_fx_rescaled_s": round(float(np.median(t2)), 3)}
+    print("timing", r, flush=True)
+    return r
 
 
 def markdown(out: dict) -> str:
