@@ -76,6 +76,32 @@ class PlannedMove:
         return self.timed.trajectory()
 
 
+def batch_chain(kin, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Joint positions (N, dof, 3), joint axes (N, dof, 3) and TCP positions (N, 3) in the world
+    for N configurations, vectorised over N; the same chain as `Kinematics._chain`."""
+    Q = np.asarray(Q, float)
+    n, dof = Q.shape
+    R = np.broadcast_to(kin._R0, (n, 3, 3)).copy()
+    t = np.broadcast_to(kin._t0, (n, 3)).copy()
+    P = np.empty((n, dof, 3))
+    Z = np.empty((n, dof, 3))
+    for i, (Ro, to, axis) in enumerate(zip(kin._oR, kin._ot, kin._axes)):
+        t = t + R @ to
+        R = R @ Ro
+        P[:, i] = t
+        Z[:, i] = R @ axis
+        c, s = np.cos(Q[:, i]), np.sin(Q[:, i])
+        x, y, z = axis
+        C = 1.0 - c
+        rot = np.empty((n, 3, 3))  # Rodrigues, batched
+        rot[:, 0, 0], rot[:, 0, 1], rot[:, 0, 2] = c + x * x * C, x * y * C - z * s, x * z * C + y * s
+        rot[:, 1, 0], rot[:, 1, 1], rot[:, 1, 2] = y * x * C + z * s, c + y * y * C, y * z * C - x * s
+        rot[:, 2, 0], rot[:, 2, 1], rot[:, 2, 2] = z * x * C - y * s, z * y * C + x * s, c + z * z * C
+        R = R @ rot
+    tcp = t + R @ kin._et
+    return P, Z, tcp
+
+
 class Planner:
     """RRT-Connect + shortcutting in joint space over a CollisionModel."""
 
@@ -392,9 +418,13 @@ class Planner:
                            self.model.checks - c0, time.thread_time() - t0_cpu)
 
     def tcp_speed(self, timed: TimedPath) -> np.ndarray:
-        """TCP speed (m/s) at each sample: |J_v(q) qdot|."""
-        return np.array([np.linalg.norm(self.kin.jacobian(q)[0][:3] @ v)
-                         for q, v in zip(timed.positions, timed.velocities)])
+        """TCP speed (m/s) at each sample: |sum_i z_i x (p_tcp - p_i) qdot_i| (the geometric
+        Jacobian's linear rows), for all samples at once (a per-sample Jacobian call costs
+        ~100 us, which dominated the planning time)."""
+        P, Z, tcp = batch_chain(self.kin, timed.positions)
+        D = tcp[:, None, :] - P                                  # (N, dof, 3)
+        v = np.einsum("nij,ni->nj", np.cross(Z, D), timed.velocities)
+        return np.linalg.norm(v, axis=1)
 
     def time(self, path: np.ndarray) -> TimedPath:
         """Jerk-limited timing; each segment on which the TCP would exceed the speed cap is timed

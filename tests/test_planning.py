@@ -194,3 +194,14 @@ def test_planner_service_from_cell_config(cell):
         assert move.method.endswith("approach") and move.timed.duration > 0
     finally:
         svc.close()
+
+
+def test_batched_tcp_speed_matches_the_jacobian(model, planner):
+    from planning.timing import TimedPath
+
+    rng = np.random.default_rng(4)
+    Q = rng.uniform(model.spec.lower, model.spec.upper, (40, 6))
+    V = rng.normal(size=(40, 6))
+    ref = [np.linalg.norm(model.kinematics.jacobian(q)[0][:3] @ v) for q, v in zip(Q, V)]
+    timed = TimedPath(np.arange(40.0), Q, V, np.zeros_like(V), blended=False)
+    assert np.allclose(planner.tcp_speed(timed), ref, atol=1e-12)
