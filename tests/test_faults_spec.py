@@ -69,6 +69,8 @@ def test_bad_param_value_and_name(tmp_path):
     ("- just\n- a list\n", "must be a mapping"),
     ("scenario: x\nfaults: []\n", "faults"),
     ("scenario: x\nfaults:\n  - type: estop\n    when: {at_s: -1}\n", "at_s"),
+    ("scenario: x\nfaults:\n  - type: estop\n    when: {at_s: 2 min}\n", "at_s"),          # units
+    ("scenario: x\nfaults:\n  - type: estop\n    when: {at_s: 1}\n    duration_s: 5 ms\n", "duration_s"),
     ("scenario: x\nfaults:\n  - type: estop\n    when: {at_s: 1}\n    colour: red\n", "colour"),
 ])
 def test_malformed_files_never_raise(tmp_path, text, needle):
