@@ -45,6 +45,8 @@ def main() -> int:
                     help="evaluate only these networks (+ classical unless --no-classical); the "
                          "other entries of an existing results file are kept")
     ap.add_argument("--no-classical", action="store_true")
+    ap.add_argument("--cell-camera", type=int, default=0, metavar="N",
+                    help="also score the default model on N frames per task of the cell's simulated camera")
     args = ap.parse_args()
     torch.set_num_threads(1)  # faster than 2 on the oversubscribed shared cores
     for name, d in TEST_SETS.items():
@@ -59,8 +61,10 @@ def main() -> int:
     for task in TEST_SETS:  # keep entries of networks not re-evaluated this time
         out[task] = dict(old.get(task, {}))
     out["networks"] = dict(old.get("networks", {}))
-    if "learning_curve" in old:
-        out["learning_curve"] = old["learning_curve"]
+    for key in ("learning_curve", "cell_camera", "inference_timing", "inference_s_per_image",
+                "model_size_mb", "train_images", "train_hours", "input"):
+        if key in old:
+            out[key] = old[key]
     classical = make_segmenter(None, True)
     for task, d in ([] if args.no_classical else TEST_SETS.items()):
         # The classical segmenter expects the depth blanked outside the bin (its contract);
@@ -114,11 +118,72 @@ def main() -> int:
         out["inference_s_per_image"] = out["inference_timing"]["working_320x256_s"]
     if args.curve:
         out["learning_curve"] = learning_curve(args.curve_images)
+    if args.cell_camera:
+        out["cell_camera"] = cell_camera(REPO / "models/maskrcnn_default.pt", args.cell_camera)
     res.parent.mkdir(parents=True, exist_ok=True)
     res.write_text(json.dumps(out, indent=1))
     print(f"wrote {res}")
     print(markdown(out))
     return 0
+
+
+def cell_camera(model: Path, n: int = 10) -> dict:
+    """The default model on frames of the cell's simulated Ensenso (sim_drivers/devices/camera.py:
+    640 x 512, fx 754.7 px, its own noise model and lighting) looking down from 1.5 m at test-pool
+    scenes, with and without the fx rescale. Ground truth from the camera's segmentation buffer."""
+    import types
+
+    import numpy as np
+    from pycocotools import mask as mask_util
+
+    from perception.evaluate import _ap50
+    from perception.segmenter import MaskRCNNSegmenter
+    from perception.synth.parts import CLASSES, build_pool
+    from perception.synth.scene import SceneConfig, SceneRenderer
+    from perception.synth.generate import N_OBJECTS
+    from sim_drivers.devices.camera import SimDepthCamera
+
+    segs = {"no_rescale": MaskRCNNSegmenter(model, score_threshold=0.05, device="cpu")}
+    out: dict = {"images_per_task": n, "camera": "SimDepthCamera 640x512 from (0, 0, 1.5) m"}
+    with SceneRenderer() as r:
+        world = types.SimpleNamespace(client=r.cid, child_rng=lambda name: np.random.default_rng(77))
+        cam = SimDepthCamera.on_world(world, SimDepthCamera.Options(position=(0.0, 0.0, 1.5),
+                                                                    look_at=(0.0, 0.0, 0.0)))
+        segs["fx_rescale"] = MaskRCNNSegmenter(model, score_threshold=0.05, device="cpu",
+                                               fx=cam.intrinsics.fx)
+        for task in ("insole", "pump"):
+            pool = build_pool("test", task)
+            images, anns, res = [], [], {k: [] for k in segs}
+            for i in range(n):
+                sc = r.render(50_000 + i, pool, SceneConfig(n_objects=N_OBJECTS[task]), keep=True)
+                frame = cam.render()
+                r.clear()
+                body = cam.ground_truth(frame)["body_mask"]
+                images.append({"id": i + 1, "width": 640, "height": 512})
+                for b, label in sc.meta["bodies"]:
+                    m = body == b
+                    if m.sum() < 30:
+                        continue
+                    rle = mask_util.encode(np.asfortranarray(m.astype(np.uint8)))
+                    anns.append({"id": len(anns) + 1, "image_id": i + 1, "category_id": CLASSES.index(label) + 1,
+                                 "segmentation": {"size": rle["size"], "counts": rle["counts"].decode()},
+                                 "area": float(m.sum()), "bbox": [float(v) for v in mask_util.toBbox(rle)],
+                                 "iscrowd": 0})
+                for k, seg in segs.items():
+                    for inst in seg.segment(frame.image, frame.depth):
+                        rle = mask_util.encode(np.asfortranarray(inst.mask.astype(np.uint8)))
+                        res[k].append({"image_id": i + 1, "category_id": CLASSES.index(inst.label) + 1,
+                                       "segmentation": {"size": rle["size"], "counts": rle["counts"].decode()},
+                                       "score": inst.score})
+            gt = {"images": images, "annotations": anns,
+                  "categories": [{"id": j + 1, "name": c} for j, c in enumerate(CLASSES)]}
+            present = sorted({a["category_id"] for a in anns})
+            out[task] = {"instances": len(anns)}
+            for k in segs:
+                per = [_ap50(gt, res[k], True, [c]) for c in present]
+                out[task][f"map50_{k}"] = round(float(np.mean(per)), 4)
+            print("cell camera", task, out[task], flush=True)
+    return out
 
 
 def timing(model: Path, n: int = 20) -> dict:

@@ -150,14 +150,23 @@ class SceneRenderer:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def render(self, seed: int, pool: list[PartVariant], cfg: SceneConfig = SceneConfig()) -> SceneImage:
-        """Build, settle and render one scene; deterministic for a given seed, pool and config."""
+    def render(self, seed: int, pool: list[PartVariant], cfg: SceneConfig = SceneConfig(),
+               keep: bool = False) -> SceneImage:
+        """Build, settle and render one scene; deterministic for a given seed, pool and config.
+        keep=True leaves the bodies in the session (to render it with another camera); call
+        `clear()` afterwards."""
         created: list[int] = []
         try:
             return _render(self.p, self.cid, self.floor, self.cache, created, seed, pool, cfg)
         finally:
-            for b in created:
-                self.p.removeBody(b, physicsClientId=self.cid)
+            self._created = created
+            if not keep:
+                self.clear()
+
+    def clear(self) -> None:
+        for b in getattr(self, "_created", []):
+            self.p.removeBody(b, physicsClientId=self.cid)
+        self._created = []
 
 
 def render_scene(seed: int, pool: list[PartVariant], cfg: SceneConfig = SceneConfig()) -> SceneImage:
@@ -255,6 +264,7 @@ def _render(p, cid: int, floor: int, cache: dict, created: list[int], seed: int,
             zc = float(pw @ fwd)
             poly.append([K.fx * float(pw @ right) / zc + K.cx, K.fy * float(pw @ down) / zc + K.cy])
         bin_meta = dict(bin_meta, opening_px=poly)
-        meta = {"seed": int(seed), "bin": bin_meta, "camera": {"eye": eye.tolist(), "target": target.tolist(),
+        meta = {"seed": int(seed), "bin": bin_meta,
+                "bodies": [[int(b), v.label] for b, v in zip(bodies, chosen)], "camera": {"eye": eye.tolist(), "target": target.tolist(),
                 "height": height, "tilt_deg": math.degrees(tilt)}, "n_dropped": n}
         return SceneImage(grey.astype(np.uint8), depth, inst, labels, powdered, meta)
