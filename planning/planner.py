@@ -39,6 +39,10 @@ class PlanningConfig(BaseModel):
     resolution_rad: float = Field(0.01, gt=0, le=0.1,
                                   description="largest joint step between checked configurations")
     rrt_range_rad: float = Field(0.6, gt=0, le=3.0, description="RRT-Connect extension step")
+    search_coarseness: float = Field(2.0, ge=1.0, le=5.0,
+                                     description="RRT checks every this x resolution_rad; the "
+                                                 "path is then re-checked (and repaired) at "
+                                                 "resolution_rad")
     simplify_time_s: float = Field(0.03, ge=0, le=5)
     cartesian_step_m: float = Field(0.005, gt=0, le=0.05)
     velocity_scale: float = Field(1.0, gt=0, le=1.0, description="fraction of each joint's vmax")
@@ -155,7 +159,7 @@ class Planner:
         return space
 
     def _rrt(self, q0: np.ndarray, q1: np.ndarray, time_limit: float,
-             window: float | None = None) -> np.ndarray:
+             window: float | None = None, coarse: float = 1.0) -> np.ndarray:
         from ompl import geometric as og
 
         self.space = self._space(q0, q1, window)
@@ -163,8 +167,10 @@ class Planner:
         ss.setStateValidityChecker(lambda s: self.model.is_valid([s[i] for i in range(self.dof)]))
         si = ss.getSpaceInformation()
         # OMPL's resolution is a fraction of the space's extent and it steps by the Euclidean
-        # joint distance, which is never less than our max-joint step: at least as dense
-        si.setStateValidityCheckingResolution(self.cfg.resolution_rad / self.space.getMaximumExtent())
+        # joint distance, never less than our max-joint step: with coarse=1 at least as dense.
+        # The search runs coarser (fewer checks); the result is re-checked and repaired below
+        si.setStateValidityCheckingResolution(
+            coarse * self.cfg.resolution_rad / self.space.getMaximumExtent())
         start, goal = self.space.allocState(), self.space.allocState()
         for i in range(self.dof):
             start[i], goal[i] = float(q0[i]), float(q1[i])
@@ -231,16 +237,38 @@ class Planner:
                 break
             try:  # first within the window around the start-goal span, then the whole space
                 window = self.cfg.search_window_rad if attempt == 0 else None
-                path = self._rrt(a, b, left / 2 if attempt == 0 else left, window)
+                path = self._rrt(a, b, left / 2 if attempt == 0 else left, window,
+                                 coarse=self.cfg.search_coarseness)
             except NoPathFound:
                 if attempt > 0:
                     raise
                 continue
             path[0], path[-1] = a, b
-            path = self._densify_failures(path)
+            path = self._repair(path, deadline)
             if path is not None:
                 return self._shortcut(path), "rrt_connect"
         raise NoPathFound(limit, "paths found failed the fine-resolution re-check")
+
+    def _repair(self, path: np.ndarray, deadline: float) -> np.ndarray | None:
+        """Fine re-check of a coarse-searched path; a segment that fails it is planned again
+        on its own at the fine resolution and spliced in. None if that fails too."""
+        out = [path[0]]
+        for q0, q1 in zip(path[:-1], path[1:]):
+            if self.model.segment_clear(q0, q1, self.cfg.resolution_rad)[0]:
+                out.append(q1)
+                continue
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                return None
+            try:
+                piece = self._rrt(q0, q1, left, None, coarse=1.0)
+            except NoPathFound:
+                return None
+            piece[0], piece[-1] = q0, q1
+            if not self.path_clear(piece):
+                return None
+            out.extend(piece[1:])
+        return np.array(out)
 
     def _lift_over(self, a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
         """The integrator's usual transit as candidates before any search: lift to a safe height,
@@ -265,10 +293,6 @@ class Planner:
             if self.path_clear(path):
                 return path
         return None
-
-    def _densify_failures(self, path: np.ndarray) -> np.ndarray | None:
-        """Fine re-check of a coarse-checked path; None if a segment collides."""
-        return path if self.path_clear(path) else None
 
     # --- Cartesian lines --------------------------------------------------------------------------
     def cartesian_line(self, q0: Sequence[float], T1: np.ndarray, what: str = "approach"
