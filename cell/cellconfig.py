@@ -154,6 +154,14 @@ def _world_model() -> type[BaseModel] | None:
     return WorldConfig
 
 
+def _planning_model() -> type[BaseModel] | None:
+    try:
+        from planning.config import PlanningConfig  # light: pydantic only
+    except ImportError:
+        return None
+    return PlanningConfig
+
+
 def load_cell_config(path: str | Path, *, check_adapters: bool = True) -> CellConfig:
     """Load and validate a cell config; raises ValidationFailed listing every problem."""
     cfg, problems = check_cell_config(path, check_adapters=check_adapters)
@@ -190,6 +198,15 @@ def check_cell_config(path: str | Path, *, check_adapters: bool = True
                 model.model_validate(plain(world))
             except ValidationError as e:
                 _pydantic(problems, e, doc, doc.src, ("world",), "world", list(model.model_fields), model)
+    planning = doc.get("planning")
+    if isinstance(planning, dict):
+        model = _planning_model()
+        if model is not None:
+            try:
+                model.model_validate(plain(planning))
+            except ValidationError as e:
+                _pydantic(problems, e, doc, doc.src, ("planning",), "planning",
+                          list(model.model_fields), model)
     kinds: dict[str, str] = {}
     devices = doc.get("devices")
     if isinstance(devices, LMap) and check_adapters:

@@ -205,3 +205,21 @@ def test_batched_tcp_speed_matches_the_jacobian(model, planner):
     ref = [np.linalg.norm(model.kinematics.jacobian(q)[0][:3] @ v) for q, v in zip(Q, V)]
     timed = TimedPath(np.arange(40.0), Q, V, np.zeros_like(V), blended=False)
     assert np.allclose(planner.tcp_speed(timed), ref, atol=1e-12)
+
+
+def test_bad_planning_section_is_reported_with_file_and_line(tmp_path):
+    from pathlib import Path
+
+    from cell.cellconfig import check_cell_config
+
+    text = Path("cells/sim.yaml").read_text()
+    assert "planning:\n  enabled: true\n" in text
+    bad = text.replace("planning:\n  enabled: true\n",
+                       "planning:\n  margin_m: 0.01\n  time_limt_s: 2\n  resolution_rad: -1\n")
+    path = tmp_path / "cell.yaml"
+    path.write_text(bad)
+    _, problems = check_cell_config(path, check_adapters=False)
+    msgs = {p.message: p.src.line for p in problems.items}
+    assert any("time_limt_s" in m and "time_limit_s" in m for m in msgs)
+    assert any("resolution_rad" in m and "greater than 0" in m for m in msgs)
+    assert all(line > 0 for line in msgs.values())
