@@ -32,8 +32,8 @@ class PlanningConfig(BaseModel):
                                         description="m/s TCP speed cap (default: the cell's "
                                                     "safety.max_tcp_speed, 90 % of it)")
     transit_z: float | None = Field(None, description="decaking: lift/approach height override")
-    via_height_m: float | None = Field(0.35, ge=0.0, le=1.5,
-                                       description="before RRT: try the lift-over path through the "
+    via_heights_m: list[float] = Field([0.35, 0.5], max_length=6,
+                                       description="before RRT: try lift-over paths through the "
                                                    "poses this high (world z) above start and goal")
     search_window_rad: float = Field(1.5, gt=0, le=6.3,
                                      description="RRT samples within the start-goal joint span "

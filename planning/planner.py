@@ -236,25 +236,25 @@ class Planner:
     def _lift_over(self, a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
         """The integrator's usual transit as candidates before any search: lift to a safe height,
         cross, descend (start -> above start -> above goal -> goal), then the same through the
-        home configuration (the cell's central safe pose); each a straight joint segment, all
-        checked. Much cheaper than a search when clear; None when every candidate collides."""
-        h = self.cfg.via_height_m
-        if h is None:
-            return None
-        ups = []
-        for q in (a, b):
-            T = self.kin.fk(q)
-            if T[2, 3] >= h - 1e-3:
-                ups.append([])
-                continue
-            T[2, 3] = h
-            qu = self.kin.ik(T, seed=q, restarts=0)
-            ups.append([] if qu is None or float(np.max(np.abs(qu - q))) > 1.0 else [qu])
+        home configuration (the cell's central safe pose), for each of `via_heights_m`; each a
+        straight joint segment, all checked. Much cheaper than a search when one is clear; None
+        when every candidate collides."""
         home = np.asarray(self.model.home, float)
-        for middle in ([], [home]):
-            path = np.array([a, *ups[0], *middle, *ups[1], b])
-            if self.path_clear(path):
-                return path
+        Ta, Tb = self.kin.fk(a), self.kin.fk(b)
+        for h in self.cfg.via_heights_m:
+            ups = []
+            for q, T0 in ((a, Ta), (b, Tb)):
+                if T0[2, 3] >= h - 1e-3:
+                    ups.append([])
+                    continue
+                T = T0.copy()
+                T[2, 3] = h
+                qu = self.kin.ik(T, seed=q, restarts=0)
+                ups.append([] if qu is None or float(np.max(np.abs(qu - q))) > 1.0 else [qu])
+            for middle in ([], [home]):
+                path = np.array([a, *ups[0], *middle, *ups[1], b])
+                if self.path_clear(path):
+                    return path
         return None
 
     # --- Cartesian lines --------------------------------------------------------------------------
