@@ -46,6 +46,14 @@ class MovesMixin:
     params: Any
 
     def transit_to(self, arm: Arm, target: Pose, approach: float = 0.0, watch=None):
+        st = arm.state()
+        if st.tcp_pose.position[2] < self.params.transit_z - 0.005:
+            # straight up off whatever the tool is near (a bin floor, the bristles) before a
+            # transit: the planner refuses a start inside its clearance margin
+            up = min(0.03, self.params.transit_z - st.tcp_pose.position[2])
+            yield from self.wait(arm.guarded_move((0.0, 0.0, 1.0), self.params.near_speed, up,
+                                                  getattr(self.params, "collision_force", 60.0)),
+                                 watch=watch)
         planned = yield from self._planned_transit(arm, target, approach, watch=watch)
         if planned:
             return
@@ -64,6 +72,17 @@ class MovesMixin:
         if over.position[2] - tz > 1e-3:
             yield from self.wait(arm.move_linear(target.translated(0, 0, approach) if approach else target,
                                                  p.transit_speed, p.transit_accel), watch=watch)
+
+    def guarded_lift(self, arm: Arm, direction: np.ndarray, watch=None):
+        """Leave a contact along `direction` as a force-guarded move (thesis 3.4.2, step 4: lift
+        while watching the F/T sensor; a sudden large force is a collision and stops the arm)."""
+        p = self.params
+        limit = getattr(p, "collision_force", 60.0)
+        res = yield from self.wait(arm.guarded_move(tuple(np.asarray(direction, float)), p.near_speed,
+                                                    getattr(p, "approach_height", 0.05), limit), watch=watch)
+        if res is not None and res.contact:
+            arm.stop()
+            raise Failed(f"collision while leaving the contact ({res.wrench.force_norm():.0f} N)")
 
     def seal_watch(self, vac: Vacuum, arm: Arm, tag: Any, where: str):
         """A watch for wait(): a part that falls off the cup in transit is reported, not carried on."""
@@ -100,7 +119,10 @@ class MovesMixin:
             held = "part" if held is None and self.device("vacuum").state().seal_ok else held
         fut = svc.submit(state.joint_positions, final.as_matrix(), held=held, approach=descent,
                          retreat=retreat, goal_is_pose=True)
-        while not fut.done():
+        # on a simulated clock, wait for the plan without letting simulated time run on: how long
+        # planning takes in wall time must not change the run (a seed repeats exactly); the plan
+        # time is journaled with the move. On hardware the tree keeps ticking meanwhile.
+        while not self.context.clock.simulated and not fut.done():
             yield
         move = fut.result()  # typed PlanningError -> FAILURE with the reason
         self.emit("planned", target=np.round(final.position, 3).tolist(), method=move.method,
@@ -285,6 +307,7 @@ class Pick(MovesMixin, ProcessBehaviour):
     devices = {"arm": Arm, "vacuum": Vacuum, "ft": ForceTorque}
 
     def process(self):
+        self._touching = None
         try:
             result = yield from self._pick()
         except Failed:
@@ -292,6 +315,9 @@ class Pick(MovesMixin, ProcessBehaviour):
             if target is not None:
                 failed = list(self.read("failed_picks") or [])
                 self.write("failed_picks", failed[-9:] + [np.asarray(target.pick_point).tolist()])
+            if self._touching is not None:  # back off the part before giving up (never fail in contact)
+                self.device("vacuum").set_vacuum(False)
+                yield from self.guarded_lift(self.device("arm"), self._touching)
             raise
         self.write("failed_picks", [])
         return result
@@ -317,10 +343,12 @@ class Pick(MovesMixin, ProcessBehaviour):
                          travelled=contact.travelled)
         reached = np.asarray(contact.tcp_pose.position)
         height_error = float((reached - np.asarray(target.pick_point)) @ n)
+        self._touching = n
         if p.press_depth > 0 and not vac.state().seal_ok:
-            # compress the bellows a little so the lip conforms to the surface
-            pressed = Pose(tuple(reached - n * p.press_depth), contact.tcp_pose.quaternion)
-            yield from self.wait(arm.move_linear(pressed, p.approach_speed / 2, p.transit_accel))
+            # compress the bellows a little so the lip conforms to the surface (a contact move:
+            # guarded, so a hard obstacle stops it)
+            yield from self.wait(arm.guarded_move(tuple(-n), p.approach_speed / 2, p.press_depth,
+                                                  p.collision_force))
         try:
             yield from self.wait_until(lambda: vac.state().seal_ok, p.seal_timeout, "vacuum seal")
         except Exception:
@@ -347,10 +375,8 @@ class Pick(MovesMixin, ProcessBehaviour):
                 arm.stop()
                 raise Failed("collision while lifting (force jump)", part=tag)
 
-        st = arm.state()
-        retreat = Pose(tuple(np.asarray(st.tcp_pose.position) + n * p.approach_height),
-                       st.tcp_pose.quaternion)
-        yield from self.wait(arm.move_linear(retreat, p.near_speed, p.transit_accel), watch=watch_lift)
+        yield from self.guarded_lift(arm, n, watch=watch_lift)
+        self._touching = None
         yield from self.lift_to_transit(arm, watch=watch_lift)
         return Status.SUCCESS
 
@@ -396,7 +422,7 @@ class Brush(MovesMixin, ProcessBehaviour):
         self.write("lost", False)
         area = station_region(self.context, p.station)
         centre = ((area.lo[0] + area.hi[0]) / 2, (area.lo[1] + area.hi[1]) / 2)
-        top = area.hi[2] if area.hi[2] > area.lo[2] else area.lo[2]
+        top = area.lo[2]  # the station's position is the bristle tips; its size the space above
         yaw = arm.state().tcp_pose.rpy()[2]
         start = tool_down((centre[0], centre[1], top + p.hover), yaw)
 
@@ -529,7 +555,9 @@ class Place(MovesMixin, ProcessBehaviour):
         offset = np.array([((k % 3) - 1) * p.spread, (((k // 3) % 3) - 1) * p.spread])
         cx = (region.lo[0] + region.hi[0]) / 2 + offset[0]
         cy = (region.lo[1] + region.hi[1]) / 2 + offset[1]
-        yaw = arm.state().tcp_pose.rpy()[2]
+        # tool X radial from the robot base: the natural wrist orientation there, so the move
+        # needs no wrist flip (any yaw fits: the bin is wider than the part is long)
+        yaw = float(np.arctan2(cy, cx))
         over = tool_down((cx, cy, region.hi[2] + 0.05), yaw)
         yield from self.transit_to(arm, over, watch=self.seal_watch(vac, arm, tag, f"on the way to {p.station}"))
         descent = max(0.0, over.position[2] - (region.lo[2] + p.drop_height))
@@ -541,5 +569,6 @@ class Place(MovesMixin, ProcessBehaviour):
                                    p.release_timeout, "vacuum release")
         self.write("held", None)
         self.emit("part_state", part=tag, state=p.final_state, place=p.station)
+        yield from self.guarded_lift(arm, np.array([0.0, 0.0, 1.0]))
         yield from self.lift_to_transit(arm)
         return Status.SUCCESS

@@ -196,8 +196,30 @@ class Run:
         halted = len(running)
         self._running = []
         self._steady = False
-        self.context.emit("halt", nodes=halted)
+        settle = self._wait_arms_at_rest()
+        self.context.emit("halt", nodes=halted, settle_s=round(settle, 3))
         return halted
+
+    def _wait_arms_at_rest(self, limit_s: float = 1.0, speed_eps: float = 1e-3) -> float:
+        """The halt contract: the device has stopped before the halt returns. A cancelled motion
+        brakes; on a simulated clock nothing moves unless time advances, so advance it (the tree
+        stays halted) until every arm reports standstill, at most `limit_s`. On a wall clock the
+        arm brakes by itself; wait for its state to say so. Returns the time it took."""
+        from drivers.errors import DriverError
+        from drivers.interfaces import Arm
+
+        arms = [d for d in self.context.devices.values()
+                if isinstance(getattr(d, "_inner", d), Arm) or getattr(d, "kind", "") == "arm"]
+        t0 = self.clock.now()
+        while arms and self.clock.now() - t0 < limit_s:
+            try:
+                if all(a.state().tcp_speed < speed_eps and
+                       max(map(abs, a.state().joint_velocities), default=0.0) < speed_eps for a in arms):
+                    break
+            except DriverError:
+                break  # a device that cannot report is handled by the safety layer
+            self.clock.wait_tick(self.period)
+        return self.clock.now() - t0
 
     # --- cycles and hot reload ------------------------------------------------------------
     def end_cycle(self, status: Status) -> None:

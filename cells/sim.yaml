@@ -44,18 +44,20 @@ world:
       # 40 mm lower than the default station so the arm can come over it from above (flips 10/10
       # in bench/flip.py trials with these heights)
       flipper:         {position: [-0.3031, 0.36, 0.0], rpy_deg: [0, 0, 180], lip_height_mm: 280, wall_height_mm: 360}
-      destination_bin: {position: [-0.35, 0.0, 0.0], inner_mm: [300, 300], wall_height_mm: 100}
-      reject_bin:      {position: [0.0, -0.42, 0.0], inner_mm: [260, 220], wall_height_mm: 80}
+      # destination at -142 deg of base rotation: behind the robot (beyond the VS060's +-170 deg
+      # base range) a place needs an over-the-top swing
+      destination_bin: {position: [-0.28, -0.22, 0.0], inner_mm: [280, 280], wall_height_mm: 100}
+      reject_bin:      {position: [0.04, -0.42, 0.0], inner_mm: [220, 180], wall_height_mm: 80}
 
 stations:
   origin_bin:       {position: [0.36, -0.18, 0.0], size: [0.30, 0.28, 0.10]}
-  brush:            {position: [0.42, 0.16, 0.06], size: [0.30, 0.20, 0.0]}
+  brush:            {position: [0.42, 0.16, 0.06], size: [0.30, 0.20, 0.05]}   # tips at z 0.06
   flipper_entrance: {position: [-0.0953, 0.36, 0.48], rpy_deg: [180, 0, 180]}
   flipper_exit:     {position: [0.062, 0.36, 0.02], size: [0.144, 0.13, 0.05]}   # the open end of the tray (not under the upper chute)
-  destination_bin:  {position: [-0.35, 0.0, 0.0], size: [0.30, 0.30, 0.10]}
-  reject_bin:       {position: [0.0, -0.42, 0.0], size: [0.26, 0.22, 0.08]}
+  destination_bin:  {position: [-0.28, -0.22, 0.0], size: [0.28, 0.28, 0.10]}
+  reject_bin:       {position: [0.04, -0.42, 0.0], size: [0.22, 0.18, 0.08]}
   home:             {position: [0.30, 0.00, 0.35], rpy_deg: [180, 0, 0]}
-  park:             {position: [-0.02, -0.28, 0.35], rpy_deg: [180, 0, 0]}   # clear of the camera view of the bin and of the flipper
+  park:             {position: [-0.12, -0.05, 0.40], rpy_deg: [180, 0, 0]}   # clear of the camera view of the bin and of the flipper
 
 # collision-free moves between stations (planning/, docs/planning.md): RRT-Connect + time-optimal timing
 planning:

@@ -36,7 +36,7 @@ class LocalizeParams:
     outlier_neighbors: int = 20
     outlier_std_ratio: float = 2.0
     normal_radius_m: float = 0.01
-    flatness_tol_m: float = 0.0015  # max deviation from a plane over the cup footprint (lip ~2 mm)
+    flatness_tol_m: float = 0.0022  # max deviation from a plane over the cup footprint (bellows lip ~3 mm)
     max_tilt_rad: float = 0.6  # normals steeper than this are not picked along the normal
     wall_margin_m: float = 0.01
     max_height_above_floor_m: float = 0.12

@@ -33,6 +33,8 @@ root:
               name: recover_lost_part
               children:
                 - CheckBlackboard: {name: was_lost, key: /lost, op: "true"}
+                - Park: {name: clear_view_of_brush, station: park, transit_speed: "${transit_speed}",
+                         joint_speed: "${joint_speed}"}
                 - Localize: {name: find_lost_part, region: brush, segmenter: "${segmenter}", settle_time: 0.5,
                              wait_for_part: 2.0, ports: {target: /lost_target, empty: /brush_empty}}
                 - Pick: {name: repick, new_part: false, transit_speed: "${transit_speed}",

@@ -1,0 +1,126 @@
+"""The decaking job end to end on the simulated cell (slow: about a minute each on 2 cores)."""
+from __future__ import annotations
+
+import json
+import sqlite3
+from pathlib import Path
+
+import pytest
+
+from cell.demo import TREE, derived_cell, run_demo
+from cell.runner import run_tree
+
+
+def _events(journal: Path, kind: str) -> list[dict]:
+    db = sqlite3.connect(journal)
+    return [dict(json.loads(d), node=n, t=t) for t, n, d in db.execute(
+        "SELECT sim_t, node, data FROM events WHERE kind=? ORDER BY rowid", (kind,))]
+
+
+def _leaf_runs(journal: Path) -> set[str]:
+    db = sqlite3.connect(journal)
+    return {p.rsplit("/", 1)[-1] for (p,) in db.execute(
+        "SELECT DISTINCT path FROM node_status WHERE new='SUCCESS'")}
+
+
+@pytest.mark.slow
+def test_two_parts_end_stowed(tmp_path: Path) -> None:
+    rep = run_demo(parts=2, brush_time_s=2.0, out_dir=tmp_path, rerun=False, quiet=True)
+    assert rep["parts_stowed"] == 2, rep["per_part"]
+    done = _leaf_runs(Path(rep["journal"]))
+    for step in ("localize", "pick", "brush", "flip", "relocalize", "pick_2", "stow"):
+        assert step in done, f"{step} never succeeded"
+    states = [e["state"] for e in _events(Path(rep["journal"]), "part_state")]
+    assert states.count("stowed") == 2 and "lost" not in states
+
+
+class _HaltDuringBrush:
+    """Tick hook: once the Brush leaf has run for `after` s, ask the run to stop (as Ctrl-C does)."""
+
+    def __init__(self, after: float = 1.0):
+        self.after, self.started, self.stop_at = after, None, None
+
+    def __call__(self, run) -> None:
+        brushing = any(n.name == "brush" and n.status.name == "RUNNING" for n in run.root.iterate())
+        now = run.clock.now()
+        if brushing and self.started is None:
+            self.started = now
+        if self.started is not None and now - self.started >= self.after and self.stop_at is None:
+            self.stop_at = now
+            run.stop_signal = 2  # SIGINT: halt the tree, close the journal
+
+
+class _ArmProbe:
+    """Device wrapper that records, when the cell closes, whether the arm still had a motion."""
+
+    record: dict = {}
+
+    def __call__(self, name, dev):
+        if getattr(dev, "kind", "") == "arm":
+            inner_close = dev.close
+            probe = self
+
+            def close() -> None:
+                arm = getattr(dev, "_inner", dev)
+                motion = getattr(arm, "motion", None)
+                probe.record["motion"] = type(motion).__name__ if motion is not None else None
+                probe.record["tcp_speed"] = arm.state().tcp_speed
+                inner_close()
+            dev.close = close
+        return dev
+
+
+@pytest.mark.slow
+def test_halt_during_brush_stops_the_arm(tmp_path: Path) -> None:
+    cell = derived_cell(1, tmp_path)
+    hook, probe = _HaltDuringBrush(1.0), _ArmProbe()
+    res = run_tree(TREE, cell, params={"brush_time_s": 10.0}, journal_path=tmp_path / "j.sqlite",
+                   tick_hooks=[hook], device_wrappers=[probe], params_from_cli=False, max_sim_s=120)
+    assert hook.stop_at is not None, "the brush never started"
+    assert res.exit_code == 130, res.exit_reason
+    db = sqlite3.connect(tmp_path / "j.sqlite")
+    halted = [p for (p,) in db.execute("SELECT path FROM node_status WHERE new='INVALID' AND old='RUNNING'")]
+    assert any(p.endswith("/brush") for p in halted), halted
+    # the force-path job was cancelled: no motion but a brake is left, and the TCP is (nearly) still
+    assert probe.record["motion"] in (None, "BrakeMotion"), probe.record
+    assert probe.record["tcp_speed"] < 0.05, probe.record
+
+
+class _DropDuringBrush:
+    """Tick hook: 1 s into the first brushing contact, the seal leaks for 0.3 s (the part falls)."""
+
+    def __init__(self):
+        self.started = self.fired = None
+
+    def __call__(self, run) -> None:
+        world = run.context.devices["vacuum"]
+        world = getattr(getattr(world, "_inner", world), "world")
+        arm = run.context.devices["arm"]
+        motion = getattr(getattr(arm, "_inner", arm), "motion", None)
+        brushing = type(motion).__name__ == "ForcePathMotion"  # on the bristles, not in transit
+        now = run.clock.now()
+        if brushing and self.started is None:
+            self.started = now
+        if self.started is not None and self.fired is None and now - self.started > 1.0:
+            self.fired = now
+            world.faults["seal_loss"] = True
+        if self.fired is not None and now - self.fired > 0.3:
+            world.faults.pop("seal_loss", None)
+
+
+@pytest.mark.slow
+def test_part_lost_while_brushing_is_found_and_picked_again(tmp_path: Path) -> None:
+    cell = derived_cell(1, tmp_path)
+    hook = _DropDuringBrush()
+    res = run_tree(TREE, cell, cycles=1, params={"brush_time_s": 3.0}, journal_path=tmp_path / "j.sqlite",
+                   tick_hooks=[hook], params_from_cli=False, max_sim_s=150)
+    assert hook.fired is not None
+    j = tmp_path / "j.sqlite"
+    states = [e["state"] for e in _events(j, "part_state")]
+    assert "lost" in states, states
+    lost_at = states.index("lost")
+    # after the loss: found on the brush and picked again (in_cup), not brushed in the air
+    assert "in_cup" in states[lost_at:], states
+    reasons = [e["reason"] for e in _events(j, "failure")]
+    assert any("lost from the cup during brushing" in r for r in reasons)
+    assert "repick" in _leaf_runs(j)
