@@ -13,7 +13,7 @@ destination bin, then the reject bin) with the held insole attached while carryi
   lift -> straight joint move -> descend, same ruckig limits) where that one is collision-free.
 
     .venv/bin/python bench/planning.py               # 5 cycles -> bench/results/planning.json
-    .venv/bin/python bench/planning.py --cycles 10 --time-limit 2.0
+    .venv/bin/python bench/planning.py --cycles 10 --time-limit 2.0 --set rrt_range_rad=1.2
 """
 from __future__ import annotations
 
@@ -108,10 +108,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--time-limit", type=float, default=2.0)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", default=str(ROOT / "bench/results/planning.json"))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a planning: key, e.g. --set rrt_range_rad=1.2")
     args = ap.parse_args(argv)
+    import yaml
+
+    overrides = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        overrides[key.strip()] = yaml.safe_load(value)
     cfg = load_cell_config(ROOT / args.cell, check_adapters=False)
     pcfg = PlanningConfig.model_validate({**(getattr(cfg, "planning", None) or {}),
-                                          "time_limit_s": args.time_limit, "seed": args.seed})
+                                          "time_limit_s": args.time_limit, "seed": args.seed,
+                                          **overrides})
     t_build = time.perf_counter()
     model = CollisionModel(cfg.world, margin=pcfg.margin_m)
     build_s = time.perf_counter() - t_build
@@ -187,6 +196,7 @@ def main(argv: list[str] | None = None) -> int:
         "margin_m": pcfg.margin_m,
         "resolution_rad": pcfg.resolution_rad,
         "time_limit_s": pcfg.time_limit_s,
+        "overrides": overrides,
         "cycles": args.cycles,
         "seed": args.seed,
         "per_move": rows,
