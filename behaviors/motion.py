@@ -3,7 +3,8 @@
 Target, one of: `station` (a station of the cell config; the tool points down over its position,
 `height` above it, yaw from the station's rpy_deg), the blackboard port `pose` (a Pose), or
 `joints_deg`. Plans on the run's planner service (needs a `planning:` section in the cell config)
-while the tree keeps ticking, then executes the jerk-limited trajectory as a job. With
+— on a wall clock while the tree keeps ticking, on a simulated clock within the tick (so runs
+repeat exactly) — then executes the jerk-limited trajectory as a job. With
 `next_station`, the move after this one is planned while this one executes; a following MoveTo to
 that station takes the prepared plan when the arm stands where it was planned from.
 
@@ -82,7 +83,10 @@ class MoveTo(ProcessBehaviour):
             fut = svc.submit(q_now, goal, held=held, approach=p.approach, retreat=p.retreat,
                              goal_is_pose=is_pose)
         started = self.now
-        while not fut.done():
+        # on a simulated clock the plan is awaited inside this tick: how long planning takes in
+        # wall time must not change the run (a seeded run repeats exactly; the plan time is in the
+        # `planned` event). On a wall clock the tree keeps ticking while the worker plans.
+        while not self.context.clock.simulated and not fut.done():
             yield
         move = fut.result()  # a PlanningError (DriverError) ends the node with its reason
         self.emit("planned", target=label, method=move.method, plan_ms=round(move.plan_time_s * 1e3, 1),
