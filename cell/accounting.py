@@ -34,7 +34,8 @@ MOVES: dict[str, set[str]] = {
 }
 # where a final or flagged state must be in the simulator (scene.locate names)
 TRUTH_PLACES = {"stowed": {"destination_bin"}, "rejected": {"reject_bin"}, "in_cup": {"held"},
-                "on_brush": {"held", "brush"}, "in_flipper": {"flipper", "flipper_exit"}}
+                "on_brush": {"held", "brush"},
+                "in_flipper": {"flipper", "flipper_exit", "flipper:entrance"}}
 
 
 class PartAccounting:
@@ -134,6 +135,18 @@ class PartAccounting:
             self._emit("accounting", **{k: v for k, v in out.items() if k != "parts"})
         return out
 
+    @staticmethod
+    def _in_station_part(scene: Any, pid: str) -> str | None:
+        """`scene.locate` knows each station's main area only; a part resting in another named
+        region of a station (the flipper's chute entrance) is still inside that station."""
+        import pybullet as p
+        pos = p.getBasePositionAndOrientation(scene.parts[pid].body, physicsClientId=scene.client)[0]
+        for name, info in scene.stations.items():
+            for rname, reg in getattr(info, "regions", {}).items():
+                if rname != "area" and reg.contains(pos, margin=0.03):
+                    return f"{name}:{rname}"
+        return None
+
     def check_truth(self) -> dict:
         w = self.world
         if w is None or getattr(w, "scene", None) is None:
@@ -144,6 +157,8 @@ class PartAccounting:
         lost, misplaced = [], []
         for pid, loc in where.items():
             tag = by_sim.get(pid)
+            if loc == "elsewhere":
+                loc = where[pid] = self._in_station_part(scene, pid) or loc
             if loc in ("floor", "elsewhere"):
                 lost.append({"sim_part": pid, "part": tag, "truth": loc})
                 continue
