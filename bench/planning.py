@@ -101,6 +101,10 @@ def _straight(planner: Planner, model: CollisionModel, q0: np.ndarray, move) -> 
     return total
 
 
+def _p95(values: list[float]) -> float | None:
+    return round(float(np.percentile(values, 95)), 1) if values else None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cell", default="cells/sim.yaml")
@@ -188,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
         "load_average_1min": round(os.getloadavg()[0], 1),
         "cpu_count": os.cpu_count(),
         "rrt_moves": sum("rrt_connect" in r.get("method", "") for r in ok),
+        "reused_moves": sum("reused" in r.get("method", "") for r in ok),
+        "plan_time_p95_ms_without_reuse": _p95([r["plan_ms"] for r in ok if "reused" not in r["method"]]),
         "straight_blocked_moves": sum(r["straight_duration_s"] is None for r in ok),
         "executed_duration_s": round(sum(r["duration_s"] for r in both), 3),
         "straight_duration_s": round(sum(r["straight_duration_s"] for r in both), 3),

@@ -35,6 +35,11 @@ class PlanningConfig(BaseModel):
     via_heights_m: list[float] = Field([0.35, 0.5], max_length=6,
                                        description="before RRT: try lift-over paths through the "
                                                    "poses this high (world z) above start and goal")
+    reuse_paths: bool = Field(True, description="try earlier RRT paths between nearby "
+                                                "configurations (re-checked) before a new search")
+    reuse_tolerance_rad: float = Field(1.0, gt=0, le=3.0,
+                                       description="largest joint offset of start/goal from an "
+                                                   "earlier path's ends for it to be tried")
     search_window_rad: float = Field(1.5, gt=0, le=6.3,
                                      description="RRT samples within the start-goal joint span "
                                                  "widened by this (then the full limits)")

@@ -84,6 +84,7 @@ class Planner:
         self.jmax = self.amax * self.cfg.jerk_per_accel
         self.max_tcp_speed = self.cfg.max_tcp_speed or (0.9 * max_tcp_speed if max_tcp_speed else None)
         self._rng = np.random.default_rng(self.cfg.seed)
+        self._experience: list[np.ndarray] = []  # earlier RRT paths (both directions), newest first
         self._setup_ompl()
 
     # --- OMPL -----------------------------------------------------------------------------------
@@ -192,6 +193,9 @@ class Planner:
         via = self._lift_over(a, b)
         if via is not None:
             return via, "lift_over"
+        reused = self._reuse(a, b)
+        if reused is not None:
+            return reused, "reused"
         limit = time_limit or self.cfg.time_limit_s
         deadline = time.perf_counter() + limit
         for attempt in range(3):  # a path that fails the fine re-check is planned again
@@ -209,8 +213,29 @@ class Planner:
             path[0], path[-1] = a, b
             path = self._repair(path, deadline)
             if path is not None:
-                return self._shortcut(path), "rrt_connect"
+                path = self._shortcut(path)
+                self._remember(path)
+                return path, "rrt_connect"
         raise NoPathFound(limit, "paths found failed the fine-resolution re-check")
+
+    def _remember(self, path: np.ndarray) -> None:
+        if self.cfg.reuse_paths:
+            self._experience[:0] = [path.copy(), path[::-1].copy()]
+            del self._experience[32:]
+
+    def _reuse(self, a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+        """A cell repeats its station moves: an earlier RRT path whose ends are within
+        `reuse_tolerance_rad` of this start and goal, with its ends replaced by them, is used if
+        it passes the full check now (held part, margin and all)."""
+        if not self.cfg.reuse_paths:
+            return None
+        tol = self.cfg.reuse_tolerance_rad
+        for old in self._experience:
+            if np.max(np.abs(old[0] - a)) <= tol and np.max(np.abs(old[-1] - b)) <= tol:
+                path = np.array([a, *old[1:-1], b])
+                if self.path_clear(path):
+                    return path
+        return None
 
     def _repair(self, path: np.ndarray, deadline: float) -> np.ndarray | None:
         """Fine re-check of a coarse-searched path; a segment that fails it is planned again
@@ -415,14 +440,23 @@ class Planner:
 
     def time(self, path: np.ndarray) -> TimedPath:
         """Jerk-limited timing; each segment on which the TCP would exceed the speed cap is timed
-        again slower (its limits v*k, a*k^2, j*k^3), the others keep the arm's full limits."""
+        again slower (its limits v*k, a*k^2, j*k^3), the others keep the arm's full limits.
+        A blended result is collision-checked once, at the end (it leaves the checked segments);
+        if it collides, the vertices are stopped at instead (exactly the checked path)."""
+        if self.cfg.blend:
+            timed = self._capped(path, blend=True)
+            if not timed.blended or self._samples_clear(timed.positions):
+                return timed
+        return self._capped(path, blend=False)
+
+    def _capped(self, path: np.ndarray, blend: bool) -> TimedPath:
         n = max(1, len(path) - 1)
         k = np.ones(n)
         peak = 0.0
         for _ in range(6):
             timed = time_parametrize(path, self.vmax, self.amax, self.jmax, self.cfg.timing_dt_s,
-                                     blend=self.cfg.blend, validate=self._samples_clear,
-                                     lower=self.lower, upper=self.upper, scale=k)
+                                     blend=blend, validate=None, lower=self.lower,
+                                     upper=self.upper, scale=k)
             if self.max_tcp_speed is None:
                 return timed
             speed = self.tcp_speed(timed)

@@ -122,7 +122,9 @@ def test_blocked_straight_move_is_planned_around(cell, model, planner, empty_han
     straight_clear = model.segment_clear(q_a, q_b, 0.01)[0]
     assert not straight_clear
     rrt_only = Planner(model, PlanningConfig(margin_m=MARGIN, time_limit_s=5.0, via_heights_m=[]))
-    for pl, how in ((planner, ("lift_over", "rrt_connect")), (rrt_only, ("rrt_connect",))):
+    for pl, how in ((planner, ("lift_over", "rrt_connect", "reused")),
+                    (rrt_only, ("rrt_connect",)),
+                    (rrt_only, ("reused",))):  # the same move again: the earlier path, re-checked
         move = pl.plan_move(q_a, q_b, goal_is_pose=False)
         assert move.method in how
         _fine_clear(model, move.timed.positions)
