@@ -397,9 +397,9 @@ class BrushParams(MotionParams):
     rect_height: float = param(0.04, unit="m", gt=0, le=0.4, doc="rectangle across")
     rect_direction_deg: float = param(0.0, unit="deg", ge=-180, le=180, doc="rectangle direction")
     spiral_share: float = param(0.6, ge=0, le=1, doc="share of the time on the spiral")
-    hover: float = param(0.10, unit="m", gt=0, le=0.4, doc="start of the descent above the bristles")
+    hover: float = param(0.05, unit="m", gt=0, le=0.4, doc="start of the descent above the bristles")
     contact_force: float = param(3.0, unit="N", gt=0.5, le=60, doc="force that means 'on the brush'")
-    approach_speed: float = param(0.05, unit="m/s", gt=0, le=0.3, doc="descent speed onto the brush")
+    approach_speed: float = param(0.08, unit="m/s", gt=0, le=0.3, doc="descent speed onto the brush")
     area_margin: float = param(0.01, unit="m", ge=0, le=0.1, doc="keep the path this far inside")
 
 

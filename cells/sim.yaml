@@ -35,7 +35,8 @@ world:
   scene:
     layout: decaking
     parts: {insole: 10}
-    powder: {enabled: true, update_every: 5}
+    # Preston coefficient calibrated on this cell (README: powder model): 20 s per side at 6 N, 0.08 m/s
+    powder: {enabled: true, update_every: 5, preston_k: 5.6e-3}
     # Laid out for the VS060's reach (~0.59 m from the base axis with the tool pointing down):
     # every pick, brush and place point within 0.52 m. The cell `stations:` below must match.
     stations:
@@ -52,7 +53,7 @@ world:
 stations:
   origin_bin:       {position: [0.36, -0.18, 0.0], size: [0.30, 0.28, 0.10]}
   brush:            {position: [0.42, 0.16, 0.06], size: [0.30, 0.20, 0.05]}   # tips at z 0.06
-  flipper_entrance: {position: [-0.0953, 0.36, 0.48], rpy_deg: [180, 0, 180]}
+  flipper_entrance: {position: [-0.0953, 0.36, 0.51], rpy_deg: [180, 0, 180]}   # 30 mm above the station's drop point: clears the chute walls
   flipper_exit:     {position: [0.062, 0.36, 0.02], size: [0.144, 0.13, 0.05]}   # the open end of the tray (not under the upper chute)
   destination_bin:  {position: [-0.28, -0.22, 0.0], size: [0.28, 0.28, 0.10]}
   reject_bin:       {position: [0.04, -0.42, 0.0], size: [0.22, 0.18, 0.08]}
