@@ -108,8 +108,8 @@ def test_carry_to_brush_is_collision_free_within_limits(cell, model, planner):
     _limits_ok(planner, move.timed)
     end = model.kinematics.fk(move.timed.positions[-1])
     assert np.linalg.norm(end[:3, 3] - goal[:3, 3]) < 1e-3
-    assert np.linalg.norm(Pose.from_matrix(end).rotation_to(Pose.from_matrix(goal))) < 1e-3 \
-        if hasattr(Pose, "rotation_to") else np.allclose(end[:3, :3], goal[:3, :3], atol=2e-3)
+    cos = (np.trace(end[:3, :3].T @ goal[:3, :3]) - 1.0) / 2.0
+    assert np.arccos(np.clip(cos, -1.0, 1.0)) < 2e-3  # orientation within 2 mrad
     assert np.allclose(move.timed.velocities[-1], 0.0, atol=1e-6)
 
 
