@@ -2,7 +2,6 @@
 watchdog safe stop, vacuum-loss policy, F/T and camera monitors."""
 from __future__ import annotations
 
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -10,7 +9,7 @@ import pytest
 from cell.clock import SimClock
 from cell.context import RunContext
 from drivers.errors import DeviceFault, DeviceTimeout, SafetyLimit
-from drivers.job import CompletedJob, Job
+from drivers.job import Job
 from drivers.safety import SafetySupervisor, frame_problem
 from drivers.types import ArmState, JobState, Pose, VacuumState, Wrench
 
