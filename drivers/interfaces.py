@@ -172,10 +172,11 @@ class Gripper(Device):
         """Move the fingers to `width` (m) with `speed` (m/s) and grip `force` (N); stops on an
         object. Result: `GripperState`."""
 
-    def open(self, speed: float = 0.05, force: float = 60.0) -> Job:
+    # (not open()/close(): close() is the Device lifecycle call that releases the link)
+    def open_fingers(self, speed: float = 0.05, force: float = 60.0) -> Job:
         return self.move_to(self.stroke, speed, force)
 
-    def close(self, speed: float = 0.05, force: float = 60.0) -> Job:
+    def close_fingers(self, speed: float = 0.05, force: float = 60.0) -> Job:
         return self.move_to(0.0, speed, force)
 
     @abstractmethod

@@ -153,11 +153,9 @@ class RobotiqHandE(Gripper):
                                     f"(status {GSTA_NAMES[st.gSTA]})", self.name)
             time.sleep(0.02)
 
-    def close(self, speed: float | None = None, force: float = 60.0):  # type: ignore[override]
-        """Gripper.close(speed, force) closes the fingers (a Job); close() with no arguments is
-        the Device lifecycle close: stop and release the link."""
-        if speed is not None:
-            return self.move_to(0.0, speed, force)
+    def close(self) -> None:
+        """Device lifecycle: stop any finger motion and release the link (fingers close with
+        `close_fingers()` / `move_to(0.0, ...)`)."""
         if self._job is not None and not self._job.done:
             try:
                 self._job.cancel()
@@ -165,7 +163,6 @@ class RobotiqHandE(Gripper):
                 pass
         self.link.close()
         self.connected = False
-        return None
 
     # --- Gripper -----------------------------------------------------------------------------
     def state(self) -> GripperState:

@@ -57,11 +57,11 @@ def test_activation_and_free_close(rig):
 def test_grasp_detects_object_and_reports_its_width(rig):
     emu, g, backend = rig
     backend.object_width = 0.022
-    job = g.close(speed=0.1, force=80)  # Gripper.close(speed, force) -> Job
+    job = g.close_fingers(speed=0.1, force=80)
     assert _run(job) is JobState.SUCCEEDED
     assert job.result.object_detected and abs(job.result.width - 0.022) < 0.0005
     assert g.read_status().gOBJ == 2  # contact while closing
-    job = g.open()
+    job = g.open_fingers()
     assert _run(job) is JobState.SUCCEEDED and not job.result.object_detected
 
 
