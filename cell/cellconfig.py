@@ -261,6 +261,9 @@ def build_cell(config: CellConfig, clock: Any,
 
     resources = CellResources(clock, config=config, seed=config.seed if seed is None else seed)
     devices: dict[str, Any] = {}
+    # adapters that use another device of the cell (a Denso arm closing its force loop on the
+    # wrist F/T) find it here by name once the cell is built
+    resources.shared("devices", lambda: devices)
     try:
         for dname, entry in config.devices.items():
             try:
