@@ -124,3 +124,41 @@ def test_part_lost_while_brushing_is_found_and_picked_again(tmp_path: Path) -> N
     reasons = [e["reason"] for e in _events(j, "failure")]
     assert any("lost from the cup during brushing" in r for r in reasons)
     assert "repick" in _leaf_runs(j)
+
+
+_RUN_ONE = """
+import sys, sqlite3, json
+from pathlib import Path
+from cell.demo import TREE, derived_cell
+from cell.runner import run_tree
+out = Path(sys.argv[1])
+cell = derived_cell(1, out)
+run_tree(TREE, cell, cycles=1, params={"brush_time_s": 2.0}, journal_path=out / "j.sqlite",
+         params_from_cli=False, max_sim_s=120)
+db = sqlite3.connect(out / "j.sqlite")
+status = list(db.execute("SELECT tick, sim_t, path, old, new FROM node_status ORDER BY rowid"))
+events = [(t, k, n, {a: b for a, b in json.loads(d).items() if a not in ("compute_s", "plan_ms")})
+          for t, k, n, d in db.execute("SELECT sim_t, kind, node, data FROM events ORDER BY rowid")]
+print(json.dumps({"status": status, "events": events}))
+"""
+
+
+@pytest.mark.slow
+def test_same_seed_same_journal(tmp_path: Path) -> None:
+    """Two runs in fresh processes (planning included): identical journals apart from wall time
+    and measured compute times."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    outs = []
+    for k in ("a", "b"):
+        d = tmp_path / k
+        d.mkdir()
+        res = subprocess.run([sys.executable, "-c", _RUN_ONE, str(d)], cwd=root, capture_output=True,
+                             text=True, timeout=600)
+        assert res.returncode == 0, res.stderr[-2000:]
+        outs.append(json.loads(res.stdout.strip().splitlines()[-1]))
+    assert len(outs[0]["status"]) > 50
+    assert outs[0]["status"] == outs[1]["status"]
+    assert outs[0]["events"] == outs[1]["events"]
