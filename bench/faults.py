@@ -1,11 +1,12 @@
 """Fault campaign benchmark: the figures of docs/faults.md -> bench/results/faults.json.
 
-    nice -n 10 .venv/bin/python bench/faults.py --rounds 10 --jobs 2
+    nice -n 10 .venv/bin/python bench/faults.py --rounds 12 --jobs 2 --max-sim-s 20 \
+        --scenarios faults/vacuum_seal_loss.yaml ... (one file per fault type, see docs/faults.md)
 
-Runs the compound scenarios faults/campaign_*.yaml (four faults of different types one after the
-other in each run) on trees/decaking.yaml in cells/sim_fault_small.yaml (3 caked insoles), short
-brushing, each run limited to `--max-sim-s` of simulated time, plus `--baseline` runs without
-faults. It works in rounds (one seed per scenario per round) and rewrites the JSON after every
+Runs fault scenarios (default: the compound faults/campaign_*.yaml, several faults one after the
+other in each run; the README figure uses one single-fault file per type) on trees/decaking.yaml
+in a small cell derived from cells/sim.yaml (3 caked insoles), short brushing, each run limited to
+`--max-sim-s` of simulated time, plus `--baseline` runs without faults. It works in rounds (one seed per scenario per round) and rewrites the JSON after every
 round, so an interrupted benchmark still leaves the figures of the runs it measured
 (`complete: false`). Report text and PNG go next to it (faults_report.txt, docs/figures/faults.png).
 """
