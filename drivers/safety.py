@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import DeviceFault, DriverError, ProtectiveStop, SafetyLimit
+from .errors import DeviceFault, DriverError, InvalidCommand, ProtectiveStop, SafetyLimit
 from .job import FailedJob, Job
 from .types import JobState, Pose
 
@@ -295,6 +295,7 @@ class SafetySupervisor:
         self._ft_ok: dict[str, bool] = {}
         self._drift_seen: dict[str, bool] = {}
         self._lost: dict[str, str] = {}
+        self._no_estop: set[str] = set()
 
     # --- wiring ---
     def wrap(self, name: str, device: Any) -> Any:
@@ -350,8 +351,17 @@ class SafetySupervisor:
         """E-stop (read first: motion halts in the tick it is seen) and the watchdog."""
         for n, d in self.devices.items():
             if self.kinds.get(n) == "io" and self.estop_input:
+                if n in self._no_estop:
+                    continue
                 try:
                     pressed = bool(d.read(self.estop_input))
+                except InvalidCommand as e:
+                    # this I/O device has no such input: a configuration matter, said once
+                    self._no_estop.add(n)
+                    self.event("estop_not_monitored", device=n,
+                               message=f"{n} has no input {self.estop_input!r}: e-stop not monitored "
+                               f"through it ({e.message})")
+                    continue
                 except DriverError as e:
                     # an e-stop that cannot be read is a pressed e-stop
                     if not self.halted:

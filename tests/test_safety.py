@@ -235,3 +235,18 @@ def test_a_vacuum_that_stops_answering_stops_the_arm():
     assert arm.stops == 1
     msg = [d["message"] for k, d in ctx.events if k == "safety"][0]
     assert "disconnected" in msg and "vacuum" in msg
+
+
+def test_an_io_without_the_estop_input_is_reported_not_tripped():
+    from drivers.errors import InvalidCommand
+    arm = FakeArm()
+
+    class OtherIO(FakeIO):
+        def read(self, name):
+            raise InvalidCommand(f"no input named {name!r}", device="io")
+    sup, dev, ctx, _ = cell(arm=arm, io=OtherIO())
+    sup.pre_tick()
+    sup.pre_tick()
+    assert arm.stops == 0 and ctx.stop_reason is None
+    msgs = [d["message"] for k, d in ctx.events if k == "safety"]
+    assert len(msgs) == 1 and "not monitored" in msgs[0]
