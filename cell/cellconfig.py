@@ -53,6 +53,10 @@ class Safety(_Strict):
         default_factory=lambda: {"default": 60.0, "camera": 10.0},
         description="longest a device job may run (s), per device name or kind, or `default`")
     ft_max_zero_drift: float = Field(10.0, gt=0, le=500, description="N between tares")
+    ft_free_motion_limit: Optional[float] = Field(
+        None, gt=0, le=500, description="N: a tared F/T reading above this during a transit move "
+        "is a drifting zero or a collision (off when absent: set it once the tool's inertial and "
+        "orientation loads are known to stay below it)")
     camera_min_valid: float = Field(0.2, ge=0, le=1, description="share of valid depth pixels")
     camera_max_noise: float = Field(0.006, gt=0, le=0.1, description="m, pixel-to-pixel depth noise")
     retract_m: float = Field(0.05, ge=0, le=0.3, description="vacuum_loss: retract lift (m)")

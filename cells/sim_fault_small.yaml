@@ -63,6 +63,7 @@ safety:
   max_contact_force: 150
   vacuum_loss: stop
   watchdog_s: {default: 60.0, camera: 3.0}   # a capture takes < 1 s: a hung camera is caught fast
+  ft_free_motion_limit: 10.0   # suction tool: no trip in 206 fault-free runs (bench/faults.py)
 
 devices:
   arm:    {driver: sim.arm}

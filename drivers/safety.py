@@ -6,7 +6,8 @@ command past it whatever adapter serves the device:
   of a force path) lies outside the workspace box, or whose commanded TCP speed is above
   `max_tcp_speed`, fails with SafetyLimit before the adapter sees it. After a safe stop or while
   the e-stop is pressed every motion fails until `reset_protective_stop()`.
-- `SafeForceTorque`: a reading above `max_contact_force` raises SafetyLimit (and the supervisor
+- `SafeForceTorque` (+ the supervisor, when `ft_free_motion_limit` is set: a tared reading above it
+  during a transit move is a drifting zero or a collision): a reading above `max_contact_force` raises SafetyLimit (and the supervisor
   stops the arm); the zero set by `tare()` drifting more than `ft_max_zero_drift` from the first
   tare is a DeviceFault (a drifting or knocked sensor).
 - `SafeCamera`: frames with less than `camera_min_valid` valid depth pixels ('empty frame') or a
@@ -279,6 +280,8 @@ class SafetySupervisor:
         self.estop_input = _get(safety, "estop_input", "estop")
         self.watchdog_s = dict(_get(safety, "watchdog_s", None) or {"default": 60.0})
         self.ft_max_zero_drift = float(_get(safety, "ft_max_zero_drift", 10.0))
+        lim = _get(safety, "ft_free_motion_limit", None)
+        self.ft_free_motion_limit = None if lim is None else float(lim)
         self.camera_min_valid = float(_get(safety, "camera_min_valid", 0.2))
         self.camera_max_noise = float(_get(safety, "camera_max_noise", 0.006))
         self.retract_m = float(_get(safety, "retract_m", 0.05))
@@ -386,13 +389,14 @@ class SafetySupervisor:
                 if self.max_contact_force is not None and f > self.max_contact_force:
                     self.stop_arms(f"F/T reads {f:.0f} N above the contact force limit "
                                    f"{self.max_contact_force:.0f} N", device=n)
-                elif f > self.ft_max_zero_drift and self._free_motion():
+                elif self.ft_free_motion_limit is not None and f > self.ft_free_motion_limit \
+                        and self._free_motion():
                     # in transit nothing touches the tool: the tared reading is payload and
                     # inertia only (a few N); more is a drifting zero or a collision
                     if not self._drift_seen.get(n):
                         self._drift_seen[n] = True
                         self.stop_arms(f"F/T zero drifted: reads {f:.1f} N in free motion (limit "
-                                       f"{self.ft_max_zero_drift:g} N)", device=n)
+                                       f"{self.ft_free_motion_limit:g} N)", device=n)
                 else:
                     self._drift_seen[n] = False
             except DriverError as e:

@@ -15,7 +15,7 @@ from drivers.types import ArmState, JobState, Pose, VacuumState, Wrench
 
 SAFETY = {"workspace_min": [-0.5, -0.5, 0.0], "workspace_max": [0.5, 0.5, 0.8], "max_tcp_speed": 1.0,
           "max_contact_force": 150.0, "vacuum_loss": "stop", "estop_input": "estop",
-          "watchdog_s": {"default": 2.0, "camera": 0.5}}
+          "watchdog_s": {"default": 2.0, "camera": 0.5}, "ft_free_motion_limit": 10.0}
 
 
 class FakeArm:
@@ -210,7 +210,7 @@ def test_frame_checks():
 def test_force_in_free_motion_means_drift_or_collision():
     arm, ft = FakeArm(), FakeFT()
     sup, dev, ctx, _ = cell(arm=arm, ft=ft)
-    ft.f = 14.0                                      # above ft_max_zero_drift (10 N)
+    ft.f = 14.0                                      # above ft_free_motion_limit (10 N)
     sup.pre_tick()
     assert arm.stops == 0                            # not moving: could be a held load
     dev["arm"].move_linear(Pose((0.2, 0.0, 0.3), (1, 0, 0, 0)), 0.5, 1.0)
@@ -250,3 +250,13 @@ def test_an_io_without_the_estop_input_is_reported_not_tripped():
     assert arm.stops == 0 and ctx.stop_reason is None
     msgs = [d["message"] for k, d in ctx.events if k == "safety"]
     assert len(msgs) == 1 and "not monitored" in msgs[0]
+
+
+def test_free_motion_check_is_off_unless_configured():
+    arm, ft = FakeArm(), FakeFT()
+    sup = SafetySupervisor({k: v for k, v in SAFETY.items() if k != "ft_free_motion_limit"})
+    dev = {n: sup.wrap(n, d) for n, d in {"arm": arm, "ft": ft}.items()}
+    ft.f = 14.0                                      # an untared gripper's weight, say
+    dev["arm"].move_linear(Pose((0.2, 0.0, 0.3), (1, 0, 0, 0)), 0.5, 1.0)
+    sup.pre_tick()
+    assert arm.stops == 0
