@@ -63,7 +63,6 @@ stations:
 # collision-free moves between stations (planning/, docs/planning.md): RRT-Connect + time-optimal timing
 planning:
   enabled: true
-  simplify_time_s: 0     # OMPL's time-budgeted simplifier would make runs differ; our seeded shortcutting stays
 
 safety:
   workspace_min: [-0.35, -0.65, -0.02]

@@ -19,7 +19,9 @@ class PlanningConfig(BaseModel):
                                      description="RRT checks every this x resolution_rad; the "
                                                  "path is then re-checked (and repaired) at "
                                                  "resolution_rad")
-    simplify_time_s: float = Field(0.03, ge=0, le=5)
+    simplify_time_s: float = Field(0.03, ge=0, le=5,
+                                   description="> 0: run OMPL's path simplifier to completion after RRT "
+                                               "(deterministic with the seeded RNG); 0: skip it")
     cartesian_step_m: float = Field(0.005, gt=0, le=0.05)
     velocity_scale: float = Field(1.0, gt=0, le=1.0, description="fraction of each joint's vmax")
     acceleration_scale: float = Field(1.0, gt=0, le=1.0, description="fraction of each joint's amax")

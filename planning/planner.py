@@ -145,9 +145,12 @@ class Planner:
         status = ss.solve(time_limit)
         if not ss.haveExactSolutionPath() or "Exact" not in str(status):
             raise NoPathFound(time_limit, f"RRT-Connect: {status}")
-        if self.cfg.simplify_time_s > 0:
-            ss.simplifySolution(self.cfg.simplify_time_s)
         path = ss.getSolutionPath()
+        if self.cfg.simplify_time_s > 0:
+            # OMPL's simplifier, run to completion rather than for a time budget: with the seeded
+            # OMPL RNG the result then does not depend on how fast this machine is (a seeded cell
+            # run repeats exactly)
+            ss.getPathSimplifier().simplifyMax(path)
         return np.array([[path.getState(k)[i] for i in range(self.dof)]
                          for k in range(path.getStateCount())])
 

@@ -108,6 +108,22 @@ root:
                       name: bin_empty
                       children:
                         - CheckBlackboard: {name: is_bin_empty, key: /bin_empty, op: "true"}
+                        # a part dropped back into the flipper's tray is half-cleaned: reject it
+                        # rather than leave it behind
+                        - force_success:
+                            child:
+                              sequence:
+                                name: clear_flipper_tray
+                                children:
+                                  - Park: {name: clear_view_of_tray, station: park,
+                                           transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
+                                  - Localize: {name: look_in_tray, region: flipper_exit, segmenter: "${segmenter}",
+                                               ports: {target: /tray_target, empty: /tray_empty}}
+                                  - Pick: {name: pick_from_tray, new_part: false, transit_speed: "${transit_speed}",
+                                           joint_speed: "${joint_speed}",
+                                           ports: {target: /tray_target, part_tag: /in_flipper}}
+                                  - Place: {name: reject_from_tray, station: reject_bin, final_state: rejected,
+                                            transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
                         - StopRun: {name: done, reason: "origin bin empty"}
                   - Counter: {name: count_failure, fail_at: "${max_failed_cycles}", ports: {count: /failed_cycles}}
                   - StopRun: {name: operator_needed, reason: "too many failed parts in a row: operator needed"}
