@@ -47,6 +47,9 @@ class MovesMixin:
 
     def transit_to(self, arm: Arm, target: Pose, approach: float = 0.0, watch=None):
         st = arm.state()
+        goal = target.translated(0, 0, approach) if approach else target
+        if st.tcp_pose.distance_to(goal) < 1e-3 and st.tcp_pose.angle_to(goal) < 0.01:
+            return  # already there (e.g. Park again on a retry): a zero-length move is no move
         if st.tcp_pose.position[2] < self.params.transit_z - 0.005:
             # straight up off whatever the tool is near (a bin floor, the bristles) before a
             # transit: the planner refuses a start inside its clearance margin

@@ -108,6 +108,17 @@ root:
                       name: bin_empty
                       children:
                         - CheckBlackboard: {name: is_bin_empty, key: /bin_empty, op: "true"}
+                        # one empty view is not enough (a bad frame): look again, arm out of view
+                        - inverter:
+                            child:
+                              sequence:
+                                name: look_again
+                                children:
+                                  - Park: {name: clear_view_again, station: park,
+                                           transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
+                                  - Localize: {name: confirm_empty, region: origin_bin, segmenter: "${segmenter}",
+                                               settle_time: 0.5, ports: {empty: /bin_empty, avoid: /failed_picks}}
+                        - CheckBlackboard: {name: still_empty, key: /bin_empty, op: "true"}
                         # a part dropped back into the flipper's tray is half-cleaned: reject it
                         # rather than leave it behind
                         - force_success:
