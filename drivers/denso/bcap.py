@@ -29,6 +29,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Sequence
 
+from drivers.tcp import close_quietly, connect_tcp
 from drivers.errors import (DeviceFault, DeviceTimeout, Disconnected, DriverError,
                             InvalidCommand, ProtocolError)
 
@@ -344,16 +345,8 @@ class BCAPClient:
         self.calls = 0
 
     def connect(self) -> None:
-        try:
-            s = socket.create_connection((self.host, self.port), timeout=self.timeout)
-        except socket.timeout:
-            raise DeviceTimeout(f"b-CAP connect to {self.host}:{self.port} timed out",
-                                device=self.device) from None
-        except OSError as e:
-            raise Disconnected(f"b-CAP connect to {self.host}:{self.port}: {e}",
-                               device=self.device) from None
-        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self._sock = s
+        self._sock = connect_tcp(self.host, self.port, self.timeout, "b-CAP", self.device,
+                                 nodelay=True)
 
     @property
     def connected(self) -> bool:
@@ -361,11 +354,7 @@ class BCAPClient:
 
     def close(self) -> None:
         s, self._sock = self._sock, None
-        if s is not None:
-            try:
-                s.close()
-            except OSError:
-                pass
+        close_quietly(s)
 
     def _next_serial(self) -> int:
         self._serial = self._serial % 0xFFFF + 1  # 1..0xFFFF then wraps to 1

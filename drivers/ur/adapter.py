@@ -294,6 +294,15 @@ class URArm(Arm):
             raise DeviceFault("the controller reports a safety fault", device=self.name,
                               code=int(d["safety_mode"]))
 
+    def _command_status(self) -> tuple[dict, int, int, int]:
+        """Latest state after the safety and program checks every command job makes, with the
+        control program's (ack, status, error) registers."""
+        d = self._latest()
+        self._check_safety_bits(d)
+        self._program_check(d)
+        return (d, int(d[self._reg["ack"]]), int(d[self._reg["status"]]),
+                int(d[self._reg["error"]]))
+
     def _program_check(self, d: dict) -> None:
         if d[self._reg["magic"]] != us.MAGIC:
             raise DeviceFault("the control program is not running (stopped, watchdog, or "
@@ -546,11 +555,7 @@ class _CommandJob(Job):
 
     def update(self) -> None:
         a = self.arm
-        d = a._latest()
-        a._check_safety_bits(d)
-        a._program_check(d)
-        ack, status, err = (int(d[a._reg["ack"]]), int(d[a._reg["status"]]),
-                            int(d[a._reg["error"]]))
+        d, ack, status, err = a._command_status()
         if ack != self.seq:
             if time.monotonic() - self.sent_at > a.opt.ack_timeout_s:
                 raise DeviceTimeout(f"{self.description}: the program did not acknowledge "
@@ -615,11 +620,7 @@ class _ServoJob(Job):
 
     def update(self) -> None:
         a = self.arm
-        d = a._latest()
-        a._check_safety_bits(d)
-        a._program_check(d)
-        ack, status, err = (int(d[a._reg["ack"]]), int(d[a._reg["status"]]),
-                            int(d[a._reg["error"]]))
+        d, ack, status, err = a._command_status()
         if status in (us.ST_FAILED, us.ST_REJECTED) and ack == self.last_seq:
             raise DeviceFault(f"servoJ failed in the control program: "
                               f"{us.ERROR_NAMES.get(err, 'error')}", device=a.name, code=err)

@@ -13,6 +13,7 @@ import socket
 import threading
 import time
 
+from drivers.tcp import close_quietly, connect_tcp
 from drivers.errors import DeviceFault, DeviceTimeout, Disconnected, ProtocolError
 
 DEFAULT_PORT = 29999
@@ -41,24 +42,13 @@ class DashboardClient:
         self.expected = dict(EXPECTED)
 
     def connect(self) -> None:
-        try:
-            self._sock = socket.create_connection((self.host, self.port), timeout=self.timeout)
-        except socket.timeout:
-            raise DeviceTimeout(f"dashboard connect to {self.host}:{self.port} timed out",
-                                device=self.device) from None
-        except OSError as e:
-            raise Disconnected(f"dashboard connect to {self.host}:{self.port}: {e}",
-                               device=self.device) from None
+        self._sock = connect_tcp(self.host, self.port, self.timeout, "dashboard", self.device)
         self._buf = b""
         self.greeting = self._read_line("greeting")  # one line on connect (text unverified)
 
     def close(self) -> None:
         s, self._sock = self._sock, None
-        if s is not None:
-            try:
-                s.close()
-            except OSError:
-                pass
+        close_quietly(s)
 
     def _read_line(self, what: str) -> str:
         deadline = time.monotonic() + self.timeout

@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
+from drivers.tcp import close_quietly, connect_tcp
 from drivers.errors import (DeviceFault, DeviceTimeout, Disconnected, DriverError,
                             InvalidCommand, ProtocolError)
 
@@ -176,15 +177,7 @@ class RTDEClient:
 
     # --- connection --------------------------------------------------------------------------
     def connect(self) -> None:
-        try:
-            s = socket.create_connection((self.host, self.port), timeout=self.timeout)
-        except socket.timeout:
-            raise DeviceTimeout(f"RTDE connect to {self.host}:{self.port} timed out",
-                                device=self.device) from None
-        except OSError as e:
-            raise Disconnected(f"RTDE connect to {self.host}:{self.port}: {e}",
-                               device=self.device) from None
-        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        s = connect_tcp(self.host, self.port, self.timeout, "RTDE", self.device, nodelay=True)
         s.settimeout(0.02)  # the reader wakes this often to check deadlines
         self._sock = s
         self.error = None
@@ -195,12 +188,7 @@ class RTDEClient:
     def close(self) -> None:
         self._closing = True
         s, self._sock = self._sock, None
-        if s is not None:
-            try:
-                s.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-            s.close()
+        close_quietly(s, shutdown=True)
         if self._reader is not None and self._reader is not threading.current_thread():
             self._reader.join(timeout=1.0)
         self._reader = None
