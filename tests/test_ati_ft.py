@@ -3,7 +3,6 @@ against their emulators and against hostile devices."""
 from __future__ import annotations
 
 import itertools
-import signal
 import socket
 import struct
 import subprocess
@@ -12,6 +11,8 @@ import time
 
 import numpy as np
 import pytest
+
+from bounds import time_bound
 
 from drivers.ati_ft import (CALINFO, RECORD, AtiCanOptions, AtiCanSensor, NetFTOptions,
                             NetFTSensor)
@@ -26,13 +27,8 @@ _chan = itertools.count()
 
 @pytest.fixture(autouse=True)
 def _bounded():
-    def boom(*_):
-        raise TimeoutError("test exceeded its 20 s bound")
-    old = signal.signal(signal.SIGALRM, boom)
-    signal.alarm(20)
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, old)
+    with time_bound(20):
+        yield
 
 
 def _eventually(fn, timeout=1.0):

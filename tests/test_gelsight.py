@@ -2,11 +2,12 @@
 against the frame-source emulator, faults and hostile frames."""
 from __future__ import annotations
 
-import signal
 import time
 
 import numpy as np
 import pytest
+
+from bounds import time_bound
 
 from drivers import photometric as ph
 from drivers.errors import DeviceTimeout, Disconnected, ProtocolError
@@ -19,13 +20,8 @@ FACTORY = "sim_drivers.emulators.gelsight_source_emulator:open_capture"
 
 @pytest.fixture(autouse=True)
 def _bounded():
-    def boom(*_):
-        raise TimeoutError("test exceeded its 30 s bound")
-    old = signal.signal(signal.SIGALRM, boom)
-    signal.alarm(30)
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, old)
+    with time_bound(30):
+        yield
 
 
 @pytest.fixture(scope="module")

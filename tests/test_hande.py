@@ -1,12 +1,13 @@
 """Robotiq Hand-E adapter (Modbus RTU over TCP) against its emulator and a hostile device."""
 from __future__ import annotations
 
-import signal
 import socket
 import threading
 import time
 
 import pytest
+
+from bounds import time_bound
 
 from drivers.errors import DeviceFault, DeviceTimeout, InvalidCommand, ProtocolError
 from drivers.robotiq_hande import HandEOptions, RobotiqHandE
@@ -16,13 +17,8 @@ from sim_drivers.emulators.hande_emulator import SimpleGripperBackend, hande_emu
 
 @pytest.fixture(autouse=True)
 def _bounded():
-    def boom(*_):
-        raise TimeoutError("test exceeded its 20 s bound")
-    old = signal.signal(signal.SIGALRM, boom)
-    signal.alarm(20)
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, old)
+    with time_bound(20):
+        yield
 
 
 def _run(job, timeout=3.0):

@@ -1,13 +1,14 @@
 """Modbus TCP vacuum adapter against its emulator (pymodbus server) and against a hostile device."""
 from __future__ import annotations
 
-import signal
 import socket
 import struct
 import threading
 import time
 
 import pytest
+
+from bounds import time_bound
 
 from drivers.errors import DeviceFault, DeviceTimeout, Disconnected, DriverError, ProtocolError
 from drivers.modbus_vacuum import ModbusVacuum, ModbusVacuumOptions
@@ -17,14 +18,9 @@ from sim_drivers.emulators.modbus_io_emulator import SimpleVacuumBackend, vacuum
 
 @pytest.fixture(autouse=True)
 def _bounded():
-    """No test here may hang: SIGALRM after 20 s turns a hang into a failure."""
-    def boom(*_):
-        raise TimeoutError("test exceeded its 20 s bound")
-    old = signal.signal(signal.SIGALRM, boom)
-    signal.alarm(20)
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, old)
+    """No test here may hang: a hang becomes a failure after 20 s."""
+    with time_bound(20):
+        yield
 
 
 @pytest.fixture
