@@ -152,7 +152,7 @@ def format_decaking(rep: dict) -> str:
 
 
 def motion_limits() -> dict:
-    from behaviors.decaking import MotionParams
+    from behaviors.motion import MotionParams
 
     cfg = yaml.safe_load(CELL.read_text())
     m = MotionParams()

@@ -63,7 +63,7 @@ def test_decaking_transit_uses_the_planner_when_enabled(setup):
     from py_trees.common import Status
 
     from behaviors.common import ProcessBehaviour, tool_down
-    from behaviors.decaking import MotionParams, MovesMixin
+    from behaviors.motion import MotionParams, MovesMixin
     from cell.context import RunContext
 
     cell, clock, arm, world, _ = setup
