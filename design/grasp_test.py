@@ -63,10 +63,8 @@ def octree_pieces(mesh: trimesh.Trimesh, min_cell: float = 3.0e-3, max_dev: floa
     Each piece's hull becomes one convex child of the collision compound.
     `fill_depth`: fill everything deeper than this below the bounding box's faces (internal
     cavities a finger can never touch), which keeps the compound small enough to simulate."""
-    solid = to_manifold(mesh)
+    solid = _fill(mesh, fill_depth)
     lo, hi = np.asarray(mesh.bounds, float)
-    if fill_depth is not None and np.all(hi - lo > 2 * fill_depth):
-        solid = solid + box(lo + fill_depth, hi - fill_depth)
     out: list[np.ndarray] = []
     stack = [(lo - 1e-6, hi + 1e-6)]
     while stack:
@@ -102,24 +100,45 @@ def octree_pieces(mesh: trimesh.Trimesh, min_cell: float = 3.0e-3, max_dev: floa
     return out
 
 
-def _mesh_shape(mesh: trimesh.Trimesh, tag: str, cid: int, method: str = "octree",
+def _fill(mesh: trimesh.Trimesh, fill_depth: float | None):
+    """The solid, with everything deeper than `fill_depth` below its bounding box's faces
+    made solid (internal cavities that no finger can reach)."""
+    solid = to_manifold(mesh)
+    lo, hi = np.asarray(mesh.bounds, float)
+    if fill_depth is not None and np.all(hi - lo > 2 * fill_depth):
+        solid = solid + box(lo + fill_depth, hi - fill_depth)
+    return solid
+
+
+def _mesh_shape(mesh: trimesh.Trimesh, tag: str, cid: int, method: str = "planes",
                 fill_depth: float | None = None) -> int:
+    """A pybullet collision shape of the mesh: `planes` (exact convex pieces, design.convex),
+    `octree` (octree hulls) or `vhacd`."""
     if method == "vhacd":
         return pb.createCollisionShape(pb.GEOM_MESH, fileName=vhacd(mesh, tag=tag),
                                        meshScale=[1e-3] * 3, physicsClientId=cid)
     key = hashlib.sha1(np.round(mesh.vertices, 7).tobytes() + mesh.faces.tobytes()
                        + str(fill_depth).encode()).hexdigest()
-    path = CACHE / f"{tag}_{key[:16]}_octree.obj"
+    path = CACHE / f"{tag}_{key[:16]}_{method}.obj"
     if not path.exists():
         CACHE.mkdir(parents=True, exist_ok=True)
+        if method == "planes":
+            from .convex import convex_pieces
+            pieces = convex_pieces(_fill(mesh, fill_depth))
+        elif method == "octree":
+            pieces = octree_pieces(mesh, fill_depth=fill_depth)
+        else:
+            raise ValueError(f"unknown collision method {method!r} (planes, octree, vhacd)")
         lines, base = [], 1
-        for k, v in enumerate(octree_pieces(mesh, fill_depth=fill_depth)):
+        for k, v in enumerate(pieces):
             hull = trimesh.convex.convex_hull(v * 1000.0)
             lines.append(f"o piece{k}")
-            lines += [f"v {x:.5f} {y:.5f} {z:.5f}" for x, y, z in hull.vertices]
+            lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in hull.vertices]
             lines += [f"f {a + base} {b + base} {c + base}" for a, b, c in hull.faces]
             base += len(hull.vertices)
-        path.write_text("\n".join(lines) + "\n")
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text("\n".join(lines) + "\n")
+        tmp.replace(path)  # two processes may build the same shape
     # pybullet turns every object of an OBJ into one convex hull of a compound shape
     return pb.createCollisionShape(pb.GEOM_MESH, fileName=str(path), meshScale=[1e-3] * 3,
                                    physicsClientId=cid)
@@ -138,6 +157,10 @@ class RigSpec:
     palm_height: float = 0.070   # palm above the fingertips [m]
     margin: float = 1e-4         # collision margin of part and fingers [m]
     fill_depth: float | None = 6e-3  # part interior deeper than this is solid in the collision model
+    collision: str = "planes"    # planes (exact convex pieces) | octree | vhacd
+    finger_mass: float = 0.05    # finger body welded to each slide [kg]
+    weld_force: float = 2000.0   # [N] of the finger-to-slide weld
+    weld_erp: float = 0.8
 
 
 @dataclass
@@ -165,7 +188,7 @@ class Sim:
         pb.changeDynamics(self.table, -1, lateralFriction=rig.mu_table, physicsClientId=c)
         # part: body frame = world frame of its resting pose, COM as inertial frame
         part = plan.part
-        col = _mesh_shape(part, "part", c, fill_depth=rig.fill_depth)
+        col = _mesh_shape(part, "part", c, rig.collision, fill_depth=rig.fill_depth)
         self.com = np.asarray(part.center_mass)
         self.part_col = col
         self.part = pb.createMultiBody(rig.density * part.volume, col,
@@ -179,34 +202,53 @@ class Sim:
         pw = 0.03
         palm_col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[0.05, pw / 2, 0.01],
                                            physicsClientId=c)
-        link_cols, link_pos, link_orn = [], [], []
+        link_pos, link_orn = [], []
         for side in (-1, 1):
-            link_cols.append(_mesh_shape(plan.fingers[side], "finger", c))
             e_u = np.array([side, 0.0, 0.0])
             e_s = np.cross(e_u, [0, 0, 1.0])
             R = np.column_stack([e_s, e_u, [0, 0, 1.0]])
             link_pos.append([side * rig.opening / 2, 0, -rig.palm_height])
             link_orn.append(Rotation.from_matrix(R).as_quat().tolist())
+        self.yaw = 0.0 if plan.axis == 0 else np.pi / 2
+        self.palm_orn = pb.getQuaternionFromEuler([0, 0, self.yaw])
+        inertial = [0, 0.003, 0.03]  # finger COM in the slide's frame
         self.gripper = pb.createMultiBody(
-            0.5, palm_col, basePosition=[0, 0, 1.0],
-            linkMasses=[0.05, 0.05], linkCollisionShapeIndices=link_cols,
+            0.5, palm_col, basePosition=[0, 0, 1.0], baseOrientation=self.palm_orn,
+            linkMasses=[0.05, 0.05], linkCollisionShapeIndices=[-1, -1],
             linkVisualShapeIndices=[-1, -1], linkPositions=link_pos,
-            linkOrientations=link_orn, linkInertialFramePositions=[[0, 0.003, 0.03]] * 2,
+            linkOrientations=link_orn, linkInertialFramePositions=[inertial] * 2,
             linkInertialFrameOrientations=[[0, 0, 0, 1]] * 2, linkParentIndices=[0, 0],
             linkJointTypes=[pb.JOINT_PRISMATIC] * 2, linkJointAxis=[[0, -1, 0]] * 2,
             physicsClientId=c)
         for j in range(2):
-            pb.changeDynamics(self.gripper, j, lateralFriction=rig.mu, jointLowerLimit=0.0,
-                              collisionMargin=rig.margin,
+            pb.changeDynamics(self.gripper, j, jointLowerLimit=0.0,
                               jointUpperLimit=rig.opening / 2, physicsClientId=c)
+        # The fingers' collision shapes are separate bodies welded to the slides: pybullet
+        # ignores collisionMargin on multibody links and keeps its 1 mm default there, which
+        # swells every pad piece by 1 mm (measured with probe spheres) so that a carved pad
+        # cannot seat. On a base body the margin can be set.
+        self.fingers = []
+        for j, side in enumerate((-1, 1)):
+            col = _mesh_shape(plan.fingers[side], "finger", c, rig.collision)
+            ls = pb.getLinkState(self.gripper, j, computeForwardKinematics=1, physicsClientId=c)
+            body = pb.createMultiBody(rig.finger_mass, col, basePosition=ls[4],
+                                      baseOrientation=ls[5], physicsClientId=c)
+            pb.changeDynamics(body, -1, lateralFriction=rig.mu, collisionMargin=rig.margin,
+                              physicsClientId=c)
+            weld = pb.createConstraint(self.gripper, j, body, -1, pb.JOINT_FIXED, [0, 0, 0],
+                                       [-x for x in inertial], [0, 0, 0], physicsClientId=c)
+            pb.changeConstraint(weld, maxForce=rig.weld_force, erp=rig.weld_erp,
+                                physicsClientId=c)
+            for link in (-1, 0, 1):
+                pb.setCollisionFilterPair(self.gripper, body, link, -1, 0, physicsClientId=c)
+            self.fingers.append(body)
+        pb.setCollisionFilterPair(self.fingers[0], self.fingers[1], -1, -1, 0, physicsClientId=c)
         pb.setCollisionFilterPair(self.gripper, self.gripper, 0, 1, 0, physicsClientId=c)
         # the Hand-E's fingers are synchronised (rack and pinion): couple the two slides
         gear = pb.createConstraint(self.gripper, 0, self.gripper, 1, pb.JOINT_GEAR, [0, 1, 0],
                                    [0, 0, 0], [0, 0, 0], physicsClientId=c)
         pb.changeConstraint(gear, gearRatio=rig.gear_ratio, maxForce=2000, erp=0.2,
                             physicsClientId=c)
-        self.yaw = 0.0 if plan.axis == 0 else np.pi / 2
-        self.palm_orn = pb.getQuaternionFromEuler([0, 0, self.yaw])
         self.cons = pb.createConstraint(self.gripper, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0],
                                         [0, 0, 0], [0, 0, 1.0], childFrameOrientation=self.palm_orn,
                                         physicsClientId=c)
@@ -217,6 +259,21 @@ class Sim:
         """The two fingers' closing travel [m]."""
         return tuple(pb.getJointState(self.gripper, j, physicsClientId=self.cid)[0]
                      for j in range(2))
+
+    def set_closure(self, q: float) -> None:
+        """Put both slides at closure q [m] and the finger bodies on them (static checks)."""
+        for j, body in enumerate(self.fingers):
+            pb.resetJointState(self.gripper, j, q, physicsClientId=self.cid)
+            ls = pb.getLinkState(self.gripper, j, computeForwardKinematics=1,
+                                 physicsClientId=self.cid)
+            pb.resetBasePositionAndOrientation(body, ls[4], ls[5], physicsClientId=self.cid)
+
+    def finger_gap(self, dist: float = 0.01) -> float:
+        """The smallest signed distance [m] between the part and the fingers (< 0: overlap)."""
+        pb.performCollisionDetection(physicsClientId=self.cid)
+        d = [c[8] for f in self.fingers
+             for c in pb.getClosestPoints(self.part, f, dist, physicsClientId=self.cid)]
+        return min(d) if d else dist
 
     def close(self) -> None:
         pb.disconnect(self.cid)
@@ -252,16 +309,25 @@ class Sim:
         c[2] = 0
         R = Rotation.from_euler("z", yaw_deg, degrees=True)
         pos = c + offset - R.apply(c)  # rotate the body frame about the part's centre
-        pb.resetBasePositionAndOrientation(self.part, pos.tolist(), R.as_quat().tolist(),
-                                           physicsClientId=self.cid)
+        # pybullet places a body by its inertial frame (the COM), not by its body frame: an
+        # uncorrected reset put the cube 15 mm into the table, and the solver's pop-out left it
+        # at a random pose before every grasp
+        pb.resetBasePositionAndOrientation(self.part, (pos + R.apply(self.com)).tolist(),
+                                           R.as_quat().tolist(), physicsClientId=self.cid)
         pb.resetBaseVelocity(self.part, [0, 0, 0], [0, 0, 0], physicsClientId=self.cid)
 
-    def part_in_palm(self) -> tuple[np.ndarray, Rotation]:
-        """The part's pose in the palm frame."""
+    def part_pose(self) -> tuple[np.ndarray, Rotation]:
+        """The part's body frame (its resting-pose mesh frame) in the world."""
         pp, po = pb.getBasePositionAndOrientation(self.part, physicsClientId=self.cid)
+        R = Rotation.from_quat(po)
+        return np.asarray(pp) - R.apply(self.com), R  # pybullet reports the COM frame
+
+    def part_in_palm(self) -> tuple[np.ndarray, Rotation]:
+        """The part's body frame in the palm frame."""
+        pp, R = self.part_pose()
         gp, go = pb.getBasePositionAndOrientation(self.gripper, physicsClientId=self.cid)
         Rg = Rotation.from_quat(go)
-        return Rg.inv().apply(np.asarray(pp) - gp), Rg.inv() * Rotation.from_quat(po)
+        return Rg.inv().apply(pp - gp), Rg.inv() * R
 
     def grasp(self, lift: float) -> bool:
         """Descend open, close with the grip force, lift; True if the part came up."""
