@@ -228,6 +228,71 @@ def test_gripper_detects_an_object(gripper_cell):
     assert not arm.state().protective_stop  # the squeeze is not a collision
 
 
+def _cube_on_pedestal(world, tcp, mass, offset=(0.0, 0.0)):
+    """A 30.2 mm cube of `mass` centred at the TCP height (offset along world x, y), on a pedestal."""
+    half = 0.0151
+    body(world, p.GEOM_BOX, 0, [tcp[0], tcp[1], tcp[2] - half - 0.0101], halfExtents=[0.03, 0.03, 0.01])
+    return body(world, p.GEOM_BOX, mass, [tcp[0] + offset[0], tcp[1] + offset[1], tcp[2]],
+                halfExtents=[half] * 3)
+
+
+def _in_tool(world, cube):
+    pos = p.getBasePositionAndOrientation(cube, physicsClientId=world.client)[0]
+    return (np.linalg.inv(world.tcp_pose()) @ np.r_[pos, 1.0])[:3]
+
+
+def test_gripper_fingers_are_synchronised_and_centre_the_part(gripper_cell):
+    """Rack and pinion: a cube 3 mm off the gripper centre along the closing axis is pushed to the
+    centre, the fingers stay symmetric, and a fast transit does not make the held cube sway."""
+    clock, arm, world, g, io = gripper_cell
+    run(clock, g.move_to(0.045, 0.15, 60))
+    st = arm.state().tcp_pose
+    closing = world.tcp_pose()[:3, 1]          # tool y in the world
+    cube = _cube_on_pedestal(world, st.position, 0.028, offset=tuple(0.003 * closing[:2]))
+    ticks(clock, 5)
+    job = run(clock, g.move_to(0.0, 0.05, 60))
+    assert job.state is JobState.SUCCEEDED and job.result.object_detected
+    q_left, q_right = (s[0] for s in p.getJointStates(world.arm_body, g.fingers,
+                                                      physicsClientId=world.client))
+    assert abs(q_left - q_right) < 2e-4
+    assert abs(_in_tool(world, cube)[1]) < 2e-4          # centred between the pads
+    assert 0.0285 < job.result.width < 0.0302            # the pads give a little, no push-through
+    ys = []
+    for target in (st.translated(dz=0.1), st.translated(dx=0.25, dz=0.1), st.translated(dz=0.1)):
+        j = arm.move_linear(target, 1.0, 3.0)
+        while j.poll() is JobState.RUNNING:
+            clock.wait_tick(0.02)
+            ys.append(_in_tool(world, cube))
+    ys = np.array(ys)
+    assert np.ptp(ys[:, 1]) < 1e-4 and np.ptp(ys[:, 0]) < 1e-4 and np.ptp(ys[:, 2]) < 1e-4
+    assert g.state().object_detected and cube in world.attached
+    run(clock, g.move_to(0.045, 0.15, 20))               # opening lets it go
+    assert cube not in world.attached and not g.state().object_detected
+
+
+def test_gripper_grip_force_is_limited_and_a_heavy_part_slips(gripper_cell):
+    """The motor is force-limited: the squeeze settles at the commanded force; a 2 kg part held at
+    20 N (friction capacity 2 x 0.5 x 20 N, about its weight) slips out when lifted, and the
+    gripper then reports no object (the fingers run on to the target)."""
+    clock, arm, world, g, io = gripper_cell
+    run(clock, g.move_to(0.045, 0.15, 60))
+    st = arm.state().tcp_pose
+    cube = _cube_on_pedestal(world, st.position, 2.0)
+    ticks(clock, 5)
+    job = run(clock, g.move_to(0.0, 0.05, 20))
+    assert job.result.object_detected
+    loads = []
+    for _ in range(10):
+        ticks(clock, 1)
+        loads.append(g.load)
+    assert np.mean(loads) == pytest.approx(20.0, rel=0.2)   # the squeeze is the commanded force
+    run(clock, arm.move_linear(st.translated(dz=0.1), 0.5, 3.0))
+    ticks(clock, 25)
+    assert part_z(world, cube) < st.position[2]           # it fell out
+    assert g.slips >= 1 and not g.state().object_detected
+    assert g.state().width < 0.005
+
+
 def test_io_read_write_and_names(gripper_cell):
     clock, arm, world, g, io = gripper_cell
     assert io.read("door_closed") and not io.read("estop")

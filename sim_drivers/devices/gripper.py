@@ -1,11 +1,33 @@
 """`sim.gripper`: Robotiq Hand-E-like parallel gripper on the arm's tool (world.arm.tool.type = gripper).
 
-Two prismatic fingers (0-50 mm opening) driven by pybullet motors whose force limit is the grip
-force; the commanded opening ramps at the commanded speed (20-150 mm/s) after a command latency
-(Modbus round trip). Speed and force are clamped into the device's range, as the real gripper
-maps them onto 0-255; a width outside the stroke is an InvalidCommand. An object is detected when
-the fingers stall more than `detect_tolerance_mm` short of the target (Hand-E's gOBJ), and the
-fingers then keep squeezing with the grip force. Fingertips have friction (`finger_friction`).
+Mechanism. A Hand-E has one motor driving both fingers through a rack and pinion, so the fingers
+are mechanically synchronised: they move symmetrically about the gripper centre and a held part
+cannot push the pair sideways. We model exactly that split:
+
+- the *mechanism*: both prismatic finger joints are servoed stiffly (pybullet position motors,
+  `mechanism_force` per finger, far above any grip force) to the same half-opening `s / 2`, where
+  `s` is the motor's position. Nothing but the motor moves the fingers, and they never move
+  apart from each other (no common-mode sway under the part's inertia).
+- the *motor*: a 1-DOF force-limited drive. `s` ramps towards the commanded width at the
+  commanded speed (20-150 mm/s) after a command latency (Modbus round trip). Its load is the
+  contact force on the fingers (mean of the two pads); once it reaches the commanded grip force
+  (20-185 N) the motor stops advancing and regulates the load at that force (the Hand-E's current
+  limit), through the pads' compliance (`pad_stiffness_n_per_mm`, the GelSight gel on one finger,
+  a rubber pad on the other: both soft contacts in pybullet).
+
+Holding (`_friction_hold`): static friction between the pads and a squeezed part is a fixed
+constraint that breaks when the load in the pads' plane exceeds 2 mu F (stick-slip), and the stuck
+part is centred between the pads (equal pads, equal forces: equal penetration), because pybullet's
+soft contacts alone neither hold a 28 g part at 60 N nor centre it (docs/sortpack.md). A held part
+is in `world.attached` (ground truth: scene.locate says 'held', contact forces with the tool do
+not count as collisions).
+
+Speed and force are clamped into the device's range, as the real gripper maps them onto 0-255; a
+width outside the stroke is an InvalidCommand. An object is detected (Hand-E gOBJ 1/2) when the
+fingers stop more than `detect_tolerance_mm` short of the target with the load at the grip force.
+The fingers then keep squeezing with the grip force; a part that slips out afterwards lets them run
+on to the target, and `object_detected` drops (gOBJ 3), which behaviours use to notice a lost part.
+Fingertips have friction (`finger_friction`).
 Faults (world.faults): `gripper_fault` (str: the job fails with DeviceFault and state reports it).
 """
 from __future__ import annotations
@@ -14,6 +36,7 @@ from typing import Any
 
 import numpy as np
 import pybullet as p
+from pydantic import Field
 
 from drivers.errors import DeviceFault, InvalidCommand
 from drivers.interfaces import DeviceOptions, Gripper
@@ -25,11 +48,22 @@ from ..world_config import GripperTool
 
 STALL_SPEED = 0.002  # m/s: fingers slower than this are stalled
 STALL_TIME = 0.06  # s
+CONTACT_LOAD = 0.9  # fraction of the grip force at which the fingers count as stopped on a part
+LOST_LOAD = 0.2  # fraction of the grip force below which a held part has gone
+RELEASE_TIME = 0.015  # s without the squeeze before a stuck part is let go
+STICK_SPEED = 0.02  # m/s: a part sliding slower than this relative to the pads sticks again
+PAD_HALF_WIDTH = 0.01  # m: half the 20 mm pad, the lever of the friction moment about the closing axis
 
 
 class SimGripper(Gripper):
     class Options(DeviceOptions):
-        pass
+        pad_stiffness_n_per_mm: float = Field(150.0, gt=1.0, le=1e4,
+                                              description="finger pad contact stiffness (N/mm)")
+        pad_damping: float = Field(400.0, ge=0.0, description="finger pad contact damping (N s/m)")
+        mechanism_force: float = Field(2000.0, gt=0.0,
+                                       description="servo force holding each finger on the rack (N)")
+        force_gain: float = Field(0.5, gt=0.0, le=1.0,
+                                  description="fraction of the force error corrected per physics step")
 
     def __init__(self, name: str, options: "SimGripper.Options", resources: Any):
         super().__init__(name)
@@ -42,12 +76,16 @@ class SimGripper(Gripper):
         self.cfg: GripperTool = w.tool_config
         self.stroke = self.cfg.stroke_mm / 1000.0
         self.fingers = [w.joint_ids["finger_left_joint"], w.joint_ids["finger_right_joint"]]
+        self.k_pad = options.pad_stiffness_n_per_mm * 1000.0
         for j in self.fingers:
             p.changeDynamics(w.arm_body, j, lateralFriction=self.cfg.finger_friction,
+                             contactStiffness=self.k_pad, contactDamping=options.pad_damping,
                              physicsClientId=w.client)
+        self.palm = w.link_ids["tool_body"]
         self.rng = w.child_rng(f"gripper:{name}")
-        self.setpoint = self.width_true()
-        self.target = self.setpoint
+        self.s = self.width_true()  # motor position = commanded opening of the mechanism (m)
+        self.s_rate = 0.0
+        self.target = self.s
         self.speed = self.cfg.min_speed
         self.force = self.cfg.min_force
         self.job: Job | None = None
@@ -55,58 +93,279 @@ class SimGripper(Gripper):
         self.stalled_for = 0.0
         self.object_detected = False
         self.moving = False
+        self.load = 0.0
+        self.trim = [0.0, 0.0]  # integral correction of each finger's servo target (m)
+        self.held: int | None = None  # body held by static friction (world.attached)
+        self.hold_constraint: int | None = None
+        self.slip_for = 0.0
+        self.open_for = 0.0
+        self.grasp_load = 0.0  # filtered load (N) static friction carries
+        self.slips = 0
         w.add_controller(self._control)
+        w.add_monitor(self._after_step)
         self._command_motors()
 
+    # --- measurements ---------------------------------------------------------------------------
     def width_true(self) -> float:
         w = self.world
         return float(sum(s[0] for s in p.getJointStates(w.arm_body, self.fingers,
                                                        physicsClientId=w.client)))
 
+    def pad_forces(self) -> tuple[float, float]:
+        """Normal contact force (N) on the left and right pad from bodies other than the arm."""
+        left, right = self._pad_contacts()
+        return float(sum(left.values())), float(sum(right.values()))
+
+    def _pad_contacts(self) -> tuple[dict[int, float], dict[int, float]]:
+        """Per pad: body id -> normal force (N) of the bodies other than the arm touching it."""
+        w = self.world
+        out = []
+        for j in self.fingers:
+            d: dict[int, float] = {}
+            for c in p.getContactPoints(bodyA=w.arm_body, linkIndexA=j, physicsClientId=w.client):
+                if c[2] != w.arm_body:
+                    d[c[2]] = d.get(c[2], 0.0) + c[9]
+            out.append(d)
+        return out[0], out[1]
+
+    # --- the motor and the mechanism, every physics step ----------------------------------------
     def _command_motors(self) -> None:
         w = self.world
-        half = self.setpoint / 2.0
+        half = self.s / 2.0
+        f = self.options.mechanism_force
+        # pybullet's position motors settle short of their target under a contact load (and by
+        # different amounts under the two pads' unequal loads); an integral term per finger
+        # makes both reach s / 2, as the rigid rack and pinion does
+        q = [st[0] for st in p.getJointStates(w.arm_body, self.fingers, physicsClientId=w.client)]
+        self.trim = [float(np.clip(t + 0.3 * (half - qi), -1e-3, 1e-3)) for t, qi in zip(self.trim, q)]
         p.setJointMotorControlArray(w.arm_body, self.fingers, p.POSITION_CONTROL,
-                                    targetPositions=[half, half], forces=[self.force, self.force],
-                                    positionGains=[0.3, 0.3], physicsClientId=w.client)
+                                    targetPositions=[half + self.trim[0], half + self.trim[1]],
+                                    targetVelocities=[self.s_rate / 2.0] * 2, forces=[f, f],
+                                    positionGains=[0.8, 0.8], velocityGains=[1.0, 1.0],
+                                    physicsClientId=w.client)
+
+    def _drive(self, dt: float) -> None:
+        """Advance the motor position towards the target at the speed limit, force-limited: the
+        load is regulated at the grip force through the pads' compliance (per-finger load rises
+        by k_pad / 2 per metre of closing)."""
+        step = self.speed * dt
+        gap = self.target - self.s
+        closing = gap < 0.0
+        left, right = self._pad_contacts()
+        self.pads = (left, right)
+        self.load = 0.5 * (sum(left.values()) + sum(right.values()))
+        ds = float(np.clip(gap, -step, step))
+        if closing and self.load > 0.05 * self.force:
+            # in contact: move so that the load approaches the grip force, never faster than
+            # the speed limit and never past the target
+            ds_force = self.options.force_gain * 2.0 * (self.load - self.force) / self.k_pad
+            ds = float(np.clip(ds_force, -step, step))
+            ds = max(ds, gap)
+        s_new = float(np.clip(self.s + ds, 0.0, self.stroke))
+        self.s_rate = (s_new - self.s) / dt if dt > 0 else 0.0
+        self.s = s_new
 
     def _control(self, world: SimWorld, dt: float) -> None:
         job = self.job
         if job is not None and job.done:
             self.job = job = None
-        if job is not None:
-            if world.faults.get("gripper_fault"):
-                job.fail(DeviceFault(f"gripper fault: {world.faults['gripper_fault']}", device=self.name))
-                self.job, self.moving = None, False
-            elif self.latency_left > 0.0:
-                self.latency_left -= dt
-            else:
-                self.moving = True
-                step = self.speed * dt
-                self.setpoint += float(np.clip(self.target - self.setpoint, -step, step))
-                width = self.width_true()
-                states = p.getJointStates(world.arm_body, self.fingers, physicsClientId=world.client)
-                v = abs(states[0][1]) + abs(states[1][1])
-                short = abs(self.target - width) > self.cfg.detect_tolerance_mm / 1000.0
-                lag = abs(self.setpoint - width) > self.cfg.detect_tolerance_mm / 1000.0
-                if short and lag and v < STALL_SPEED:
-                    self.stalled_for += dt
-                else:
-                    self.stalled_for = 0.0
-                if self.stalled_for > STALL_TIME:
-                    # stopped on an object: keep squeezing with the grip force where it is
-                    self.object_detected = True
-                    self.moving = False
-                    self.setpoint = self.target
-                    self.job = None
-                    job.succeed(self.state())
-                elif abs(self.target - width) < 5e-4 and self.setpoint == self.target:
-                    self.moving = False
-                    self.object_detected = False
-                    self.job = None
-                    job.succeed(self.state())
+        if job is not None and world.faults.get("gripper_fault"):
+            job.fail(DeviceFault(f"gripper fault: {world.faults['gripper_fault']}", device=self.name))
+            self.job = job = None
+            self.moving = False
+            self.target, self.s_rate = self.s, 0.0  # a faulted Hand-E stops where it is
+        if job is not None and self.latency_left > 0.0:
+            self.latency_left -= dt
+            self.s_rate = 0.0
+        else:
+            self._drive(dt)
+            self._watch(job, world, dt)
+        self._friction_hold(dt)
         self._command_motors()
 
+    def _watch(self, job: Job | None, world: SimWorld, dt: float) -> None:
+        """Object detection and job completion (Hand-E gOBJ), and a held part lost later."""
+        tol = self.cfg.detect_tolerance_mm / 1000.0
+        width = self.width_true()
+        states = p.getJointStates(world.arm_body, self.fingers, physicsClientId=world.client)
+        v = abs(states[0][1]) + abs(states[1][1])
+        short = abs(self.target - width) > tol
+        if job is None:
+            if self.object_detected and self.load < LOST_LOAD * self.force and not short:
+                self.object_detected = False  # ran on to the target: the part is gone
+            return
+        self.moving = True
+        loaded = self.load >= CONTACT_LOAD * self.force
+        if short and loaded and v < STALL_SPEED:
+            self.stalled_for += dt
+        else:
+            self.stalled_for = 0.0
+        if self.stalled_for > STALL_TIME:
+            # stopped on an object: keep squeezing with the grip force where it is
+            self.object_detected = True
+            self.moving = False
+            self.job = None
+            job.succeed(self.state())
+        elif not short and self.s == self.target and v < STALL_SPEED * 5:
+            self.moving = False
+            self.object_detected = False
+            self.job = None
+            job.succeed(self.state())
+
+    # --- static friction between the pads and a squeezed part -----------------------------------
+    def friction_capacity(self, body: int) -> float:
+        """Tangential force (N) the two pads can transmit to `body` before it slips: 2 mu F,
+        with pybullet's combined friction (product of the two surfaces')."""
+        w = self.world
+        mu = self.cfg.finger_friction * p.getDynamicsInfo(body, -1, physicsClientId=w.client)[1]
+        return 2.0 * mu * self.load
+
+    def _friction_hold(self, dt: float) -> None:
+        """Stick-slip friction of the grasp. pybullet's contacts cannot hold a light part
+        squeezed by a force hundreds of times its weight (a 28 g cube at 60 N creeps, jitters and
+        is pushed through by the pads), so static friction is a fixed constraint, as the suction
+        cup's hold: once both pads squeeze the same dynamic body at the grip force and it is at
+        rest in the hand, it sticks (frictionless pads then only push; the constraint is the
+        friction). Its reaction is the load on the grasp; a load in the pads' plane above the
+        friction capacity 2 mu F for more than a step makes the part slip (constraint removed,
+        contact friction acts by physics); it sticks again, at its new pose in the hand, once it
+        has stopped sliding. The squeeze gone for `RELEASE_TIME` (opening) lets it go."""
+        w = self.world
+        left, right = getattr(self, "pads", ({}, {}))
+        squeezed = [b for b in left if b in right and b not in w.attached
+                    and p.getDynamicsInfo(b, -1, physicsClientId=w.client)[0] > 0.0]
+        gripping = self.load >= LOST_LOAD * self.force
+        if self.held is not None:
+            # the pads let go (opening, or the part pulled out) when the squeeze is gone for a
+            # few steps; one step without a contact point is solver noise, not a release
+            if self.held not in left or self.held not in right or not gripping:
+                self.open_for += dt
+                if self.open_for > RELEASE_TIME:
+                    self._release_hold()
+                return
+            self.open_for = 0.0
+            cap = self.friction_capacity(self.held)
+            f = np.asarray(p.getConstraintState(self.hold_constraint, physicsClientId=w.client),
+                           dtype=float)
+            # the load friction has to carry: the force in the pads' plane (the closing-axis
+            # component is the pads' own squeeze, carried by the mechanism) plus the moment
+            # about the closing axis over the pad's half width
+            n = w.link_pose(self.palm)[:3, 1]              # closing axis (tool y) in the world
+            tangential = f[:3] - n * float(n @ f[:3])
+            load = float(np.linalg.norm(tangential) + abs(float(n @ f[3:6])) / PAD_HALF_WIDTH)
+            # the solver's reaction alternates step to step: compare a short average
+            self.grasp_load += 0.3 * (load - self.grasp_load)
+            self.slip_for = self.slip_for + dt if self.grasp_load > cap else 0.0
+            if self.slip_for > 1.5 * dt:
+                self._release_hold()
+                self.slips += 1
+            else:
+                p.changeConstraint(self.hold_constraint, maxForce=max(2.0 * cap, 1.0),
+                                   physicsClientId=w.client)
+        elif (self.load >= CONTACT_LOAD * self.force and len(squeezed) == 1 and self._still()
+              and self._sliding_speed(squeezed[0]) < STICK_SPEED):
+            self._attach(squeezed[0])
+
+    def _after_step(self, world: SimWorld, dt: float) -> None:
+        if self.held is not None:
+            self._snap()
+
+    def _sliding_speed(self, body: int) -> float:
+        """Speed (m/s) of `body` relative to the palm."""
+        t, v, om = self._palm_com()
+        pos, _ = p.getBasePositionAndOrientation(body, physicsClientId=self.world.client)
+        vb, _ = p.getBaseVelocity(body, physicsClientId=self.world.client)
+        return float(np.linalg.norm(np.asarray(vb) - v - np.cross(om, np.asarray(pos) - t[:3, 3])))
+
+    def _still(self) -> bool:
+        w = self.world
+        states = p.getJointStates(w.arm_body, self.fingers, physicsClientId=w.client)
+        return abs(states[0][1]) + abs(states[1][1]) < STALL_SPEED
+
+    def _attach(self, body: int) -> None:
+        from scipy.spatial.transform import Rotation
+
+        w = self.world
+        self._centre_between_pads(body)
+        # constraint frames are relative to the links' centre-of-mass frames
+        t_com = self._palm_com()[0]
+        pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=w.client)
+        t_b = np.eye(4)
+        t_b[:3, :3] = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+        t_b[:3, 3] = pos
+        rel = np.linalg.inv(t_com) @ t_b
+        self.hold_rel = rel
+        self.hold_constraint = p.createConstraint(
+            w.arm_body, self.palm, body, -1, p.JOINT_FIXED, [0, 0, 0],
+            parentFramePosition=rel[:3, 3].tolist(), childFramePosition=[0, 0, 0],
+            parentFrameOrientation=Rotation.from_matrix(rel[:3, :3]).as_quat().tolist(),
+            childFrameOrientation=[0, 0, 0, 1], physicsClientId=w.client)
+        p.changeConstraint(self.hold_constraint, maxForce=max(2.0 * self.friction_capacity(body), 1.0),
+                           physicsClientId=w.client)
+        self.held, self.slip_for, self.grasp_load = body, 0.0, 0.0
+        w.attached[body] = self.hold_constraint
+        # while the part sticks, the constraint is the pads' friction: the contacts only push
+        for j in self.fingers:
+            p.changeDynamics(w.arm_body, j, lateralFriction=0.0, physicsClientId=w.client)
+
+    def _palm_com(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World <- palm centre-of-mass frame (4x4), its linear and angular velocity."""
+        w = self.world
+        ls = p.getLinkState(w.arm_body, self.palm, computeLinkVelocity=1, computeForwardKinematics=1,
+                            physicsClientId=w.client)
+        t = np.eye(4)
+        t[:3, :3] = np.array(p.getMatrixFromQuaternion(ls[1])).reshape(3, 3)
+        t[:3, 3] = ls[0]
+        return t, np.asarray(ls[6]), np.asarray(ls[7])
+
+    def _snap(self) -> None:
+        """Put the stuck part back at its pose in the hand. pybullet's penetration recovery
+        (split impulse) of the pads' contacts acts outside the constraint solver and walks a
+        light part off its constrained pose (0.5 mm per step on a 28 g cube), so the stuck part
+        is kept where static friction holds it, moving with the palm."""
+        w = self.world
+        t, v, om = self._palm_com()
+        m = t @ self.hold_rel
+        from scipy.spatial.transform import Rotation
+
+        p.resetBasePositionAndOrientation(self.held, m[:3, 3].tolist(),
+                                          Rotation.from_matrix(m[:3, :3]).as_quat().tolist(),
+                                          physicsClientId=w.client)
+        r = m[:3, 3] - t[:3, 3]
+        p.resetBaseVelocity(self.held, (v + np.cross(om, r)).tolist(), om.tolist(),
+                            physicsClientId=w.client)
+
+    def _centre_between_pads(self, body: int) -> None:
+        """Two pads of equal stiffness pressed with equal forces sink equally into the part, so
+        a squeezed part sits centred between them. pybullet's soft contacts do not settle that
+        balance (the same force at 0.9 mm on one pad and 0.03 mm on the other), so the part is
+        moved along the closing axis to equal penetrations before it sticks."""
+        w = self.world
+        n = w.link_pose(self.palm)[:3, 1]        # closing axis, towards the left finger
+        pen = []
+        for j in self.fingers:
+            cs = [c for c in p.getContactPoints(bodyA=w.arm_body, linkIndexA=j, bodyB=body,
+                                                physicsClientId=w.client)]
+            f = sum(c[9] for c in cs)
+            pen.append(-sum(c[8] * c[9] for c in cs) / f if f > 0 else 0.0)
+        shift = 0.5 * (pen[0] - pen[1])          # the left pad sinks deeper: move towards -n
+        if abs(shift) > 1e-6:
+            pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=w.client)
+            p.resetBasePositionAndOrientation(body, (np.asarray(pos) - shift * n).tolist(), orn,
+                                              physicsClientId=w.client)
+
+    def _release_hold(self) -> None:
+        w = self.world
+        if self.hold_constraint is not None:
+            p.removeConstraint(self.hold_constraint, physicsClientId=w.client)
+        if self.held is not None:
+            w.attached.pop(self.held, None)
+            for j in self.fingers:  # sliding (or released): contact friction again
+                p.changeDynamics(w.arm_body, j, lateralFriction=self.cfg.finger_friction,
+                                 physicsClientId=w.client)
+        self.held, self.hold_constraint, self.slip_for, self.open_for = None, None, 0.0, 0.0
+
+    # --- interface ------------------------------------------------------------------------------
     def move_to(self, width: float, speed: float = 0.05, force: float = 60.0) -> Job:
         desc = f"gripper to {width * 1000:.1f} mm"
         if self.world.faults.get("gripper_fault"):
@@ -117,7 +376,7 @@ class SimGripper(Gripper):
                              device=self.name)
         if self.job is not None:
             self.job.fail(InvalidCommand("preempted by a new gripper command", device=self.name))
-        self.target = float(width)
+        self.target = float(min(width, self.stroke))
         self.speed = float(np.clip(speed, self.cfg.min_speed, self.cfg.max_speed))
         self.force = float(np.clip(force, self.cfg.min_force, self.cfg.max_force))
         self.latency_left = self.cfg.command_latency_s
@@ -129,8 +388,15 @@ class SimGripper(Gripper):
         return job
 
     def _stop(self) -> None:
-        self.setpoint = self.target = self.width_true()
+        # a cancelled move stops where the fingers are, still holding what they hold
+        self.target = self.s
+        self.s_rate = 0.0
         self.job, self.moving = None, False
+
+    def close(self) -> None:
+        if self.job is not None and not self.job.done:
+            self.job.cancel()
+        super().close()
 
     def state(self) -> GripperState:
         noise = self.cfg.width_noise_mm / 1000.0 * float(self.rng.standard_normal())
