@@ -29,6 +29,7 @@ from drivers.interfaces import Arm, Gripper, TactileSensor
 from drivers.types import ContactResult, Pose, TactileFrame
 
 from .common import Failed, ProcessBehaviour, station_pose, tool_down
+from .motion import MotionParams, MovesMixin
 
 # part frame axes in the tool frame for the nominal grasp (columns x_p, y_p, z_p)
 R_TOOL_PART = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -69,34 +70,40 @@ class Identification:
     match: Any
 
 
-class MotionParams(BehaviorParams):
+class SortPackMotion(MotionParams):
+    """The shared transit parameters (behaviors/motion.py) with this cell's defaults: a lower
+    transit height and gentler moves than the decaking cell, for a part held by friction."""
+
     transit_z: float = param(0.30, unit="m", ge=0.05, le=1.5, doc="transit height (world z)")
     transit_speed: float = param(0.5, unit="m/s", gt=0, le=2.0, doc="linear TCP speed in transit")
     transit_accel: float = param(1.5, unit="m/s^2", gt=0, le=10.0, doc="linear acceleration")
     near_speed: float = param(0.05, unit="m/s", gt=0, le=0.5, doc="speed near the part or box")
     joint_speed: float = param(1.5, unit="rad/s", gt=0, le=6.0, doc="joint speed of transit moves")
     joint_accel: float = param(4.0, unit="rad/s^2", gt=0, le=30.0, doc="joint acceleration")
+    collision_force: float = param(40.0, unit="N", gt=1.0, le=140.0,
+                                   doc="force that stops the straight lift before a transit")
 
 
-class _Moves:
-    params: Any
+def grasp_pose(target: Pose, part_height: float, pad_below_top: float, dx: float = 0.0,
+               dy: float = 0.0, dyaw: float = 0.0) -> Pose:
+    """TCP pose of the top grasp of a part whose base centre is at `target` (its yaw = the part's
+    x axis), offset by (dx, dy) m and dyaw rad (the thesis's perturbation). Part x = -y_tool
+    (module doc), so the tool's yaw is the part's minus 90 degrees."""
+    yaw = _yaw(target) - math.pi / 2 + dyaw
+    x, y, z = target.position
+    return tool_down((x + dx, y + dy, z + part_height - pad_below_top), yaw)
 
-    def move_over(self, arm: Arm, target: Pose):
-        """Up to transit height, a joint move (IK) above `target`, then straight down to it."""
-        p = self.params
-        st = arm.state()
-        x, y, z = st.tcp_pose.position
-        if z < p.transit_z - 0.005:
-            yield from self.wait(arm.move_linear(Pose((x, y, p.transit_z), st.tcp_pose.quaternion),
-                                                 p.transit_speed, p.transit_accel))
-        tx, ty, tz = target.position
-        over = Pose((tx, ty, max(p.transit_z, tz)), target.quaternion)
-        q = arm.inverse_kinematics(over, seed=arm.state().joint_positions)
-        if q is None:
-            raise Failed(f"no IK solution above {np.round(target.position, 3).tolist()}")
-        yield from self.wait(arm.move_joints(q, p.joint_speed, p.joint_accel))
-        if over.position[2] - tz > 1e-4:
-            yield from self.wait(arm.move_linear(target, p.near_speed * 4, p.transit_accel))
+
+def insert_start_pose(box: Pose, y_ref: float, part_height: float, pad_below_top: float,
+                      clearance: float) -> Pose:
+    """TCP pose that puts the held part's base `clearance` above the hole centre of `box`, yaw
+    aligned with the box, for a part offset by `y_ref` along x_tool in the hand (centred between
+    the fingers, its base `part_height - pad_below_top` below the TCP)."""
+    t_tool_part = np.eye(4)
+    t_tool_part[:3, :3] = R_TOOL_PART
+    t_tool_part[:3, 3] = (y_ref, 0.0, part_height - pad_below_top)
+    goal_part = Pose.from_xyz_rpy(*box.translated(dz=clearance).position, 0.0, 0.0, _yaw(box))
+    return Pose.from_matrix(goal_part.as_matrix() @ np.linalg.inv(t_tool_part))
 
 
 # --- TactileReference ---------------------------------------------------------------------------
@@ -126,7 +133,7 @@ class TactileReference(ProcessBehaviour):
 
 # --- Grasp --------------------------------------------------------------------------------------
 
-class GraspParams(MotionParams):
+class GraspParams(SortPackMotion):
     station: str = param("pick_area", doc="station whose pose is the part's estimated base centre "
                          "(a camera estimate writes the `target` port instead)")
     part_height: float = param(0.0302, unit="m", gt=0.005, le=0.2, doc="height of the part")
@@ -147,7 +154,7 @@ class GraspParams(MotionParams):
 
 
 @behavior("Grasp")
-class Grasp(_Moves, ProcessBehaviour):
+class Grasp(MovesMixin, ProcessBehaviour):
     """Top grasp of a part with the parallel gripper at its estimated pose, optionally perturbed
     by a random X, Y, yaw offset as in the thesis's experiment; checks the gripper detected the
     part, lifts it."""
@@ -166,14 +173,10 @@ class Grasp(_Moves, ProcessBehaviour):
         rng = self.context.rng
         dx, dy = rng.uniform(-1, 1, 2) * p.perturb_xy_mm * 1e-3
         dyaw = math.radians(rng.uniform(-1, 1) * p.perturb_yaw_deg)
-        # part x = -y_tool (module doc): the tool's yaw is the part's minus 90 degrees
-        yaw = _yaw(target) - math.pi / 2 + dyaw
-        x, y, z = target.position
-        z_grasp = z + p.part_height - p.pad_below_top
-        grasp = tool_down((x + dx, y + dy, z_grasp), yaw)
+        grasp = grasp_pose(target, p.part_height, p.pad_below_top, dx, dy, dyaw)
         self.emit("grasp_perturbation", dx_mm=dx * 1e3, dy_mm=dy * 1e3, dyaw_deg=math.degrees(dyaw))
         yield from self.wait(grip.move_to(p.open_width, p.grip_speed, p.grip_force))
-        yield from self.move_over(arm, grasp.translated(dz=p.approach))
+        yield from self.transit_to(arm, grasp, approach=p.approach)
         yield from self.wait(arm.move_linear(grasp, p.near_speed, p.transit_accel))
         state = yield from self.wait(grip.move_to(0.0, p.grip_speed, p.grip_force))
         if not state.object_detected or state.width < p.min_width:
@@ -347,7 +350,7 @@ def _sensor_for_part(width: float) -> Pose:
 
 # --- MoveToShadowBox ----------------------------------------------------------------------------
 
-class BoxParams(MotionParams):
+class BoxParams(SortPackMotion):
     boxes: dict[str, str] = Field(default_factory=dict,
                                   description="part label -> station of its shadow box (hole "
                                   "centre at the box's top surface); others use `default_box`")
@@ -355,10 +358,12 @@ class BoxParams(MotionParams):
     clearance: float = param(0.005, unit="m", ge=0.0, le=0.05,
                              doc="part bottom this far above the box top before inserting")
     use_refinement: bool = param(True, doc="apply Y_ref (False: assume the part is centred)")
+    approach: float = param(0.03, unit="m", ge=0.0, le=0.2,
+                            doc="last straight descent over the box, at near_speed")
 
 
 @behavior("MoveToShadowBox")
-class MoveToShadowBox(_Moves, ProcessBehaviour):
+class MoveToShadowBox(MovesMixin, ProcessBehaviour):
     """Bring the held part over its shadow box's hole, yaw aligned with the hole, compensating the
     in-hand offset Y_ref measured by the tactile refinement."""
 
@@ -378,15 +383,11 @@ class MoveToShadowBox(_Moves, ProcessBehaviour):
         box = station_pose(self.context, p.boxes.get(label, p.default_box))
         grip = self.device("gripper")
         y_ref = float(self.read("y_ref") or 0.0) if p.use_refinement else 0.0
-        # part base in the tool frame: Y_ref along x_tool, centred between the fingers, and the
-        # grasp depth below the TCP
-        t_tool_part = np.eye(4)
-        t_tool_part[:3, :3] = R_TOOL_PART
-        t_tool_part[:3, 3] = (y_ref, 0.0, grasp.part_height - grasp.pad_below_top)
-        yaw = _yaw(box)
-        goal_part = Pose.from_xyz_rpy(*box.translated(dz=p.clearance).position, 0.0, 0.0, yaw)
-        tcp = Pose.from_matrix(goal_part.as_matrix() @ np.linalg.inv(t_tool_part))
-        yield from self.move_over(self.device("arm"), tcp)
+        tcp = insert_start_pose(box, y_ref, grasp.part_height, grasp.pad_below_top, p.clearance)
+        arm = self.device("arm")
+        # transit to above the box, then the last few centimetres slowly, straight down
+        yield from self.transit_to(arm, tcp, approach=p.approach)
+        yield from self.wait(arm.move_linear(tcp, p.near_speed, p.transit_accel))
         if not grip.state().object_detected:
             raise Failed(f"{label or 'part'} lost from the fingers on the way to the box")
         self.write("insert_start", tcp)

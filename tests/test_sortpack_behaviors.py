@@ -29,38 +29,86 @@ class FakeWorld:
         self.y_true, self.hole, self.pattern = y_true, hole, pattern
         self.tcp = Pose.from_xyz_rpy(-0.45, -0.15, 0.3, math.pi, 0, 0)
         self.descents = []
+        self.path = [self.tcp]
+
+    def __setattr__(self, name, value):
+        if name == "tcp" and "path" in self.__dict__:
+            self.path.append(value)
+        super().__setattr__(name, value)
 
     def part_xy(self, tcp: Pose) -> np.ndarray:
         return tcp.transform_point((self.y_true, 0.0, 0.0))[:2]
 
 
 class FakeArm(Arm):
+    """Kinematics-faithful fake: its "joint space" is the TCP pose's (x, y, z, roll, pitch, yaw),
+    so inverse_kinematics, move_joints and forward_kinematics agree; guarded moves go along any
+    direction and stop where the held part's bottom meets the shadow box (when it is over the
+    box and does not fit the hole) or the hole floor, the table, or at max_distance."""
+
+    TABLE_Z = 0.0
+    PART_BELOW_TCP = CUBE - 0.004          # grasp 4 mm below the part top (GraspParams default)
+    HOLE_DEPTH = 0.025
+
     def __init__(self, w):
         super().__init__("arm")
         self.w = w
+        self.moves: list[str] = []
+
+    def _q(self, pose: Pose) -> tuple:
+        return tuple(float(v) for v in (*pose.position, *pose.rpy()))
 
     def state(self):
-        return ArmState(self.w.tcp, (0.0,) * 6, (0.0,) * 6, 0.0, False)
+        return ArmState(self.w.tcp, self._q(self.w.tcp), (0.0,) * 6, 0.0, False)
 
     def move_linear(self, pose, speed, accel):
+        self.moves.append("linear")
         self.w.tcp = pose
         return CompletedJob("move")
 
-    def guarded_move(self, direction, speed, max_distance, force_threshold):
-        err = np.abs(self.w.part_xy(self.w.tcp) - BOX[:2])
-        fits = np.all(err + CUBE / 2 <= self.w.hole / 2)
-        travelled = max_distance if fits else 0.005        # lands on the rim after the clearance
-        self.w.descents.append(bool(fits))
-        self.w.tcp = self.w.tcp.translated(dz=-travelled)
-        return CompletedJob("guarded", ContactResult(not fits, self.w.tcp,
-                                                     Wrench((0, 0, 0 if fits else 12.0)), travelled))
+    def move_joints(self, q, speed, accel):
+        self.moves.append("joints")
+        self.w.tcp = self.forward_kinematics(q)
+        return CompletedJob("j")
 
-    def move_joints(self, q, speed, accel): return CompletedJob("j")
-    def execute_trajectory(self, trajectory): return CompletedJob("t")
-    def force_path(self, *a, **k): return CompletedJob("f")
+    def inverse_kinematics(self, pose, seed=None):
+        return np.array(self._q(pose))
+
+    def forward_kinematics(self, q):
+        return Pose.from_xyz_rpy(*[float(v) for v in q])
+
+    def _floor_below(self, tcp: Pose) -> tuple[float, bool]:
+        """z of whatever the part's bottom meets first going down, and whether it is a jam."""
+        err = np.abs(self.w.part_xy(tcp) - BOX[:2])
+        over_box = np.all(err < 0.045)
+        if not over_box:
+            return self.TABLE_Z, True
+        if np.all(err + CUBE / 2 <= self.w.hole / 2):
+            return BOX[2] - self.HOLE_DEPTH, False
+        return BOX[2], True
+
+    def guarded_move(self, direction, speed, max_distance, force_threshold):
+        d = np.asarray(direction, float) / np.linalg.norm(direction)
+        travelled = max_distance
+        contact = False
+        if d[2] < -0.99:                      # straight down: the part may land on something
+            floor, jam = self._floor_below(self.w.tcp)
+            room = self.w.tcp.position[2] - self.PART_BELOW_TCP - floor
+            if room < max_distance:
+                travelled, contact = max(room, 0.0), True
+                if jam:
+                    self.w.descents.append(False)
+            if not contact or not jam:
+                self.w.descents.append(True)
+        self.w.tcp = Pose(tuple(np.asarray(self.w.tcp.position) + d * travelled),
+                          self.w.tcp.quaternion)
+        force = 12.0 if contact else 0.0
+        return CompletedJob("guarded", ContactResult(contact, self.w.tcp,
+                                                     Wrench((0, 0, force)), travelled))
+
+    def execute_trajectory(self, trajectory): raise AssertionError("no planning in this cell")
+    def force_path(self, *a, **k): raise AssertionError("not used by sort-and-pack")
     def stop(self): pass
-    def inverse_kinematics(self, pose, seed=None): return np.zeros(6)
-    def forward_kinematics(self, q): return self.w.tcp
 
 
 class FakeGripper(Gripper):
@@ -138,6 +186,11 @@ def test_refined_insertion_succeeds_where_the_unrefined_one_jams():
     refined = [d for k, d in ctx.events if k == "refined"][0]
     assert refined["y_ref_mm"] == pytest.approx(2.1, abs=0.1)
     assert w.descents == [True]
+    # the shared transit (behaviors/motion.py): every move across the cell is made at the transit
+    # height, never dragging the part across the table or the box
+    for a, b in zip(w.path, w.path[1:]):
+        if np.linalg.norm(np.subtract(b.position[:2], a.position[:2])) > 0.01:
+            assert min(a.position[2], b.position[2]) >= sp.SortPackMotion().transit_z - 1e-6
     failed, ctx, w = run_job(0.0021, 0.0307, use_refinement=False)
     assert isinstance(failed, sp.Insert) and "jammed" in failed.failure_reason
     assert len(w.descents) == 1 + 8          # first try, then one search round
