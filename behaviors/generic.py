@@ -201,3 +201,8 @@ class StopRun(CellBehaviour):
     def on_tick(self) -> Status:
         self.context.request_stop(self.params.reason)
         return Status.SUCCESS
+
+
+# the operator leaves live in their own module; importing it here registers them with the
+# built-in palette (no entry point needed)
+from . import operator as _operator  # noqa: E402,F401

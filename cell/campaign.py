@@ -35,11 +35,16 @@ def run_job(job: dict) -> dict:
         import behaviors  # noqa: F401 -- registers the behaviours in this process
         scenarios = [load_scenario(p) for p in job["scenarios"]]
         inj = FaultInjector(scenarios, seed=job["seed"], detect_window_s=job.get("window_s", 60.0))
+        hooks = [inj.on_run]
+        if job.get("operator"):   # an unattended run: a scripted operator answers every pause
+            from cell.operator import AutoOperator
+            hooks.append(AutoOperator(job["operator"], job.get("operator_delay_s", 5.0)).on_run)
         Path(job["journal"]).parent.mkdir(parents=True, exist_ok=True)
-        res = run_tree(job["tree"], job["cell"], seed=job["seed"], cycles=job.get("cycles"),
+        cell = seeded_cell(job) if job.get("vary_world", True) else job["cell"]
+        res = run_tree(job["tree"], cell, seed=job["seed"], cycles=job.get("cycles"),
                        params=job.get("params") or {}, journal_path=job["journal"],
                        device_wrappers=[inj.device_wrapper], pre_tick_hooks=[inj.pre_tick],
-                       tick_hooks=[inj.tick_hook], on_run=inj.on_run,
+                       tick_hooks=[inj.tick_hook], on_run=lambda run: [h(run) for h in hooks],
                        max_sim_s=job.get("max_sim_s"), max_ticks=job.get("max_ticks"))
         if res.run_id is None:
             return {"job": job, "error": f"run did not start: {res.exit_reason}"}
@@ -48,6 +53,23 @@ def run_job(job: dict) -> dict:
         return out
     except Exception as e:  # noqa: BLE001 -- one broken run must not end the campaign
         return {"job": job, "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()}
+
+
+def seeded_cell(job: dict) -> str:
+    """The job's cell config with its top-level `seed` set to the job's seed, written next to the
+    journal. The simulated world draws its scene (part poses, powder) and its noise from the cell
+    config's seed, not from the run's, so without this every run of a campaign would see the same
+    bin and repeat the same run."""
+    import yaml
+    text = Path(job["cell"]).read_text()
+    cfg = yaml.safe_load(text)
+    if not isinstance(cfg, dict) or cfg.get("seed") == job["seed"]:
+        return job["cell"]
+    cfg["seed"] = int(job["seed"])
+    path = Path(job["journal"]).with_suffix(".cell.yaml")
+    path.write_text(f"# {job['cell']} with seed {job['seed']} (cell campaign: one world per seed)\n"
+                    + yaml.safe_dump(cfg, sort_keys=False))
+    return str(path)
 
 
 def make_jobs(scenarios: list[str], tree: str, cell: str, runs: int, seed: int, out: Path,
@@ -107,10 +129,16 @@ def run_jobs(jobs: list[dict], n_jobs: int = 2, ray_address: str | None = None,
 def summarize(results: list[dict]) -> dict:
     by_type: dict[str, Counter] = defaultdict(Counter)
     latencies: dict[str, list[float]] = defaultdict(list)
+    recover_s: dict[str, list[float]] = defaultdict(list)
     cyc_fault, cyc_base = [], []
+    ok_fault: list[float] = []
+    ok_base: list[float] = []
+    cyc_hit: dict[str, list[float]] = defaultdict(list)
     trees: dict[str, dict] = {}
     parts_total = parts_lost = misplaced = violations = 0
     errors = []
+    baseline_symptoms: list = []
+    baseline_runs = 0
     for r in results:
         if "error" in r:
             errors.append({"label": r["job"].get("label"), "seed": r["job"].get("seed"), "error": r["error"]})
@@ -118,11 +146,27 @@ def summarize(results: list[dict]) -> dict:
         base = r["job"].get("label") == "baseline"
         for c in r["cycles"]:
             (cyc_base if base else cyc_fault).append(c["duration_s"])
+            if c["outcome"] == "SUCCESS":
+                (ok_base if base else ok_fault).append(c["duration_s"])
+        for f in r["faults"]:
+            # the cycle the fault hit: a finished part's cycle that was running when it fired
+            hit = [c for c in r["cycles"] if c.get("start_s") is not None
+                   and c["start_s"] - 1e-9 <= f["t"] <= c["end_s"] + 1e-9]
+            if hit and hit[0]["outcome"] == "SUCCESS":
+                cyc_hit[f["type"]].append(hit[0]["duration_s"])
+        if base:
+            baseline_symptoms.extend(r.get("symptoms") or [])
+            baseline_runs += 1
         for f in r["faults"]:
             c = by_type[f["type"]]
+            if f["outcome"] == "not_applied":
+                c["not_applied"] += 1
+                continue
             c["injected"] += 1
             c["detected"] += "detected_at" in f
             c[f["outcome"]] += 1
+            if f["outcome"] in ("recovered", "operator") and f.get("recovered_at") is not None:
+                recover_s[f["type"]].append(float(f["recovered_at"]) - float(f["detected_at"]))
             if f.get("latency_s") is not None:
                 latencies[f["type"]].append(float(f["latency_s"]))
         parts_total += r.get("parts_total") or 0
@@ -137,13 +181,20 @@ def summarize(results: list[dict]) -> dict:
     types = {}
     for name, c in sorted(by_type.items()):
         lat = latencies.get(name, [])
+        rs = recover_s.get(name, [])
         types[name] = {"injected": c["injected"], "detected": c["detected"],
-                       "recovered": c["recovered"], "rejected": c["rejected"], "stopped": c["stopped"],
+                       "recovered": c["recovered"], "operator": c["operator"],
+                       "rejected": c["rejected"], "stopped": c["stopped"],
                        "unrecovered": c["unrecovered"], "undetected": c["undetected"],
-                       "mean_time_to_detect_s": (sum(lat) / len(lat)) if lat else None}
+                       "not_applied": c["not_applied"],
+                       "mean_time_to_detect_s": (sum(lat) / len(lat)) if lat else None,
+                       "mean_time_to_recover_s": (sum(rs) / len(rs)) if rs else None,
+                       "hit_cycle_s": (sum(cyc_hit[name]) / len(cyc_hit[name])) if cyc_hit.get(name) else None,
+                       "hit_cycles_n": len(cyc_hit.get(name, []))}
     injected = sum(t["injected"] for t in types.values())
     detected = sum(t["detected"] for t in types.values())
     recovered = sum(t["recovered"] for t in types.values())
+    by_operator = sum(t["operator"] for t in types.values())
     all_lat = [v for vs in latencies.values() for v in vs]
     coverage = {}
     n_all = n_vis = 0
@@ -161,17 +212,36 @@ def summarize(results: list[dict]) -> dict:
     return {
         "runs": len(results), "run_errors": errors,
         "faults_injected": injected, "fault_types": len(types), "faults_detected": detected,
-        "faults_recovered": recovered,
+        "faults_recovered": recovered, "faults_recovered_by_operator": by_operator,
         "detection_rate": detected / injected if injected else None,
         "recovery_rate": recovered / injected if injected else None,
+        "recovery_rate_with_operator": (recovered + by_operator) / injected if injected else None,
         "mean_time_to_detect_s": mean(all_lat),
         "parts_total": parts_total, "parts_lost": parts_lost, "parts_misplaced": misplaced,
         "accounting_violations": violations,
         "cycle_time_s": {"with_faults_mean": mean(cyc_fault), "baseline_mean": mean(cyc_base),
-                         "with_faults_n": len(cyc_fault), "baseline_n": len(cyc_base)},
+                         "with_faults_n": len(cyc_fault), "baseline_n": len(cyc_base),
+                         # a part's cycle (SUCCESS: stowed); failed cycles end in milliseconds
+                         "baseline_part_mean": mean(ok_base), "baseline_part_n": len(ok_base),
+                         "with_faults_part_mean": mean(ok_fault), "with_faults_part_n": len(ok_fault)},
         "node_coverage_pct": 100.0 * n_vis / n_all if n_all else 0.0,
         "coverage": coverage, "by_type": types,
+        "signature_false_alarms": signature_false_alarms(baseline_symptoms, baseline_runs),
     }
+
+
+def signature_false_alarms(symptoms: list, runs: int) -> dict:
+    """How specific each fault type's signature is: the symptoms of fault-free (baseline) runs that
+    it matches. A signature that matches there would 'detect' its fault from an unrelated event
+    (the window after an injection is long), so detection by it is weak evidence."""
+    import re
+
+    from cell.faults.catalog import FAULT_TYPES
+    out = {"baseline_runs": runs, "baseline_symptoms": len(symptoms), "by_type": {}}
+    for name, ft in FAULT_TYPES.items():
+        hits = [s for s in symptoms if re.search(ft.signature, s[2], re.IGNORECASE)]
+        out["by_type"][name] = {"matches": len(hits), "examples": sorted({h[2][:120] for h in hits})[:3]}
+    return out
 
 
 def format_report(s: dict) -> str:
@@ -180,22 +250,32 @@ def format_report(s: dict) -> str:
              f"  detected {s['faults_detected']}/{s['faults_injected']}"
              + (f" ({100 * s['detection_rate']:.1f} %)" if s["detection_rate"] is not None else "")
              + f", recovered {s['faults_recovered']}"
-             + (f" ({100 * s['recovery_rate']:.1f} %)" if s["recovery_rate"] is not None else ""),
+             + (f" ({100 * s['recovery_rate']:.1f} %)" if s["recovery_rate"] is not None else "")
+             + (f", {s.get('faults_recovered_by_operator', 0)} more after an operator resume"
+                if s.get("faults_recovered_by_operator") else ""),
              f"  mean time to detect: " + (f"{s['mean_time_to_detect_s']:.3f} s"
                                            if s["mean_time_to_detect_s"] is not None else "n/a"),
              f"  parts: {s['parts_total']} in all runs, lost {s['parts_lost']}, journal/truth "
              f"mismatches {s['parts_misplaced']}, accounting violations {s['accounting_violations']}"]
     ct = s["cycle_time_s"]
     f = (lambda v: "n/a" if v is None else f"{v:.2f} s")
-    lines.append(f"  cycle time: with faults {f(ct['with_faults_mean'])} (n={ct['with_faults_n']}), "
-                 f"baseline {f(ct['baseline_mean'])} (n={ct['baseline_n']})")
+    lines.append(f"  cycle time of a finished part: baseline (fault-free runs) {f(ct.get('baseline_part_mean'))} "
+                 f"(n={ct.get('baseline_part_n', 0)}), in faulted runs {f(ct.get('with_faults_part_mean'))} "
+                 f"(n={ct.get('with_faults_part_n', 0)}); all cycles incl. failed parts: with faults "
+                 f"{f(ct['with_faults_mean'])} (n={ct['with_faults_n']}), baseline {f(ct['baseline_mean'])} "
+                 f"(n={ct['baseline_n']})")
     lines.append("")
-    hdr = f"  {'type':30s} {'inj':>4s} {'det':>4s} {'rec':>4s} {'rej':>4s} {'stop':>4s} {'unrec':>5s} {'ttd s':>7s}"
+    hdr = (f"  {'type':30s} {'inj':>4s} {'det':>4s} {'rec':>4s} {'oper':>4s} {'rej':>4s} {'stop':>4s} "
+           f"{'unrec':>5s} {'ttd s':>7s} {'ttr s':>7s} {'hit cycle s':>12s}")
     lines.append(hdr)
+    g = (lambda v, d=2: "-" if v is None else f"{v:.{d}f}")
     for name, t in s["by_type"].items():
-        ttd = "-" if t["mean_time_to_detect_s"] is None else f"{t['mean_time_to_detect_s']:.3f}"
+        hit = "-" if not t.get("hit_cycles_n") else f"{t['hit_cycle_s']:.1f} (n={t['hit_cycles_n']})"
         lines.append(f"  {name:30s} {t['injected']:4d} {t['detected']:4d} {t['recovered']:4d} "
-                     f"{t['rejected']:4d} {t['stopped']:4d} {t['unrecovered']:5d} {ttd:>7s}")
+                     f"{t.get('operator', 0):4d} {t['rejected']:4d} {t['stopped']:4d} {t['unrecovered']:5d} "
+                     f"{g(t['mean_time_to_detect_s'], 3):>7s} {g(t.get('mean_time_to_recover_s'), 1):>7s} {hit:>12s}")
+    lines.append("  (rec: the tree recovered alone; oper: recovered after the operator resumed a pause; "
+                 "ttr: detection to recovery; hit cycle: a finished part's cycle the fault fired in)")
     for tree, c in s["coverage"].items():
         lines += ["", f"  node coverage of tree {tree!r}: {c['visited']}/{c['nodes']} nodes ({c['pct']:.1f} %)"]
         if c["recovery_never_exercised"]:
@@ -204,6 +284,18 @@ def format_report(s: dict) -> str:
         if c["never_run"]:
             lines.append("  nodes never run:")
             lines += [f"    - {p}" for p in c["never_run"]]
+    fa = s.get("signature_false_alarms") or {}
+    if fa.get("baseline_runs"):
+        noisy = {k: v for k, v in fa["by_type"].items() if v["matches"]}
+        lines += ["", f"  signature specificity: {fa['baseline_symptoms']} symptoms in "
+                      f"{fa['baseline_runs']} fault-free runs; signatures matching them: "
+                      + (", ".join(f"{k} ({v['matches']})" for k, v in noisy.items()) or "none")]
+        for k, v in noisy.items():
+            lines += [f"    - {k}: e.g. {e!r}" for e in v["examples"][:1]]
+    na = sum(t.get("not_applied", 0) for t in s["by_type"].values())
+    if na:
+        lines += ["", f"  {na} faults could not be applied (not counted as injected): "
+                      + ", ".join(f"{k} {t['not_applied']}" for k, t in s["by_type"].items() if t.get("not_applied"))]
     if s["run_errors"]:
         lines += ["", f"  {len(s['run_errors'])} runs failed to run:"]
         lines += [f"    - {e['label']} seed {e['seed']}: {e['error']}" for e in s["run_errors"][:10]]
@@ -258,6 +350,13 @@ def add_subcommand(subparsers: Any) -> None:
     p.add_argument("--max-sim-s", type=float, default=60.0, help="clock limit per run (s)")
     p.add_argument("-p", dest="params", action="append", metavar="NAME=VALUE", help="tree parameter")
     p.add_argument("--out", default="out/campaign", help="report folder")
+    p.add_argument("--same-world", action="store_true",
+                   help="keep the cell config's world seed for every run (default: seed = run seed)")
+    p.add_argument("--operator", choices=("resume", "abort", "none"), default="abort",
+                   help="scripted answer to every operator pause (none: pauses wait for their timeout "
+                        "or for `cell operator`)")
+    p.add_argument("--operator-delay-s", type=float, default=5.0,
+                   help="clock time the scripted operator takes to answer (s)")
     p.set_defaults(func=cmd_campaign)
 
 
@@ -304,7 +403,9 @@ def cmd_campaign(args: Any) -> int:
     out.mkdir(parents=True, exist_ok=True)
     jobs = make_jobs(args.faults, args.tree, args.cell, args.runs, args.seed, out,
                      baseline=args.baseline, params=params, cycles=args.cycles,
-                     max_sim_s=args.max_sim_s)
+                     max_sim_s=args.max_sim_s, vary_world=not args.same_world,
+                     operator=None if args.operator == "none" else args.operator,
+                     operator_delay_s=args.operator_delay_s)
     t0 = time.monotonic()
     results = run_jobs(jobs, args.jobs, args.ray,
                        progress=lambda k, n: print(f"  {k}/{n} runs done", file=sys.stderr, flush=True))

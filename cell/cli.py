@@ -27,6 +27,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "fcso": ("design.cli:add_subcommand", "design custom fingerpads"),
     "campaign": ("cell.campaign:add_subcommand", "fault-injection campaign: many simulated runs, one report"),
     "resume": ("cell.resume:add_subcommand", "continue a killed run from what its journal knows"),
+    "operator": ("cell.operator:add_subcommand", "show or answer a running cell's operator requests (resume / abort)"),
     "emulate": ("sim_drivers.emulators.cli:add_subcommand", "serve a UR (RTDE/dashboard) or Denso (b-CAP) arm emulator"),
     "probe": ("drivers.probe:add_subcommand", "bring-up: connect one device through its adapter and read it"),
 }

@@ -359,6 +359,8 @@ def run_tree(tree_path: str | Path, cell_path: str | Path, seed: int | None = No
                 recorder.log_event(kind, data)
         context = RunContext(devices, clock, stations=dict(config.stations), config=config, seed=seed,
                              event_sink=sink, recorder=recorder)
+        # where this run is journaled: an OperatorPause reads the operator's answers from there
+        context.journal_path, context.run_id = (str(journal_path) if journal_path else None), run_id
         supervisor.attach(context)
         accounting.attach(context)
         pre_tick_hooks = [supervisor.pre_tick, *pre_tick_hooks]

@@ -2,7 +2,7 @@
 
 For each mask: the part's 3D points from the depth image, statistical outlier removal and normal
 estimation (open3d), the centroid and the top-surface normal; physical checks (inside the bin walls,
-not floating above the pile); the suction check (a flat exposed patch at the pick point at least the
+not floating above the pile, standing above its surroundings like a part with thickness); the suction check (a flat exposed patch at the pick point at least the
 size of the cup); candidates ordered by exposed area, largest first.
 
 Pure algorithm: arrays and dataclasses in, dataclasses out; no drivers.
@@ -10,6 +10,7 @@ Pure algorithm: arrays and dataclasses in, dataclasses out; no drivers.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -43,6 +44,13 @@ class LocalizeParams:
     min_area_factor: float = 2.0  # exposed area must exceed this many cup areas
     min_cup_coverage: float = 0.97  # share of the cup disc the visible part must cover
     centre_preference: float = 0.01  # m of non-flatness traded per m away from the centroid
+    # a part has thickness: its visible top stands above the lower surfaces around it (floor,
+    # powder, tray). An instance level with them is that surface itself, not a part (a
+    # segmentation false positive). Measured in the simulated decaking cell (24 scenes, see
+    # docs/faults.md): real parts 4.2-34 mm, phantom instances on powder / floor 0.5-2.8 mm
+    # (2 of 78 higher: drawn on a raised patch).
+    min_step_m: float = 0.003
+    step_ring_px: tuple[int, int] = (2, 8)  # surroundings: this ring of pixels outside the mask
 
 
 @dataclass
@@ -101,21 +109,29 @@ def pixel_area_m2(frame: DepthFrame, mask: np.ndarray) -> float:
 
 def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str] | None = None,
                    scores: list[float] | None = None, bin_region: Region | None = None,
-                   floor_z: float | None = None, params: LocalizeParams | None = None
-                   ) -> list[PartCandidate]:
-    """Candidates for every mask, pickable ones first, each group by exposed area (largest first)."""
+                   floor_z: float | None = None, params: LocalizeParams | None = None,
+                   dropped: list[dict] | None = None) -> list[PartCandidate]:
+    """Candidates for every mask, pickable ones first, each group by exposed area (largest first).
+
+    An instance with too few valid depth points to say anything is not a candidate; when `dropped`
+    is a list, one `{"index", "label", "score", "reasons"}` record per such instance is appended
+    to it (so the caller can journal it instead of losing it silently)."""
     params = params or LocalizeParams()
     labels = labels or ["part"] * len(masks)
     scores = scores or [1.0] * len(masks)
     cup_area = np.pi * params.cup_radius_m ** 2
+    others_of = _others(masks)
     out: list[PartCandidate] = []
     for i, mask in enumerate(masks):
         pts = frame.points_world(mask)
         reasons: list[str] = []
         if len(pts) < params.min_points:
+            _drop(dropped, i, labels, scores, f"only {len(pts)} depth points (< {params.min_points})")
             continue  # too little of it visible to say anything
         pts, normals = _clean_points(pts, params)
         if len(pts) < params.min_points:
+            _drop(dropped, i, labels, scores,
+                  f"only {len(pts)} depth points after outlier removal (< {params.min_points})")
             continue
         centroid = pts.mean(axis=0)
         # top-surface normal: dominant normal of the visible surface (area-weighted mean)
@@ -142,10 +158,83 @@ def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str]
             reasons.append(f"exposed area {area * 1e4:.1f} cm2 below {params.min_area_factor:.0f} cups")
         if np.arccos(np.clip(n[2], -1, 1)) > params.max_tilt_rad:
             reasons.append("top surface too steep")
+        step = surface_step(frame, mask, others_of(i), params.step_ring_px, region=bin_region,
+                            margin=params.wall_margin_m)
+        if step is not None and step < params.min_step_m:
+            reasons.append(f"level with its surroundings ({step * 1000:+.1f} mm, a part stands "
+                           f">= {params.min_step_m * 1000:.1f} mm above them): no part there")
         out.append(PartCandidate(i, centroid, n, pick, area, len(pts), labels[i], float(scores[i]),
                                  not reasons, reasons, major_axis=axis))
     out.sort(key=lambda c: (not c.pickable, -c.exposed_area_m2))
     return out
+
+
+def _others(masks: list[np.ndarray]) -> Callable[[int], np.ndarray | None]:
+    """others(i): the union of every mask but the i-th (computed once)."""
+    if not masks:
+        return lambda i: None
+    stack = np.stack([np.asarray(m, bool) for m in masks]).astype(np.uint16)
+    total = stack.sum(axis=0)
+    return lambda i: (total - stack[i]) > 0
+
+
+def surface_step(frame: DepthFrame, mask: np.ndarray, others: np.ndarray | None = None,
+                 ring_px: tuple[int, int] = (2, 8), min_pixels: int = 50,
+                 region: Region | None = None, margin: float = 0.0) -> float | None:
+    """Height (m) of an instance's visible surface above its surroundings: median world z of the
+    mask (eroded by ring_px[0]) minus the lower quartile of the z of a ring ring_px[0]..ring_px[1]
+    pixels outside it (the surfaces it lies on; a wall, the arm or a higher part beside it do
+    not count), leaving out other instances, pixels without depth and, given `region`, ring points outside
+    it (shrunk by `margin` in XY): the segmenter saw only the region, so a mask cut off at its
+    edge continues outside, and that continuation is the part, not its surroundings. None when
+    either side has fewer than `min_pixels` pixels (nothing to compare with)."""
+    import cv2
+
+    m = np.asarray(mask, np.uint8)
+    a, b = ring_px
+    k_in = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * a + 1, 2 * a + 1))
+    k_out = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * b + 1, 2 * b + 1))
+    valid = np.isfinite(frame.depth)
+    ring = cv2.dilate(m, k_out).astype(bool) & ~cv2.dilate(m, k_in).astype(bool) & valid
+    if others is not None:
+        ring &= ~others
+    inside = cv2.erode(m, k_in).astype(bool) & valid
+    if ring.sum() < min_pixels or inside.sum() < min_pixels:
+        return None
+    around = frame.points_world(ring)
+    if region is not None:
+        lo, hi = np.asarray(region.lo[:2]) + margin, np.asarray(region.hi[:2]) - margin
+        around = around[np.all((around[:, :2] >= lo) & (around[:, :2] <= hi), axis=1)]
+        if len(around) < min_pixels:
+            return None
+    return float(np.median(frame.points_world(inside)[:, 2]) - np.percentile(around[:, 2], 25))
+
+
+def _drop(dropped: list[dict] | None, i: int, labels: list[str], scores: list[float], why: str) -> None:
+    if dropped is not None:
+        dropped.append({"index": i, "label": labels[i], "score": round(float(scores[i]), 3),
+                        "reasons": [why]})
+
+
+# Reasons that say an instance is not a part at all (a segmentation false positive), as opposed
+# to a real part the cup cannot take right now (buried, steep, too small an exposed patch).
+IMPLAUSIBLE = ("outside the bin walls", "floating above", "depth points", "level with its surroundings")
+
+
+def rejected_instances(candidates: list[PartCandidate], dropped: list[dict] | None = None,
+                       max_items: int = 12) -> list[dict]:
+    """What the physical and suction checks rejected, for the journal: one record per instance
+    (`index`, `label`, `score`, `reasons`, `centroid` when known, `implausible`: a reason says it
+    is no part at all). Candidates passed over by the caller (e.g. a pick just failed there) carry
+    that reason too. At most `max_items` records, highest segmentation score first."""
+    out = [{"index": c.index, "label": c.label, "score": round(c.score, 3),
+            "centroid": c.centroid.round(4).tolist(), "reasons": list(c.reasons)}
+           for c in candidates if not c.pickable]
+    out += [dict(d) for d in (dropped or [])]
+    for r in out:
+        r["implausible"] = any(k in why for why in r["reasons"] for k in IMPLAUSIBLE)
+    out.sort(key=lambda r: -r["score"])
+    return out[:max_items]
 
 
 def _major_axis(pts: np.ndarray) -> np.ndarray:

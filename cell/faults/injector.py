@@ -32,10 +32,11 @@ from drivers.job import FailedJob, Job
 from drivers.types import JobState
 
 from .catalog import FAULT_TYPES
+from .match import symptom_text
 from .spec import FaultSpec, Scenario
 
 MOTION_METHODS = {"move_joints", "move_linear", "execute_trajectory", "guarded_move", "force_path"}
-DETECTING_KINDS = {"failure", "fault", "part_state", "safety"}
+DETECTING_KINDS = {"failure", "fault", "part_state", "safety", "localized"}
 
 
 def add_event_tap(context: Any, fn: Callable[[str, dict], None]) -> None:
@@ -70,6 +71,10 @@ class Injection:
         self.detected_by: str | None = None
         self.t0_ramp = 0.0
         self.latched = False
+        # segmentation false positive: the phantom's index in the segmenter's output, and what the
+        # cell made of it: "rejected" (its checks said so), "chosen" (it is the pick target), "ignored"
+        self.phantom_index: int | None = None
+        self.phantom_fate: str | None = None
 
     @property
     def active(self) -> bool:
@@ -350,12 +355,12 @@ class FaultInjector:
     def observe(self, kind: str, data: dict) -> None:
         if kind not in DETECTING_KINDS:
             return
-        if kind == "part_state" and data.get("state") not in ("lost", "dropped"):
+        if kind == "localized":
+            self._observe_localized(data)
             return
-        text = " ".join(str(x) for x in (
-            kind, data.get("state", ""), data.get("error_kind", ""),
-            f"[{data['device']}]" if data.get("device") else "", data.get("reason", ""),
-            data.get("message", "")))
+        text = symptom_text(kind, data)
+        if text is None:
+            return
         t = float(data.get("t", self._now()))
         for inj in self.injections:
             if inj.t_fired is None or inj.detected_at is not None:
@@ -367,9 +372,34 @@ class FaultInjector:
             if inj.type.name in ("device_disconnect", "device_hang") and inj.device and \
                     inj.device not in text:
                 continue
+            if inj.type.name == "segmentation_false_positive" and inj.phantom_fate != "chosen":
+                continue   # a pick failure says something about the phantom only if it was picked
             inj.detected_at, inj.detected_by = t, data.get("node") or kind
             self._emit("fault_detected", fault=inj.id, type=inj.type.name, by=inj.detected_by,
                        event=kind, latency_s=round(t - inj.t_fired, 4), evidence=text.strip()[:240])
+
+    def _observe_localized(self, data: dict) -> None:
+        """A segmentation false positive is detected when the cell's own physical / suction checks
+        journal the phantom instance as rejected (`localized` event, `rejected` list); when the
+        phantom is the pick target instead, the failed pick that follows is the symptom."""
+        t = float(data.get("t", self._now()))
+        for inj in self.injections:
+            if inj.phantom_index is None or inj.phantom_fate is not None or inj.detected_at is not None:
+                continue
+            k = inj.phantom_index
+            rej = next((r for r in data.get("rejected") or [] if r.get("index") == k), None)
+            best = data.get("best") or {}
+            if rej is not None:
+                inj.phantom_fate = "rejected"
+                why = "; ".join(rej.get("reasons") or [])
+                inj.detected_at, inj.detected_by = t, data.get("node") or "localized"
+                self._emit("fault_detected", fault=inj.id, type=inj.type.name, by=inj.detected_by,
+                           event="localized", latency_s=round(t - inj.t_fired, 4),
+                           evidence=f"localized rejected instance {k} (score {rej.get('score')}): {why}"[:240])
+            elif best.get("index") == k:
+                inj.phantom_fate = "chosen"
+            else:
+                inj.phantom_fate = "ignored"   # pickable, not chosen, not journaled: undetected
 
     def summary(self) -> list[dict]:
         return [{"fault": i.id, "type": i.type.name, "device": i.device, "fired": i.t_fired,
@@ -483,30 +513,36 @@ class FaultySegmenter:
                 instances = []
             elif inj.type.name == "segmentation_false_positive":
                 phantom = _phantom(instances, depth, int(inj.spec.param("radius_px")))
-                if phantom is not None:
+                if phantom is None:
+                    # nothing was added: say so, or the campaign would count a fault that never was
+                    self._inj._emit("fault_not_applied", fault=inj.id, type=inj.type.name,
+                                    reason="no free patch of the image for a phantom part")
+                else:
                     instances = [phantom] + list(instances)
+                    inj.phantom_index = 0
             if inj.uses >= int(inj.spec.param("calls")):
                 self._inj._clear(inj, "images used")
         return instances
 
 
 def _phantom(instances: list, depth: np.ndarray, radius: int) -> Any:
-    """A disc-shaped 'part' on the widest patch of bare floor (farthest surface, no instance)."""
+    """A disc-shaped 'part' where the segmenter found none: the centre of the widest patch of the
+    view (bare floor or powder) that no instance covers. The patch must hold at least half the
+    disc's radius; the disc keeps only pixels with depth (what a segmenter could report)."""
     import cv2
 
     from perception.segmenter import Instance
     finite = np.isfinite(depth)
     if not finite.any():
         return None
-    far = np.nanmax(depth)
-    floor = finite & (depth > far - 0.004)
+    free = finite.copy()
     for inst in instances:
-        floor &= ~np.asarray(inst.mask, bool)
-    dist = cv2.distanceTransform(floor.astype(np.uint8), cv2.DIST_L2, 5)
+        free &= ~np.asarray(inst.mask, bool)
+    dist = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, 5)
     y, x = np.unravel_index(int(np.argmax(dist)), dist.shape)
     if dist[y, x] < radius * 0.5:
         return None
     mask = np.zeros(depth.shape, np.uint8)
     cv2.circle(mask, (int(x), int(y)), radius, 1, -1)
-    return Instance.from_mask(mask.astype(bool) & finite, 0.99,
+    return Instance.from_mask(mask.astype(bool) & free, 0.99,
                               instances[0].label if instances else "part")

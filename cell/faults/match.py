@@ -4,10 +4,18 @@ cell did next, which tree nodes ran. Works on any journal (offline), used by `ce
 Outcome of one injected fault:
 - `undetected`: no event matched it within the window (cell.faults.injector);
 - `recovered`: after the detection the node that detected it later succeeded, or a part was
-  stowed, or a cycle succeeded (the cell went back to production);
+  stowed, or a cycle succeeded (the cell went back to production), without the operator;
+- `operator`: the same, but only after an operator answered `resume` to a pause (OperatorPause)
+  between the detection and the recovery;
 - `rejected`: the affected part went to the reject bin;
 - `stopped`: the run ended by a stop (StopRun for the operator, safe stop) without recovering;
-- `unrecovered`: none of these before the run ended.
+- `unrecovered`: none of these before the run ended;
+- `not_applied`: the injector could not apply it (`fault_not_applied`, e.g. no free patch of the
+  image for a phantom part): not counted as injected.
+
+`symptoms` lists the texts of every event the detector looks at (failure, fault, lost / dropped
+part, safety, localized rejections): on fault-free runs they measure how specific each fault
+type's signature is (a signature that matches a fault-free run is not evidence of its fault).
 """
 from __future__ import annotations
 
@@ -36,6 +44,7 @@ def analyse_run(journal: str, run_id: int) -> dict[str, Any]:
     injected = {d["fault"]: {"fault": d["fault"], "type": d["type"], "t": t, "device": d.get("device"),
                              "trigger": d.get("trigger"), "part": d.get("part")}
                 for k, t, n, d in events if k == "fault_injected"}
+    not_applied = {d["fault"] for k, t, n, d in events if k == "fault_not_applied"}
     for k, t, n, d in events:
         if k == "fault_detected" and d["fault"] in injected:
             injected[d["fault"]].update(detected_at=t, by=n or d.get("by"), latency_s=d.get("latency_s"),
@@ -43,16 +52,24 @@ def analyse_run(journal: str, run_id: int) -> dict[str, Any]:
     stowed_t = [t for k, t, n, d in events if k == "part_state" and d.get("state") == "stowed"]
     rejected_t = [t for k, t, n, d in events if k == "part_state" and d.get("state") == "rejected"]
     success_t = [e for _, s, e, o in cycles if o == "SUCCESS"]
+    resumed_t = [t for k, t, n, d in events if k == "operator_response" and d.get("action") == "resume"]
     stopped = bool(exit_reason) and not exit_reason.endswith("cycles completed") and \
         "limit" not in exit_reason
     for f in injected.values():
+        if f["fault"] in not_applied and "detected_at" not in f:
+            f["outcome"] = "not_applied"
+            continue
         if "detected_at" not in f:
             f["outcome"] = "undetected"
             continue
         td = f["detected_at"]
-        node_ok = any(p == f["by"] and new == "SUCCESS" and t > td + 1e-9 for p, new, t in status)
-        if node_ok or any(t > td for t in stowed_t) or any(t > td for t in success_t):
-            f["outcome"] = "recovered"
+        back = [t for p, new, t in status if p == f["by"] and new == "SUCCESS" and t > td + 1e-9]
+        back += [t for t in stowed_t + success_t if t > td]
+        if back:
+            t_back = min(back)
+            f["recovered_at"] = t_back
+            helped = any(td < t <= t_back + 1e-9 for t in resumed_t)
+            f["outcome"] = "operator" if helped else "recovered"
         elif any(t > td for t in rejected_t):
             f["outcome"] = "rejected"
         elif stopped:
@@ -69,7 +86,8 @@ def analyse_run(journal: str, run_id: int) -> dict[str, Any]:
         "wall_s": (run[7] - run[6]) if run and run[7] else None,
         "code_version": run[8] if run else None,
         "faults": list(injected.values()),
-        "cycles": [{"idx": i, "duration_s": e - s, "outcome": o} for i, s, e, o in cycles],
+        "cycles": [{"idx": i, "duration_s": e - s, "outcome": o, "start_s": s, "end_s": e}
+                   for i, s, e, o in cycles],
         "tree_name": tree_nodes.get("tree") if tree_nodes else None,
         "nodes": tree_nodes.get("nodes", []) if tree_nodes else [],
         "recovery": tree_nodes.get("recovery", []) if tree_nodes else [],
@@ -79,4 +97,33 @@ def analyse_run(journal: str, run_id: int) -> dict[str, Any]:
         "violations": acc.get("violations", []), "stowed": acc.get("stowed", 0),
         "rejected": acc.get("rejected", 0),
         "safety": [d for k, t, n, d in events if k == "safety"],
+        "symptoms": symptom_texts(events),
+        "operator": [dict(d, kind=k, t=t) for k, t, n, d in events
+                     if k in ("operator_request", "operator_response")],
     }
+
+
+def symptom_text(kind: str, data: dict) -> str | None:
+    """The text a fault signature is matched against (None: the event is no symptom)."""
+    if kind == "localized":
+        rej = [r for r in data.get("rejected") or [] if r.get("implausible")]
+        if not rej:
+            return None
+        return "localized rejected " + "; ".join(" ".join(r.get("reasons") or []) for r in rej)
+    if kind not in ("failure", "fault", "part_state", "safety"):
+        return None
+    if kind == "part_state" and data.get("state") not in ("lost", "dropped"):
+        return None
+    return " ".join(str(x) for x in (
+        kind, data.get("state", ""), data.get("error_kind", ""),
+        f"[{data['device']}]" if data.get("device") else "", data.get("reason", ""),
+        data.get("message", ""))).strip()
+
+
+def symptom_texts(events: list) -> list[list]:
+    out = []
+    for k, t, n, d in events:
+        text = symptom_text(k, d)
+        if text is not None:
+            out.append([round(t, 3), n, text[:300]])
+    return out
