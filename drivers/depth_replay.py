@@ -8,6 +8,20 @@ A recording is a directory of `.npz` files (sorted by name) or one `.npz` file, 
 - `stamp` (optional): seconds
 `write_frame` writes exactly this format (e.g. from a simulated or a real capture).
 
+Spool mode (`mode: spool`): the same format, delivered live by a frame source through a directory
+(the hand-off a frame grabber or a vendor-SDK bridge process does: write a file, rename it into
+place). The directory protocol, ours (no vendor fact):
+- `camera.json`, written by the source when it starts: `{"intrinsics": [w, h, fx, fy, cx, cy],
+  "pose": 4x4 list}` (the calibration a real camera reports when it is opened); read at connect;
+- `capture()` writes `trigger-NNNNNN.json` (`{"seq": N, "stamp": t}`, atomically: temporary name,
+  then rename); the source exposes, processes and renames `frame-NNNNNN.npz` into place; the job
+  loads it with the same checks as a recording (a malformed frame fails the job with a
+  ProtocolError), removes it, and fails with DeviceTimeout if nothing came within `timeout_s`.
+  The frame's stamp is the cell-clock time of the trigger (start of the exposure).
+Used by the hardware-in-the-loop cell (sim_drivers/emulators/depth_spool_emulator.py): the Ensenso
+has no wire protocol we can emulate (NxLib does the stereo matching on the host), so the camera is
+the replay adapter fed by a source that renders the real-time simulated world.
+
 Every file is checked when the camera connects; a malformed one is reported with its path, the
 key and what was expected (ProtocolError), never a traceback from deep inside numpy. `capture()`
 returns the next frame after `exposure_s` of the cell clock (so a replay in simulated time costs no
@@ -15,8 +29,11 @@ wall time), cycling when `loop` is set, else failing once the recording is exhau
 """
 from __future__ import annotations
 
+import json
+import os
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import Field
@@ -28,9 +45,14 @@ from .types import CameraIntrinsics, DepthFrame, Pose
 
 
 class ReplayOptions(DeviceOptions):
-    path: str = Field(..., description="directory of .npz frames, or one .npz file")
+    path: str = Field(..., description="directory of .npz frames, or one .npz file; spool: the "
+                                       "directory a live frame source writes to")
+    mode: Literal["recording", "spool"] = "recording"
     loop: bool = True
     exposure_s: float = Field(0.0, ge=0, le=10, description="cell-clock time per capture")
+    timeout_s: float = Field(5.0, gt=0, le=60, description="spool: longest wait for a frame")
+    poll_s: float = Field(0.005, gt=0, le=1, description="spool: wait between looks at the "
+                                                         "directory while connecting")
 
 
 def _intrinsics(a: np.ndarray, shape: tuple[int, int], where: str) -> CameraIntrinsics:
@@ -120,6 +142,9 @@ class ReplayDepthCamera(DepthCamera):
         return self.clock.now() if self.clock is not None else time.monotonic()
 
     def connect(self) -> None:
+        if self.opts.mode == "spool":
+            self._connect_spool()
+            return
         p = Path(self.opts.path)
         if p.is_dir():
             files = sorted(p.glob("*.npz"))
@@ -139,13 +164,51 @@ class ReplayDepthCamera(DepthCamera):
         self.frames, self.index = frames, 0
         self.connected = True
 
+    def _connect_spool(self) -> None:
+        d = Path(self.opts.path)
+        info = d / "camera.json"
+        deadline = time.monotonic() + self.opts.timeout_s
+        while not info.is_file():  # the source may still be starting
+            if time.monotonic() > deadline:
+                raise Disconnected(f"no frame source at {d} ({info.name} missing after "
+                                   f"{self.opts.timeout_s} s)", self.name)
+            time.sleep(self.opts.poll_s)
+        try:
+            cal = json.loads(info.read_text())
+            k = np.asarray(cal["intrinsics"], dtype=float)
+            if k.shape != (6,):
+                raise ProtocolError(f"{info}: 'intrinsics' must be [width, height, fx, fy, cx, "
+                                    f"cy], got shape {k.shape}")
+            self._spool_k = _intrinsics(k, (int(k[1]), int(k[0])), str(info))
+            self._spool_pose = _pose(np.asarray(cal["pose"], dtype=float), str(info))
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ProtocolError(f"{info}: not a camera description ({type(e).__name__}: {e})",
+                                self.name) from e
+        except ProtocolError as e:
+            e.device = self.name
+            raise
+        for stale in list(d.glob("trigger-*.json")) + list(d.glob("frame-*.npz")):
+            stale.unlink(missing_ok=True)  # left by an earlier session: not ours to deliver
+        self._seq = 0
+        self.connected = True
+
     @property
     def intrinsics(self) -> CameraIntrinsics:
+        if self.opts.mode == "spool":
+            self._require_spool()
+            return self._spool_k
         return self._current().intrinsics
 
     @property
     def pose(self) -> Pose:
+        if self.opts.mode == "spool":
+            self._require_spool()
+            return self._spool_pose
         return self._current().camera_pose
+
+    def _require_spool(self) -> None:
+        if not self.connected:
+            raise Disconnected("spool camera not connected", self.name)
 
     def _current(self) -> DepthFrame:
         if not self.frames:
@@ -153,6 +216,14 @@ class ReplayDepthCamera(DepthCamera):
         return self.frames[min(self.index, len(self.frames) - 1)]
 
     def capture(self) -> Job:
+        if self.opts.mode == "spool":
+            if not self.connected:
+                from .job import FailedJob
+
+                return FailedJob("spool capture", Disconnected("not connected", self.name),
+                                 self.name)
+            self._seq += 1
+            return _SpoolJob(self, self._seq)
         if not self.frames:
             from .job import FailedJob
 
@@ -183,3 +254,49 @@ class _ExposureJob(Job):
             f = self.frame
             self.succeed(DepthFrame(image=f.image, depth=f.depth, intrinsics=f.intrinsics,
                                     camera_pose=f.camera_pose, stamp=now))
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)  # the reader sees the whole file or none
+
+
+class _SpoolJob(Job):
+    """One live capture: trigger file out, frame file back (see the module docstring)."""
+
+    def __init__(self, cam: ReplayDepthCamera, seq: int):
+        super().__init__("spool capture", on_cancel=self._withdraw, device=cam.name)
+        self.cam, self.seq = cam, seq
+        d = Path(cam.opts.path)
+        self.trigger = d / f"trigger-{seq:06d}.json"
+        self.frame_path = d / f"frame-{seq:06d}.npz"
+        self.t0 = cam._now()
+        self.deadline = time.monotonic() + cam.opts.timeout_s
+        try:
+            _write_atomic(self.trigger, json.dumps({"seq": seq, "stamp": self.t0}))
+        except OSError as e:
+            self.fail(Disconnected(f"cannot write the trigger {self.trigger}: {e}", cam.name))
+
+    def _withdraw(self) -> None:
+        self.trigger.unlink(missing_ok=True)
+        self.frame_path.unlink(missing_ok=True)
+
+    def update(self) -> None:
+        if self.frame_path.is_file():
+            try:
+                f = load_frame(self.frame_path)
+            except ProtocolError as e:
+                e.device = self.cam.name
+                self.fail(e)
+                return
+            finally:
+                self.frame_path.unlink(missing_ok=True)
+            self.succeed(DepthFrame(image=f.image, depth=f.depth, intrinsics=f.intrinsics,
+                                    camera_pose=f.camera_pose, stamp=self.t0))
+        elif time.monotonic() > self.deadline:
+            self.trigger.unlink(missing_ok=True)
+            from .errors import DeviceTimeout
+
+            self.fail(DeviceTimeout(f"no frame {self.frame_path.name} within "
+                                    f"{self.cam.opts.timeout_s} s", self.cam.name))

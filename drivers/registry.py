@@ -42,6 +42,9 @@ ADAPTERS: dict[str, str] = {
     # hardware-in-the-loop: the real arm adapters against their emulators on the sim world
     "hil.ur": "sim_drivers.emulators.hil:HilURArm",
     "hil.denso": "sim_drivers.emulators.hil:HilDensoArm",
+    "hil.vacuum": "sim_drivers.emulators.hil:HilModbusVacuum",
+    "hil.ft": "sim_drivers.emulators.hil:HilNetFT",
+    "hil.camera": "sim_drivers.emulators.hil:HilSpoolCamera",
 }
 
 

@@ -1,5 +1,6 @@
 """HIL: cells/hil.yaml's arm -- the real DensoArm over b-CAP, through the emulator, onto the
-pybullet SimArm (VS060) stepped in real time by the RealTimeDriver. Kept short: the physics runs
+pybullet SimArm (VS060) stepped in real time by the RealTimeDriver -- and its wrist F/T, the real
+Net F/T adapter over UDP on which the arm closes its force loops. Kept short: the physics runs
 in real time (slower on a loaded machine), so only small motions."""
 import time
 
@@ -7,7 +8,6 @@ import numpy as np
 import pytest
 
 from cell.clock import WallClock
-from drivers.registry import CellResources, create_device
 from drivers.types import JobState
 
 cellconfig = pytest.importorskip("cell.cellconfig")
@@ -16,13 +16,10 @@ cellconfig = pytest.importorskip("cell.cellconfig")
 @pytest.fixture(scope="module")
 def hil():
     cfg = cellconfig.load_cell_config("cells/hil.yaml")
-    res = CellResources(WallClock(), config=cfg, seed=cfg.seed)
-    entry = cfg.devices["arm"]
-    arm = create_device("arm", entry.driver, entry.options, res)
-    arm.connect()
-    yield arm, res
-    arm.close()
-    res.close()
+    cfg.devices = {k: cfg.devices[k] for k in ("arm", "ft")}  # the arm and its force sensor
+    devices, res = cellconfig.build_cell(cfg, WallClock())
+    yield devices["arm"], res
+    cellconfig.close_cell(devices, res)
 
 
 def run(job, limit):
@@ -55,8 +52,9 @@ def test_small_joint_move_moves_the_sim_arm(hil):
 
 
 def test_guarded_move_in_slave_mode_on_the_sim_arm(hil):
-    # slave-mode P set-points through the servo fallback, force loop on the world's wrist sensor
+    # slave-mode P set-points played by the servo buffer (sim_servo.py), force loop on the Net F/T
     arm, _ = hil
+    assert type(arm._force_source()).__name__ == "HilNetFT"
     z0 = arm.state().tcp_pose.position[2]
     job = run(arm.guarded_move((0, 0, -1), 0.05, 0.01, 20.0), limit=40)
     assert job.state is JobState.SUCCEEDED, job.error

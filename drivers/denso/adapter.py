@@ -73,6 +73,11 @@ class DensoOptions(DeviceOptions):
     reconnect: bool = True
     max_contact_force: float = 150.0
     force_sensor: str | None = None   # F/T device name (resources.get("devices")[name])
+    # frame of that device's force: "world" (already rotated), or "tool" (a wrist sensor whose
+    # axes are the TCP's, e.g. an ATI Net F/T: rotated here by the TCP orientation, which
+    # guarded moves and force paths keep constant)
+    force_frame: Literal["world", "tool"] = "world"
+    guard_accel: float = Field(0.5, gt=0)  # m/s^2 speed ramp of a guarded move (as sim.arm's)
     # HRESULTs meaning "stopped for safety" (collision detection / protective stop). The RC8's own
     # codes were not available to us; the default is the emulator's. UNVERIFIED, configurable.
     protective_stop_codes: list[str] = ["0x83500007"]
@@ -84,6 +89,7 @@ class DensoOptions(DeviceOptions):
     force_settle_s: float = 0.2
     settle_timeout_s: float = 1.0     # after a stream: wait this long at most for standstill
     settle_tolerance_rad: float = 1e-4  # joint change per 20 ms that counts as standing still
+    settle_samples: int = Field(3, ge=1)  # ... so many samples in a row
     trajectory_tolerance_rad: float = 2e-3
 
 
@@ -300,20 +306,25 @@ class DensoArm(Arm):
         d = d / np.linalg.norm(d)
         start = self.state().tcp_pose
         ft = self._force
-        bias = np.asarray(ft.wrench().force, dtype=float)  # tare at the start, as SimArm does
+        force = self._world_force(start)
+        bias = force(ft.wrench())  # tare at the start, as SimArm does
         result: dict = {}
 
         def setpoints():
-            s = 0.0
+            s = v = 0.0
+            dt = self.opt.slave_cycle_s
             while s < max_distance:
                 w = ft.wrench()
-                f_along = -float(np.dot(np.asarray(w.force) - bias, d))
+                f_along = -float(np.dot(force(w) - bias, d))
                 if f_along > self.opt.max_contact_force:
                     raise ProtectiveStop(f"contact force {f_along:.0f} N above the limit")
                 if f_along >= force_threshold:
                     result["contact"] = (True, w, s)
                     return
-                s = min(max_distance, s + speed * self.opt.slave_cycle_s)
+                # ramp up to speed: a step in velocity shakes the tool, and the wrist sensor
+                # reads the shake as a contact
+                v = min(speed, v + self.opt.guard_accel * dt)
+                s = min(max_distance, s + v * dt)
                 target = self.base.inverse() @ start.translated(*(d * s))
                 yield pose_to_p(target, self.opt.euler) + [-1.0], s
             result["contact"] = (False, ft.wrench(), s)
@@ -347,7 +358,8 @@ class DensoArm(Arm):
         start = self.state().tcp_pose
         pts = np.vstack([start.position[:2], wp])
         cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
-        bias = np.asarray(ft.wrench().force, dtype=float)
+        force = self._world_force(start)
+        bias = force(ft.wrench())
         dt, o = self.opt.slave_cycle_s, self.opt
         stats = {"f": [], "contact": 0, "n": 0, "s": 0.0, "t": 0.0}
 
@@ -357,7 +369,7 @@ class DensoArm(Arm):
             lost = 0.0
             while s < cum[-1] and t < time_limit:
                 # pressing force: the surface pushes the tool up (+Z), i.e. -F . (0, 0, -1)
-                f = float((np.asarray(ft.wrench().force) - bias)[2])
+                f = float((force(ft.wrench()) - bias)[2])
                 if f > o.max_contact_force:
                     raise ProtectiveStop(f"contact force {f:.0f} N above the limit")
                 in_contact = f > o.force_contact_fraction * normal_force
@@ -389,6 +401,13 @@ class DensoArm(Arm):
                     "path_length_m": float(stats["s"]), "contact_fraction": stats["contact"] / n}
 
         return self._stream("force_path", setpoints(), joint_mode=False, finish=finish)
+
+    def _world_force(self, at: Pose):
+        """Wrench -> world-frame force vector, for the sensor frame in `force_frame`."""
+        if self.opt.force_frame == "world":
+            return lambda w: np.asarray(w.force, dtype=float)
+        R = at.as_matrix()[:3, :3]
+        return lambda w: R @ np.asarray(w.force, dtype=float)
 
     def _force_source(self) -> ForceTorque | None:
         if self._force is None and self.opt.force_sensor and self.resources is not None:
@@ -531,14 +550,19 @@ class _SlaveStreamJob(Job):
 
     def _settle(self) -> None:
         """Wait (bounded by settle_timeout_s) until the joints stop moving: the controller may
-        still be tracking the last set-point."""
+        still be tracking the last set-point. Standing still means `settle_samples` samples in
+        a row (20 ms apart) without motion, so one late state (a controller, or in HIL a world,
+        that did not advance for 20 ms) is not taken for the end of the motion."""
         a = self.arm
         deadline = time.monotonic() + a.opt.settle_timeout_s
         last = np.asarray(a.state().joint_positions)
+        still = 0
         while time.monotonic() < deadline and not self._cancel.is_set():
             time.sleep(0.02)
             q = np.asarray(a.state().joint_positions)
-            if float(np.max(np.abs(q - last))) < a.opt.settle_tolerance_rad:
+            still = still + 1 if float(np.max(np.abs(q - last))) < a.opt.settle_tolerance_rad \
+                else 0
+            if still >= a.opt.settle_samples:
                 return
             last = q
 

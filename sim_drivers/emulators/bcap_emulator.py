@@ -67,6 +67,7 @@ class BCAPEmulator:
         self.max_joint_speed = max_joint_speed
         self.max_linear_speed = max_linear_speed
         self.slave_cycle = slave_cycle
+        self.slave_wait_limit_s = 0.5
         self.executing_interval = executing_interval
         self.faults = faults or FaultHooks()
         self.reply_filter: Callable[[bytes], bytes] | None = None
@@ -272,6 +273,11 @@ class BCAPEmulator:
             self._require_arm(cid, motor=mode != 0)  # leaving slave mode is always allowed
             if mode != 0 and ((mode & 0xF) not in (1, 2) or (mode >> 8) not in (0, 1, 2)):
                 raise _Failure(bcap.E_INVALIDARG)
+            if mode == 0 and self.slave_mode:
+                ending = getattr(self.arm, "servo_stop", None)
+                if ending is not None:
+                    with self.lock:
+                        ending()
             self.slave_mode = mode
             self._slave_next = time.monotonic()
             # leaving slave mode does not stop the arm: it finishes tracking the last set-point
@@ -307,10 +313,25 @@ class BCAPEmulator:
             except DriverError:
                 raise _Failure(E_MOTION_FAILED) from None
         if (self.slave_mode >> 8) == 2:  # mode 2: synchronous with wait, paced by the cycle
-            self._slave_next = max(self._slave_next + self.slave_cycle, time.monotonic() - 0.1)
-            delay = self._slave_next - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+            backlog = getattr(self.arm, "servo_backlog", None)
+            if backlog is not None:
+                # the controller's cycle is the backing arm's: return once the set-point buffer
+                # is down to its depth again, so a world stepped slower than real time paces
+                # the client instead of piling set-points up (bounded: a stalled world is the
+                # adapter's timeout, not a hang here)
+                deadline = time.monotonic() + self.slave_wait_limit_s
+                while time.monotonic() < deadline:
+                    with self.lock:
+                        n = backlog()
+                    if n <= 1:
+                        break
+                    time.sleep(0.001)
+            else:
+                self._slave_next = max(self._slave_next + self.slave_cycle,
+                                       time.monotonic() - 0.1)
+                delay = self._slave_next - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
         return self._current_j()[:6] if kind == 2 else self._current_p()
 
     def _start_move(self, cid: int, args: list):

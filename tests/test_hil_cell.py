@@ -1,0 +1,151 @@
+"""The hardware-in-the-loop cell (cells/hil.yaml): every device of the decaking cell behind its REAL
+adapter, on loopback, to its protocol emulator, backed by the pybullet world stepped in real time.
+
+Fast tests: the cell is in sync with cells/sim.yaml; each device answers over its protocol; a short
+tree segment (Localize + Pick) runs with every device on its real adapter. Slow (marked): the
+decaking tree for one part (about 70 s of real time per part, more on a loaded machine)."""
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from cell.cellconfig import build_cell, close_cell, load_cell_config
+from cell.clock import WallClock
+from cell.runner import run_tree
+from drivers.ati_ft import NetFTSensor
+from drivers.denso.adapter import DensoArm
+from drivers.depth_replay import ReplayDepthCamera
+from drivers.modbus_vacuum import ModbusVacuum
+from drivers.types import JobState
+
+from bounds import time_bound
+
+ROOT = Path(__file__).resolve().parent.parent
+HIL = ROOT / "cells" / "hil.yaml"
+
+
+def _events(journal: Path, kind: str) -> list[dict]:
+    db = sqlite3.connect(journal)
+    return [dict(json.loads(d), node=n) for n, d in db.execute(
+        "SELECT node, data FROM events WHERE kind=? ORDER BY rowid", (kind,))]
+
+
+def test_hil_cell_has_the_world_and_stations_of_the_sim_cell() -> None:
+    hil = yaml.safe_load(HIL.read_text())
+    sim = yaml.safe_load((ROOT / "cells" / "sim.yaml").read_text())
+    for key in ("world", "stations", "safety", "planning"):
+        assert hil[key] == sim[key], f"cells/hil.yaml `{key}` drifted from cells/sim.yaml"
+    assert hil["clock"] == "wall"
+    assert all(d["driver"].startswith("hil.") for d in hil["devices"].values())
+    assert set(hil["devices"]) >= {"arm", "vacuum", "ft", "camera"}
+
+
+@pytest.fixture(scope="module")
+def cell():
+    with time_bound(120):
+        cfg = load_cell_config(HIL)
+        devices, res = build_cell(cfg, WallClock())
+    yield devices, res
+    close_cell(devices, res)
+
+
+def test_every_device_is_its_real_adapter_on_loopback(cell) -> None:
+    devices, res = cell
+    arm, vac, ft, cam = (devices[k] for k in ("arm", "vacuum", "ft", "camera"))
+    assert isinstance(arm, DensoArm) and isinstance(vac, ModbusVacuum)
+    assert isinstance(ft, NetFTSensor) and isinstance(cam, ReplayDepthCamera)
+    assert vac.opts.host == ft.opts.host == "127.0.0.1" and cam.opts.mode == "spool"
+    assert arm._force_source() is ft  # the RC8 closes its force loops on the Net F/T
+    with time_bound(60):
+        # vacuum: Modbus TCP coils written and read back; nothing under the cup, so no seal
+        n0 = vac.link.requests
+        vac.set_vacuum(True)
+        assert vac.outputs_readback() == (True, False)
+        time.sleep(0.3)
+        st = vac.state()
+        assert st.on and not st.seal_ok and st.vacuum_level < 5.0
+        vac.set_vacuum(False)
+        assert vac.link.requests > n0
+        # F/T: RDT records over UDP, scaled with the counts READCALINFO reported; the hanging
+        # tool weighs on the sensor (a few N along the tool axis), then the box biases it away
+        w = np.asarray(ft.wrench().force)
+        assert 2.0 < np.linalg.norm(w) < 10.0
+        ft.tare()
+        time.sleep(0.05)
+        assert np.linalg.norm(ft.wrench().force) < 1.0
+        assert ft.stats()["received"] > 50 and ft.stats()["malformed"] == 0
+        # camera: a frame through the spool, rendered from the real-time world by the mirror
+        job = cam.capture()
+        t = time.monotonic()
+        while job.poll() is JobState.RUNNING and time.monotonic() - t < 30:
+            time.sleep(0.02)
+        assert job.state is JobState.SUCCEEDED, job.error
+        f = job.result
+        assert f.depth.shape == (cam.intrinsics.height, cam.intrinsics.width)
+        z = f.depth[np.isfinite(f.depth)]
+        assert z.size > 0.5 * f.depth.size and 1.0 < float(np.median(z)) < 1.5  # the cell floor
+    assert res.get("emulators.realtime_driver").steps > 0
+
+
+SEGMENT = """
+tree: hil_segment
+blackboard:
+  /held: null
+  /failed_picks: []
+  /bin_empty: false
+root:
+  sequence:
+    name: segment
+    children:
+      - Localize: {name: localize, region: origin_bin, ports: {empty: /bin_empty, avoid: /failed_picks}}
+      - Pick: {name: pick}
+"""
+
+
+def test_localize_and_pick_with_every_device_on_its_real_adapter(tmp_path: Path) -> None:
+    tree = tmp_path / "segment.yaml"
+    tree.write_text(SEGMENT)
+    journal = tmp_path / "journal.sqlite"
+    seen: dict = {}
+
+    def on_run(run) -> None:
+        seen.update({k: getattr(d, "_inner", d) for k, d in run.context.devices.items()})
+
+    with time_bound(150):
+        r = run_tree(tree, HIL, cycles=1, journal_path=journal, on_run=on_run, max_sim_s=120)
+    assert r.exit_code == 0, (r.exit_reason, _events(journal, "fault"), _events(journal, "safety"),
+                              _events(journal, "failure_detail"))
+    loc = _events(journal, "localized")
+    assert loc and loc[0]["pickable"] >= 1
+    assert [e["state"] for e in _events(journal, "part_state")] == ["in_cup"]
+    # each device spoke its protocol: Modbus requests, RDT records, spool frames, b-CAP calls
+    assert seen["vacuum"].link.requests > 5
+    assert seen["ft"].stats()["received"] > 500 and seen["ft"].stats()["malformed"] == 0
+    assert seen["camera"].emulator.served >= 1
+    assert seen["arm"].emulator.requests > 50
+
+
+def _one_part_cell(tmp_path: Path) -> Path:
+    cfg = yaml.safe_load(HIL.read_text())
+    cfg["world"]["scene"]["parts"] = {"insole": 1}
+    path = tmp_path / "hil_1part.yaml"
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    return path
+
+
+@pytest.mark.slow
+def test_decaking_tree_stows_one_part_on_the_hil_cell(tmp_path: Path) -> None:
+    journal = tmp_path / "journal.sqlite"
+    with time_bound(600):
+        r = run_tree(ROOT / "trees" / "decaking.yaml", _one_part_cell(tmp_path), cycles=1,
+                     params={"brush_time_s": 3.0}, journal_path=journal, params_from_cli=False,
+                     max_sim_s=500)
+    assert r.exit_code == 0, (r.exit_reason, _events(journal, "fault"), _events(journal, "safety"))
+    states = [e["state"] for e in _events(journal, "part_state")]
+    assert "stowed" in states and "lost" not in states, states
