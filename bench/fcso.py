@@ -59,18 +59,23 @@ def main() -> int:
         rig = gt.RigSpec()
         out["sim_rig"] = {"grip_force_n": rig.grip_force, "mu": rig.mu,
                           "close_speed_m_s": rig.close_speed, "dt_s": rig.dt,
-                          "collision": "octree convex pieces (grasp_test.octree_pieces)"}
+                          "solver_iterations": rig.solver_iterations,
+                          "collision_margin_m": rig.margin,
+                          "collision": "exact plane-cut convex pieces (design.convex), "
+                                       "fingers welded base bodies"}
         for flat in (False, True):
             tag = "flat" if flat else "fcso"
             plan = gt.plan_from_result(r, 0, flat)
             t = time.perf_counter()
             pr = gt.precision_test(plan, rig, n=args.trials)
+            out[f"precision_time_s_{tag}"] = round(time.perf_counter() - t, 1)
             st = gt.stability_test(plan, rig)
             out[f"precision_spread_mm_{tag}"] = round(pr.spread_mm, 3)
             out[f"precision_spread_deg_{tag}"] = round(pr.spread_deg, 3)
             out[f"precision_held_{tag}"] = f"{pr.held}/{pr.trials}"
             out[f"precision_final_positions_mm_{tag}"] = [[float(x) for x in p]
                                                           for p in pr.final_positions_mm]
+            out[f"precision_asymmetry_mm_{tag}"] = pr.asymmetry_mm
             out[f"holding_force_n_{tag}"] = round(st.holding_force_n, 2)
             out[f"holding_readings_n_{tag}"] = [round(x, 2) for x in st.readings_n]
             out[f"holding_slipped_{tag}"] = st.slipped

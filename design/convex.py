@@ -78,7 +78,8 @@ def convex_pieces(solid: mf.Manifold, tol: float = 2e-5, k: int = 12,
     while stack:
         m = stack.pop()
         for c in m.decompose():
-            if c.volume() < 1e-15:  # sliver of a cut (< 1 um^3 * 1e3)
+            # a cut can leave a flat, zero-volume shell whose hull would be a phantom solid
+            if c.volume() < 1e-12:  # < 0.001 mm^3
                 continue
             V, F = _mesh(c)
             dev, hull = concavity(V, F)

@@ -30,6 +30,7 @@ from .fuse import clean_mesh
 from .setops import box, to_manifold
 
 CACHE = Path(os.environ.get("FCSO_CACHE", Path(tempfile.gettempdir()) / "fcso_vhacd"))
+CACHE_VERSION = {"planes": "2"}  # bump when a decomposition changes: cached shapes are by content
 
 
 def vhacd(mesh: trimesh.Trimesh, resolution: int = 200000, tag: str = "m") -> str:
@@ -119,7 +120,7 @@ def _mesh_shape(mesh: trimesh.Trimesh, tag: str, cid: int, method: str = "planes
                                        meshScale=[1e-3] * 3, physicsClientId=cid)
     key = hashlib.sha1(np.round(mesh.vertices, 7).tobytes() + mesh.faces.tobytes()
                        + str(fill_depth).encode()).hexdigest()
-    path = CACHE / f"{tag}_{key[:16]}_{method}.obj"
+    path = CACHE / f"{tag}_{key[:16]}_{method}{CACHE_VERSION.get(method, '')}.obj"
     if not path.exists():
         CACHE.mkdir(parents=True, exist_ok=True)
         if method == "planes":
@@ -152,7 +153,7 @@ class RigSpec:
     mu: float = 0.3              # PA12 on PA12 (dry nylon pairs: ~0.2..0.4)
     mu_table: float = 0.4
     density: float = 1010.0      # PA12 [kg/m^3]
-    dt: float = 1.0 / 240.0
+    dt: float = 1.0 / 960.0      # at 1/240 s the wedge contacts kept 0.25-1.5 mm of penetration
     gear_ratio: float = -1.0     # pybullet sign convention: -1 makes both slides close together
     palm_height: float = 0.070   # palm above the fingertips [m]
     margin: float = 1e-4         # collision margin of part and fingers [m]
@@ -161,6 +162,9 @@ class RigSpec:
     finger_mass: float = 0.05    # finger body welded to each slide [kg]
     weld_force: float = 2000.0   # [N] of the finger-to-slide weld
     weld_erp: float = 0.8
+    gear_erp: float = 0.2
+    solver_iterations: int = 60
+    engine: dict = field(default_factory=dict)  # more setPhysicsEngineParameter settings
 
 
 @dataclass
@@ -171,6 +175,7 @@ class Plan:
     centre: np.ndarray           # gripper centre at the fingertips (world)
     axis: int                    # closing axis 0 = x, 1 = y
     fingers: dict                # side -> finger mesh in the finger frame
+    fill_depth: float | None = None  # overrides RigSpec.fill_depth (the pads' reach + a margin)
 
 
 class Sim:
@@ -181,14 +186,15 @@ class Sim:
         self.cid = pb.connect(pb.DIRECT)
         c = self.cid
         pb.setGravity(0, 0, -9.81, physicsClientId=c)
-        pb.setPhysicsEngineParameter(fixedTimeStep=rig.dt, numSolverIterations=60,
-                                     physicsClientId=c)
+        pb.setPhysicsEngineParameter(fixedTimeStep=rig.dt, numSolverIterations=int(rig.solver_iterations),
+                                     physicsClientId=c, **rig.engine)
         plane = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c)
         self.table = pb.createMultiBody(0, plane, physicsClientId=c)
         pb.changeDynamics(self.table, -1, lateralFriction=rig.mu_table, physicsClientId=c)
         # part: body frame = world frame of its resting pose, COM as inertial frame
         part = plan.part
-        col = _mesh_shape(part, "part", c, rig.collision, fill_depth=rig.fill_depth)
+        fill = plan.fill_depth if plan.fill_depth is not None else rig.fill_depth
+        col = _mesh_shape(part, "part", c, rig.collision, fill_depth=fill)
         self.com = np.asarray(part.center_mass)
         self.part_col = col
         self.part = pb.createMultiBody(rig.density * part.volume, col,
@@ -247,7 +253,7 @@ class Sim:
         # the Hand-E's fingers are synchronised (rack and pinion): couple the two slides
         gear = pb.createConstraint(self.gripper, 0, self.gripper, 1, pb.JOINT_GEAR, [0, 1, 0],
                                    [0, 0, 0], [0, 0, 0], physicsClientId=c)
-        pb.changeConstraint(gear, gearRatio=rig.gear_ratio, maxForce=2000, erp=0.2,
+        pb.changeConstraint(gear, gearRatio=rig.gear_ratio, maxForce=2000, erp=rig.gear_erp,
                             physicsClientId=c)
         self.cons = pb.createConstraint(self.gripper, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0],
                                         [0, 0, 0], [0, 0, 1.0], childFrameOrientation=self.palm_orn,
@@ -366,6 +372,7 @@ class PrecisionResult:
     held: int
     trials: int
     final_positions_mm: list = field(default_factory=list)
+    asymmetry_mm: list = field(default_factory=list)  # (q0 - q1) / 2 of each grasp: off-centre
 
 
 def precision_test(plan: Plan, rig: RigSpec = RigSpec(), n: int = 10, max_deg: float = 3.0,
@@ -373,7 +380,7 @@ def precision_test(plan: Plan, rig: RigSpec = RigSpec(), n: int = 10, max_deg: f
     """Fig. 5.11A: n grasps with the part rotated over [-max_deg, max_deg]."""
     rng = np.random.default_rng(seed)
     offs = rng.uniform(-offset_mm, offset_mm, size=(n, 2)) * 1e-3
-    pos, rot, held = [], [], 0
+    pos, rot, held, asym = [], [], 0, []
     sim = Sim(plan, rig)
     try:
         for k, yaw in enumerate(np.linspace(-max_deg, max_deg, n)):
@@ -384,12 +391,15 @@ def precision_test(plan: Plan, rig: RigSpec = RigSpec(), n: int = 10, max_deg: f
             ok = sim.grasp(lift)
             held += ok
             p, r = sim.part_in_palm()
+            q0, q1 = sim.closure()
+            asym.append(round((q0 - q1) / 2 * 1000, 3))
             pos.append(p)
             rot.append(r)
     finally:
         sim.close()
     mm, deg = _spread(pos, rot)
-    return PrecisionResult(mm, deg, held, n, [list(np.round(np.asarray(p) * 1000, 3)) for p in pos])
+    return PrecisionResult(mm, deg, held, n, [list(np.round(np.asarray(p) * 1000, 3)) for p in pos],
+                           asym)
 
 
 @dataclass
@@ -451,4 +461,7 @@ def plan_from_result(res, pose: int = 0, flat: bool = False) -> Plan:
         fingers = {-1: f, 1: f}
     else:
         fingers = {s: clean_mesh(res.fingers[s]) for s in (-1, 1)}
-    return Plan(pr.pose.mesh, pair.center_world, pair.axis, fingers)
+    # no pad feature stands more than D proud of the pad's base, so nothing deeper than D below
+    # the part's faces can be touched; 0.5 mm more covers the -3..3 degree yaw of the tests
+    return Plan(pr.pose.mesh, pair.center_world, pair.axis, fingers,
+                fill_depth=(st.penetration_mm + 0.5) * MM)

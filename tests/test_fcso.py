@@ -172,3 +172,69 @@ def test_rig_fingers_are_synchronised():
         assert q0 == pytest.approx(0.015, abs=1e-3) and q1 == pytest.approx(q0, abs=2e-4)
     finally:
         sim.close()
+
+
+def test_convex_pieces_are_exact_for_a_countersunk_block():
+    from design import convex
+    s = 10 * MM
+    body = setops.box(np.zeros(3), np.array([s, s, s]))
+    pit = manifold3d.Manifold.cylinder(4 * MM + 1e-4, 2 * MM, 6 * MM, 4).translate((s / 2, s / 2, s - 4 * MM))
+    solid = body - pit
+    pieces = convex.convex_pieces(solid, tol=2e-5)
+    import trimesh
+    hulls = [trimesh.convex.convex_hull(p) for p in pieces]
+    # a partition: the volumes add up, and no hull reaches into the countersink
+    assert sum(h.volume for h in hulls) == pytest.approx(solid.volume(), rel=1e-4)
+    air = np.array([[s / 2, s / 2, s - 1 * MM], [s / 2 + 3.5 * MM, s / 2, s - 0.3 * MM]])
+    assert not any(h.contains(air).any() for h in hulls)
+    for h in hulls:  # the hulls are the pieces: the decomposition is exact to 1e-4 of volume
+        assert convex.concavity(h.vertices, h.faces)[0] < 1e-9
+
+
+def _cube_plan(flat: bool):
+    from design import grasp_test as gt
+    cfg = config.load("design/configs/cube.yaml")
+    cfg.output.renders = False
+    res = pipeline.run(cfg, write=False)
+    pair = res.poses[0].kept[res.best.choice[0]]
+    return gt.plan_from_result(res, 0, flat), cfg.gripper.opening_mm * MM / 2 - pair.width / 2
+
+
+def test_rig_margins_and_part_placement_are_honoured():
+    """pybullet keeps a 1 mm margin on multibody links and resets bodies by their COM: the rig
+    must undo both (the flat pad touches at the designed closure, the part lies where placed)."""
+    pytest.importorskip("pybullet")
+    import pybullet as pb
+    from design import grasp_test as gt
+    plan, q_design = _cube_plan(flat=True)
+    sim = gt.Sim(plan, gt.RigSpec(margin=1e-5))
+    try:
+        sim.place_part(0.0, np.zeros(3))
+        p, R = sim.part_pose()
+        assert np.allclose(p, 0, atol=1e-9) and R.magnitude() < 1e-9
+        pb.resetBasePositionAndOrientation(sim.gripper, (plan.centre + [0, 0, sim.rig.palm_height]).tolist(),
+                                           sim.palm_orn, physicsClientId=sim.cid)
+        sim.set_closure(q_design - 0.5 * MM)
+        assert sim.finger_gap() == pytest.approx(0.5 * MM, abs=0.05 * MM)
+    finally:
+        sim.close()
+
+
+def test_fcso_pad_seats_at_the_designed_closure():
+    """The exact convex pieces let the carved pad reach its designed seat in the countersink
+    (the octree hulls of the first rig overlapped it by 1.6 mm there)."""
+    pytest.importorskip("pybullet")
+    import pybullet as pb
+    from design import grasp_test as gt
+    plan, q_design = _cube_plan(flat=False)
+    sim = gt.Sim(plan, gt.RigSpec(margin=1e-5))
+    try:
+        sim.place_part(0.0, np.zeros(3))
+        pb.resetBasePositionAndOrientation(sim.gripper, (plan.centre + [0, 0, sim.rig.palm_height]).tolist(),
+                                           sim.palm_orn, physicsClientId=sim.cid)
+        sim.set_closure(q_design - 0.3 * MM)
+        assert sim.finger_gap() > 0  # walls and base still apart 0.3 mm before the seat
+        sim.set_closure(q_design + 0.1 * MM)
+        assert sim.finger_gap() < 0
+    finally:
+        sim.close()
