@@ -86,6 +86,7 @@ class SimWorld:
             self.stations[name] = st.model_dump() if hasattr(st, "model_dump") else dict(st)
         self._load_arm()
         self.scene = self._build_scene()
+        self.sleep_static_bodies()
         self._t0 = clock.now() if clock is not None else 0.0
         if clock is not None:
             clock.add_stepper(self.step)
@@ -173,6 +174,31 @@ class SimWorld:
                 raise  # the scene exists but one of its own imports is missing: say so
             return None
         return scene_mod.build_scene(self, dict(self.config.scene))
+
+    def sleep_static_bodies(self) -> int:
+        """Put every fixed body (mass 0, no joints: floor, table, bins, brush rack, flipper walls)
+        to sleep, with wake-up off. Returns how many.
+
+        Why: pybullet never lets a multibody sleep unless asked, so a fixed body stays "active" and
+        Bullet keeps running the narrow phase between it and every *sleeping* part resting on it
+        (a settled pile in a bin: ~0.11 ms of the 0.14 ms physics step, measured). Bullet skips a
+        pair only when neither body is active. A fixed body does not move, so skipping its pairs
+        with sleeping parts changes nothing: the contact manifolds stay as they were, an active
+        body (the arm, a held or falling part) is still tested against it, and a part that is woken
+        is tested again in the same step. Call it again after adding fixed bodies."""
+        cid = self.client
+        n = 0
+        for i in range(p.getNumBodies(physicsClientId=cid)):
+            b = p.getBodyUniqueId(i, physicsClientId=cid)
+            if b == self.arm_body or p.getNumJoints(b, physicsClientId=cid) != 0:
+                continue
+            if p.getDynamicsInfo(b, -1, physicsClientId=cid)[0] != 0.0:
+                continue
+            for state in (p.ACTIVATION_STATE_ENABLE_SLEEPING, p.ACTIVATION_STATE_DISABLE_WAKEUP,
+                          p.ACTIVATION_STATE_SLEEP):
+                p.changeDynamics(b, -1, activationState=state, physicsClientId=cid)
+            n += 1
+        return n
 
     # --- randomness ---------------------------------------------------------------------------
     def child_rng(self, name: str) -> np.random.Generator:
