@@ -20,7 +20,7 @@ from py_trees.common import Status
 from cell.behavior import BehaviorParams, Port, behavior, param
 from drivers.interfaces import Arm, DepthCamera, ForceTorque, Vacuum
 from drivers.types import ContactResult, DepthFrame, Pose
-from perception.localize import LocalizeParams, PartCandidate, Region, localize_parts
+from perception.localize import LocalizeParams, PartCandidate, Region, localize_parts, rejected_instances
 from planning.brush_paths import clip_to_area, rectangle_path, spiral_path
 
 from .common import Failed, ProcessBehaviour, station_pose, station_region, tool_down
@@ -112,7 +112,8 @@ class Localize(ProcessBehaviour):
             self.write("empty", n_instances == 0)
             self.emit("localized", region=p.region, instances=n_instances, pickable=len(pickable),
                       compute_s=round(compute, 4),
-                      best=pickable[0].to_dict() if pickable else None)
+                      best=pickable[0].to_dict() if pickable else None,
+                      rejected=rejected_instances(candidates, self._dropped))
             if pickable:
                 self.write("target", pickable[0])
                 return Status.SUCCESS
@@ -131,9 +132,10 @@ class Localize(ProcessBehaviour):
         grey = frame.image if frame.image.ndim == 2 else cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
         instances = self._segmenter().segment(grey, depth)
         lp = LocalizeParams(cup_radius_m=p.cup_radius, min_area_factor=p.min_area_factor)
+        self._dropped: list[dict] = []   # instances too thinly seen to be candidates (journaled)
         candidates = localize_parts(frame, [i.mask for i in instances], [i.label for i in instances],
                                     [i.score for i in instances], bin_region=region,
-                                    floor_z=region.lo[2], params=lp)
+                                    floor_z=region.lo[2], params=lp, dropped=self._dropped)
         rec = self.context.recorder
         if getattr(rec, "enabled", False):
             rec.log_image(f"camera/{p.region}/grey", grey)
@@ -164,8 +166,9 @@ def roi_mask(frame: DepthFrame, region: Region, margin: float = 0.0) -> np.ndarr
 # --- Pick ---------------------------------------------------------------------------------------
 
 class PickParams(MotionParams):
-    approach_height: float = param(0.06, unit="m", ge=0.01, le=0.3,
-                                   doc="start of the guarded descent, along the normal")
+    approach_height: float = param(0.03, unit="m", ge=0.01, le=0.3,
+                                   doc="start of the guarded descent, along the normal (the planned "
+                                       "move's straight approach line ends here)")
     approach_speed: float = param(0.08, unit="m/s", gt=0, le=0.3, doc="guarded descent speed")
     contact_force: float = param(4.0, unit="N", gt=0.5, le=80, doc="force that means 'in contact' (the cup bellows compresses ~2.5 mm)")
     overtravel: float = param(0.015, unit="m", gt=0, le=0.2,
@@ -265,7 +268,8 @@ class Pick(MovesMixin, ProcessBehaviour):
 
         yield from self.guarded_lift(arm, n, watch=watch_lift)
         self._touching = None
-        yield from self.lift_to_transit(arm, watch=watch_lift)
+        # no separate climb to transit height: the next move starts with its own straight,
+        # collision-checked lift (one planned trajectory instead of two moves)
         return Status.SUCCESS
 
 
@@ -285,7 +289,8 @@ class BrushParams(MotionParams):
     rect_height: float = param(0.04, unit="m", gt=0, le=0.4, doc="rectangle across")
     rect_direction_deg: float = param(0.0, unit="deg", ge=-180, le=180, doc="rectangle direction")
     spiral_share: float = param(0.6, ge=0, le=1, doc="share of the time on the spiral")
-    hover: float = param(0.05, unit="m", gt=0, le=0.4, doc="start of the descent above the bristles")
+    hover: float = param(0.03, unit="m", gt=0, le=0.4,
+                         doc="start of the descent above the bristles (the planner keeps the held part 10 mm clear)")
     contact_force: float = param(3.0, unit="N", gt=0.5, le=60, doc="force that means 'on the brush'")
     approach_speed: float = param(0.08, unit="m/s", gt=0, le=0.3, doc="descent speed onto the brush")
     area_margin: float = param(0.01, unit="m", ge=0, le=0.1, doc="keep the path this far inside")
@@ -356,7 +361,8 @@ class Brush(MovesMixin, ProcessBehaviour):
             stats.append(s)
         self.emit("brushed", part=tag, side=p.side, duration_s=round(self.now - began, 3),
                   segments=stats)
-        yield from self.lift_to_transit(arm, watch=watch_seal)
+        # off the bristles with a guarded straight lift, seal watched (the next move plans from there)
+        yield from self.guarded_lift(arm, np.array([0.0, 0.0, 1.0]), watch=watch_seal)
         return Status.SUCCESS
 
 
@@ -394,7 +400,6 @@ class DropInFlipper(MovesMixin, ProcessBehaviour):
         yaw = min((chute, chute + np.pi), key=lambda a: abs(np.angle(np.exp(1j * (a - current)))))
         target = tool_down(drop.position, yaw)
         watch = self.seal_watch(vac, arm, tag, f"on the way to {p.station}")
-        yield from self.lift_to_transit(arm, watch=watch)
         # over the entrance from above (the chute's side walls stand up to the drop height)
         yield from self.transit_to(arm, target.translated(0, 0, p.approach_height), watch=watch)
         yield from self.wait(arm.move_linear(target, p.near_speed, p.transit_accel), watch=watch)
@@ -404,7 +409,6 @@ class DropInFlipper(MovesMixin, ProcessBehaviour):
         self.write("in_flipper", tag)
         self.write("held", None)
         self.emit("part_state", part=tag, state="in_flipper", place=p.station)
-        yield from self.lift_to_transit(arm)
         return Status.SUCCESS
 
 
@@ -415,7 +419,7 @@ class PlaceParams(MotionParams):
     final_state: Literal["stowed", "rejected"] = param("stowed", doc="part state after placing")
     drop_height: float = param(0.03, unit="m", ge=0, le=0.3,
                                doc="release this far above the pile / bin floor")
-    approach_speed: float = param(0.15, unit="m/s", gt=0, le=0.5, doc="guarded descent speed")
+    approach_speed: float = param(0.25, unit="m/s", gt=0, le=0.5, doc="guarded descent speed")
     contact_force: float = param(8.0, unit="N", gt=0.5, le=80, doc="force that means 'on the pile'")
     release_timeout: float = param(0.8, unit="s", gt=0, le=5, doc="time for the vacuum to fall")
     release_level: float = param(5.0, unit="kPa", ge=0, le=80, doc="vacuum level for 'released'")
@@ -458,5 +462,4 @@ class Place(MovesMixin, ProcessBehaviour):
         self.write("held", None)
         self.emit("part_state", part=tag, state=p.final_state, place=p.station)
         yield from self.guarded_lift(arm, np.array([0.0, 0.0, 1.0]))
-        yield from self.lift_to_transit(arm)
         return Status.SUCCESS

@@ -50,7 +50,13 @@ class MovesMixin:
         goal = target.translated(0, 0, approach) if approach else target
         if st.tcp_pose.distance_to(goal) < 1e-3 and st.tcp_pose.angle_to(goal) < 0.01:
             return  # already there (e.g. Park again on a retry): a zero-length move is no move
-        if st.tcp_pose.position[2] < self.params.transit_z - 0.005:
+        self._lift_first = True
+        svc = self._planner()
+        if svc is not None:
+            # a start in open space (e.g. over the flipper tray, waiting for the part) goes
+            # straight into the planned move; one on or just above something lifts first
+            self._lift_first = svc.near_support(st.joint_positions, held=self._held_tag()).result()
+        if self._lift_first and st.tcp_pose.position[2] < self.params.transit_z - 0.005:
             # straight up off whatever the tool is near (a bin floor, the bristles) before a
             # transit: the planner refuses a start inside its clearance margin
             up = min(0.03, self.params.transit_z - st.tcp_pose.position[2])
@@ -103,9 +109,7 @@ class MovesMixin:
         """With `planning:` in the cell config: one collision-free planned move (short straight
         lift, RRT-Connect path, straight descent) on the shared planner service; the held part
         (vacuum seal on) is carried in the plan. Returns False when planning is off."""
-        from planning.service import planner_service
-
-        svc = planner_service(self.context)
+        svc = self._planner()
         if svc is None:
             return False
         state = arm.state()
@@ -113,13 +117,10 @@ class MovesMixin:
         final = target.translated(0, 0, approach) if approach else target
         lift = svc.config.transit_z or self.params.transit_z
         retreat = float(min(0.06, max(0.0, lift - z))) if z < lift - 0.005 else 0.0
+        if not getattr(self, "_lift_first", True):
+            retreat = 0.0
         descent = float(min(0.06, max(0.0, lift - final.position[2])))
-        held = None
-        try:
-            if "vacuum" in self.devices and self.device("vacuum").state().seal_ok:
-                held = self.read("held") or "part"
-        except Exception:  # noqa: BLE001 -- a node without a readable `held` port
-            held = "part" if held is None and self.device("vacuum").state().seal_ok else held
+        held = self._held_tag()
         fut = svc.submit(state.joint_positions, final.as_matrix(), held=held, approach=descent,
                          retreat=retreat, goal_is_pose=True)
         # on a simulated clock, wait for the plan without letting simulated time run on: how long
@@ -132,6 +133,19 @@ class MovesMixin:
                   plan_ms=round(move.plan_time_s * 1e3, 1), duration_s=round(move.timed.duration, 3))
         yield from self.wait(arm.execute_trajectory(move.trajectory), watch=watch)
         return True
+
+    def _planner(self):
+        from planning.service import planner_service
+        return planner_service(self.context)
+
+    def _held_tag(self) -> str | None:
+        """Tag of the part in the cup (carried in the plan), None when the cup holds nothing."""
+        if "vacuum" not in self.devices or not self.device("vacuum").state().seal_ok:
+            return None
+        try:
+            return self.read("held") or "part"
+        except Exception:  # noqa: BLE001 -- a node without a readable `held` port
+            return "part"
 
     def lift_to_transit(self, arm: Arm, watch=None):
         p = self.params
@@ -210,6 +224,8 @@ class MoveTo(ProcessBehaviour):
         self.emit("planned", target=label, method=move.method, plan_ms=round(move.plan_time_s * 1e3, 1),
                   checks=move.checks, duration_s=round(move.timed.duration, 3),
                   prefetched=prefetched, waited_s=round(self.now - started, 3))
+        if move.timed.duration < 1e-3:
+            return Status.SUCCESS  # already there (a retry of the same move): nothing to execute
         job = arm.execute_trajectory(move.trajectory)
         if p.next_station:
             svc.prefetch(p.next_station, move.timed.positions[-1],

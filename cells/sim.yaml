@@ -35,8 +35,10 @@ world:
   scene:
     layout: decaking
     parts: {insole: 10}
-    # Preston coefficient calibrated on this cell (README: powder model): 20 s per side at 6 N, 0.08 m/s
-    powder: {enabled: true, update_every: 5, preston_k: 5.6e-3}
+    # Preston coefficient: the calibrated default (sim_drivers/powder.py PRESTON_K, README: powder
+    # model; 20 s per side at 6 N, 0.08 m/s); the bristles touch the part as a Winkler bed under the
+    # measured force (contact_model: bed)
+    powder: {enabled: true, update_every: 5}
     # Laid out for the VS060's reach (~0.59 m from the base axis with the tool pointing down):
     # every pick, brush and place point within 0.52 m. The cell `stations:` below must match.
     stations:
@@ -55,6 +57,10 @@ stations:
   brush:            {position: [0.42, 0.16, 0.06], size: [0.30, 0.20, 0.05]}   # tips at z 0.06
   flipper_entrance: {position: [-0.0953, 0.36, 0.51], rpy_deg: [180, 0, 180]}   # 30 mm above the station's drop point: clears the chute walls
   flipper_exit:     {position: [0.062, 0.36, 0.02], size: [0.144, 0.13, 0.05]}   # the open end of the tray (not under the upper chute)
+  # where the arm waits while a part slides through the flipper: high and on the robot's side of the
+  # exit tray, reached by moving away from the chute (the planner does not know the sliding part),
+  # and placed so that neither the cup nor the arm hides the tray from the camera
+  flipper_wait:     {position: [0.062, 0.17, 0.33], rpy_deg: [180, 0, 0]}
   destination_bin:  {position: [-0.28, -0.22, 0.0], size: [0.28, 0.28, 0.10]}
   reject_bin:       {position: [0.04, -0.42, 0.0], size: [0.22, 0.18, 0.08]}
   home:             {position: [0.30, 0.00, 0.35], rpy_deg: [180, 0, 0]}
@@ -63,6 +69,9 @@ stations:
 # collision-free moves between stations (planning/, docs/planning.md): RRT-Connect + time-optimal timing
 planning:
   enabled: true
+  # planned moves up to 0.97 m/s at the TCP: the cell's limit is 1 m/s (safety.max_tcp_speed), and the
+  # timed trajectory is the executed one (the sim arm tracks it; the safety layer still refuses > 1 m/s)
+  max_tcp_speed: 0.97
 
 safety:
   workspace_min: [-0.35, -0.65, -0.02]
@@ -72,7 +81,9 @@ safety:
   vacuum_loss: stop
 
 devices:
-  arm:    {driver: sim.arm}
+  # guarded moves ramp at 1.5 m/s^2 (UR move-until-contact defaults to 1.2): the inertial force
+  # of cup and part (about 1 N) stays below the 3-4 N contact thresholds
+  arm:    {driver: sim.arm, options: {guard_accel: 1.5}}
   vacuum: {driver: sim.vacuum}
   ft:     {driver: sim.ft}
   camera: {driver: sim.camera, options: {position: [0.22, 0.08, 1.35], look_at: [0.22, 0.08, 0.0]}}

@@ -50,7 +50,6 @@ world:
     powder:
       enabled: true
       update_every: 10
-      preston_k: 0.0056
     stations:
       origin_bin:
         position:
@@ -135,6 +134,15 @@ stations:
     - 0.144
     - 0.13
     - 0.05
+  flipper_wait:
+    position:
+    - 0.062
+    - 0.17
+    - 0.33
+    rpy_deg:
+    - 180
+    - 0
+    - 0
   destination_bin:
     position:
     - -0.28
@@ -173,6 +181,7 @@ stations:
     - 0
 planning:
   enabled: true
+  max_tcp_speed: 0.97
 safety:
   workspace_min:
   - -0.35
@@ -192,6 +201,8 @@ safety:
 devices:
   arm:
     driver: sim.arm
+    options:
+      guard_accel: 1.5
   vacuum:
     driver: sim.vacuum
   ft:

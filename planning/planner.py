@@ -385,10 +385,12 @@ class Planner:
         g = np.asarray(goal, float)
         is_pose = g.shape == (4, 4) if goal_is_pose is None else goal_is_pose
         hit = self.model.check(q0)
+        start_contact: set = set()
         if hit is not None and retreat > 0 and "held part" in str(hit):
             # a part just picked lies on its support (bin floor, flipper tray): the retreat line
             # may leave that one contact; its end and everything after must be clear
-            self.model.allowed = {frozenset((hit.a, hit.b))}
+            start_contact = {frozenset((hit.a, hit.b))}
+            self.model.allowed = set(start_contact)
             hit = self.model.check(q0)
         pieces: list[np.ndarray] = []
         method = []
@@ -428,7 +430,7 @@ class Planner:
         path = pieces[0]
         for piece in pieces[1:]:
             path = np.vstack([path, piece[1:]])
-        timed = self.time(path)
+        timed = self.time(path, start_contact)
         return PlannedMove(path, timed, "+".join(method), time.perf_counter() - t0,
                            self.model.checks - c0, time.thread_time() - t0_cpu)
 
@@ -441,25 +443,73 @@ class Planner:
         v = np.einsum("nij,ni->nj", np.cross(Z, D), timed.velocities)
         return np.linalg.norm(v, axis=1)
 
-    def time(self, path: np.ndarray) -> TimedPath:
+    def time(self, path: np.ndarray, start_contact: set | None = None) -> TimedPath:
         """Jerk-limited timing; each segment on which the TCP would exceed the speed cap is timed
         again slower (its limits v*k, a*k^2, j*k^3), the others keep the arm's full limits.
         A blended result is collision-checked once, at the end (it leaves the checked segments);
         if it collides, the vertices are stopped at instead (exactly the checked path)."""
         if self.cfg.blend:
-            timed = self._capped(path, blend=True)
-            if not timed.blended or self._samples_clear(timed.positions):
-                return timed
+            # two ways to keep the TCP under its cap: slow only the pieces where it is fast
+            # (each piece boundary is passed at zero acceleration, which costs time on long
+            # free moves), or slow whole segments; the faster one that stays clear is executed
+            dense, ks = self._speed_pieces(path)
+            options = []
+            for way in ((dense, ks), (path, None)) if len(dense) != len(path) else ((path, None),):
+                try:
+                    options.append(self._capped(way[0], blend=True, speed_scale=way[1]))
+                except LimitViolation:
+                    continue  # the blend could not be brought under the cap: try the next way
+            for timed in sorted(options, key=lambda t: t.duration):
+                if not timed.blended or self._samples_clear(timed.positions, start_contact):
+                    return timed
         return self._capped(path, blend=False)
 
-    def _capped(self, path: np.ndarray, blend: bool) -> TimedPath:
+    def _tcp_gain(self, Q: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """TCP speed (m/s) per unit joint-space speed along direction U[i] at configuration Q[i]."""
+        P, Z, tcp = batch_chain(self.kin, Q)
+        v = np.einsum("nij,ni->nj", np.cross(Z, tcp[:, None, :] - P), U)
+        return np.linalg.norm(v, axis=1)
+
+    def _speed_pieces(self, path: np.ndarray, piece: float = 0.4) -> tuple[np.ndarray, np.ndarray]:
+        """The path with each segment on which the TCP speed cap binds cut into pieces (same
+        geometry, so the same collision check), and per segment the factor on the joint speed
+        limit that keeps the TCP under the cap there: a move is slowed only where the TCP is fast,
+        not as a whole, and the acceleration limits stay those of the arm."""
+        W = np.asarray(path, float)
+        if self.max_tcp_speed is None or len(W) < 2:
+            return W, np.ones(max(1, len(W) - 1))
+        out, ks = [W[0]], []
+        cap = 0.95 * self.max_tcp_speed
+        for a, b in zip(W[:-1], W[1:]):
+            d = b - a
+            length = float(np.linalg.norm(d))
+            if length < 1e-9:
+                continue
+            u = d / length
+            top = float(np.min(self.vmax / np.maximum(np.abs(u), 1e-12)))  # fastest speed along u
+            m = max(1, int(np.ceil(float(np.max(np.abs(d))) / piece)))
+            probe = np.linspace(0.0, 1.0, 4 * m + 1)
+            gain = self._tcp_gain(a + probe[:, None] * d, np.tile(u, (len(probe), 1)))
+            if float(np.max(gain)) * top <= cap:
+                out.append(b)
+                ks.append(1.0)
+                continue
+            for j in range(m):
+                g = float(np.max(gain[4 * j:4 * j + 5]))
+                out.append(a + d * ((j + 1) / m))
+                ks.append(min(1.0, cap / max(g * top, 1e-9)))
+        return np.array(out), np.array(ks)
+
+    def _capped(self, path: np.ndarray, blend: bool, speed_scale: np.ndarray | None = None
+                ) -> TimedPath:
         n = max(1, len(path) - 1)
         k = np.ones(n)
+        ks = np.ones(n) if speed_scale is None else np.asarray(speed_scale, float).copy()
         peak = 0.0
-        for _ in range(6):
+        for _ in range(10):
             timed = time_parametrize(path, self.vmax, self.amax, self.jmax, self.cfg.timing_dt_s,
                                      blend=blend, validate=None, lower=self.lower,
-                                     upper=self.upper, scale=k)
+                                     upper=self.upper, scale=k, speed_scale=ks)
             if self.max_tcp_speed is None:
                 return timed
             speed = self.tcp_speed(timed)
@@ -473,22 +523,35 @@ class Planner:
             for s in np.unique(seg):  # segment s of the timed path = path segment index[s]
                 top = float(np.max(speed[seg == s]))
                 if top > self.max_tcp_speed:
-                    k[index[s]] *= 0.97 * self.max_tcp_speed / top
-                    # blending couples neighbours: slow them a little as well
+                    # blended: lower only that piece's speed limit (its neighbours a little, as
+                    # blending couples them); stopping at vertices: slow the whole segment
+                    f = ks if blend else k
+                    f[index[s]] *= (0.93 if blend else 0.97) * self.max_tcp_speed / top
                     for nb in (index[s] - 1, index[s] + 1):
                         if 0 <= nb < n:
-                            k[nb] = min(k[nb], k[index[s]] ** 0.5)
+                            f[nb] = min(f[nb], f[index[s]] ** 0.5)
         raise LimitViolation(f"TCP speed {peak:.2f} m/s above the cap {self.max_tcp_speed:.2f} m/s "
                              f"after re-timing")
 
-    def _samples_clear(self, positions: np.ndarray) -> bool:
+    def _samples_clear(self, positions: np.ndarray, start_contact: set | None = None) -> bool:
         """Dense check of a blended trajectory as executed (linear between its samples): the
         samples thinned to about one per `resolution_rad` of joint motion, then every segment
-        between kept samples checked at that resolution."""
+        between kept samples checked at that resolution. `start_contact`: the body pair allowed
+        to touch at the start (a held part leaving its support), until the first sample clear of it."""
         r = self.cfg.resolution_rad
         kept = [positions[0]]
         for q in positions[1:-1]:
             if float(np.max(np.abs(q - kept[-1]))) >= r:
                 kept.append(q)
         kept.append(positions[-1])
-        return self.path_clear(np.array(kept))
+        first = 0
+        if start_contact:
+            while first < len(kept) - 1 and self.model.check(kept[first]) is not None:
+                first += 1
+            self.model.allowed = set(start_contact)
+            try:
+                if first > 0 and not self.path_clear(np.array(kept[:first + 1])):
+                    return False
+            finally:
+                self.model.allowed = set()
+        return self.path_clear(np.array(kept[first:]))

@@ -54,6 +54,22 @@ class PlannerService:
                                           goal_is_pose=goal_is_pose)
         return self._pool.submit(run)
 
+    def near_support(self, q, *, held: str | None = None, probe: float = 0.03) -> "Future[bool]":
+        """Whether the arm at `q` is on or just above something (within the clearance margin, or
+        would be `probe` m lower): such a start needs a straight lift before a free move; a start
+        in open space does not."""
+        q0 = np.asarray(q, float).copy()
+
+        def run() -> bool:
+            self._set_held(held)
+            if self.model.check(q0) is not None:
+                return True
+            T = self.planner.kin.fk(q0)
+            T[2, 3] -= probe
+            q1 = self.planner.kin.ik(T, seed=q0, restarts=0)
+            return q1 is None or self.model.check(q1) is not None
+        return self._pool.submit(run)
+
     def prefetch(self, key: str, q_start, goal: np.ndarray, **kw: Any) -> None:
         """Plan a later move now (from where the current one will end)."""
         self._prefetched[key] = (np.asarray(q_start, float).copy(), self.submit(q_start, goal, **kw))

@@ -9,10 +9,17 @@ no intermediate waypoints, so we do that part ourselves:
 
 1. every straight segment of the planned path gets a rest-to-rest, phase-synchronised profile
    (all joints on the straight line, so the timed motion is exactly the collision-checked path);
-2. with `blend`, the vertices get through-velocities (per joint: the smaller of the neighbouring
-   segments' mean speeds when both move that joint the same way, else 0) so the arm does not stop
-   at each vertex; such a profile leaves the straight segments, so the caller's `validate`
-   (a dense collision check) must accept it, else that move falls back to stopping at vertices.
+2. with `blend`, the vertices get through-velocities so the arm does not stop at each vertex:
+   where the path goes on (nearly) straight through a vertex (a Cartesian approach line sampled
+   every few mm, a long segment cut into pieces so the TCP speed cap can slow only part of it),
+   the speed along the path comes from a forward-backward pass (as fast as the joint limits allow,
+   reachable from the start and able to stop at the end with half the acceleration limit, which
+   leaves ruckig room for the jerk limit); at a real corner, per joint the smaller of the
+   neighbouring segments' mean speeds when both move that joint the same way, else 0. The older
+   corner rule alone made a 60 mm approach line of 12 vertices crawl at ~45 mm/s (1.3 s): each
+   short rest-to-rest piece has a low mean speed, and that mean was all a vertex could pass at.
+   A blended profile leaves the straight segments, so the caller's `validate` (a dense collision
+   check) must accept it, else that move falls back to stopping at vertices.
 """
 from __future__ import annotations
 
@@ -99,13 +106,84 @@ def via_velocities(waypoints: np.ndarray, durations: Sequence[float], vmax: np.n
     return V
 
 
+def _speed_gain(v_low: float, length: float, a: float, j: float) -> float:
+    """Largest speed increase from `v_low` (zero acceleration at both ends, acceleration <= a,
+    jerk <= j) that fits in `length`: the S-curve takes T = 2 sqrt(dv/j) (or dv/a + a/j once the
+    acceleration saturates) and covers (v_low + dv/2) T; bisection, the distance grows with dv."""
+    def distance(dv: float) -> float:
+        T = 2.0 * math.sqrt(dv / j) if dv <= a * a / j else dv / a + a / j
+        return (v_low + 0.5 * dv) * T
+    lo, hi = 0.0, 1.0
+    while distance(hi) < length and hi < 1e3:
+        hi *= 2.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if distance(mid) <= length else (lo, mid)
+    return lo
+
+
+def along_path_speeds(waypoints: np.ndarray, vmax: np.ndarray, amax: np.ndarray,
+                      jmax: np.ndarray | None = None, min_cos: float = 0.98,
+                      share: float = 0.5) -> np.ndarray:
+    """Through-velocities at the vertices where the path goes on straight (cosine between the
+    neighbouring segments' joint-space directions >= `min_cos`), zero elsewhere. `vmax`, `amax`,
+    `jmax`: per segment (n x dof) limits. Forward-backward pass on the speed along the path: each
+    vertex as fast as both neighbours' joint limits allow, reachable from the previous vertex and
+    able to slow to the next with `share` of the acceleration and jerk limits (ruckig needs the
+    rest of them: every vertex is passed at zero acceleration)."""
+    W = np.asarray(waypoints, float)
+    n = len(W) - 1
+    V = np.zeros_like(W)
+    if n < 2:
+        return V
+    D = np.diff(W, axis=0)
+    L = np.linalg.norm(D, axis=1)
+    U = D / np.maximum(L, 1e-12)[:, None]
+    jmax = amax * 10.0 if jmax is None else jmax
+    seg_a = share * np.min(amax / np.maximum(np.abs(U), 1e-12), axis=1)   # along the path, (n,)
+    seg_j = share * np.min(jmax / np.maximum(np.abs(U), 1e-12), axis=1)
+    top = np.zeros(n + 1)
+    dirs = np.zeros_like(W)
+    for i in range(1, n):
+        if L[i - 1] < 1e-9 or L[i] < 1e-9 or float(U[i - 1] @ U[i]) < min_cos:
+            continue
+        u = U[i - 1] + U[i]
+        u /= np.linalg.norm(u)
+        lim = np.minimum(vmax[i - 1], vmax[i])
+        top[i] = float(np.min(lim / np.maximum(np.abs(u), 1e-12)))
+        dirs[i] = u
+    s = top.copy()
+    s[0] = s[n] = 0.0
+    for i in range(1, n + 1):   # reachable from the start
+        s[i] = min(s[i], s[i - 1] + _speed_gain(s[i - 1], L[i - 1], seg_a[i - 1], seg_j[i - 1]))
+    for i in range(n - 1, -1, -1):   # able to slow down to the end
+        s[i] = min(s[i], s[i + 1] + _speed_gain(s[i + 1], L[i], seg_a[i], seg_j[i]))
+    return dirs * s[:, None]
+
+
+def subdivide(waypoints: np.ndarray, max_step: float) -> np.ndarray:
+    """The same polyline with every segment longer than `max_step` (largest joint change, rad)
+    cut into equal pieces: the geometry is unchanged, but a speed cap can then slow only the
+    pieces where the TCP is fast."""
+    W = np.asarray(waypoints, float)
+    out = [W[0]]
+    for a, b in zip(W[:-1], W[1:]):
+        k = max(1, int(math.ceil(float(np.max(np.abs(b - a))) / max_step)))
+        for j in range(1, k + 1):
+            out.append(a + (b - a) * (j / k))
+    return np.array(out)
+
+
 def time_parametrize(waypoints: np.ndarray, vmax: np.ndarray, amax: np.ndarray, jmax: np.ndarray,
                      dt: float = 0.008, blend: bool = True,
                      validate: Callable[[np.ndarray], bool] | None = None,
                      lower: np.ndarray | None = None, upper: np.ndarray | None = None,
-                     scale: Sequence[float] | None = None) -> TimedPath:
+                     scale: Sequence[float] | None = None,
+                     speed_scale: Sequence[float] | None = None) -> TimedPath:
     """Jerk-limited timing of a piecewise-linear joint path; samples every `dt` s. `scale` (one
-    factor <= 1 per segment) slows single segments: limits v*k, a*k^2, j*k^3 there."""
+    factor <= 1 per segment) slows single segments: limits v*k, a*k^2, j*k^3 there (a slowed
+    copy of the same motion). `speed_scale` (one factor per segment) lowers only the velocity
+    limit there, for a speed cap that should not also make the arm sluggish to accelerate."""
     W = np.asarray(waypoints, float)
     if len(W) < 2:
         W = np.vstack([W, W])
@@ -113,23 +191,35 @@ def time_parametrize(waypoints: np.ndarray, vmax: np.ndarray, amax: np.ndarray, 
     keep = [0] + [i for i in range(1, len(W)) if np.max(np.abs(W[i] - W[i - 1])) > 1e-9]
     if scale is not None and len(keep) > 1:
         scale = [scale[i - 1] for i in keep[1:]]
+    if speed_scale is not None and len(keep) > 1:
+        speed_scale = [speed_scale[i - 1] for i in keep[1:]]
     W = W[keep] if len(keep) > 1 else W[:2]
     n = len(W) - 1
     k = np.ones(n) if scale is None or len(scale) != n else np.asarray(scale, float)
-    lim = [(vmax * k[i], amax * k[i] ** 2, jmax * k[i] ** 3) for i in range(n)]
+    ks = np.ones(n) if speed_scale is None or len(speed_scale) != n else np.asarray(speed_scale, float)
+    lim = [(vmax * k[i] * ks[i], amax * k[i] ** 2, jmax * k[i] ** 3) for i in range(n)]
     zero = np.zeros(W.shape[1])
     rest = [_profile(W[i], zero, W[i + 1], zero, *lim[i], lower, upper, True) for i in range(n)]
     if blend and len(W) > 2:
-        V = via_velocities(W, [t.duration for t in rest], vmax)
-        for i in range(1, n):  # a through-velocity within both neighbours' (scaled) limits
-            V[i] = np.clip(V[i], -np.minimum(lim[i - 1][0], lim[i][0]), np.minimum(lim[i - 1][0], lim[i][0]))
-        try:
-            segs = [_profile(W[i], V[i], W[i + 1], V[i + 1], *lim[i], lower, upper, False)
-                    for i in range(n)]
+        corner = via_velocities(W, [t.duration for t in rest], vmax)
+        straight = along_path_speeds(W, np.array([l[0] for l in lim]), np.array([l[1] for l in lim]),
+                                     np.array([l[2] for l in lim]))
+        on_line = np.any(straight != 0.0, axis=1)
+        # if ruckig cannot reach a through-velocity, try the straight-line speeds lower, then the
+        # corner rule alone, before stopping at every vertex
+        for share in (1.0, 0.6, 0.3, 0.0):
+            V = np.where(on_line[:, None], straight * share, corner) if share else corner
+            for i in range(1, n):  # a through-velocity within both neighbours' (scaled) limits
+                V[i] = np.clip(V[i], -np.minimum(lim[i - 1][0], lim[i][0]),
+                               np.minimum(lim[i - 1][0], lim[i][0]))
+            try:
+                segs = [_profile(W[i], V[i], W[i + 1], V[i + 1], *lim[i], lower, upper, True)
+                        for i in range(n)]
+            except LimitViolation:
+                continue
             out = _sample(segs, dt)
             if validate is None or validate(out[1]):
                 return TimedPath(*out[:4], blended=True, segment=out[4])
-        except LimitViolation:
-            pass  # a through-velocity was not reachable: stop at the vertices instead
+            break  # the validator refused the blended motion: stop at the vertices
     out = _sample(rest, dt)
     return TimedPath(*out[:4], blended=False, segment=out[4])

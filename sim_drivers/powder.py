@@ -33,14 +33,14 @@ import numpy as np
 # Calibrated Preston coefficient (kg of powder per joule of normal-force x sliding distance).
 # Produced by `python -m sim_drivers.powder --calibrate` (bench/results/powder_calibration.json);
 # see docs/scene.md for the brushing conditions and the thesis figure it is fitted to.
-PRESTON_K = 2.275e-4
+PRESTON_K = 6.158e-4
 
 # Brushing conditions used for the calibration: what the decaking tree's Brush leaf uses by
 # default (the thesis gives 20 s per side, a spiral then a rectangle; forces "by trial and error").
 # Change them together with the tree's defaults and re-run the calibration.
 CALIBRATION_BRUSHING = {
     # defaults of behaviors/decaking.py Brush and trees/brush_side.yaml
-    "normal_force_n": 15.0,
+    "normal_force_n": 6.0,
     "speed_m_s": 0.08,
     "time_per_side_s": 20.0,          # thesis: brushing time limited to 20 s per side
     "spiral_max_radius_m": 0.04,
@@ -48,8 +48,11 @@ CALIBRATION_BRUSHING = {
     "rect_width_m": 0.08,
     "rect_height_m": 0.04,
     "spiral_fraction": 0.6,           # share of the side's time on the spiral, then the rectangle
-    "winkler_stiffness_pa_m": 2.0e5,  # bristle bed: 15 N over an insole sole ~ 5 mm deflection
+    "winkler_stiffness_pa_m": 2.0e5,  # bristle bed (BED_STIFFNESS_PA_M)
 }
+# Bristle bed stiffness (Pa per m of bristle deflection): 6 N on an insole sole sinks it ~3 mm, and
+# the sim cell's brush contact uses the same bed (sim_drivers/scene.py PowderCfg.contact_model).
+BED_STIFFNESS_PA_M = 2.0e5
 THESIS_REMOVED_FRACTION = 0.42     # Table 3.2: robot removed 42.0 +- 24.4 % of the powder
 INSOLE_CAKED_RANGE_KG = (0.045, 0.050)
 

@@ -102,6 +102,12 @@ class PowderCfg(_Strict):
     enabled: bool = True
     preston_k: float = Field(pw.PRESTON_K, gt=0)   # kg/J, see docs/scene.md
     update_every: int = Field(4, ge=1, le=100)     # physics sub-steps per powder update
+    # which cells the bristles touch: "bed" = the Winkler bed's equilibrium under the measured
+    # normal force (the bristles conform to a curved part, as in the calibration); "penetration" =
+    # only cells below the tip plane in the physics pose (+ contact_margin_mm): the rigid contact
+    # sinks < 1 mm, so a curved insole touches a few cells and they run dry
+    contact_model: Literal["bed", "penetration"] = "bed"
+    bed_stiffness_pa_m: float = Field(pw.BED_STIFFNESS_PA_M, gt=0)
     contact_margin_mm: float = Field(1.0, ge=0)
 
 
@@ -322,8 +328,12 @@ class Scene:
             origin = np.asarray(pos) - r @ np.asarray(part.model.com)
             pts = cells.centroids @ r.T + origin
             nrm = cells.normals @ r.T
-            idx, pr = pw.winkler_contact(pts, nrm, cells.areas, brush.params["tip_z"], area.lo[:2],
-                                         area.hi[:2], normal_force=f, margin=margin)
+            if self.cfg.powder.contact_model == "bed":
+                idx, pr = pw.settle_on_bed(pts, nrm, cells.areas, f, self.cfg.powder.bed_stiffness_pa_m,
+                                           area.lo[:2], area.hi[:2])
+            else:
+                idx, pr = pw.winkler_contact(pts, nrm, cells.areas, brush.params["tip_z"], area.lo[:2],
+                                             area.hi[:2], normal_force=f, margin=margin)
             if idx.size == 0:
                 continue
             rel = pts[idx] - np.asarray(pos)

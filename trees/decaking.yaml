@@ -4,7 +4,8 @@
 # while the current one is brushed on its second side (the camera sees the bin meanwhile).
 # Recovery: re-localize and re-pick on a failed pick; a part lost while brushing is found on the
 # brush and picked again (brush_side.yaml); a part that cannot be finished goes to the reject bin;
-# after `max_failed_cycles` failed parts in a row the cell stops for the operator.
+# after `max_failed_cycles` failed parts in a row the cell pauses for the operator (OperatorPause:
+# `cell operator RUN_ID resume|abort`).
 tree: decaking
 params:
   brush_time_s: {type: float, default: 20.0, doc: "brushing time per side (s); the thesis used 20"}
@@ -14,7 +15,8 @@ params:
   joint_speed: {type: float, default: 2.0, doc: "joint speed between stations (rad/s)"}
   segmenter: {type: str, default: classical, doc: "classical | maskrcnn"}
   pick_attempts: {type: int, default: 3, doc: "localize+pick attempts per part"}
-  max_failed_cycles: {type: int, default: 3, doc: "failed parts in a row before the cell stops"}
+  max_failed_cycles: {type: int, default: 3, doc: "failed parts in a row before the cell asks the operator"}
+  operator_timeout_s: {type: float, default: 300.0, doc: "an unanswered operator pause aborts the run after this long (s)"}
 blackboard:
   /prelocalized: false
   /bin_empty: false
@@ -65,9 +67,16 @@ root:
                   sequence:
                     name: relocalize_and_pick
                     children:
-                      - Localize: {name: relocalize, region: flipper_exit, segmenter: "${segmenter}",
-                                   settle_time: 0.3, wait_for_part: 4.0,
-                                   ports: {target: /flipped_target, empty: /flipper_empty}}
+                      # while the part slides and flips, the arm comes over the exit tray (out of
+                      # the camera's line of sight) and the camera waits for the part to appear
+                      - parallel:
+                          name: wait_near_exit_and_relocalize
+                          success: all
+                          children:
+                            - MoveTo: {name: near_exit, station: flipper_wait}
+                            - Localize: {name: relocalize, region: flipper_exit, segmenter: "${segmenter}",
+                                         settle_time: 0.3, wait_for_part: 4.0,
+                                         ports: {target: /flipped_target, empty: /flipper_empty}}
                       - Pick: {name: pick_2, new_part: false, transit_speed: "${transit_speed}",
                                joint_speed: "${joint_speed}",
                                ports: {target: /flipped_target, part_tag: /in_flipper}}
@@ -137,5 +146,13 @@ root:
                                             transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
                         - StopRun: {name: done, reason: "origin bin empty"}
                   - Counter: {name: count_failure, fail_at: "${max_failed_cycles}", ports: {count: /failed_cycles}}
-                  - StopRun: {name: operator_needed, reason: "too many failed parts in a row: operator needed"}
+                  # the operator checks the cell and answers `cell operator RUN_ID resume|abort`:
+                  # resume clears the arm's protective stop and the count, abort ends the run
+                  - sequence:
+                      name: operator_needed
+                      children:
+                        - OperatorPause: {name: ask_operator, timeout_s: "${operator_timeout_s}",
+                                          message: "${max_failed_cycles} failed parts in a row: check the cup, the bins and the arm (e-stop, protective stop), then resume or abort"}
+                        - ResetProtectiveStop: {name: reset_arm}
+                        - SetBlackboard: {name: failures_cleared, key: /failed_cycles, value: 0}
             - Fail: {name: part_failed, reason: "this part could not be decaked"}
