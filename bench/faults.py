@@ -81,24 +81,44 @@ def main() -> int:
     ap.add_argument("--scenarios", nargs="*", default=None)
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "faults.json"))
     ap.add_argument("--work", default=str(ROOT / "out" / "bench_faults"))
+    ap.add_argument("--baseline-max-sim-s", type=float, default=None,
+                    help="clock limit of the fault-free runs (default: --max-sim-s); longer, so that "
+                         "they finish parts: the cycle-time reference")
+    ap.add_argument("--operator", choices=("resume", "abort", "none"), default="resume",
+                    help="scripted answer to the tree's operator pauses")
+    ap.add_argument("--operator-delay-s", type=float, default=3.0)
     args = ap.parse_args()
     scenarios = args.scenarios or sorted(str(p.relative_to(ROOT)) for p in (ROOT / "faults").glob("campaign_*.yaml"))
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
+    # finished journals in --work are reused (an interrupted benchmark goes on); journals of other
+    # settings must not be: the work folder remembers the settings it was made with
+    stamp = work / "bench_settings.json"
+    settings = {k: v for k, v in vars(args).items() if k not in ("rounds", "out", "work")}
+    if stamp.is_file() and json.loads(stamp.read_text()) != settings:
+        print(f"bench/faults.py: {work} holds runs made with other settings ({stamp}); "
+              "give a fresh --work folder", file=sys.stderr)
+        return 2
+    stamp.write_text(json.dumps(settings, indent=1))
     tree, cell = "trees/decaking.yaml", small_cell(work)
-    common = {"params": {"brush_time_s": args.brush_time_s}, "max_sim_s": args.max_sim_s}
+    common = {"params": {"brush_time_s": args.brush_time_s}, "max_sim_s": args.max_sim_s,
+              "operator": None if args.operator == "none" else args.operator,
+              "operator_delay_s": args.operator_delay_s}
     results: list[dict] = []
     t0 = time.monotonic()
     out = Path(args.out)
     for r in range(args.rounds):
-        jobs = make_jobs(scenarios, tree, cell, 1, args.seed + r, work / f"round_{r}",
-                         baseline=args.baseline if r == 0 else 0, **common)
+        jobs = make_jobs(scenarios, tree, cell, 1, args.seed + r, work / f"round_{r}", **common)
+        if r == 0 and args.baseline:
+            jobs = make_jobs([], tree, cell, 1, args.seed, work / "round_0", baseline=args.baseline,
+                             **{**common, "max_sim_s": args.baseline_max_sim_s or args.max_sim_s}) + jobs
         results += run_round(jobs, args.jobs)
         s = summarize(results)
         s["code_versions"] = sorted({str(x.get("code_version")) for x in results if "error" not in x})
         s.update(complete=r == args.rounds - 1, rounds_done=r + 1, wall_s=round(time.monotonic() - t0, 1),
                  command=" ".join(["nice -n 10 .venv/bin/python bench/faults.py"] + sys.argv[1:]),
-                 tree=tree, cell=cell, scenarios=scenarios, **common)
+                 tree=tree, cell=cell, scenarios=scenarios,
+                 baseline_max_sim_s=args.baseline_max_sim_s or args.max_sim_s, **common)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(s, indent=1, default=str))
         text = format_report(s)

@@ -126,3 +126,44 @@ def test_subprocess_run_pauses_and_a_command_resumes_it(files):
     assert [d["message"] for _, _, d in events(j, "log")] == ["working", "resumed"]
     with pytest.raises(OperatorError, match="has ended"):
         post(j, 1, "abort")
+
+
+class FakeArm:
+    kind = "arm"
+
+    def __init__(self):
+        self.stopped = True
+        self.resets = 0
+
+    def state(self):
+        from drivers.types import ArmState, Pose
+        return ArmState(Pose((0.3, 0, 0.3), (1, 0, 0, 0)), (0.0,) * 6, (0.0,) * 6, 0.0, self.stopped)
+
+    def reset_protective_stop(self):
+        self.resets += 1
+        self.stopped = False
+
+    def stop(self):
+        pass
+
+
+def test_reset_protective_stop_refused_while_the_estop_is_pressed():
+    import py_trees
+
+    from behaviors.operator import ResetProtectiveStop
+    from cell.clock import SimClock
+    from cell.context import RunContext
+    from drivers.safety import SafetySupervisor
+    sup = SafetySupervisor({})
+    arm = FakeArm()
+    ctx = RunContext({"arm": sup.wrap("arm", arm)}, SimClock())
+    sup.attach(ctx)
+    node = ResetProtectiveStop("reset_arm", ResetProtectiveStop.Params(), ctx)
+    sup.estop_pressed, sup.halted = True, "emergency stop"
+    node.tick_once()
+    assert node.status == py_trees.common.Status.FAILURE and arm.resets == 0
+    assert any(k == "fault" and "still pressed" in d.get("message", "") for k, d in ctx.events)
+    sup.estop_pressed = False
+    node.tick_once()
+    assert node.status == py_trees.common.Status.SUCCESS and arm.resets == 1 and sup.halted is None
+    assert [d["was_stopped"] for k, d in ctx.events if k == "protective_stop_reset"] == [True]

@@ -63,7 +63,8 @@ def analyse_run(journal: str, run_id: int) -> dict[str, Any]:
             f["outcome"] = "undetected"
             continue
         td = f["detected_at"]
-        back = [t for p, new, t in status if p == f["by"] and new == "SUCCESS" and t > td + 1e-9]
+        # the detecting node succeeding in the same tick counts (Localize rejects a phantom, picks a part)
+        back = [t for p, new, t in status if p == f["by"] and new == "SUCCESS" and t >= td - 1e-9]
         back += [t for t in stowed_t + success_t if t > td]
         if back:
             t_back = min(back)
