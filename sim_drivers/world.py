@@ -71,6 +71,7 @@ class SimWorld:
         self._controllers: list[Controller] = []
         self._monitors: list[Controller] = []
         self._closed = False
+        self._servo_args: tuple[list, list, list] | None = None
 
         self.client = p.connect(p.DIRECT)
         cid = self.client
@@ -156,12 +157,17 @@ class SimWorld:
         return -p.getJointState(self.arm_body, self.cup_joint, physicsClientId=self.client)[0]
 
     def set_joint_targets(self, q: np.ndarray, qd: np.ndarray) -> None:
-        arm = self.config.arm
+        """Joint servo setpoint (runs every physics step: the constant lists are built once)."""
+        servo = self._servo_args
+        if servo is None:
+            arm = self.config.arm
+            servo = self._servo_args = ([j.effort for j in self.spec.joints],
+                                        [arm.position_gain] * 6, [arm.velocity_gain] * 6)
         p.setJointMotorControlArray(
             self.arm_body, self.arm_joints, p.POSITION_CONTROL,
-            targetPositions=[float(v) for v in q], targetVelocities=[float(v) for v in qd],
-            forces=[j.effort for j in self.spec.joints],
-            positionGains=[arm.position_gain] * 6, velocityGains=[arm.velocity_gain] * 6,
+            targetPositions=q.tolist() if isinstance(q, np.ndarray) else [float(v) for v in q],
+            targetVelocities=qd.tolist() if isinstance(qd, np.ndarray) else [float(v) for v in qd],
+            forces=servo[0], positionGains=servo[1], velocityGains=servo[2],
             physicsClientId=self.client)
 
     def _build_scene(self) -> Any:

@@ -45,6 +45,9 @@ class ContactLost(DeviceFault):
     """A force-controlled path lost contact with the surface for longer than tolerated."""
 
 
+_DAMP6 = 1e-6 * np.eye(6)  # damping of the differential IK step
+
+
 def _pose_matrix(pose: Pose | np.ndarray) -> np.ndarray:
     return pose.as_matrix() if isinstance(pose, Pose) else np.asarray(pose, dtype=float)
 
@@ -193,7 +196,7 @@ class CartesianMixin:
         J, tcp = arm.kin.jacobian(arm.q_cmd)
         arm.R_cmd = tcp[:3, :3]
         e = arm.kin.pose_error(tcp, T)
-        total = J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), e)
+        total = J.T @ np.linalg.solve(J @ J.T + _DAMP6, e)
         scale = 1.0
         lim = arm.vmax * dt
         over = float(np.max(np.abs(total) / lim))
@@ -520,7 +523,9 @@ class SimArm(Arm):
         ls = p.getLinkState(w.arm_body, self._rigid_link, computeLinkVelocity=1,
                             computeForwardKinematics=1, physicsClientId=w.client)
         R = np.array(p.getMatrixFromQuaternion(ls[1])).reshape(3, 3)  # centre-of-mass frame
-        v = np.asarray(ls[6]) + np.cross(ls[7], R @ self._tcp_in_rigid)
+        (wx, wy, wz), (rx, ry, rz) = ls[7], (R @ self._tcp_in_rigid).tolist()
+        # the cross product written out (np.cross costs ~30 us on 3-vectors)
+        v = np.asarray(ls[6]) + np.array((wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx))
         return math.sqrt(float(v @ v))
 
     # --- job plumbing -------------------------------------------------------------------------

@@ -9,7 +9,8 @@ sensor, i.e. minus pybullet's reaction on the child. A hanging tool reads +m*g a
 that points down; pressing the cup onto a surface makes Fz go negative.
 
 Signal chain per physics step: reaction -> first-order low-pass (the sensor's own filter) ->
-+ slow bias drift (Gaussian random walk) + white Gaussian noise -> buffered with its stamp.
++ slow bias drift (Gaussian random walk) + white Gaussian noise -> buffered with its stamp
+(computed lazily when read, bit-identical to doing it every step: see WristSensor).
 `tare()` stores the current mean as the zero. Faults (world.faults): `ft_dropout` (True: no new
 samples; `wrench()` raises DeviceTimeout once the latest sample is older than 50 ms),
 `ft_offset` (6-vector added, e.g. a knocked sensor).
@@ -17,6 +18,7 @@ samples; `wrench()` raises DeviceTimeout once the latest sample is older than 50
 from __future__ import annotations
 
 import math
+import threading
 from collections import deque
 
 import numpy as np
@@ -31,7 +33,16 @@ from ..world import SimWorld, world_from_resources
 
 
 class WristSensor:
-    """The sensor model, shared by the F/T adapter and the arm's force loops (one per world)."""
+    """The sensor model, shared by the F/T adapter and the arm's force loops (one per world).
+
+    Evaluated lazily: each physics step only records pybullet's joint reaction and the fault
+    state (a few microseconds); the filter, the drift random walk, the white noise and the buffer
+    are computed for all pending steps when something reads the sensor (`latest`,
+    `latest_stamp`, `buffer`, `filtered`, `bias`), with one random draw of (steps x 12) normals.
+    The draws are the same numbers in the same order as one-step-at-a-time sampling (walk 6,
+    noise 6 per step), and the recursions run in the same order, so the samples are bit-identical
+    to sampling every step (tests/test_sim_devices.py checks it); only the Python cost per
+    physics step goes (~25 us -> ~3 us)."""
 
     BUFFER_S = 2.0
 
@@ -42,12 +53,15 @@ class WristSensor:
         self.sigma = np.array([n.ft_force_sigma] * 3 + [n.ft_torque_sigma] * 3)
         self.walk = np.array([n.ft_bias_walk_force] * 3 + [n.ft_bias_walk_torque] * 3)
         self.alpha = 1.0 - math.exp(-2 * math.pi * n.ft_filter_hz * world.dt_phys)
-        self.bias = np.zeros(6)
-        self.filtered: np.ndarray | None = None
-        self.latest = np.zeros(6)  # noisy sample, untared
-        self.latest_stamp = -1.0
-        self.buffer: deque[tuple[float, np.ndarray]] = deque(
+        self._bias = np.zeros(6)
+        self._filtered: np.ndarray | None = None
+        self._latest = np.zeros(6)  # noisy sample, untared
+        self._latest_stamp = -1.0
+        self._buffer: deque[tuple[float, np.ndarray]] = deque(
             maxlen=int(self.BUFFER_S * world.physics_hz))
+        # physics steps not yet turned into samples: (time, dt, reaction, offset, dropout)
+        self._pending: list[tuple[float, float, tuple, object, bool]] = []
+        self._lock = threading.Lock()  # HIL emulators read from their server threads
         world.add_monitor(self._sample)
 
     def true_wrench(self) -> np.ndarray:
@@ -58,18 +72,71 @@ class WristSensor:
         return -np.asarray(raw, dtype=float)
 
     def _sample(self, world: SimWorld, dt: float) -> None:
-        x = self.true_wrench()
-        self.filtered = x if self.filtered is None else self.filtered + self.alpha * (x - self.filtered)
-        self.bias += self.walk * math.sqrt(dt) * self.rng.standard_normal(6)
-        noisy = self.filtered + self.bias + self.sigma * self.rng.standard_normal(6)
-        offset = world.faults.get("ft_offset")
-        if offset is not None:
-            noisy = noisy + np.asarray(offset, dtype=float)
-        if world.faults.get("ft_dropout"):
-            return
-        self.latest = noisy
-        self.latest_stamp = world.time
-        self.buffer.append((world.time, noisy))
+        """Per physics step: record the reaction (and the faults as they are now)."""
+        faults = world.faults
+        self._pending.append((world.time, dt,
+                              p.getJointState(world.arm_body, world.ft_joint,
+                                              physicsClientId=world.client)[2],
+                              faults.get("ft_offset"), bool(faults.get("ft_dropout"))))
+        if len(self._pending) >= 250:  # bound the backlog when nobody reads for a while
+            self._flush()
+
+    def _flush(self) -> None:
+        with self._lock:
+            pending = self._pending
+            if not pending:
+                return
+            self._pending = []
+            k = len(pending)
+            draws = self.rng.standard_normal((k, 12))  # = k x (walk 6, noise 6), same stream
+            # drift: bias_i = bias_{i-1} + walk sqrt(dt) n_i, summed in the same order as per step
+            steps = np.empty((k + 1, 6))
+            steps[0] = self._bias
+            for i, (_, dt, _, _, _) in enumerate(pending):
+                steps[i + 1] = self.walk * math.sqrt(dt) * draws[i, :6]
+            biases = np.cumsum(steps, axis=0)[1:]
+            noise = self.sigma * draws[:, 6:]
+            f = self._filtered
+            alpha = self.alpha
+            for i, (t, _, raw, offset, dropout) in enumerate(pending):
+                x = -np.asarray(raw, dtype=float)
+                f = x if f is None else f + alpha * (x - f)
+                noisy = f + biases[i] + noise[i]
+                if offset is not None:
+                    noisy = noisy + np.asarray(offset, dtype=float)
+                if dropout:
+                    continue
+                self._latest = noisy
+                self._latest_stamp = t
+                self._buffer.append((t, noisy))
+            self._filtered = f
+            self._bias = biases[-1].copy()
+
+    # what readers see: always up to the last physics step
+    @property
+    def latest(self) -> np.ndarray:
+        self._flush()
+        return self._latest
+
+    @property
+    def latest_stamp(self) -> float:
+        self._flush()
+        return self._latest_stamp
+
+    @property
+    def buffer(self) -> deque:
+        self._flush()
+        return self._buffer
+
+    @property
+    def filtered(self) -> np.ndarray | None:
+        self._flush()
+        return self._filtered
+
+    @property
+    def bias(self) -> np.ndarray:
+        self._flush()
+        return self._bias
 
     def world_force(self, sample: np.ndarray) -> np.ndarray:
         """A sample's force rotated into the world frame (using the measured flange pose)."""
