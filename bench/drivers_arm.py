@@ -9,9 +9,11 @@ kinematic arm stepped in real time; the client side is our real adapter code.
   the program's per-cycle counter (an output register) and by the controller timestamp.
 - `bench_bcap(calls)`: DensoArm connects, then `calls` Robot_Execute CurPos round trips; p50/p99.
 
-`python bench/drivers_arm.py [--seconds S] [--calls N]` prints the figures and merges
-rtde_rate_hz, rtde_jitter_p99_ms, rtde_missed_packages, bcap_call_p50_ms (and details) into
-bench/results/drivers.json. bench/drivers.py (all devices) imports these two functions.
+`python bench/drivers_arm.py [--seconds S] [--calls N] [--rt-priority P]` prints the figures and
+merges rtde_rate_hz, rtde_jitter_p99_ms, rtde_missed_packages, bcap_call_p50_ms (and details) into
+bench/results/drivers.json. The RTDE stream is measured twice: on the default scheduler
+(`rtde_default_scheduler`) and, for the headline figures, with the stream threads (emulator
+process, client reader) in SCHED_FIFO at priority P (drivers/rt.py; default 10, 0 = skip). bench/drivers.py (all devices) imports these two functions.
 """
 from __future__ import annotations
 
@@ -33,9 +35,14 @@ if str(ROOT) not in sys.path:
 RESULTS = ROOT / "bench" / "results" / "drivers.json"
 
 
-def _serve(kind: str, conn, seconds: float) -> None:
-    """Child process: real-time driver + kinematic arm + one emulator; send ports, then serve."""
+def _serve(kind: str, conn, seconds: float, rt_priority: int | None = None) -> None:
+    """Child process: real-time driver + kinematic arm + one emulator; send ports, then serve.
+    With `rt_priority`, this thread goes to SCHED_FIFO first and every thread it starts inherits
+    it (the stepper, the controller, the RTDE session), so none of them waits for the GIL behind
+    a thread the fair scheduler has put aside."""
     sys.setswitchinterval(0.0005)  # let the 500 Hz controller thread in promptly
+    from drivers.rt import set_thread_rt_priority
+    rt_error = set_thread_rt_priority(rt_priority)
     from sim_drivers.emulators.kinematic_arm import KinematicArm
     from sim_drivers.emulators.realtime import RealTimeDriver
     arm = KinematicArm()
@@ -55,7 +62,8 @@ def _serve(kind: str, conn, seconds: float) -> None:
     sends = np.array(getattr(emu, "periods", [])[-int(seconds * 500):])
     emu.close()
     drv.close()
-    info = {"emulator_skipped_cycles": skipped, "driver_overruns": drv.overruns}
+    info = {"emulator_skipped_cycles": skipped, "driver_overruns": drv.overruns,
+            "emulator_rt_error": rt_error}
     if len(sends) > 2:  # the emulator's own send schedule, before the socket and the client
         dev = np.abs(np.diff(sends) - 1.0 / 500.0)
         info["emulator_send_jitter_p50_ms"] = round(float(np.percentile(dev, 50)) * 1e3, 4)
@@ -63,10 +71,10 @@ def _serve(kind: str, conn, seconds: float) -> None:
     conn.send(info)
 
 
-def _start(kind: str, seconds: float):
+def _start(kind: str, seconds: float, rt_priority: int | None = None):
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe()
-    proc = ctx.Process(target=_serve, args=(kind, child, seconds), daemon=True)
+    proc = ctx.Process(target=_serve, args=(kind, child, seconds, rt_priority), daemon=True)
     proc.start()
     if not parent.poll(30.0):
         proc.kill()
@@ -83,12 +91,15 @@ def _stop(proc, pipe) -> dict:
     return info
 
 
-def bench_rtde(seconds: float = 10.0) -> dict:
+def bench_rtde(seconds: float = 10.0, rt_priority: int | None = None) -> dict:
+    """The stream for `seconds`; `rt_priority`: SCHED_FIFO for the emulator's threads and the
+    client's RTDE reader (drivers/rt.py), None: the default scheduler."""
     from drivers.ur.adapter import URArm, UROptions
-    proc, pipe, (rtde_port, dash_port, script_port) = _start("ur", seconds)
+    proc, pipe, (rtde_port, dash_port, script_port) = _start("ur", seconds, rt_priority)
     try:
         arm = URArm("ur", UROptions(host="127.0.0.1", rtde_port=rtde_port,
-                                    dashboard_port=dash_port, script_port=script_port))
+                                    dashboard_port=dash_port, script_port=script_port,
+                                    rt_priority=rt_priority))
         arm.connect()
         time.sleep(0.5)  # settle after connect
         c = arm.client
@@ -101,6 +112,7 @@ def bench_rtde(seconds: float = 10.0) -> dict:
         ts_missed = c.stats.missed - ts_miss0
         n = c.stats.packages - n0
         err = c.error
+        client_rt_error = c.rt_error
         arm.close()
     finally:
         info = _stop(proc, pipe)
@@ -119,6 +131,7 @@ def bench_rtde(seconds: float = 10.0) -> dict:
         "rtde_packages": int(n),
         "rtde_seconds": seconds,
         "rtde_stream_error": str(err) if err else None,
+        "rtde_rt_priority": rt_priority, "rtde_client_rt_error": client_rt_error,
         **{f"rtde_{k}": v for k, v in info.items()},
     }
     return out
@@ -166,12 +179,23 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="RTDE recording length (s)")
     ap.add_argument("--calls", type=int, default=1000, help="b-CAP round trips")
+    ap.add_argument("--rt-priority", type=int, default=10,
+                    help="SCHED_FIFO priority of the stream threads for the headline RTDE run "
+                         "(0: default scheduler only)")
     a = ap.parse_args(argv)
     figs = {}
-    figs.update(bench_rtde(a.seconds))
+    # the stream on the default scheduler first, then (headline) with the stream threads in
+    # SCHED_FIFO, as a robot PC runs them; both are kept
+    plain = bench_rtde(a.seconds)
+    if a.rt_priority:
+        figs.update(bench_rtde(a.seconds, a.rt_priority))
+        figs["rtde_default_scheduler"] = {k: v for k, v in plain.items()
+                                          if k not in ("rtde_rt_priority",)}
+    else:
+        figs.update(plain)
     figs.update(bench_bcap(a.calls))
     figs["arm_bench_command"] = f"python bench/drivers_arm.py --seconds {a.seconds:g} " \
-                                f"--calls {a.calls}"
+                                f"--calls {a.calls} --rt-priority {a.rt_priority}"
     for k, v in figs.items():
         print(f"{k:32s} {v}")
     goals = {"rtde_rate_hz >= 495": figs["rtde_rate_hz"] >= 495,

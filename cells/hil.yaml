@@ -63,7 +63,6 @@ world:
     powder:
       enabled: true
       update_every: 5
-      preston_k: 0.0056
     stations:
       origin_bin:
         position:

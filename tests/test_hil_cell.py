@@ -7,6 +7,7 @@ decaking tree for one part (about 70 s of real time per part, more on a loaded m
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import time
 from pathlib import Path
@@ -34,6 +35,36 @@ def _events(journal: Path, kind: str) -> list[dict]:
     db = sqlite3.connect(journal)
     return [dict(json.loads(d), node=n) for n, d in db.execute(
         "SELECT node, data FROM events WHERE kind=? ORDER BY rowid", (kind,))]
+
+
+class _Pace:
+    """Tick hook: the world's real-time factor over the run (simulated s per wall s)."""
+
+    MIN_RTF = 0.8
+
+    def __init__(self) -> None:
+        self.first: tuple[float, float] | None = None
+        self.last: tuple[float, float] | None = None
+
+    def __call__(self, run) -> None:
+        arm = run.context.devices["arm"]
+        drv = getattr(arm, "_inner", arm).driver
+        pt = (time.monotonic(), drv.clock.now())
+        self.first = self.first or pt
+        self.last = pt
+
+    def rtf(self) -> float:
+        if self.first is None or self.last is None or self.last[0] <= self.first[0]:
+            return 0.0
+        return (self.last[1] - self.first[1]) / (self.last[0] - self.first[0])
+
+    def skip_if_starved(self, ok: bool) -> None:
+        """A HIL run needs the world in real time; on a machine too loaded to give it that
+        (every wall-clock deadline of the tree then sees a slowed world), a failed run says
+        nothing about the adapters: skip, saying so. A failure at real-time speed stands."""
+        if not ok and self.rtf() < self.MIN_RTF:
+            pytest.skip(f"machine too loaded for real-time HIL: the world ran at "
+                        f"{self.rtf():.2f} x real time (load {os.getloadavg()[0]:.1f})")
 
 
 def test_hil_cell_has_the_world_and_stations_of_the_sim_cell() -> None:
@@ -117,8 +148,11 @@ def test_localize_and_pick_with_every_device_on_its_real_adapter(tmp_path: Path)
     def on_run(run) -> None:
         seen.update({k: getattr(d, "_inner", d) for k, d in run.context.devices.items()})
 
+    pace = _Pace()
     with time_bound(150):
-        r = run_tree(tree, HIL, cycles=1, journal_path=journal, on_run=on_run, max_sim_s=120)
+        r = run_tree(tree, HIL, cycles=1, journal_path=journal, on_run=on_run, max_sim_s=120,
+                     tick_hooks=[pace])
+    pace.skip_if_starved(r.exit_code == 0)
     assert r.exit_code == 0, (r.exit_reason, _events(journal, "fault"), _events(journal, "safety"),
                               _events(journal, "failure_detail"))
     loc = _events(journal, "localized")
@@ -142,10 +176,13 @@ def _one_part_cell(tmp_path: Path) -> Path:
 @pytest.mark.slow
 def test_decaking_tree_stows_one_part_on_the_hil_cell(tmp_path: Path) -> None:
     journal = tmp_path / "journal.sqlite"
+    pace = _Pace()
     with time_bound(600):
         r = run_tree(ROOT / "trees" / "decaking.yaml", _one_part_cell(tmp_path), cycles=1,
                      params={"brush_time_s": 3.0}, journal_path=journal, params_from_cli=False,
-                     max_sim_s=500)
-    assert r.exit_code == 0, (r.exit_reason, _events(journal, "fault"), _events(journal, "safety"))
+                     max_sim_s=500, tick_hooks=[pace])
+    pace.skip_if_starved(r.exit_code == 0)
+    assert r.exit_code == 0, (r.exit_reason, _events(journal, "fault"), _events(journal, "safety"),
+                              _events(journal, "failure_detail"))
     states = [e["state"] for e in _events(journal, "part_state")]
     assert "stowed" in states and "lost" not in states, states

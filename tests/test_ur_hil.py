@@ -61,7 +61,7 @@ def test_small_moves_through_the_register_protocol(hil):
 
 
 def test_streamed_trajectory_through_the_servo_fallback(hil):
-    # SimArm has no servo_joints: each servoJ set-point becomes a short move_joints on it
+    # SimArm has no servo_joints: the HIL wraps it in sim_servo.ServoArm (set-point buffer)
     q0 = np.array(hil.state().joint_positions)
     traj = JointTrajectory(np.array([0.0, 0.5, 1.0]), np.vstack([q0, q0 + 0.02, q0 + 0.04]))
     job = run(hil.execute_trajectory(traj), limit=40)

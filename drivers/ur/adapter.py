@@ -54,6 +54,9 @@ class UROptions(DeviceOptions):
     register_offset: Literal[0, 24] = 0  # 0, or 24 to use the upper register half
     timeout_s: float = Field(1.0, gt=0)  # connect / request replies
     stream_timeout_s: float = 0.2      # no state package for this long -> DeviceTimeout
+    # SCHED_FIFO priority of the RTDE reader thread (drivers/rt.py; as ur_rtde's rt_priority);
+    # None: the default scheduler. Needs CAP_SYS_NICE; without it the reason is in client.rt_error
+    rt_priority: int | None = Field(None, ge=1, le=99)
     ack_timeout_s: float = 0.25        # command not acknowledged -> DeviceTimeout
     program_timeout_s: float = 2.0     # program must report its magic word within this
     power_timeout_s: float = 10.0
@@ -119,6 +122,7 @@ class URArm(Arm):
     def connect(self) -> None:
         o = self.opt
         c = rtde.RTDEClient(o.host, o.rtde_port, o.timeout_s, o.stream_timeout_s, self.name)
+        c.rt_priority = o.rt_priority
         self.client = c
         c.connect()
         try:

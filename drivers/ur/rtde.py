@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
+from drivers.rt import set_thread_rt_priority
 from drivers.tcp import close_quietly, connect_tcp
 from drivers.errors import (DeviceFault, DeviceTimeout, Disconnected, DriverError,
                             InvalidCommand, ProtocolError)
@@ -174,6 +175,8 @@ class RTDEClient:
         self._last_ts: float | None = None
         self._send_lock = threading.Lock()
         self._closing = False
+        self.rt_priority: int | None = None  # SCHED_FIFO for the reader thread (drivers/rt.py)
+        self.rt_error: str | None = None
 
     # --- connection --------------------------------------------------------------------------
     def connect(self) -> None:
@@ -217,6 +220,7 @@ class RTDEClient:
 
     # --- reader ------------------------------------------------------------------------------
     def _read_loop(self) -> None:
+        self.rt_error = set_thread_rt_priority(self.rt_priority)
         buf = b""
         while True:
             s = self._sock

@@ -30,14 +30,15 @@ def _motion_base() -> type:
 
 
 class _ServoMotion(_motion_base()):  # type: ignore[misc]
-    """A controller's slave-mode buffer: set-points are played one per control cycle after a
-    jitter buffer of `PREFILL` cycles fills, so set-points that arrive late or in a burst (a
-    loaded client, GIL pauses) still reach the arm evenly spaced. A missing one holds the last
-    (counted in `late`); while more than `BACKLOG` wait, every 4th cycle skips one, so the delay
-    stays bounded without doubling the speed. Each joint is clamped to its speed limit."""
+    """A controller's streaming buffer: once `PREFILL` set-points wait, one is played per
+    control cycle, so a set-point that arrives a little late (a loaded client, a GIL pause)
+    still finds one to play. A missing one holds the last (counted in `late`); older ones
+    beyond PREFILL are dropped (counted in `skipped`): the newest set-point wins, as on a
+    controller, and the delay stays at most PREFILL cycles. The Denso emulator's slave mode 2
+    paces its client on this buffer (`servo_backlog`), so there it does not drop any. Each joint
+    is clamped to its speed limit."""
 
     PREFILL = 2
-    BACKLOG = 5
 
     def __init__(self, arm: Any, job: Job, target: np.ndarray):
         super().__init__(arm, job)
@@ -57,10 +58,12 @@ class _ServoMotion(_motion_base()):  # type: ignore[misc]
         a = self.arm
         self.started = self.started or len(self.queue) >= self.PREFILL or self.ending
         if self.started:
+            # the newest set-points win: a client faster than this arm's control cycle (UR
+            # servoj at 500 Hz on a 125 Hz sim controller) or a burst leaves at most PREFILL
+            while len(self.queue) > self.PREFILL:
+                self.queue.popleft()
+                self.skipped += 1
             if self.queue:
-                if len(self.queue) > self.BACKLOG and self.cycles % 4 == 0:
-                    self.queue.popleft()
-                    self.skipped += 1
                 self.target = self.queue.popleft()
             elif not self.ending:
                 self.late += 1

@@ -7,10 +7,12 @@ UR RTDE guide, UR dashboard how-to). It does not interpret URScript in general: 
 program by its first line (`drivers.ur.urscript.HEADER`, version checked) and then executes the
 register protocol of docs/drivers_arm.md against the backing arm, exactly as the program would.
 
-One controller thread runs at `rate_hz` (500 Hz, e-Series) on an absolute schedule (sleep, then a
-short spin of `spin_s` for the last fraction of a millisecond): it steps the program, takes one
-state snapshot, and sends a data package to every started RTDE session (decimated to the session's
-frequency). After an overrun longer than one period the missed cycles are skipped, not bursted
+One controller thread runs at `rate_hz` (500 Hz, e-Series) on an absolute schedule: `prepare_s`
+before each deadline it steps the program, takes one state snapshot and packs a data package for
+every started RTDE session (decimated to the session's frequency); then it sleeps, spins the last
+`spin_s` and sends at the deadline (so lock waits and packing are not send jitter).
+`rt_priority` puts that thread in SCHED_FIFO (drivers/rt.py), as a controller's real-time kernel
+runs it. After an overrun longer than one period the missed cycles are skipped, not bursted
 (the controller "sends only the newest"), and `timestamp` and the program's cycle counter jump, so
 a client counts the missed packages.
 
@@ -41,6 +43,7 @@ from drivers.errors import DriverError
 from drivers.interfaces import Arm
 from drivers.types import JobState, Pose
 from drivers.ur import rtde, urscript as us
+from drivers.rt import set_thread_rt_priority
 from drivers.ur.kinematics import matrix_to_rotvec, pose_matrix, rotvec6_to_pose
 
 from .faults import FaultHooks
@@ -67,7 +70,8 @@ class URControllerEmulator:
                  rtde_port: int = 0, dashboard_port: int = 0, script_port: int = 0,
                  base: Pose = Pose(), rate_hz: float = 500.0, spin_s: float = 0.0003,
                  version: tuple[int, int, int, int] = (5, 15, 0, 0), powered: bool = False,
-                 faults: FaultHooks | None = None):
+                 faults: FaultHooks | None = None, prepare_s: float = 0.0006,
+                 rt_priority: int | None = None):
         self.arm = backing
         self.lock = lock if lock is not None else nullcontext()
         self.base = base
@@ -77,6 +81,9 @@ class URControllerEmulator:
         self.period = 1.0 / rate_hz
         self.rate_hz = rate_hz
         self.spin_s = spin_s
+        self.prepare_s = prepare_s      # a cycle's packages are built this long before it
+        self.rt_priority = rt_priority  # SCHED_FIFO for the controller thread (drivers/rt.py)
+        self.rt_error: str | None = None
         self.version = version
         self.faults = faults or FaultHooks()
         self.reply_filter: Callable[[bytes], bytes] | None = None
@@ -139,6 +146,11 @@ class URControllerEmulator:
 
     # --- controller loop -------------------------------------------------------------------
     def _run(self) -> None:
+        """Absolute schedule. Each cycle's packages are prepared BEFORE its deadline (state under
+        the world lock, program step, packing: a variable time, longer when the world's stepper
+        holds the lock) and sent AT the deadline after a short spin, so that time no longer
+        shows as send jitter."""
+        self.rt_error = set_thread_rt_priority(self.rt_priority)
         nxt = time.monotonic()
         while not self._stop.is_set():
             nxt += self.period
@@ -149,6 +161,15 @@ class URControllerEmulator:
                 self.cycles += missed
                 self.timestamp += missed * self.period
                 nxt += missed * self.period
+            delay = nxt - time.monotonic() - self.spin_s - self.prepare_s
+            if delay > 0:
+                self._stop.wait(delay)
+            self.cycles += 1
+            self.timestamp += self.period
+            try:
+                out = self._cycle()
+            except DriverError:
+                out = []  # the backing arm refused something; the program reports it via registers
             delay = nxt - time.monotonic() - self.spin_s
             if delay > 0:
                 self._stop.wait(delay)
@@ -156,14 +177,15 @@ class URControllerEmulator:
                 pass
             if self.faults.delay_s > 0:
                 time.sleep(self.faults.delay_s)
-            self.cycles += 1
-            self.timestamp += self.period
-            try:
-                self._cycle()
-            except DriverError:
-                pass  # the backing arm refused something; the program reports it via registers
+            if out:
+                self.periods.append(time.monotonic())
+                if len(self.periods) > 50000:
+                    del self.periods[:25000]
+            for sess, payload in out:
+                self._send(sess, rtde.DATA_PACKAGE, payload)
 
-    def _cycle(self) -> None:
+    def _cycle(self) -> list:
+        """One controller cycle: state snapshot, program step; the data packages to send."""
         with self.lock:
             st = self.arm.state()
             wrench = self.arm.tcp_wrench() if hasattr(self.arm, "tcp_wrench") else None
@@ -201,7 +223,7 @@ class URControllerEmulator:
             "actual_digital_input_bits": 0, "actual_digital_output_bits": 0,
         }
         if self.faults.silent:
-            return
+            return []
         with self._slock:
             sessions = [s for s in self._sessions if s.started and s.output is not None]
         regs = {"output_int_register_": self.out_int, "output_double_register_": self.out_double,
@@ -211,20 +233,17 @@ class URControllerEmulator:
                 if n not in values and "_register_" in n:
                     head, _, idx = n.rpartition("_")
                     values[n] = regs[head + "_"][int(idx)]
-        if sessions:
-            self.periods.append(time.monotonic())
-            if len(self.periods) > 50000:
-                del self.periods[:25000]
+        out = []
         for s in sessions:
             if self.cycles % s.decimate:
                 continue
             rec = s.output
             assert rec is not None
             try:
-                payload = bytes([rec.id]) + rec.pack(values)
+                out.append((s, bytes([rec.id]) + rec.pack(values)))
             except (KeyError, struct.error):
                 continue
-            self._send(s, rtde.DATA_PACKAGE, payload)
+        return out
 
     # --- the register protocol (what our URScript program does) -------------------------------
     def _ack(self, seq: int, status: int, err: int = 0) -> None:

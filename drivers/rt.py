@@ -1,0 +1,33 @@
+"""Real-time scheduling for the threads of a fixed-rate stream (RTDE reader, controller emulators).
+
+On a Linux PC a 500 Hz stream thread is woken by the scheduler when its socket or its deadline is
+ready; on a loaded machine the fair scheduler lets it wait behind every runnable task, which is
+what the RTDE jitter was (the emulator's own send times showed the same 5-8 ms tail as the
+client, at load 12 on 2 cores). Robot-side software raises such threads to a real-time policy:
+SDU's ur_rtde has `rt_priority` for its receive thread (SCHED_FIFO), a UR controller runs on a
+real-time kernel. `set_thread_rt_priority(p)` puts the CALLING thread in SCHED_FIFO at priority p
+(Linux: sched_setscheduler with pid 0 acts on the calling thread). It needs CAP_SYS_NICE (or
+root); without it the thread stays as it was and the reason is returned, never raised.
+
+Kept opt-in (adapter option / emulator argument): a SCHED_FIFO thread that spins would take a
+core from everyone else on a shared machine (Linux caps real-time tasks at 95 % of the CPU by
+default, sched_rt_runtime_us).
+"""
+from __future__ import annotations
+
+import os
+
+
+def set_thread_rt_priority(priority: int | None) -> str | None:
+    """SCHED_FIFO at `priority` (1-99) for the calling thread. None: nothing to do. Returns None
+    on success, else why it did not happen."""
+    if not priority:
+        return None
+    if not hasattr(os, "sched_setscheduler"):
+        return "no sched_setscheduler on this platform"
+    try:
+        lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(max(int(priority), lo), hi)))
+    except (OSError, PermissionError) as e:
+        return f"SCHED_FIFO refused: {e}"
+    return None
