@@ -42,8 +42,13 @@ class OperatorPause(CellBehaviour):
         self.emit("operator_request", request=self.request, message=self.params.message,
                   answers=["resume", "abort"], timeout_s=self.params.timeout_s,
                   answerable=self.inbox is not None)
-        how = ("cell operator RUN resume|abort" if self.inbox is not None
-               else "nobody can answer: this run has no journal")
+        if self.inbox is None:
+            how = "nobody can answer: this run has no journal"
+        elif hasattr(self.inbox, "describe"):
+            how = self.inbox.describe()
+        else:
+            how = (f"answer: cell operator {getattr(self.context, 'run_id', 'RUN_ID')} resume|abort "
+                   f"--journal {getattr(self.context, 'journal_path', '')}")
         print(f"OPERATOR [{self.request}]: {self.params.message} ({how})", flush=True)
 
     def on_tick(self) -> Status:

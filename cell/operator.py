@@ -83,6 +83,9 @@ class AutoOperator:
         self.context: Any = None
         self._due: list[tuple[float, str]] = []
 
+    def describe(self) -> str:
+        return f"scripted operator: {self.action} after {self.delay_s:g} s"
+
     def on_run(self, run: Any) -> None:
         from cell.faults.injector import add_event_tap
         self.context = run.context

@@ -120,7 +120,7 @@ def test_subprocess_run_pauses_and_a_command_resumes_it(files):
             os.killpg(proc.pid, signal.SIGKILL)
             proc.communicate()
     assert proc.returncode == 0, out
-    assert "OPERATOR [ask#1]: cup worn" in out
+    assert "OPERATOR [ask#1]: cup worn" in out and f"cell operator 1 resume|abort --journal {j}" in out
     resp, = events(j, "operator_response")
     assert resp[2]["action"] == "resume" and resp[2]["note"] == "cup replaced" and resp[2]["waited_s"] > 1.0
     assert [d["message"] for _, _, d in events(j, "log")] == ["working", "resumed"]
