@@ -57,12 +57,24 @@ def main() -> int:
         c.output.renders = False
         r = pipeline.run(c, write=False)
         rig = gt.RigSpec()
-        out["sim_rig"] = {"grip_force_n": rig.grip_force, "mu": rig.mu,
+        out["sim_rig"] = {"grip_force_n": rig.grip_force, "mu": rig.mu, "mu_table": rig.mu_table,
                           "close_speed_m_s": rig.close_speed, "dt_s": rig.dt,
                           "solver_iterations": rig.solver_iterations,
                           "collision_margin_m": rig.margin,
                           "collision": "exact plane-cut convex pieces (design.convex), "
                                        "fingers welded base bodies"}
+        # static seat check: the part-finger gap at the designed closure q_d + offset
+        from design import rig_check
+        qd = rig_check.designed_closure(r)
+        offs = [-0.5, -0.2, -0.1, 0.0]
+        out["seat_check_offsets_mm"] = offs
+        for method in ("planes", "octree"):
+            g = rig_check.seat_gaps(gt.plan_from_result(r, 0, False),
+                                    gt.RigSpec(margin=1e-5, collision=method),
+                                    [qd + o * 1e-3 for o in offs])
+            out[f"seat_gap_mm_fcso_{method}"] = [round(x * 1e3, 3) for x in g]
+            print(f"seat check, fcso pad, {method}: gap {out[f'seat_gap_mm_fcso_{method}']} mm "
+                  f"at q_d {offs} mm")
         for flat in (False, True):
             tag = "flat" if flat else "fcso"
             plan = gt.plan_from_result(r, 0, flat)

@@ -202,7 +202,10 @@ class Sim:
                                        physicsClientId=c)
         # pybullet gives mesh hulls a 1 mm collision margin; at fingerpad scale that hides the
         # 4 mm deep features, so it is set to 0.1 mm on the part and the fingers
-        pb.changeDynamics(self.part, -1, lateralFriction=rig.mu, collisionMargin=rig.margin,
+        # Bullet multiplies the two bodies' friction coefficients: the part gets 1 so that
+        # part-finger pairs have mu and part-table pairs mu_table (with mu on both, the pads
+        # had 0.3 * 0.3 = 0.09, and the flat fingers slipped at 0.09 * 2 * 20 N = 3.6 N)
+        pb.changeDynamics(self.part, -1, lateralFriction=1.0, collisionMargin=rig.margin,
                           physicsClientId=c)
         # rig
         pw = 0.03
