@@ -47,6 +47,12 @@ def main() -> int:
     ap.add_argument("--no-classical", action="store_true")
     ap.add_argument("--cell-camera", type=int, default=0, metavar="N",
                     help="also score the default model on N frames per task of the cell's simulated camera")
+    ap.add_argument("--localize", type=int, default=0, metavar="PARTS",
+                    help="also run the decaking cell (cells/sim.yaml, caked insoles) with each segmenter "
+                         "in Localize and count parts picked / failed picks")
+    ap.add_argument("--localize-seeds", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--only-localize", action="store_true",
+                    help="run only the --localize comparison (other entries of the results file kept)")
     args = ap.parse_args()
     torch.set_num_threads(1)  # faster than 2 on the oversubscribed shared cores
     for name, d in TEST_SETS.items():
@@ -54,6 +60,12 @@ def main() -> int:
             print(f"missing test set {d}: see docs/perception.md to generate it")
             return 2
     res = REPO / "bench/results/perception.json"
+    if args.only_localize:
+        out = json.loads(res.read_text()) if res.exists() else {}
+        out["localize"] = localize_in_cell(args.localize or 5, args.localize_seeds)
+        res.write_text(json.dumps(out, indent=1))
+        print(f"wrote {res}")
+        return 0
     old = json.loads(res.read_text()) if res.exists() and args.nets is not None else {}
     out: dict = {"test_sets": {k: str(v.relative_to(REPO)) for k, v in TEST_SETS.items()},
                  "metric": "mask AP at IoU 0.5, COCO 101-point; map50 = mean over classes present",
@@ -61,7 +73,7 @@ def main() -> int:
     for task in TEST_SETS:  # keep entries of networks not re-evaluated this time
         out[task] = dict(old.get(task, {}))
     out["networks"] = dict(old.get("networks", {}))
-    for key in ("learning_curve", "cell_camera", "inference_timing", "inference_s_per_image",
+    for key in ("learning_curve", "cell_camera", "localize", "inference_timing", "inference_s_per_image",
                 "model_size_mb", "train_images", "train_hours", "input"):
         if key in old:
             out[key] = old[key]
@@ -120,6 +132,8 @@ def main() -> int:
         out["learning_curve"] = learning_curve(args.curve_images)
     if args.cell_camera:
         out["cell_camera"] = cell_camera(REPO / "models/maskrcnn_default.pt", args.cell_camera)
+    if args.localize:
+        out["localize"] = localize_in_cell(args.localize, args.localize_seeds)
     res.parent.mkdir(parents=True, exist_ok=True)
     res.write_text(json.dumps(out, indent=1))
     print(f"wrote {res}")
@@ -183,6 +197,74 @@ def cell_camera(model: Path, n: int = 10) -> dict:
                 per = [_ap50(gt, res[k], True, [c]) for c in present]
                 out[task][f"map50_{k}"] = round(float(np.mean(per)), 4)
             print("cell camera", task, out[task], flush=True)
+    return out
+
+
+def localize_in_cell(parts: int, seeds: list[int], brush_time_s: float = 5.0) -> dict:
+    """The decaking job of `cell demo` (cells/sim.yaml: its camera, origin bin, `parts` caked
+    insoles) run once per seed with each segmenter in Localize: the classical one, the network as
+    Localize builds it today (`MaskRCNNSegmenter()`, no intrinsics) and the network given the
+    camera's fx (the change proposed for behaviors/decaking.py). Counts parts stowed, pick
+    failures and what Localize saw. Brushing is shortened (it does not involve perception)."""
+    import numpy as np
+
+    from cell.demo import TREE, decaking_report, derived_cell, motion_limits
+    from cell.runner import run_tree
+    from perception.segmenter import MaskRCNNSegmenter
+
+    out: dict = {"parts": parts, "seeds": seeds, "brush_time_s": brush_time_s,
+                 "cell": "cells/sim.yaml (via cell.demo.derived_cell)", "tree": "trees/decaking.yaml"}
+    variants = {"classical": ("classical", False), "maskrcnn_no_fx": ("maskrcnn", False),
+                "maskrcnn_fx": ("maskrcnn", True)}
+    for name, (segmenter, give_fx) in variants.items():
+        rows = []
+        for seed in seeds:
+            out_dir = REPO / "runs/perception/localize" / f"{name}_s{seed}"
+            info: dict = {}
+
+            def on_run(run, give_fx=give_fx, info=info) -> None:
+                if not give_fx:
+                    return
+                cams = [d for d in run.context.devices.values() if hasattr(d, "intrinsics") and hasattr(d, "capture")]
+                k = cams[0].intrinsics
+                k = k() if callable(k) else k
+                info["fx"] = float(k.fx)
+                # what `Localize._segmenter` would build if it passed the frame's fx
+                run.context.services["segmenter:maskrcnn"] = MaskRCNNSegmenter(fx=float(k.fx))
+
+            journal = out_dir / "journal.sqlite"
+            if journal.exists():
+                journal.unlink()
+            t0 = time.monotonic()
+            result = run_tree(TREE, derived_cell(parts, out_dir), seed=seed,
+                              params={"brush_time_s": brush_time_s, "segmenter": segmenter},
+                              journal_path=journal, on_run=on_run, params_from_cli=False,
+                              max_sim_s=120.0 * parts + 60.0)
+            wall = time.monotonic() - t0
+            if result.run_id is None:
+                rows.append({"seed": seed, "error": result.exit_reason})
+                continue
+            rep = decaking_report(journal, result.run_id, {}, wall, motion_limits())
+            import sqlite3
+            db = sqlite3.connect(journal)
+            loc = [json.loads(r[0]) for r in db.execute(
+                "SELECT data FROM events WHERE run=? AND kind='localized'", (result.run_id,))]
+            origin = [e for e in loc if e.get("region") == "origin_bin"]
+            rows.append({"seed": seed, "parts_stowed": rep["parts_stowed"], "parts_rejected": rep["parts_rejected"],
+                         "pick_failures": sum(p["retries"] for p in rep["per_part"]),
+                         "failures_handled": rep["failures"], "exit_reason": rep["exit_reason"],
+                         "sim_time_s": round(rep["sim_time_s"], 1), "wall_s": round(wall, 1),
+                         "localize_calls": len(loc),
+                         "origin_bin_instances_mean": round(float(np.mean([e["instances"] for e in origin])), 2) if origin else None,
+                         "origin_bin_no_pickable": sum(1 for e in origin if not e["pickable"]),
+                         "compute_s_median": round(float(np.median([e["compute_s"] for e in loc])), 3) if loc else None,
+                         **info})
+            print("localize", name, rows[-1], flush=True)
+        ok = [r for r in rows if "error" not in r]
+        out[name] = {"runs": rows,
+                     "parts_stowed": sum(r["parts_stowed"] for r in ok),
+                     "pick_failures": sum(r["pick_failures"] for r in ok),
+                     "parts_total": parts * len(ok)}
     return out
 
 

@@ -92,6 +92,12 @@ class MaskRCNNSegmenter:
             self._predictor = Predictor.load(self.model_path, device=self.device)
         return self._predictor
 
-    def segment(self, grey: np.ndarray, depth: np.ndarray) -> list[Instance]:
+    def segment(self, grey: np.ndarray, depth: np.ndarray, fx: float | None = None) -> list[Instance]:
+        """Instances, highest score first. `fx` (px, e.g. `frame.intrinsics.fx`) overrides the
+        constructor's: a caller with a `DepthFrame` should pass it, since without it the network
+        assumes the training camera and a camera of another pixel scale gets few detections."""
         check_inputs(grey, depth)
-        return self._load().predict(grey, depth, score_threshold=self.score_threshold, fx=self.fx)
+        fx = self.fx if fx is None else fx
+        if fx is not None and not (np.isfinite(fx) and fx > 0):
+            raise ValueError(f"fx must be a positive focal length in pixels, got {fx!r}")
+        return self._load().predict(grey, depth, score_threshold=self.score_threshold, fx=fx)

@@ -80,3 +80,43 @@ def test_roi_crop_and_rescale_keep_full_size_masks(tmp_path):
         for i in out:
             assert i.mask.shape == (64, 80)
     assert pred.model.transform.min_size == (64,)  # restored after a rescaled call
+
+
+def test_zoom_augmentation_enlarges_parts_and_keeps_masks_aligned():
+    from perception.train import _zoom
+
+    rng = np.random.default_rng(3)
+    g = np.zeros((64, 80), np.uint8); d = np.full((64, 80), 0.9, np.float32); d[0, :] = np.nan
+    m = np.zeros((1, 64, 80), bool); m[0, 20:40, 30:50] = True
+    g[m[0]] = 200; d[m[0]] = 0.85
+    g2, d2, m2 = _zoom(g, d, m, 1.5, rng)
+    assert g2.shape == g.shape and d2.shape == d.shape and m2.shape == m.shape
+    assert 1.8 * m.sum() < m2.sum() < 2.7 * m.sum()        # area grows by ~1.5^2 (if not cropped off)
+    assert np.mean(g2[m2[0]] > 100) > 0.9                       # mask still on the bright part
+    assert np.isnan(d2).sum() <= np.isnan(d).sum() * 1.6  # missing depth stays missing, not invented
+    assert np.all(np.isnan(d2) | (d2 > 0.8))
+
+
+def test_phase_lr_warm_restart_and_time_schedule():
+    from perception.train import lr_at, phase_lr
+
+    old = {"start_iter": 0, "start_s": 0.0, "lr": 2e-3, "warmup": 100, "len_iters": 1100, "len_s": None}
+    for it in (0, 50, 100, 600, 1099, 1100):                # same as the original iteration schedule
+        assert phase_lr(it, 0.0, old) == pytest.approx(lr_at(it, 1100, 2e-3, 100))
+    new = {"start_iter": 1100, "start_s": 3000.0, "lr": 1e-3, "warmup": 30, "len_iters": 0, "len_s": 600.0}
+    assert phase_lr(1100, 3000.0, new) == pytest.approx(1e-4)         # warm-up starts at 10 %
+    assert phase_lr(1130, 3010.0, new) == pytest.approx(1e-3, rel=1e-3)  # peak after warm-up
+    assert phase_lr(1500, 3300.0, new) == pytest.approx(1e-3 * (0.05 + 0.95 * 0.5), rel=1e-6)  # half time
+    assert phase_lr(9999, 3600.0, new) == pytest.approx(5e-5)         # end of the phase's minutes
+
+
+def test_segment_takes_fx_per_call(tmp_path):
+    torch.manual_seed(2)
+    g, d, _ = _sample()
+    path = tmp_path / "m.pt"
+    save_export(build_model(TINY), TINY, path)
+    seg = MaskRCNNSegmenter(path, score_threshold=0.0, device="cpu")
+    for i in seg.segment(g, d, fx=900.0):
+        assert i.mask.shape == (64, 80)
+    with pytest.raises(ValueError, match="fx must be a positive"):
+        seg.segment(g, d, fx=-1.0)
