@@ -395,8 +395,9 @@ class SafetySupervisor:
                     # inertia only (a few N); more is a drifting zero or a collision
                     if not self._drift_seen.get(n):
                         self._drift_seen[n] = True
-                        self.stop_arms(f"F/T zero drifted: reads {f:.1f} N in free motion (limit "
-                                       f"{self.ft_free_motion_limit:g} N)", device=n)
+                        self.stop_arms(f"F/T reads {f:.1f} N in free motion (limit "
+                                       f"{self.ft_free_motion_limit:g} N): a drifted zero or an "
+                                       f"unexpected contact", device=n)
                 else:
                     self._drift_seen[n] = False
             except DriverError as e:

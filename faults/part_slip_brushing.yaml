@@ -1,5 +1,5 @@
 scenario: part_slip_brushing
-doc: "the part slips out of the cup 1 s into the first brushing path"
+doc: "the part slips out of the cup 0.3 s into the first brushing path"
 faults:
   - type: part_slip
-    when: {on_call: arm.force_path, delay_s: 1.0}
+    when: {on_call: arm.force_path, delay_s: 0.3}

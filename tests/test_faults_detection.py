@@ -165,3 +165,10 @@ def test_signature_false_alarms_from_baseline_symptoms():
     s = summarize([base, fault])
     assert s["faults_injected"] == 0 and s["by_type"]["segmentation_false_positive"]["not_applied"] == 1
     assert s["signature_false_alarms"]["by_type"]["vacuum_seal_loss"]["matches"] == 1
+
+
+def test_part_slip_pushes_the_part_off_the_cup_across_its_long_axis():
+    from cell.faults.injector import _slip_vector
+    assert _slip_vector(SimpleNamespace(), 0.08) == (0.0, 0.08, 0.01)   # no cup pose known: world y
+    from cell.faults.catalog import FAULT_TYPES
+    assert FAULT_TYPES["part_slip"].params["offset_m"][0] >= 0.07          # beyond an insole's half width

@@ -216,7 +216,8 @@ def test_force_in_free_motion_means_drift_or_collision():
     dev["arm"].move_linear(Pose((0.2, 0.0, 0.3), (1, 0, 0, 0)), 0.5, 1.0)
     sup.pre_tick()
     assert arm.stops == 1
-    assert any("zero drifted" in d.get("message", "") for k, d in ctx.events if k == "safety")
+    assert any("in free motion" in d.get("message", "") and "drifted zero or an unexpected contact" in d["message"]
+               for k, d in ctx.events if k == "safety")
     sup.pre_tick()
     assert arm.stops == 1                            # once per episode
     dev["arm"].guarded_move((0, 0, -1), 0.1, 0.1, 5.0)   # contact expected: no alarm

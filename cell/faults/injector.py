@@ -281,7 +281,9 @@ class FaultInjector:
                 f.pop("ft_offset", None)
         elif name == "part_slip":
             if on:
-                f["part_slip"] = (0.045, 0.0, 0.01)   # consumed by the suction model
+                # consumed by the suction model; a small shift leaves the part under the cup, which
+                # seals on it again (measured: 45 mm on an insole re-sealed, nothing to detect)
+                f["part_slip"] = _slip_vector(self.world, float(inj.spec.param("offset_m")))
         elif name == "flipper_jam":
             if on:
                 f["flipper_jam"] = True
@@ -404,6 +406,22 @@ class FaultInjector:
     def summary(self) -> list[dict]:
         return [{"fault": i.id, "type": i.type.name, "device": i.device, "fired": i.t_fired,
                  "detected_at": i.detected_at, "by": i.detected_by} for i in self.injections]
+
+
+def _slip_vector(world: Any, offset: float) -> tuple[float, float, float]:
+    """World shift of a part slipping out of the cup: `offset` along the cup's y axis (across the
+    held part: the pick aligns the tool's x with the part's long axis), 1 cm up so it does not
+    start inside the brush; along world y when the cup's pose is not known."""
+    axis = np.array([0.0, 1.0, 0.0])
+    try:
+        import pybullet as p
+        orn = p.getLinkState(world.arm_body, world.cup_link, physicsClientId=world.client)[1]
+        axis = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)[:, 1]
+        axis[2] = 0.0
+        axis /= max(float(np.linalg.norm(axis)), 1e-9)
+    except Exception:  # noqa: BLE001 -- a fake world without pybullet or a cup: world y
+        pass
+    return (float(offset * axis[0]), float(offset * axis[1]), 0.01)
 
 
 def _arg(args: tuple, kwargs: dict, name: str) -> Any:
