@@ -99,14 +99,21 @@ def run(parts: int, brush_time_s: float, out: Path) -> dict:
     for f in out.glob("journal.sqlite*"):
         f.unlink()
     seen: dict = {}
+    gaps = {"last": None, "max": 0.0}
 
     def on_run(r) -> None:
         seen.update({k: getattr(d, "_inner", d) for k, d in r.context.devices.items()})
 
+    def tick(r) -> None:  # longest wall-clock pause of the executive (50 Hz nominal)
+        now = time.monotonic()
+        if gaps["last"] is not None:
+            gaps["max"] = max(gaps["max"], now - gaps["last"])
+        gaps["last"] = now
+
     load0 = os.getloadavg()
     t0 = time.monotonic()
     res = run_tree(ROOT / "trees" / "decaking.yaml", cell, params={"brush_time_s": brush_time_s},
-                   journal_path=journal, on_run=on_run, params_from_cli=False,
+                   journal_path=journal, on_run=on_run, params_from_cli=False, tick_hooks=[tick],
                    max_sim_s=240.0 * parts + 120.0, log=lambda m: print(m, flush=True))
     wall = time.monotonic() - t0
     load1 = os.getloadavg()
@@ -146,6 +153,7 @@ def run(parts: int, brush_time_s: float, out: Path) -> dict:
         "world_realtime_factor": drv.realtime_factor() if drv is not None else None,
         "world_steps": getattr(drv, "steps", None),
         "world_overruns": getattr(drv, "overruns", None),
+        "executive_longest_pause_s": round(gaps["max"], 3),
         "mirror_render_mean_s": (sum(mirror.render_s) / len(mirror.render_s)
                                  if getattr(mirror, "render_s", None) else None),
         "wall_time_s": wall,

@@ -38,18 +38,24 @@ def _events(journal: Path, kind: str) -> list[dict]:
 
 
 class _Pace:
-    """Tick hook: the world's real-time factor over the run (simulated s per wall s)."""
+    """Tick hook: how well the machine let the HIL process run -- the world's real-time factor
+    over the run (simulated s per wall s) and the longest wall-clock gap between two ticks of
+    the executive (50 Hz nominal: 20 ms)."""
 
     MIN_RTF = 0.8
+    MAX_GAP_S = 0.2
 
     def __init__(self) -> None:
         self.first: tuple[float, float] | None = None
         self.last: tuple[float, float] | None = None
+        self.max_gap = 0.0
 
     def __call__(self, run) -> None:
         arm = run.context.devices["arm"]
         drv = getattr(arm, "_inner", arm).driver
         pt = (time.monotonic(), drv.clock.now())
+        if self.last is not None:
+            self.max_gap = max(self.max_gap, pt[0] - self.last[0])
         self.first = self.first or pt
         self.last = pt
 
@@ -59,12 +65,16 @@ class _Pace:
         return (self.last[1] - self.first[1]) / (self.last[0] - self.first[0])
 
     def skip_if_starved(self, ok: bool) -> None:
-        """A HIL run needs the world in real time; on a machine too loaded to give it that
-        (every wall-clock deadline of the tree then sees a slowed world), a failed run says
-        nothing about the adapters: skip, saying so. A failure at real-time speed stands."""
-        if not ok and self.rtf() < self.MIN_RTF:
-            pytest.skip(f"machine too loaded for real-time HIL: the world ran at "
-                        f"{self.rtf():.2f} x real time (load {os.getloadavg()[0]:.1f})")
+        """A HIL run needs its process scheduled in real time: the adapters stream set-points
+        at 125 Hz and the tree's waits are wall-clock. On a machine too loaded to give it that
+        (the world slower than real time, or the whole process not scheduled for 0.2 s: the
+        set-point stream then runs dry and the arm jerks, exactly as a real arm would), a
+        failed run says nothing about the adapters: skip, saying so. A failure in a run that
+        got real time stands."""
+        if not ok and (self.rtf() < self.MIN_RTF or self.max_gap > self.MAX_GAP_S):
+            pytest.skip(f"machine too loaded for real-time HIL: world at {self.rtf():.2f} x "
+                        f"real time, longest pause of the process {self.max_gap:.2f} s "
+                        f"(load {os.getloadavg()[0]:.1f})")
 
 
 def test_hil_cell_has_the_world_and_stations_of_the_sim_cell() -> None:

@@ -78,6 +78,7 @@ class DensoOptions(DeviceOptions):
     # guarded moves and force paths keep constant)
     force_frame: Literal["world", "tool"] = "world"
     guard_accel: float = Field(0.5, gt=0)  # m/s^2 speed ramp of a guarded move (as sim.arm's)
+    force_filter_hz: float = Field(20.0, ge=0)  # low-pass on the force in the loops (as sim.arm)
     # HRESULTs meaning "stopped for safety" (collision detection / protective stop). The RC8's own
     # codes were not available to us; the default is the emulator's. UNVERIFIED, configurable.
     protective_stop_codes: list[str] = ["0x83500007"]
@@ -313,9 +314,12 @@ class DensoArm(Arm):
         def setpoints():
             s = v = 0.0
             dt = self.opt.slave_cycle_s
+            alpha = self._filter_alpha()
+            f_along = 0.0
             while s < max_distance:
                 w = ft.wrench()
-                f_along = -float(np.dot(force(w) - bias, d))
+                # low-passed like sim.arm's force loop: one jerk of the tool is not a contact
+                f_along += alpha * (-float(np.dot(force(w) - bias, d)) - f_along)
                 if f_along > self.opt.max_contact_force:
                     raise ProtectiveStop(f"contact force {f_along:.0f} N above the limit")
                 if f_along >= force_threshold:
@@ -367,9 +371,12 @@ class DensoArm(Arm):
             z0 = z = start.position[2]
             s = t = 0.0
             lost = 0.0
+            alpha = self._filter_alpha()
+            f = None
             while s < cum[-1] and t < time_limit:
                 # pressing force: the surface pushes the tool up (+Z), i.e. -F . (0, 0, -1)
-                f = float((force(ft.wrench()) - bias)[2])
+                raw = float((force(ft.wrench()) - bias)[2])
+                f = raw if f is None else f + alpha * (raw - f)
                 if f > o.max_contact_force:
                     raise ProtectiveStop(f"contact force {f:.0f} N above the limit")
                 in_contact = f > o.force_contact_fraction * normal_force
@@ -401,6 +408,11 @@ class DensoArm(Arm):
                     "path_length_m": float(stats["s"]), "contact_fraction": stats["contact"] / n}
 
         return self._stream("force_path", setpoints(), joint_mode=False, finish=finish)
+
+    def _filter_alpha(self) -> float:
+        """First-order low-pass gain per slave cycle for `force_filter_hz` (0: no filter)."""
+        hz = self.opt.force_filter_hz
+        return 1.0 if not hz else 1.0 - math.exp(-2 * math.pi * hz * self.opt.slave_cycle_s)
 
     def _world_force(self, at: Pose):
         """Wrench -> world-frame force vector, for the sensor frame in `force_frame`."""

@@ -319,11 +319,12 @@ class BCAPEmulator:
                 # is down to its depth again, so a world stepped slower than real time paces
                 # the client instead of piling set-points up (bounded: a stalled world is the
                 # adapter's timeout, not a hang here)
+                depth = getattr(self.arm, "DEPTH", 2)
                 deadline = time.monotonic() + self.slave_wait_limit_s
                 while time.monotonic() < deadline:
                     with self.lock:
                         n = backlog()
-                    if n <= 1:
+                    if n < depth:
                         break
                     time.sleep(0.001)
             else:

@@ -30,22 +30,28 @@ def _motion_base() -> type:
 
 
 class _ServoMotion(_motion_base()):  # type: ignore[misc]
-    """A controller's streaming buffer: once `PREFILL` set-points wait, one is played per
-    control cycle, so a set-point that arrives a little late (a loaded client, a GIL pause)
-    still finds one to play. A missing one holds the last (counted in `late`); older ones
-    beyond PREFILL are dropped (counted in `skipped`): the newest set-point wins, as on a
-    controller, and the delay stays at most PREFILL cycles. The Denso emulator's slave mode 2
-    paces its client on this buffer (`servo_backlog`), so there it does not drop any. Each joint
-    is clamped to its speed limit."""
+    """A controller's streaming buffer. Once `PREFILL` set-points wait, one is played per
+    control cycle, so a set-point that arrives up to PREFILL - 1 cycles late (a loaded client,
+    a GIL pause) still finds one to play. When the buffer runs dry while streaming, the command
+    goes on at its last velocity for up to `EXTRAPOLATE` cycles (then holds; counted in `late`):
+    stopping dead for a cycle and jumping on is a velocity step, and the wrist sensor reads the
+    jerk as a 10-15 N force spike, which a guarded move takes for a contact (measured in the HIL
+    pick). Older set-points beyond PREFILL are dropped (counted in `skipped`): the newest win,
+    as on a controller, so the delay stays at most PREFILL cycles. The Denso emulator's slave
+    mode 2 paces its client on this buffer (`servo_backlog`, `DEPTH`), so there none is dropped.
+    Each joint is clamped to its speed limit."""
 
-    PREFILL = 2
+    PREFILL = 3
+    EXTRAPOLATE = 2
 
     def __init__(self, arm: Any, job: Job, target: np.ndarray):
         super().__init__(arm, job)
         self.queue: deque[np.ndarray] = deque([target])
         self.target = np.asarray(arm.q_cmd, dtype=float).copy()
+        self.v = np.zeros(6)
         self.started = False
         self.ending = False
+        self.dry = 0
         self.cycles = 0
         self.late = 0      # cycles that found the buffer empty while streaming
         self.skipped = 0   # set-points dropped to bound the delay
@@ -58,19 +64,25 @@ class _ServoMotion(_motion_base()):  # type: ignore[misc]
         a = self.arm
         self.started = self.started or len(self.queue) >= self.PREFILL or self.ending
         if self.started:
-            # the newest set-points win: a client faster than this arm's control cycle (UR
-            # servoj at 500 Hz on a 125 Hz sim controller) or a burst leaves at most PREFILL
             while len(self.queue) > self.PREFILL:
                 self.queue.popleft()
                 self.skipped += 1
             if self.queue:
                 self.target = self.queue.popleft()
+                self.dry = 0
             elif not self.ending:
                 self.late += 1
+                self.dry += 1
+                if self.dry <= self.EXTRAPOLATE:
+                    self.target = self.target + self.v * dt
         q0 = np.asarray(a.q_cmd, dtype=float)
         v = np.clip((self.target - q0) / dt, -a.vmax, a.vmax)
+        if self.dry > self.EXTRAPOLATE:
+            v = np.zeros(6)
         a.q_cmd = q0 + v * dt
         a.qd_cmd = v
+        if self.started:
+            self.v = v
         self.cycles += 1
         if self.ending and not self.queue and \
                 float(np.max(np.abs(self.target - a.q_cmd))) < 1e-9:
@@ -82,6 +94,8 @@ class _ServoMotion(_motion_base()):  # type: ignore[misc]
 
 class ServoArm:
     """`arm` (a SimArm) plus streamed joint set-points."""
+
+    DEPTH = _ServoMotion.PREFILL  # a pacing client keeps this many set-points waiting
 
     def __init__(self, arm: Any):
         self._arm = arm
