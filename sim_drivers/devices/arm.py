@@ -47,6 +47,31 @@ class ContactLost(DeviceFault):
 
 _DAMP6 = 1e-6 * np.eye(6)  # damping of the differential IK step
 
+try:  # scipy's own quaternion-of-an-orthogonal-matrix step (private; checked by a test)
+    from scipy.spatial.transform._rotation_cy import _from_matrix_orthogonal as _quat_of_orthogonal
+except ImportError:  # pragma: no cover - another scipy: the public path below
+    _quat_of_orthogonal = None
+
+
+def pose_from_matrix(T: np.ndarray) -> Pose:
+    """`Pose.from_matrix(T)`, the same numbers at a fifth of the cost. scipy's from_matrix
+    checks the determinant and the Gram matrix (orthogonal within 1e-12?), orthogonalises by
+    SVD only when that fails, then converts; the checks cost ~150 us a call and the arm's state
+    is read every tick. An FK product is orthogonal to ~1e-15, so this checks the same with a
+    10x tighter margin in plain floats and calls scipy's conversion step directly; anything
+    near the limit goes the public way. tests/test_sim_arm.py checks bit equality."""
+    R = T[:3, :3]
+    if _quat_of_orthogonal is not None:
+        (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+        det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+        off = max(abs(a * d + b * e + c * f), abs(a * g + b * h + c * i), abs(d * g + e * h + f * i))
+        diag = max(abs(a * a + b * b + c * c - 1.0), abs(d * d + e * e + f * f - 1.0),
+                   abs(g * g + h * h + i * i - 1.0))
+        if det > 0.5 and off < 1e-13 and diag < 1e-13:
+            q = _quat_of_orthogonal(np.ascontiguousarray(R, dtype=float))
+            return Pose(tuple(T[:3, 3]), tuple(np.asarray(q)))
+    return Pose.from_matrix(T)
+
 
 def _pose_matrix(pose: Pose | np.ndarray) -> np.ndarray:
     return pose.as_matrix() if isinstance(pose, Pose) else np.asarray(pose, dtype=float)
@@ -287,7 +312,7 @@ class GuardedMotion(Motion, CartesianMixin):
             sample = self.arm.sensor.latest - self.bias
             self.arm.last_force_bias = self.bias
             self.job.succeed(ContactResult(
-                contact=self.contact, tcp_pose=Pose.from_matrix(self.arm.kin.fk(self.arm.q_cmd)),
+                contact=self.contact, tcp_pose=pose_from_matrix(self.arm.kin.fk(self.arm.q_cmd)),
                 wrench=Wrench.from_array(sample, stamp=self.arm.world.time), travelled=self.s))
             return True
         return False
@@ -575,7 +600,7 @@ class SimArm(Arm):
         if self.encoder_sigma > 0:
             q = q + self.encoder_sigma * self.rng.standard_normal(6)
         J, tcp = self.kin.jacobian(q)
-        return ArmState(tcp_pose=Pose.from_matrix(tcp), joint_positions=tuple(q),
+        return ArmState(tcp_pose=pose_from_matrix(tcp), joint_positions=tuple(q),
                         joint_velocities=tuple(qd), tcp_speed=float(np.linalg.norm(J[:3] @ qd)),
                         protective_stop=self.protective_stop, stamp=self.world.time)
 
@@ -691,7 +716,7 @@ class SimArm(Arm):
         return self.kin.ik(_pose_matrix(pose), self.q_cmd if seed is None else seed)
 
     def forward_kinematics(self, q: Sequence[float]) -> Pose:
-        return Pose.from_matrix(self.kin.fk(q))
+        return pose_from_matrix(self.kin.fk(q))
 
     def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
         return self.lower.copy(), self.upper.copy()

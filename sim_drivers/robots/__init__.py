@@ -188,6 +188,7 @@ class Kinematics:
         self._ot = [o[:3, 3].copy() for o in self._origins]
         end = self._flange @ self.tool
         self._eR, self._et = end[:3, :3].copy(), end[:3, 3].copy()
+        self._memo: tuple[bytes, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def frames(self, q: Sequence[float]) -> tuple[list[np.ndarray], np.ndarray]:
         """Joint frames (after each joint's origin, before its rotation) and the TCP, in world."""
@@ -202,8 +203,21 @@ class Kinematics:
         return frames, T @ self._flange @ self.tool
 
     def _chain(self, q: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Fast path: joint positions (6x3), joint axes (6x3) and the TCP 4x4, in world.
-        3x3 products only: this runs several times per physics step."""
+        """Joint positions (6x3), joint axes (6x3) and the TCP 4x4, in world. The last result is
+        kept: a control cycle asks for the same setpoint's chain again (the end-of-motion check,
+        then the next cycle's Jacobian), and the same numbers come back (a copy of the TCP, which
+        callers may change)."""
+        key = q.tobytes() if isinstance(q, np.ndarray) and q.dtype == np.float64 else None
+        memo = self._memo  # one tuple, replaced whole: safe if a planner thread shares this
+        if key is not None and memo is not None and memo[0] == key:
+            return memo[1], memo[2], memo[3].copy()
+        P, Z, T = self._chain_compute(q)
+        if key is not None:
+            self._memo = (key, P, Z, T.copy())
+        return P, Z, T
+
+    def _chain_compute(self, q: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """3x3 products only: this runs several times per control cycle."""
         R = self._R0.copy()
         t = self._t0.copy()
         P = np.empty((len(self._axes), 3))

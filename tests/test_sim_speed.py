@@ -1,0 +1,149 @@
+"""The simulation-speed shortcuts (issue 3) give the same numbers as the plain computation:
+fixed bodies asleep still carry what lands on them, the lazily evaluated F/T sensor is
+bit-identical to sampling every step, the fast Pose conversion equals Pose.from_matrix, and the
+kinematics memo hands out fresh arrays. Timing itself is in bench/simcell.py --decaking."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pybullet as p
+import pytest
+
+from cell.clock import SimClock
+from drivers.registry import CellResources, create_device
+from drivers.types import Pose
+from sim_drivers.devices.arm import pose_from_matrix
+from sim_drivers.robots import Kinematics, transform
+from sim_drivers.world import SimWorld
+
+
+def _world(seed: int = 3) -> tuple[SimClock, SimWorld]:
+    clock = SimClock()
+    return clock, SimWorld({"physics_hz": 250, "scene": None}, clock, seed=seed)
+
+
+def _box(world: SimWorld, mass: float, pos, half) -> int:
+    col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=world.client)
+    return p.createMultiBody(mass, col, basePosition=pos, physicsClientId=world.client)
+
+
+def test_sleeping_fixed_bodies_still_carry_falling_and_resting_parts():
+    clock, world = _world()
+    try:
+        table = _box(world, 0.0, [0.6, 0.0, 0.10], [0.1, 0.1, 0.01])       # top at z = 0.11
+        assert world.sleep_static_bodies() >= 2                              # floor + table
+        part = _box(world, 0.2, [0.6, 0.0, 0.20], [0.02, 0.02, 0.02])
+        for _ in range(150):                                                 # 3 s: falls, rests
+            clock.wait_tick(0.02)
+        z = p.getBasePositionAndOrientation(part, physicsClientId=world.client)[0][2]
+        assert z == pytest.approx(0.13, abs=0.003)                           # on the table top
+        # it sleeps on the sleeping table; a second part dropped on it wakes it: both carried
+        p.changeDynamics(part, -1, activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING,
+                         physicsClientId=world.client)
+        p.changeDynamics(part, -1, activationState=p.ACTIVATION_STATE_SLEEP,
+                         physicsClientId=world.client)
+        for _ in range(25):
+            clock.wait_tick(0.02)
+        top = _box(world, 0.2, [0.6, 0.0, 0.25], [0.02, 0.02, 0.02])
+        for _ in range(100):
+            clock.wait_tick(0.02)
+        z1 = p.getBasePositionAndOrientation(part, physicsClientId=world.client)[0][2]
+        z2 = p.getBasePositionAndOrientation(top, physicsClientId=world.client)[0][2]
+        assert z1 == pytest.approx(0.13, abs=0.003) and z2 == pytest.approx(0.17, abs=0.004)
+        assert table in [p.getBodyUniqueId(i, physicsClientId=world.client)
+                         for i in range(p.getNumBodies(physicsClientId=world.client))]
+    finally:
+        world.close()
+
+
+def _reference_ft(world: SimWorld, raws: list, faults: list) -> tuple[list, np.ndarray]:
+    """The sensor as it was computed before (one step at a time), replayed on recorded reactions."""
+    n = world.config.noise
+    rng = world.child_rng("ft")
+    sigma = np.array([n.ft_force_sigma] * 3 + [n.ft_torque_sigma] * 3)
+    walk = np.array([n.ft_bias_walk_force] * 3 + [n.ft_bias_walk_torque] * 3)
+    alpha = 1.0 - math.exp(-2 * math.pi * n.ft_filter_hz * world.dt_phys)
+    bias, filtered, out = np.zeros(6), None, []
+    for (t, raw), (offset, dropout) in zip(raws, faults):
+        x = -np.asarray(raw, dtype=float)
+        filtered = x if filtered is None else filtered + alpha * (x - filtered)
+        bias += walk * math.sqrt(world.dt_phys) * rng.standard_normal(6)
+        noisy = filtered + bias + sigma * rng.standard_normal(6)
+        if offset is not None:
+            noisy = noisy + np.asarray(offset, dtype=float)
+        if not dropout:
+            out.append((t, noisy))
+    return out, bias
+
+
+def test_lazy_ft_samples_are_bit_identical_to_per_step_sampling():
+    clock = SimClock()
+    cfg = {"tick_hz": 50, "seed": 11, "world": {"physics_hz": 250, "scene": None},
+           "safety": {"max_tcp_speed": 1.0, "max_contact_force": 150.0}}
+    res = CellResources(clock, cfg, 11)
+    try:
+        arm = create_device("arm", "sim.arm", {}, res)
+        ft = create_device("ft", "sim.ft", {}, res)
+        world = res.get("sim_world")
+        raws, faults = [], []
+
+        def record(w, dt):  # registered after the sensor: sees the same reaction it recorded
+            raws.append((w.time, p.getJointState(w.arm_body, w.ft_joint, physicsClientId=w.client)[2]))
+            faults.append((w.faults.get("ft_offset"), bool(w.faults.get("ft_dropout"))))
+        world.add_monitor(record)
+        q = np.asarray(arm.joint_limits()[0]) * 0.0 + np.asarray(world.home)
+        job = arm.move_joints(q + np.array([0.3, -0.2, 0.2, 0.0, 0.3, 0.5]), speed=1.0, accel=3.0)
+        seen = []
+        for k in range(120):  # reads at irregular times, faults switched between ticks
+            if k == 40:
+                world.faults["ft_offset"] = [1.0, -2.0, 0.5, 0.0, 0.01, 0.0]
+            if k == 60:
+                world.faults["ft_dropout"] = True
+            if k == 70:
+                world.faults.pop("ft_dropout")
+            clock.wait_tick(0.02)
+            if k % 7 == 0:
+                seen.append((ft.sensor.latest_stamp, ft.sensor.latest.copy()))
+        job.poll()
+        ref, ref_bias = _reference_ft(world, raws, faults)
+        got = list(ft.sensor.buffer)
+        assert len(got) == ft.sensor.buffer.maxlen or len(got) == len(ref)
+        tail = ref[-len(got):]
+        assert [t for t, _ in got] == [t for t, _ in tail]
+        assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(got, tail))
+        assert np.array_equal(ft.sensor.bias, ref_bias)
+        ref_at = dict((t, s) for t, s in ref)
+        assert all(np.array_equal(s, ref_at[t]) for t, s in seen)
+        # the dropout window left a 10-tick hole in the stream
+        stamps = [t for t, _ in ref]
+        assert max(np.diff(stamps)) == pytest.approx(0.2 + world.dt_phys, abs=1e-9)
+    finally:
+        res.close()
+
+
+def test_pose_from_matrix_equals_pose_from_matrix_bit_for_bit():
+    kin = Kinematics("vs060", tool=transform((0.0, 0.01, 0.2), (0.1, 0.2, 0.3)),
+                     base=transform((0.1, -0.2, 0.0), (0.0, 0.0, 1.0)))
+    rng = np.random.default_rng(4)
+    for _ in range(500):
+        T = kin.fk(rng.uniform(kin.lower, kin.upper))
+        assert pose_from_matrix(T) == Pose.from_matrix(T)
+    skew = np.eye(4)
+    skew[:3, :3] = [[1.0, 1e-4, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]  # not orthogonal
+    assert pose_from_matrix(skew) == Pose.from_matrix(skew)
+
+
+def test_kinematics_memo_hands_out_fresh_arrays():
+    kin = Kinematics("ur5e")
+    q = np.array([0.1, -1.2, 1.0, -0.5, -1.5, 0.3])
+    T1 = kin.fk(q)
+    T1[0, 3] = 99.0                                   # a caller changing its copy
+    T2 = kin.fk(q.copy())
+    assert T2[0, 3] != 99.0
+    assert np.array_equal(T2, Kinematics("ur5e").fk(q))
+    J, tcp = kin.jacobian(q)
+    assert np.array_equal(tcp, T2)
+    q2 = q + 1e-3
+    assert not np.array_equal(kin.fk(q2), T2)
+    assert np.array_equal(kin.fk(q), T2)
