@@ -32,6 +32,8 @@ from __future__ import annotations
 import json
 import os
 import time
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Literal
 
@@ -89,8 +91,16 @@ def load_frame(path: str | Path) -> DepthFrame:
     where = str(path)
     try:
         z = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise ProtocolError(f"{where}: not a readable .npz file ({e})") from e
+    try:
+        return _frame_from(z, where)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+        # a damaged member of the archive shows only when it is read
+        raise ProtocolError(f"{where}: damaged .npz file ({type(e).__name__}: {e})") from e
+
+
+def _frame_from(z, where: str) -> DepthFrame:
     with z:
         for key in ("depth", "intrinsics", "pose"):
             if key not in z.files:

@@ -100,3 +100,88 @@ def test_optional_sdk_adapters_import_lazily_and_explain(adapter, options, sdk):
     assert sdk not in sys.modules
     with pytest.raises(DriverError, match=sdk):
         create_device("camera", adapter, options, CellResources(clock=None))
+
+
+# --- spool mode: frames live from a source through a directory (the HIL camera) -------------
+class _FrameSource:
+    """A DepthCamera-like backend for the spool emulator: each capture is one frame, done."""
+
+    def __init__(self):
+        self.frame = _frame(1.05)
+        self.intrinsics, self.pose = self.frame.intrinsics, self.frame.camera_pose
+        self.captures = 0
+
+    def capture(self):
+        from drivers.job import Job
+
+        self.captures += 1
+        job = Job("source capture")
+        job.succeed(self.frame)
+        return job
+
+
+def _wait(job, limit=5.0):
+    import time
+
+    t = time.monotonic()
+    while job.poll() is JobState.RUNNING and time.monotonic() - t < limit:
+        time.sleep(0.005)
+    return job
+
+
+@pytest.fixture
+def spool(tmp_path):
+    from sim_drivers.emulators.depth_spool_emulator import DepthSpoolEmulator
+
+    emu = DepthSpoolEmulator(_FrameSource(), tmp_path / "spool", poll_s=0.002).start()
+    cam = ReplayDepthCamera("cam", ReplayOptions(path=str(tmp_path / "spool"), mode="spool",
+                                                 timeout_s=0.5))
+    cam.connect()
+    yield emu, cam
+    emu.close()
+
+
+def test_spool_delivers_live_frames_stamped_at_the_trigger(spool):
+    emu, cam = spool
+    assert cam.intrinsics.fx == 60.0 and cam.pose.position[2] == pytest.approx(1.2)
+    for i in range(3):
+        job = _wait(cam.capture())
+        assert job.state is JobState.SUCCEEDED, job.error
+        assert float(np.nanmedian(job.result.depth)) == pytest.approx(1.05)
+    assert emu.served == 3 and emu.backend.captures == 3
+    assert not list((emu.path).glob("frame-*")) and not list(emu.path.glob("trigger-*"))
+
+
+@pytest.mark.parametrize("fault, err", [("silent", "DeviceTimeout"), ("corrupt", "ProtocolError"),
+                                        ("fault_code", "ProtocolError"),
+                                        ("delay", "DeviceTimeout")])
+def test_spool_faults_become_typed_errors_within_the_deadline(spool, fault, err):
+    import time
+
+    emu, cam = spool
+    if fault == "silent":
+        emu.faults.silent = True
+    elif fault == "corrupt":
+        emu.faults.corrupt = 1
+    elif fault == "fault_code":
+        emu.faults.fault_code = 1  # the source sends a frame whose depth is not an image
+    else:
+        emu.faults.delay_s = 2.0
+    t = time.monotonic()
+    job = _wait(cam.capture())
+    assert job.state is JobState.FAILED and type(job.error).__name__ == err, job.error
+    assert time.monotonic() - t < 0.5 + 0.3
+    emu.faults.clear()
+    time.sleep(0.05 if fault != "delay" else 2.1)  # a late frame of the old trigger is dropped
+    job = _wait(cam.capture())
+    assert job.state is JobState.SUCCEEDED, job.error  # the next capture works again
+
+
+def test_spool_without_a_source_fails_connect_with_a_typed_error(tmp_path):
+    cam = ReplayDepthCamera("cam", ReplayOptions(path=str(tmp_path), mode="spool",
+                                                 timeout_s=0.1))
+    with pytest.raises(Disconnected, match="camera.json"):
+        cam.connect()
+    (tmp_path / "camera.json").write_text('{"intrinsics": [1, 2], "pose": []}')
+    with pytest.raises(ProtocolError, match="intrinsics"):
+        cam.connect()
