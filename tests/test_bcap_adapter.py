@@ -131,6 +131,26 @@ def test_guarded_move_with_force_sensor(rig):
     assert rig.arm.tcp_pose().position[2] < 0.10
 
 
+def test_stop_from_inside_the_force_loop_ends_the_stream(rig):
+    # the F/T the loop reads is wrapped by the safety supervisor, which stops every arm when
+    # the reading is too high: that stop comes from the stream's own thread
+    calls = {"n": 0}
+
+    class FT:
+        def wrench(self):
+            calls["n"] += 1
+            if calls["n"] == 5:
+                rig.denso.stop()
+            with rig.drv.lock:
+                return rig.arm.tcp_wrench()
+    rig.denso.attach_force_sensor(FT())
+    job = rig.denso.guarded_move([0, 0, -1], 0.05, 0.2, 50.0)
+    run(job, limit=10)
+    assert job.state is not JobState.SUCCEEDED
+    job._thread.join(2.0)
+    assert not job._thread.is_alive() and calls["n"] < 8
+
+
 def test_device_fault_code_is_typed(rig):
     rig.emu.faults.fault_code = 0x83204071
     with pytest.raises(DeviceFault) as e:

@@ -580,6 +580,11 @@ class _SlaveStreamJob(Job):
 
     def _stop(self) -> None:
         self._cancel.set()
+        if threading.current_thread() is self._thread:
+            # cancelled from inside the stream (a safety wrapper around the F/T the loop reads
+            # stops every arm): the loop ends at its next cycle; halt now, do not join ourselves
+            self.arm._halt()
+            return
         self._thread.join(timeout=2.0)
         if self._thread.is_alive():
             raise DeviceTimeout("slave-mode stream did not stop", device=self.arm.name)
