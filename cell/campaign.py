@@ -130,6 +130,8 @@ def summarize(results: list[dict]) -> dict:
     by_type: dict[str, Counter] = defaultdict(Counter)
     latencies: dict[str, list[float]] = defaultdict(list)
     recover_s: dict[str, list[float]] = defaultdict(list)
+    evidence: dict[str, Counter] = defaultdict(Counter)
+    evidence_text: dict[tuple[str, str], str] = {}
     cyc_fault, cyc_base = [], []
     ok_fault: list[float] = []
     ok_base: list[float] = []
@@ -169,6 +171,10 @@ def summarize(results: list[dict]) -> dict:
                 recover_s[f["type"]].append(float(f["recovered_at"]) - float(f["detected_at"]))
             if f.get("latency_s") is not None:
                 latencies[f["type"]].append(float(f["latency_s"]))
+            if f.get("by"):   # which symptom caught it: node (last two path parts) and the evidence
+                by_node = "/".join(str(f["by"]).split("/")[-2:])
+                evidence[f["type"]][by_node] += 1
+                evidence_text.setdefault((f["type"], by_node), str(f.get("evidence") or "")[:160])
         parts_total += r.get("parts_total") or 0
         parts_lost += r.get("parts_lost") or 0
         misplaced += r.get("misplaced") or 0
@@ -190,7 +196,9 @@ def summarize(results: list[dict]) -> dict:
                        "mean_time_to_detect_s": (sum(lat) / len(lat)) if lat else None,
                        "mean_time_to_recover_s": (sum(rs) / len(rs)) if rs else None,
                        "hit_cycle_s": (sum(cyc_hit[name]) / len(cyc_hit[name])) if cyc_hit.get(name) else None,
-                       "hit_cycles_n": len(cyc_hit.get(name, []))}
+                       "hit_cycles_n": len(cyc_hit.get(name, [])),
+                       "detected_by": [{"node": n, "count": k, "example": evidence_text.get((name, n), "")}
+                                       for n, k in evidence[name].most_common()]}
     injected = sum(t["injected"] for t in types.values())
     detected = sum(t["detected"] for t in types.values())
     recovered = sum(t["recovered"] for t in types.values())
@@ -284,6 +292,10 @@ def format_report(s: dict) -> str:
         if c["never_run"]:
             lines.append("  nodes never run:")
             lines += [f"    - {p}" for p in c["never_run"]]
+    lines += ["", "  detected by (node: count, an example of the symptom):"]
+    for name, t in s["by_type"].items():
+        for d in t.get("detected_by", [])[:3]:
+            lines.append(f"    {name:28s} {d['node']:40s} {d['count']:3d}  {d['example'][:90]!r}")
     fa = s.get("signature_false_alarms") or {}
     if fa.get("baseline_runs"):
         noisy = {k: v for k, v in fa["by_type"].items() if v["matches"]}
