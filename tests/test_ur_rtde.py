@@ -267,3 +267,26 @@ def test_input_registers_belong_to_one_session(emu):
     finally:
         a.close()
         b.close()
+
+
+def test_rt_priority_is_set_on_the_calling_thread_or_says_why_not():
+    import os
+    import threading
+
+    from drivers.rt import set_thread_rt_priority
+
+    assert set_thread_rt_priority(None) is None  # nothing asked, nothing done
+    out = {}
+
+    def worker():
+        out["err"] = set_thread_rt_priority(1)
+        if out["err"] is None and hasattr(os, "sched_getscheduler"):
+            out["policy"] = os.sched_getscheduler(0)
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join(5)
+    assert out["err"] is None or isinstance(out["err"], str)  # never raises
+    if out["err"] is None:
+        assert out["policy"] == os.SCHED_FIFO
+    assert os.sched_getscheduler(0) != os.SCHED_FIFO  # only that thread, not this one
