@@ -1,7 +1,7 @@
 """Driver benchmarks on loopback: F/T streaming rates, Modbus round trip, GelSight pipeline; plus the
 arm protocol figures from bench/drivers_arm.py (RTDE, b-CAP) when that module exists.
 
-    .venv/bin/python -m bench.drivers [--seconds 3] [--out bench/results/drivers.json]
+    .venv/bin/python -m bench.drivers [--seconds 3] [--rt-priority 10] [--out bench/results/drivers.json]
 
 Merges its keys into the figures file (other keys already there are kept):
   ft_udp_rate_hz        Net F/T RDT samples per second received by the adapter, emulator at 1 kHz
@@ -134,20 +134,23 @@ def bench_gelsight() -> dict:
             "gelsight_autolabel_peak_error_mm": round(ma["peak_depth_error_mm"], 4)}
 
 
-def bench_arms() -> tuple[dict, str | None]:
+def bench_arms(rt_priority: int = 10) -> tuple[dict, str | None]:
+    """RTDE on the default scheduler (kept under rtde_default_scheduler) and, for the headline
+    rtde_* figures, with the stream threads in SCHED_FIFO at `rt_priority` (as
+    bench/drivers_arm.py does; 0: default scheduler only); b-CAP call latency."""
     try:
         from bench import drivers_arm
     except ImportError as e:
         return {}, f"bench/drivers_arm.py not available ({e}); rtde_* and bcap_* not measured"
     figures: dict = {}
-    notes = []
-    for fn_name in ("bench_rtde", "bench_bcap"):
-        fn = getattr(drivers_arm, fn_name, None)
-        if fn is None:
-            notes.append(f"{fn_name} missing in bench/drivers_arm.py")
-            continue
-        figures.update(fn())
-    return figures, "; ".join(notes) or None
+    plain = drivers_arm.bench_rtde()
+    if rt_priority:
+        figures.update(drivers_arm.bench_rtde(rt_priority=rt_priority))
+        figures["rtde_default_scheduler"] = plain
+    else:
+        figures.update(plain)
+    figures.update(drivers_arm.bench_bcap())
+    return figures, None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -156,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rtt-samples", type=int, default=2000)
     ap.add_argument("--out", type=Path, default=OUT)
     ap.add_argument("--skip-arms", action="store_true")
+    ap.add_argument("--rt-priority", type=int, default=10,
+                    help="SCHED_FIFO priority of the RTDE stream threads for the headline run")
     args = ap.parse_args(argv)
 
     figures: dict = {}
@@ -169,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:9s} {json.dumps(res)}  ({time.perf_counter() - t:.1f} s)", flush=True)
     note = None
     if not args.skip_arms:
-        arm, note = bench_arms()
+        arm, note = bench_arms(args.rt_priority)
         figures.update(arm)
         if arm:
             print(f"arms      {json.dumps(arm)}")

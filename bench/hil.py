@@ -5,9 +5,10 @@ its real adapter over loopback to its protocol emulator, the world stepped in re
     python bench/hil.py --write-cell                      -> regenerate cells/hil.yaml
 
 Figures: parts stowed, cycle time per part and its breakdown (from the journal, wall clock),
-protocol errors (typed communication errors the tree saw: journal faults of kind timeout /
-protocol / disconnected, F/T malformed datagrams and sequence gaps, spool frames lost), safety
-stops, the world's real-time factor and dropped steps, and the load average before and after.
+protocol errors (typed wire errors the tree saw: journal faults of kind protocol / disconnected,
+F/T malformed datagrams, spool frames lost; F/T sequence gaps and the tree's timeouts listed
+apart), safety stops, the world's real-time factor and dropped steps, the longest pause of the
+executive, and the load average before and after.
 
 cells/hil.yaml is cells/sim.yaml (world, stations, safety, planning) with the HIL devices below;
 tests/test_hil_cell.py fails when the two drift.
@@ -75,7 +76,8 @@ def hil_cell(sim_path: Path = ROOT / "cells" / "sim.yaml", parts: int | None = N
     return HEADER + yaml.safe_dump(cfg, sort_keys=False)
 
 
-COMM_KINDS = ("timeout", "protocol", "disconnected")
+COMM_KINDS = ("protocol", "disconnected")  # wire errors; timeouts are listed apart (a motion
+                                           # that did not finish is a timeout too)
 
 
 def _journal_figures(journal: Path, run_id: int) -> dict:
@@ -85,7 +87,8 @@ def _journal_figures(journal: Path, run_id: int) -> dict:
     safety = [json.loads(d) for (d,) in db.execute(
         "SELECT data FROM events WHERE run=? AND kind='safety'", (run_id,))]
     comm = [f for f in faults if f.get("error_kind") in COMM_KINDS]
-    return {"faults": len(faults), "comm_errors": comm, "safety_stops": safety}
+    timeouts = [f for f in faults if f.get("error_kind") == "timeout"]
+    return {"faults": len(faults), "comm_errors": comm, "timeouts": timeouts, "safety_stops": safety}
 
 
 def run(parts: int, brush_time_s: float, out: Path) -> dict:
@@ -127,6 +130,7 @@ def run(parts: int, brush_time_s: float, out: Path) -> dict:
     mirror = getattr(cam, "source", None)
     protocol = {
         "comm_errors_seen_by_tree": len(j["comm_errors"]),
+        "timeouts_seen_by_tree": len(j["timeouts"]),
         "ft_malformed_datagrams": ft.get("malformed"), "ft_sequence_gaps": ft.get("missed"),
         "ft_records_received": ft.get("received"),
         "spool_frames_served": getattr(getattr(cam, "emulator", None), "served", None),
@@ -148,6 +152,7 @@ def run(parts: int, brush_time_s: float, out: Path) -> dict:
                      for p in rep["per_part"]],
         "protocol": protocol,
         "comm_errors": j["comm_errors"][:20],
+        "timeouts": j["timeouts"][:20],
         "safety_stops": j["safety_stops"][:20],
         "failures_handled": rep["failures"],
         "world_realtime_factor": drv.realtime_factor() if drv is not None else None,
