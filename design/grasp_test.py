@@ -137,7 +137,7 @@ def _mesh_shape(mesh: trimesh.Trimesh, tag: str, cid: int, method: str = "planes
             lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in hull.vertices]
             lines += [f"f {a + base} {b + base} {c + base}" for a, b, c in hull.faces]
             base += len(hull.vertices)
-        tmp = path.with_suffix(".tmp")
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
         tmp.write_text("\n".join(lines) + "\n")
         tmp.replace(path)  # two processes may build the same shape
     # pybullet turns every object of an OBJ into one convex hull of a compound shape
@@ -376,6 +376,7 @@ class PrecisionResult:
     trials: int
     final_positions_mm: list = field(default_factory=list)
     asymmetry_mm: list = field(default_factory=list)  # (q0 - q1) / 2 of each grasp: off-centre
+    final_rotvecs_deg: list = field(default_factory=list)  # in-palm rotation vectors
 
 
 def precision_test(plan: Plan, rig: RigSpec = RigSpec(), n: int = 10, max_deg: float = 3.0,
@@ -402,7 +403,7 @@ def precision_test(plan: Plan, rig: RigSpec = RigSpec(), n: int = 10, max_deg: f
         sim.close()
     mm, deg = _spread(pos, rot)
     return PrecisionResult(mm, deg, held, n, [list(np.round(np.asarray(p) * 1000, 3)) for p in pos],
-                           asym)
+                           asym, [list(np.round(r.as_rotvec(degrees=True), 3)) for r in rot])
 
 
 @dataclass

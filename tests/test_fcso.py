@@ -238,3 +238,16 @@ def test_fcso_pad_seats_at_the_designed_closure():
         assert sim.finger_gap() < 0
     finally:
         sim.close()
+
+
+def test_flat_fingers_hold_by_coulomb_friction():
+    """Flat pads slip when the push exceeds mu * 2 * grip force (Bullet multiplies the two
+    bodies' coefficients, so the rig must give the part 1 and the pads mu)."""
+    pytest.importorskip("pybullet")
+    from design import grasp_test as gt
+    plan, _ = _cube_plan(flat=True)
+    rig = gt.RigSpec(dt=1 / 240)  # coarse step: friction capacity does not need the fine one
+    st = gt.stability_test(plan, rig, max_force=20.0, ramp_s=1.0, yaws=(0.0,), lift=0.02)
+    coulomb = rig.mu * 2 * rig.grip_force  # 12 N
+    assert st.slipped == [True]
+    assert 0.7 * coulomb < st.holding_force_n < 1.3 * coulomb
