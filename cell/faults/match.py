@@ -4,7 +4,9 @@ cell did next, which tree nodes ran. Works on any journal (offline), used by `ce
 Outcome of one injected fault:
 - `undetected`: no event matched it within the window (cell.faults.injector);
 - `recovered`: after the detection the node that detected it later succeeded, or a part was
-  stowed, or a cycle succeeded (the cell went back to production), without the operator;
+  stowed, or a cycle succeeded (the cell went back to production), without the operator; or,
+  failing those and no reject, a part was picked or moved on to the next station after it
+  (production resumed before the run's horizon ended);
 - `operator`: the same, but only after an operator answered `resume` to a pause (OperatorPause)
   between the detection and the recovery;
 - `rejected`: the affected part went to the reject bin;
@@ -53,6 +55,8 @@ def analyse_run(journal: str, run_id: int) -> dict[str, Any]:
     rejected_t = [t for k, t, n, d in events if k == "part_state" and d.get("state") == "rejected"]
     success_t = [e for _, s, e, o in cycles if o == "SUCCESS"]
     resumed_t = [t for k, t, n, d in events if k == "operator_response" and d.get("action") == "resume"]
+    advanced_t = [t for k, t, n, d in events if k == "part_state"
+                  and d.get("state") in ("in_cup", "on_brush", "in_flipper", "stowed")]
     stopped = bool(exit_reason) and not exit_reason.endswith("cycles completed") and \
         "limit" not in exit_reason
     for f in injected.values():
@@ -73,6 +77,13 @@ def analyse_run(journal: str, run_id: int) -> dict[str, Any]:
             f["outcome"] = "operator" if helped else "recovered"
         elif any(t > td for t in rejected_t):
             f["outcome"] = "rejected"
+        elif any(t > td for t in advanced_t):
+            # production resumed within the horizon: a part was picked or moved on after the
+            # detection (a run that ends mid-cycle has no stow to show for it)
+            t_back = min(t for t in advanced_t if t > td)
+            f["recovered_at"] = t_back
+            helped = any(td < t <= t_back + 1e-9 for t in resumed_t)
+            f["outcome"] = "operator" if helped else "recovered"
         elif stopped:
             f["outcome"] = "stopped"
         else:
