@@ -172,3 +172,39 @@ def test_part_slip_pushes_the_part_off_the_cup_across_its_long_axis():
     assert _slip_vector(SimpleNamespace(), 0.08) == (0.0, 0.08, 0.01)   # no cup pose known: world y
     from cell.faults.catalog import FAULT_TYPES
     assert FAULT_TYPES["part_slip"].params["offset_m"][0] >= 0.07          # beyond an insole's half width
+
+
+def _journal(path, events, status=()):
+    from cell.journal import Journal
+    j = Journal(path)
+    j.start_run(tree_file="t.yaml", tree_hash="h", tree_content="", config_file="c.yaml", config_hash="h",
+                config_content="", seed=0, params={})
+    for kind, t, data in events:
+        j.event(kind, dict(data, t=t))
+    for path_, new, t in status:
+        j.status(0, t, 0.0, path_, "X", "RUNNING", new)
+    j.end_run(exit_reason="time limit 20 s reached after 1 cycles", exit_code=0, sim_end=20.0, ticks=1, cycles=1)
+    j.close()
+    return path
+
+
+def test_outcomes_recovered_by_the_tree_after_an_operator_resume_or_rejected(tmp_path):
+    from cell.faults.match import analyse_run
+    inj = [("fault_injected", 3.0, {"fault": "e#0", "type": "estop"}),
+           ("fault_detected", 3.02, {"fault": "e#0", "type": "estop", "by": "safety/stop", "latency_s": 0.02})]
+    picked = [("part_state", 10.0, {"part": "part-1", "state": "in_cup", "place": "cup"})]
+    resume = [("operator_response", 6.0, {"request": "ask#1", "action": "resume"})]
+    f = analyse_run(_journal(tmp_path / "a.db", inj + resume + picked), 1)["faults"][0]
+    assert f["outcome"] == "operator" and f["recovered_at"] == 10.0
+    f = analyse_run(_journal(tmp_path / "b.db", inj + picked), 1)["faults"][0]
+    assert f["outcome"] == "recovered"
+    rejected = [("part_state", 8.0, {"part": "part-1", "state": "rejected", "place": "reject_bin"})]
+    f = analyse_run(_journal(tmp_path / "c.db", inj + rejected + picked), 1)["faults"][0]
+    assert f["outcome"] == "rejected"
+    f = analyse_run(_journal(tmp_path / "d.db", inj), 1)["faults"][0]
+    assert f["outcome"] == "unrecovered"
+    # the detecting node succeeding in the same tick (Localize rejected a phantom and found a part)
+    loc = [("fault_injected", 1.0, {"fault": "s#0", "type": "segmentation_false_positive"}),
+           ("fault_detected", 1.5, {"fault": "s#0", "type": "segmentation_false_positive", "by": "tree/localize"})]
+    f = analyse_run(_journal(tmp_path / "e.db", loc, status=[("tree/localize", "SUCCESS", 1.5)]), 1)["faults"][0]
+    assert f["outcome"] == "recovered" and f["recovered_at"] == 1.5
