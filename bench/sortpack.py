@@ -7,15 +7,14 @@ Writes bench/results/sortpack.json. Measures:
 2. Identification of every library pattern from a simulated imprint (random in-sensor shift and
    rotation, sensor noise), and of 30 random patterns all grasped at the same place (6.3.2).
 3. Refinement accuracy for known in-hand Y offsets -3..3 mm (Table 6.3).
-4. Insertion success with and without refinement, `trials` per hole: the gripper is perturbed
-   by X, Y in [-2.5, 2.5] mm and theta_z in [-3, 3] deg; two pybullet finger boxes close on the
-   30.2 mm cube resting on the table (the cube slides and turns until flush with the pads), the
-   in-hand pose that physics produced is read back, the tactile imprint of the cube's pattern is
-   rendered from it and identified + refined, then the cube, held through a force-limited
-   constraint (the compliance of grasp and arm), descends with a force guard into a shadow-box
-   hole (31.6 mm and 30.7 mm, no chamfer) placed with or without the Y_ref correction.
-   This is our own pybullet rig (finger boxes + cube + box with a hole), not the full cell: the
-   shared scene with shadow boxes had not landed when this was written (docs/sortpack.md).
+4. Insertion success with and without refinement, `trials` per hole, on the cell's own simulated
+   devices (CellRig: the world of cells/sortpack_sim.yaml with sim.arm, sim.gripper, sim.tactile):
+   the gripper is perturbed by X, Y in [-2.5, 2.5] mm and theta_z in [-3, 3] deg; the Hand-E-like
+   gripper closes on a 28 g pattern-augmented 30.2 mm cube on a pedestal (it centres and turns
+   it); sim.tactile renders the imprint from that physical grasp; identification + refinement
+   give Y_ref; the arm brings the part over the 31.6 mm and the 30.7 mm shadow boxes (workpieces
+   models, no chamfer) with and without Y_ref and runs the Insert behaviour's guarded descent
+   (jam -> one search round). Each grasp is tried in both holes, both ways.
 5. Identify + refine time per imprint (mask -> id -> registration), on this machine.
 """
 from __future__ import annotations
@@ -46,6 +45,8 @@ CUBE = 0.0302
 PAD_BELOW_TOP = 0.004     # the pad centre is 4 mm below the cube's top edge (grasp height)
 PENETRATION_MM = 0.4
 SS = 4                    # depth-map supersampling for the synthetic imprints
+# tool <- part rotation of the nominal grasp is R_TOOL_PART (behaviors/sortpack.py); its inverse
+R_PART_TOOL = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]).T
 
 
 # --- geometry shared with the behaviours -----------------------------------------------------------
@@ -98,163 +99,216 @@ def gripper_matrix(x: float, y: float, z: float, yaw: float) -> np.ndarray:
     return m
 
 
-# --- pybullet rig -----------------------------------------------------------------------------------
-class Rig:
-    """Table, the cube, two finger boxes and a shadow box with a square hole (own DIRECT client)."""
+# --- the cell's own simulated devices ------------------------------------------------------------
+@dataclass
+class Descent:
+    ok: bool
+    jam: bool
+    travelled_mm: float
+    force_n: float
 
-    def __init__(self, physics_hz: float = 500.0, friction_table: float = 0.4,
-                 friction_finger: float = 1.0, grip_force: float = 185.0):
+
+class CellRig:
+    """The insertion trials on the devices the cell uses: the world of cells/sortpack_sim.yaml
+    (UR5e-like `sim.arm`, Hand-E-like `sim.gripper`, `sim.tactile`) without its random table
+    scene, plus a pedestal at the pick station carrying a 28 g pattern-augmented cube, and the two
+    shadow boxes of Tables 6.1 / 6.2 (31.6 and 30.7 mm square holes, the workpieces models the
+    scene uses). Moves, grasp, imprint, identification, refinement and the insertion (guarded
+    descent, jam, one search round) use the behaviours' own functions and parameters."""
+
+    PICK = (-0.45, -0.15, 0.05)
+    BOXES = {0.0316: ("shadow_box_cube", (-0.45, 0.12, 0.0)),
+             0.0307: ("shadow_box_cube_tight", (-0.45, 0.26, 0.0))}
+
+    def __init__(self, lib: PatternLibrary, seed: int = 0, cube_mass: float = 0.028):
         import pybullet as p
+        import yaml
 
-        self.p = p
-        self.cid = p.connect(p.DIRECT)
-        self.dt = 1.0 / physics_hz
-        p.setPhysicsEngineParameter(fixedTimeStep=self.dt, numSolverIterations=80,
-                                    deterministicOverlappingPairs=1, physicsClientId=self.cid)
-        p.setGravity(0, 0, -9.81, physicsClientId=self.cid)
-        plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=self.cid)
-        self.table = p.createMultiBody(0, plane, physicsClientId=self.cid)
-        p.changeDynamics(self.table, -1, lateralFriction=friction_table, physicsClientId=self.cid)
-        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[CUBE / 2] * 3, physicsClientId=self.cid)
-        # PA12 ~1.0 g/cm^3: 27.5 cm^3 -> 28 g
-        self.cube = p.createMultiBody(0.028, col, basePosition=(0, 0, CUBE / 2),
-                                      physicsClientId=self.cid)
-        p.changeDynamics(self.cube, -1, lateralFriction=friction_table, physicsClientId=self.cid)
-        self.friction_finger = friction_finger
-        self.grip_force = grip_force
-        self.squeeze = 0.0001  # pads pressed 0.1 mm into the part's faces (rubber/gel compliance)
-        self.box_bodies: list[int] = []
-        self.hole: float | None = None
+        from behaviors.sortpack import GraspParams, InsertParams
+        from cell.clock import SimClock
+        from drivers.registry import CellResources, create_device
+        from sim_drivers import stations as st
+
+        self.p, self.lib = p, lib
+        cell = yaml.safe_load((ROOT / "cells" / "sortpack_sim.yaml").read_text())
+        world = dict(cell["world"], scene=None)
+        cfg = {"tick_hz": cell["tick_hz"], "seed": seed, "world": world, "safety": cell["safety"]}
+        self.clock = SimClock()
+        self.dt = 1.0 / cell["tick_hz"]
+        self.res = CellResources(self.clock, cfg, seed)
+        dev = cell["devices"]
+        self.arm = create_device("arm", dev["arm"]["driver"], {}, self.res)
+        self.grip = create_device("gripper", dev["gripper"]["driver"], {}, self.res)
+        self.tactile = create_device("tactile", dev["tactile"]["driver"], {}, self.res)
+        self.world = self.res.get("sim_world")
+        cid = self.cid = self.world.client
+        px, py, pz = self.PICK
+        ped = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.03, 0.03, pz / 2], physicsClientId=cid)
+        p.createMultiBody(0, ped, basePosition=(px, py, pz / 2), physicsClientId=cid)
+        self.holes: dict[float, Pose] = {}
+        for hole, (model, pos) in self.BOXES.items():
+            info = st.shadow_box(cid, Pose(pos, (0, 0, 0, 1)), model)
+            # pybullet gives convex mesh shapes a 1 mm collision margin that grows them outwards:
+            # the 31.6 mm hole would be 29.4 mm wide, narrower than the 30.2 mm cube (measured
+            # with getClosestPoints; docs/sortpack.md). The boxes here are the exact geometry.
+            for b in info.bodies:
+                p.changeDynamics(b, -1, collisionMargin=0.0, physicsClientId=cid)
+            self.holes[hole] = info.poses["hole"]          # hole centre at the box top
+        self.gp, self.ip = GraspParams(), InsertParams()
+        self.cube_mass = cube_mass
+        self.cube: int | None = None
+        self.box_top = {h: float(pose.position[2]) for h, pose in self.holes.items()}
 
     def close(self) -> None:
-        self.p.disconnect(self.cid)
+        self.res.close()
 
-    def _step(self, n: int) -> None:
-        for _ in range(n):
-            self.p.stepSimulation(physicsClientId=self.cid)
+    # --- plumbing --------------------------------------------------------------------------------
+    def wait(self, job, t_max: float = 30.0):
+        from drivers.types import JobState
 
-    # grasp ------------------------------------------------------------------------------------
-    def grasp(self, dx: float, dy: float, dyaw: float) -> np.ndarray:
-        """Close two fingers on the cube (resting at the origin, yaw 0) with the gripper perturbed
-        by (dx, dy, dyaw). Returns gripper <- cube (4x4) once the grasp has settled."""
+        t0 = self.clock.now()
+        while job.poll() is JobState.RUNNING:
+            if self.clock.now() - t0 > t_max:
+                job.cancel()
+                raise RuntimeError(f"{job} did not finish in {t_max} s")
+            self.clock.wait_tick(self.dt)
+        if job.state is not JobState.SUCCEEDED:
+            raise RuntimeError(f"{job}: {job.error}")
+        return job.result
+
+    def move_above(self, target: Pose, height: float) -> None:
+        """Straight up, a joint move over `target` at `height` above it, straight down to it (the
+        no-planning transit of behaviors/motion.py, with the behaviours' speeds)."""
+        gp, arm = self.gp, self.arm
+        st = arm.state().tcp_pose
+        top = max(st.position[2], target.position[2] + height)
+        if top - st.position[2] > 1e-3:
+            self.wait(arm.move_linear(Pose((*st.position[:2], top), st.quaternion),
+                                      gp.transit_speed, gp.transit_accel))
+        over = Pose((*target.position[:2], top), target.quaternion)
+        q = arm.inverse_kinematics(over, seed=arm.state().joint_positions)
+        if q is None:
+            raise RuntimeError(f"no IK above {target.position}")
+        self.wait(arm.move_joints(q, gp.joint_speed, gp.joint_accel))
+        self.wait(arm.move_linear(target, gp.near_speed, gp.transit_accel))
+
+    def part_in_tool(self) -> np.ndarray:
+        """Ground truth: tool <- part (base centre), 4x4."""
+        p = self.p
+        pos, q = p.getBasePositionAndOrientation(self.cube, physicsClientId=self.cid)
+        t = Pose(pos, q).as_matrix()
+        t[:3, 3] -= t[:3, :3] @ np.array([0, 0, CUBE / 2])
+        return np.linalg.inv(self.world.tcp_pose()) @ t
+
+    # --- a trial ---------------------------------------------------------------------------------
+    def reference(self) -> np.ndarray:
+        self.wait(self.grip.move_to(self.gp.open_width, 0.15, 20.0))
+        frames = [self.wait(self.tactile.capture()).image.astype(float) for _ in range(3)]
+        return np.clip(np.rint(np.mean(frames, axis=0)), 0, 255).astype(np.uint8)
+
+    def spawn(self, pid: int) -> Placement:
+        from tactile.augment import augment
+
         p, cid = self.p, self.cid
-        p.resetBasePositionAndOrientation(self.cube, (0, 0, CUBE / 2), (0, 0, 0, 1),
-                                          physicsClientId=cid)
-        p.resetBaseVelocity(self.cube, (0, 0, 0), (0, 0, 0), physicsClientId=cid)
-        z_pad = CUBE - PAD_BELOW_TOP
-        t_wg = gripper_matrix(dx, dy, z_pad, dyaw)
-        half = [0.004, 0.010, 0.0075]   # pad: 8 mm thick, 20 x 15 mm face (the Mini's gel)
-        fingers, cons = [], []
-        open_half = 0.022
-        orn = Pose.from_matrix(t_wg).quaternion
-        for side in (-1, 1):
-            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
-            pos = t_wg @ np.array([side * (open_half + half[0]), 0, 0, 1])
-            f = p.createMultiBody(0.05, col, basePosition=pos[:3], baseOrientation=orn,
-                                  physicsClientId=cid)
-            p.changeDynamics(f, -1, lateralFriction=self.friction_finger, physicsClientId=cid)
-            c = p.createConstraint(f, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], pos[:3],
-                                   childFrameOrientation=orn, physicsClientId=cid)
-            fingers.append(f)
-            cons.append((c, side))
-        self._step(20)
-        # close at 50 mm/s each side. The Hand-E's fingers are coupled by a rack and pinion, so
-        # they stay symmetric about the gripper centre: each finger is position-controlled (stiff
-        # constraint) on a common opening that stops when the pads meet the part, and the grip
-        # force then only sets the squeeze (`squeeze`, the pads' compliance).
-        speed = 0.05
-        g = open_half
-        settle = int(0.3 / self.dt)
-        stalled = 0
-        for k in range(int(0.5 / self.dt) + settle):
-            touching = [len(p.getContactPoints(f, self.cube, physicsClientId=cid)) > 0
-                        for f in fingers]
-            if all(touching):
-                stalled += 1
-            if stalled == 0 or stalled < 5:
-                g = max(CUBE / 2 - self.squeeze, g - speed * self.dt)
-            for c, side in cons:
-                pos = t_wg @ np.array([side * (g + half[0]), 0, 0, 1])
-                p.changeConstraint(c, jointChildPivot=pos[:3], jointChildFrameOrientation=orn,
-                                   maxForce=self.grip_force, physicsClientId=cid)
-            p.stepSimulation(physicsClientId=cid)
-            if stalled > settle:
-                break
-        pos, q = p.getBasePositionAndOrientation(self.cube, physicsClientId=cid)
-        t_wc = Pose(pos, q).as_matrix()
-        t_wc[:3, 3] -= t_wc[:3, :3] @ np.array([0, 0, CUBE / 2])   # body centre -> part origin
-        for c, _ in cons:
-            p.removeConstraint(c, physicsClientId=cid)
-        for f in fingers:
-            p.removeBody(f, physicsClientId=cid)
-        return np.linalg.inv(t_wg) @ t_wc
+        if self.cube is not None:
+            p.removeBody(self.cube, physicsClientId=cid)
+        aug, pl = augment(cube_mesh(), self.lib.triangles_mm(pid), face="-x")
+        vis = p.createVisualShape(p.GEOM_MESH, vertices=(aug.vertices - [0, 0, CUBE / 2]).tolist(),
+                                  indices=aug.faces.ravel().tolist(), physicsClientId=cid)
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[CUBE / 2] * 3, physicsClientId=cid)
+        px, py, pz = self.PICK
+        self.cube = p.createMultiBody(self.cube_mass, col, vis, basePosition=(px, py, pz + CUBE / 2),
+                                      physicsClientId=cid)
+        p.changeDynamics(self.cube, -1, lateralFriction=0.5, physicsClientId=cid)
+        return pl
 
-    # shadow box -------------------------------------------------------------------------------
-    def build_box(self, hole: float, depth: float = 0.03, wall: float = 0.02,
-                  at: tuple[float, float] = (0.2, 0.0), friction: float = 0.4) -> None:
-        p, cid = self.p, self.cid
-        for b in self.box_bodies:
-            p.removeBody(b, physicsClientId=cid)
-        self.box_bodies, self.hole, self.box_at, self.box_top = [], hole, at, depth
-        h, t = hole / 2, wall
-        parts = [((-h - t / 2, 0), (t / 2, h + t)), ((h + t / 2, 0), (t / 2, h + t)),
-                 ((0, -h - t / 2), (h, t / 2)), ((0, h + t / 2), (h, t / 2))]
-        for (cx, cy), (hx, hy) in parts:
-            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[hx, hy, depth / 2],
-                                         physicsClientId=cid)
-            b = p.createMultiBody(0, col, basePosition=(at[0] + cx, at[1] + cy, depth / 2),
-                                  physicsClientId=cid)
-            p.changeDynamics(b, -1, lateralFriction=friction, physicsClientId=cid)
-            self.box_bodies.append(b)
+    def grasp(self, dx: float, dy: float, dyaw: float):
+        from behaviors.sortpack import grasp_pose
 
-    def insert(self, t_gp_true: np.ndarray, y_ref: float, speed: float = 0.02,
-               guard_force: float = 10.0, hold_force: float = 40.0, target_depth: float = 0.015,
-               time_limit: float = 3.0) -> dict:
-        """Place the gripper so that the cube, were it at (0, y_ref) in the hand, would be centred
-        over the hole, yaw aligned; then descend with a force guard. The cube really sits at
-        `t_gp_true` in the hand and is held through a constraint limited to `hold_force`."""
-        p, cid = self.p, self.cid
-        hx, hy = self.box_at
-        clearance_z = 0.005
-        # commanded gripper: part origin expected at (0, y_ref, z) in the gripper frame
-        t_gp_assumed = np.eye(4)
-        t_gp_assumed[:3, :3] = np.diag([1.0, -1.0, -1.0])     # part z up = -z_G, x = x_G
-        t_gp_assumed[:3, 3] = (0.0, y_ref, CUBE - PAD_BELOW_TOP)
-        t_wp_goal = np.eye(4)
-        t_wp_goal[:3, 3] = (hx, hy, self.box_top + clearance_z)
-        t_wg = t_wp_goal @ np.linalg.inv(t_gp_assumed)
-        t_wc = t_wg @ t_gp_true
-        centre = t_wc @ np.array([0, 0, CUBE / 2, 1])
-        q = Pose.from_matrix(t_wc).quaternion
-        p.resetBasePositionAndOrientation(self.cube, centre[:3], q, physicsClientId=cid)
-        p.resetBaseVelocity(self.cube, (0, 0, 0), (0, 0, 0), physicsClientId=cid)
-        con = p.createConstraint(self.cube, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
-                                 centre[:3], childFrameOrientation=q, physicsClientId=cid)
-        start_z = centre[2]
-        z_goal = start_z - clearance_z - target_depth
-        jam, peak, t = False, 0.0, 0.0
-        cmd_z = start_z
-        while t < time_limit:
-            cmd_z = max(z_goal, cmd_z - speed * self.dt)
-            p.changeConstraint(con, jointChildPivot=(centre[0], centre[1], cmd_z),
-                               jointChildFrameOrientation=q, maxForce=hold_force,
-                               physicsClientId=cid)
-            p.stepSimulation(physicsClientId=cid)
-            t += self.dt
-            f = sum(c[9] for b in self.box_bodies
-                    for c in p.getContactPoints(self.cube, b, physicsClientId=cid))
-            peak = max(peak, f)
-            if f > guard_force:          # force guard: a jam, the arm stops
-                jam = True
-                break
-            z_now = p.getBasePositionAndOrientation(self.cube, physicsClientId=cid)[0][2]
-            if cmd_z <= z_goal and abs(z_now - z_goal) < 1e-3:
-                break
-        z_now = p.getBasePositionAndOrientation(self.cube, physicsClientId=cid)[0][2]
-        p.removeConstraint(con, physicsClientId=cid)
-        inserted = (start_z - clearance_z - z_now) > target_depth - 0.002
-        return {"success": bool(inserted and not jam), "jam": jam, "peak_force_n": peak,
-                "depth_mm": (start_z - clearance_z - z_now) * 1e3}
+        gp = self.gp
+        target = Pose(self.PICK, (0, 0, 0, 1))
+        pose = grasp_pose(target, gp.part_height, gp.pad_below_top, dx, dy, dyaw)
+        self.wait(self.grip.move_to(gp.open_width, gp.grip_speed, gp.grip_force))
+        self.move_above(pose.translated(dz=gp.approach), 0.05)
+        self.wait(self.arm.move_linear(pose, gp.near_speed, gp.transit_accel))
+        state = self.wait(self.grip.move_to(0.0, gp.grip_speed, gp.grip_force))
+        return state
+
+    def estimate(self, ident: Identifier, ref: np.ndarray, pl: Placement, width: float):
+        """Capture, mask, eq 6.1, ICP, in-hand pose: what TactileIdentify + Refine compute."""
+        from behaviors.sortpack import _sensor_for_part
+
+        self.last_contact_n = self.tactile.contact_force()
+        d = self.tactile.depth_from_finger_mm()
+        self.last_face_seen = float(np.isfinite(d).mean())
+        frame = self.wait(self.tactile.capture())
+        t0, c0 = time.perf_counter(), time.process_time()
+        mask = imprint_mask(frame.image, ref)
+        match = ident.identify(mask)
+        reg = refine(mask, frame.height_map, match, self.lib, frame.mm_per_pixel)
+        est = part_in_gripper(reg, pl, _sensor_for_part(width))
+        return est, match, reg, (time.perf_counter() - t0, time.process_time() - c0)
+
+    def descend(self) -> Descent:
+        ip = self.ip
+        travel = ip.clearance + ip.depth
+        r = self.wait(self.arm.guarded_move((0.0, 0.0, -1.0), ip.speed, travel, ip.jam_force))
+        return Descent(r.travelled >= travel - ip.tolerance, bool(r.contact),
+                       r.travelled * 1e3, r.wrench.force_norm())
+
+    def insert(self, hole: float, y_ref: float) -> dict:
+        """MoveToShadowBox + Insert: over the hole (Y_ref compensated), guarded descent; a jam
+        lifts and retries once on the search circle. Then the part is lifted out again."""
+        from behaviors.sortpack import insert_start_pose
+
+        gp, ip = self.gp, self.ip
+        start = insert_start_pose(self.holes[hole], y_ref, gp.part_height, gp.pad_below_top,
+                                  ip.clearance)
+        self.move_above(start, 0.03)
+        t_before = self.part_in_tool()
+        first = self.descend()
+        d = first
+        tries = 0
+        if not first.ok:
+            tries = 1
+            for k in range(ip.search_points):
+                a = 2 * math.pi * k / ip.search_points
+                self.wait(self.arm.move_linear(start, 0.02, 0.5))
+                self.wait(self.arm.move_linear(start.translated(ip.search_radius * math.cos(a),
+                                                                ip.search_radius * math.sin(a)),
+                                               0.01, 0.5))
+                d = self.descend()
+                if d.ok:
+                    break
+        # ground truth: the part's bottom in the hole
+        pos = self.p.getBasePositionAndOrientation(self.cube, physicsClientId=self.cid)[0]
+        below_top = self.box_top[hole] - (pos[2] - CUBE / 2)
+        held = self.grip.state().object_detected
+        out = {"first_ok": bool(first.ok and below_top > ip.depth - ip.tolerance),
+               "ok": bool(d.ok and below_top > ip.depth - ip.tolerance and held),
+               "first_jam": first.jam, "first_force_n": round(first.force_n, 2),
+               "first_travelled_mm": round(first.travelled_mm, 2), "search": tries,
+               "depth_mm": round(below_top * 1e3, 2), "held": held,
+               "in_hand_shift_mm": 0.0}
+        self.wait(self.arm.move_linear(start.translated(dz=0.03), gp.near_speed, gp.transit_accel))
+        t_after = self.part_in_tool()
+        out["in_hand_shift_mm"] = round(float(np.linalg.norm(t_after[:3, 3] - t_before[:3, 3])) * 1e3, 3)
+        return out
+
+    def release(self) -> None:
+        gp = self.gp
+        self.move_above(Pose((*self.PICK[:2], self.PICK[2] + CUBE + 0.02),
+                             self.arm.state().tcp_pose.quaternion), 0.03)
+        self.wait(self.grip.move_to(gp.open_width, 0.15, 20.0))
+
+
+def in_hand_summary(t_tp: np.ndarray) -> dict:
+    """Ground-truth in-hand pose (tool <- part): Y (along the pad, x_tool), the closing-axis
+    offset (y_tool), the yaw about the tool axis and the roll about the closing axis."""
+    r = t_tp[:3, :3] @ R_PART_TOOL
+    return {"y_in_hand_mm": float(t_tp[0, 3]) * 1e3, "closing_offset_mm": float(t_tp[1, 3]) * 1e3,
+            "yaw_in_hand_deg": math.degrees(math.atan2(r[1, 0], r[0, 0])),
+            "roll_in_hand_deg": math.degrees(math.atan2(r[0, 2], r[2, 2]))}
 
 
 # --- benchmark parts -----------------------------------------------------------------------------
@@ -306,7 +360,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "sortpack.json"))
     ap.add_argument("--cell", action="store_true",
                     help="only run the tree on the full simulated cell (cell_e2e), print, exit")
-    ap.add_argument("--cube-mass", type=float, default=0.3, help="cube mass for --cell (kg)")
+    ap.add_argument("--cube-mass", type=float, default=0.028, help="cube mass for --cell (kg)")
     ap.add_argument("--supersample", type=int, default=4,
                     help="depth-map supersampling of the synthetic imprints (4: anti-aliased)")
     args = ap.parse_args(argv)
@@ -365,51 +419,84 @@ def main(argv: list[str] | None = None) -> int:
     res["table_6_3"] = table
     print("Table 6.3:", [(r["y_offset_mm"], r["error_mm"]) for r in table])
 
-    # 3. insertion: physical grasp with perturbation, tactile estimate, compliant insertion
-    rig = Rig()
-    n = args.trials if not args.quick else min(args.trials, 20)
+    # 3. insertion on the cell's simulated devices: perturbed physical grasp, the imprint from
+    # sim.tactile, identification + refinement, MoveToShadowBox + Insert (with its search retry)
+    n = args.trials if not args.quick else min(args.trials, 4)
+    rig = CellRig(lib, seed=args.seed)
+    ref_frame = rig.reference()
     grasps, errors, times_ir = [], [], []
+    results = {(h, m): [] for h in CellRig.BOXES for m in ("refined", "unrefined")}
+    t_ins = time.perf_counter()
     for k in range(n):
         dx, dy = rng.uniform(-2.5e-3, 2.5e-3, 2)
         dyaw = math.radians(rng.uniform(-3.0, 3.0))
-        t_gp = rig.grasp(dx, dy, dyaw)
         pid = int(rng.integers(len(lib)))
-        est, got, dt = estimate_y_ref(lib, ident, pid, t_gp, pl, CUBE, rng, ref)
-        y_true = float(t_gp[1, 3])
-        errors.append(est.y_ref - y_true)
-        times_ir.append(dt)
-        grasps.append({"dx_mm": dx * 1e3, "dy_mm": dy * 1e3, "dyaw_deg": math.degrees(dyaw),
-                       "y_in_hand_mm": y_true * 1e3, "x_in_hand_mm": float(t_gp[0, 3]) * 1e3,
-                       "yaw_in_hand_deg": math.degrees(math.atan2(-t_gp[1, 0], t_gp[0, 0])),
-                       "roll_in_hand_deg": math.degrees(math.atan2(-t_gp[2, 1], -t_gp[1, 1])),
-                       "y_ref_mm": est.y_ref * 1e3, "identified": got == pid, "t_gp": t_gp})
-    for hole in (0.0316, 0.0307):
-        rig.build_box(hole)
-        key = f"{hole * 1e3:.1f}".replace(".", "p")
-        for mode in ("refined", "unrefined"):
-            succ = 0
-            for g in grasps:
-                r = rig.insert(g["t_gp"], g["y_ref_mm"] * 1e-3 if mode == "refined" else 0.0)
-                succ += r["success"]
-            res[f"insertion_success_{mode}_{key}"] = succ / len(grasps)
-        print(f"hole {hole * 1e3:.1f} mm: refined {res[f'insertion_success_refined_{key}']:.2f}, "
-              f"unrefined {res[f'insertion_success_unrefined_{key}']:.2f}")
+        pl_k = rig.spawn(pid)
+        state = rig.grasp(dx, dy, dyaw)
+        truth = in_hand_summary(rig.part_in_tool())
+        rig.last_contact_n = rig.last_face_seen = None
+        g = {"trial": k, "pattern": pid, "dx_mm": dx * 1e3, "dy_mm": dy * 1e3,
+             "dyaw_deg": math.degrees(dyaw), "width_mm": state.width * 1e3,
+             "object_detected": bool(state.object_detected), **truth}
+        try:
+            est, match, reg, dt = rig.estimate(ident, ref_frame, pl_k, state.width)
+            g.update(identified=match.pattern_id == pid, y_ref_mm=est.y_ref * 1e3,
+                     rmse_mm=reg.rmse_mm, roll_measured_deg=math.degrees(est.roll_measured))
+            y_ref = est.y_ref
+            errors.append(est.y_ref * 1e3 - truth["y_in_hand_mm"])
+            times_ir.append(dt)
+        except ValueError as e:          # no imprint: the job would regrasp; counted as failures
+            g.update(identified=False, y_ref_mm=None, error=str(e))
+            y_ref = None
+        g.update(gel_contact_force_n=rig.last_contact_n, gel_face_seen=rig.last_face_seen)
+        for hole in CellRig.BOXES:
+            key = f"{hole * 1e3:.1f}".replace(".", "p")
+            for mode in ("refined", "unrefined"):
+                if y_ref is None or not g["identified"]:
+                    r = {"ok": False, "first_ok": False, "reason": "not identified"}
+                else:
+                    r = rig.insert(hole, y_ref if mode == "refined" else 0.0)
+                results[(hole, mode)].append(r)
+                g[f"{mode}_{key}"] = r
+        rig.release()
+        grasps.append(g)
+        print(f"trial {k}: pattern {pid} id={g['identified']} Y {truth['y_in_hand_mm']:+.3f} mm "
+              f"Y_ref {g.get('y_ref_mm') or float('nan'):+.3f} mm; " + ", ".join(
+                  f"{m[0]}{h * 1e3:.1f}={'ok' if results[(h, m)][-1]['ok'] else 'MISS'}"
+                  f"{'' if results[(h, m)][-1].get('first_ok', False) else '(retry)' if results[(h, m)][-1]['ok'] else ''}"
+                  for h in CellRig.BOXES for m in ("refined", "unrefined")), flush=True)
     rig.close()
+    res["insertion_wall_s"] = round(time.perf_counter() - t_ins, 1)
+    res["insertion_rig"] = ("cells/sortpack_sim.yaml devices (sim.arm UR5e-like, sim.gripper "
+                            "Hand-E-like, sim.tactile), scene replaced by a pedestal, a 28 g "
+                            "pattern-augmented cube and the workpieces shadow boxes")
+    for (hole, mode), rs in results.items():
+        key = f"{hole * 1e3:.1f}".replace(".", "p")
+        res[f"insertion_success_{mode}_{key}"] = sum(r["ok"] for r in rs) / len(rs)
+        res[f"insertion_first_attempt_{mode}_{key}"] = sum(r.get("first_ok", False) for r in rs) / len(rs)
+    for hole in CellRig.BOXES:
+        key = f"{hole * 1e3:.1f}".replace(".", "p")
+        print(f"hole {hole * 1e3:.1f} mm: refined {res[f'insertion_success_refined_{key}']:.2f} "
+              f"(first attempt {res[f'insertion_first_attempt_refined_{key}']:.2f}), unrefined "
+              f"{res[f'insertion_success_unrefined_{key}']:.2f} "
+              f"(first attempt {res[f'insertion_first_attempt_unrefined_{key}']:.2f})")
     res["trials_per_hole"] = len(grasps)
-    err_all = np.abs(np.concatenate([[r["error_mm"] for r in table],
-                                     np.asarray(errors) * 1e3]))
+    err_all = np.abs(np.concatenate([[r["error_mm"] for r in table], np.asarray(errors)]))
     res["refinement_error_mean_mm"] = float(err_all.mean())
     res["refinement_error_max_mm"] = float(err_all.max())
+    res["refinement_error_physical_grasps_mean_mm"] = float(np.mean(np.abs(errors))) if errors else None
+    res["refinement_error_physical_grasps_max_mm"] = float(np.max(np.abs(errors))) if errors else None
     wall = np.array([t[0] for t in times_ir])
     cpu = np.array([t[1] for t in times_ir])
     res["identify_refine_time_s"] = float(np.mean(wall))
     res["identify_refine_time_s_max"] = float(np.max(wall))
     res["identify_refine_cpu_s"] = float(np.mean(cpu))
-    res["in_hand_y_mm_range"] = [float(min(g["y_in_hand_mm"] for g in grasps)),
-                                 float(max(g["y_in_hand_mm"] for g in grasps))]
-    res["grasp_identified"] = int(sum(g["identified"] for g in grasps))
-    res["grasps"] = [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in g.items()
-                      if k != "t_gp"} for g in grasps]
+    for q in ("y_in_hand_mm", "closing_offset_mm", "yaw_in_hand_deg", "roll_in_hand_deg"):
+        v = [g[q] for g in grasps]
+        res[f"{q}_range"] = [float(min(v)), float(max(v))]
+    res["grasp_identified"] = int(sum(bool(g["identified"]) for g in grasps))
+    res["grasps"] = [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in g.items()}
+                     for g in grasps]
     res["load_avg_1min_at_end"] = os.getloadavg()[0]
     print(f"refinement error mean {res['refinement_error_mean_mm']:.4f} mm, max "
           f"{res['refinement_error_max_mm']:.4f} mm; identify+refine "
@@ -427,18 +514,16 @@ if __name__ == "__main__":
 
 # --- the job on the full simulated cell -------------------------------------------------------------
 def cell_e2e(workdir: Path, use_refinement: bool, seed: int = 0, hole: float = 0.0316,
-             pattern_id: int = 7, max_sim_s: float = 120.0, cube_mass: float = 0.3) -> dict:
+             pattern_id: int = 7, max_sim_s: float = 120.0, cube_mass: float = 0.028) -> dict:
     """Run trees/sort_pack.yaml on cells/sortpack_sim.yaml (UR5e-like arm, Hand-E-like gripper,
     sim.tactile) for one pattern-augmented cube. The cell's scene has no pattern-augmented parts
     yet, so this hook adds them before the first tick: a pedestal at `pick_area` with the cube on
     it (pattern on its -x face, visual mesh = the augmented STL) and a box with a square hole at
     `shadow_box`. Everything else is the executive, the behaviours and the simulated devices.
 
-    `cube_mass` is 0.3 kg, not the real 28 g: sim.gripper's position-controlled fingers (60 N)
-    push through a light dynamic box in pybullet (at 0.3 kg they sink 1.3 mm into it, at 2 kg they
-    stop on its faces). See docs/sortpack.md for what this run shows and what still fails."""
+    `cube_mass` is the real 28 g (sim.gripper holds light parts since its friction hold).
+    See docs/sortpack.md for what this run shows."""
     import pybullet as p
-    import trimesh
 
     from cell.runner import run_tree
     from tactile.augment import augment, write_labels

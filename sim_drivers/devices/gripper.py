@@ -32,6 +32,7 @@ Faults (world.faults): `gripper_fault` (str: the job fails with DeviceFault and 
 """
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -55,13 +56,24 @@ STICK_SPEED = 0.02  # m/s: a part sliding slower than this relative to the pads 
 PAD_HALF_WIDTH = 0.01  # m: half the 20 mm pad, the lever of the friction moment about the closing axis
 
 
+def _twist(r: np.ndarray, axis: np.ndarray) -> float:
+    """Angle (rad) of the twist of rotation `r` about the unit `axis` (swing-twist split)."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(r).as_quat()
+    proj = float(np.dot([x, y, z], axis))
+    return 2.0 * math.atan2(proj, w)
+
+
 class SimGripper(Gripper):
     class Options(DeviceOptions):
-        pad_stiffness_n_per_mm: float = Field(150.0, gt=1.0, le=1e4,
+        pad_stiffness_n_per_mm: float = Field(1000.0, gt=1.0, le=1e4,
                                               description="finger pad contact stiffness (N/mm)")
-        pad_damping: float = Field(400.0, ge=0.0, description="finger pad contact damping (N s/m)")
+        pad_damping: float = Field(1000.0, ge=0.0, description="finger pad contact damping (N s/m)")
         mechanism_force: float = Field(2000.0, gt=0.0,
                                        description="servo force holding each finger on the rack (N)")
+        max_sink_mm: float = Field(0.45, gt=0.0, le=2.0,
+                                   description="deepest the pads sink into a held part (mm)")
         force_gain: float = Field(0.5, gt=0.0, le=1.0,
                                   description="fraction of the force error corrected per physics step")
 
@@ -96,10 +108,13 @@ class SimGripper(Gripper):
         self.load = 0.0
         self.trim = [0.0, 0.0]  # integral correction of each finger's servo target (m)
         self.held: int | None = None  # body held by static friction (world.attached)
+        self.support: set[int] = set()
+        self.s_min = 0.0  # bodies the held part rested on when it was gripped
         self.hold_constraint: int | None = None
         self.slip_for = 0.0
         self.open_for = 0.0
         self.grasp_load = 0.0  # filtered load (N) static friction carries
+        self.first_touch: dict[int, np.ndarray] = {}  # body -> its rotation in the palm at first touch
         self.slips = 0
         w.add_controller(self._control)
         w.add_monitor(self._after_step)
@@ -162,6 +177,10 @@ class SimGripper(Gripper):
             ds = float(np.clip(ds_force, -step, step))
             ds = max(ds, gap)
         s_new = float(np.clip(self.s + ds, 0.0, self.stroke))
+        if self.held is not None and closing:
+            # squeezing a part it holds: the pads sink at most `max_sink_mm` into it (the gel's
+            # travel before its backing; pybullet's soft contacts would let them sink on)
+            s_new = max(s_new, self.s_min)
         self.s_rate = (s_new - self.s) / dt if dt > 0 else 0.0
         self.s = s_new
 
@@ -195,13 +214,22 @@ class SimGripper(Gripper):
                 self.object_detected = False  # ran on to the target: the part is gone
             return
         self.moving = True
-        loaded = self.load >= CONTACT_LOAD * self.force
+        # a part the pads already hold has stopped the fingers (gOBJ), whatever pybullet's split
+        # of the squeeze between the pads reads
+        loaded = self.load >= CONTACT_LOAD * self.force or self.held is not None
         if short and loaded and v < STALL_SPEED:
             self.stalled_for += dt
         else:
             self.stalled_for = 0.0
         if self.stalled_for > STALL_TIME:
-            # stopped on an object: keep squeezing with the grip force where it is
+            # stopped on an object: keep squeezing with the grip force where it is; the part is
+            # at rest between the pads, so static friction holds it from now on
+            if self.held is None:
+                left, right = getattr(self, "pads", ({}, {}))
+                both = [b for b in left if b in right and b not in world.attached
+                        and p.getDynamicsInfo(b, -1, physicsClientId=world.client)[0] > 0.0]
+                if len(both) == 1:
+                    self._attach(both[0])
             self.object_detected = True
             self.moving = False
             self.job = None
@@ -234,6 +262,9 @@ class SimGripper(Gripper):
         left, right = getattr(self, "pads", ({}, {}))
         squeezed = [b for b in left if b in right and b not in w.attached
                     and p.getDynamicsInfo(b, -1, physicsClientId=w.client)[0] > 0.0]
+        for b in set(left) | set(right):
+            if b not in self.first_touch and b != self.held:
+                self.first_touch[b] = self._orientation_in_palm(b)
         gripping = self.load >= LOST_LOAD * self.force
         if self.held is not None:
             # the pads let go (opening, or the part pulled out) when the squeeze is gone for a
@@ -267,7 +298,15 @@ class SimGripper(Gripper):
             self._attach(squeezed[0])
 
     def _after_step(self, world: SimWorld, dt: float) -> None:
-        if self.held is not None:
+        # a part pressed into something (a jam on a box rim) is left to the constraint, so that
+        # the contact force reaches the arm's F/T sensor instead of the part tunnelling; the
+        # support it was grasped on does not count until it has left it
+        if self.held is None:
+            return
+        touching = {c[2] for c in p.getContactPoints(bodyA=self.held, physicsClientId=world.client)}
+        self.support &= touching
+        if not any(c[2] != world.arm_body and c[2] not in self.support and c[8] < 0.0
+                   for c in p.getContactPoints(bodyA=self.held, physicsClientId=world.client)):
             self._snap()
 
     def _sliding_speed(self, body: int) -> float:
@@ -286,7 +325,12 @@ class SimGripper(Gripper):
         from scipy.spatial.transform import Rotation
 
         w = self.world
-        self._centre_between_pads(body)
+        width = self._centre_between_pads(body)
+        self.s_min = 0.0
+        if width is not None and width > 0.0:
+            sink = min(self.force / self.k_pad, self.options.max_sink_mm * 1e-3)
+            self.s_min = float(np.clip(width - 2.0 * self.options.max_sink_mm * 1e-3, 0.0, self.stroke))
+            self.s = float(np.clip(max(self.s, width - 2.0 * sink), 0.0, self.stroke))
         # constraint frames are relative to the links' centre-of-mass frames
         t_com = self._palm_com()[0]
         pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=w.client)
@@ -303,6 +347,8 @@ class SimGripper(Gripper):
         p.changeConstraint(self.hold_constraint, maxForce=max(2.0 * self.friction_capacity(body), 1.0),
                            physicsClientId=w.client)
         self.held, self.slip_for, self.grasp_load = body, 0.0, 0.0
+        self.support = {c[2] for c in p.getContactPoints(bodyA=body, physicsClientId=w.client)
+                        if c[2] != w.arm_body}
         w.attached[body] = self.hold_constraint
         # while the part sticks, the constraint is the pads' friction: the contacts only push
         for j in self.fingers:
@@ -335,24 +381,74 @@ class SimGripper(Gripper):
         p.resetBaseVelocity(self.held, (v + np.cross(om, r)).tolist(), om.tolist(),
                             physicsClientId=w.client)
 
-    def _centre_between_pads(self, body: int) -> None:
-        """Two pads of equal stiffness pressed with equal forces sink equally into the part, so
-        a squeezed part sits centred between them. pybullet's soft contacts do not settle that
-        balance (the same force at 0.9 mm on one pad and 0.03 mm on the other), so the part is
-        moved along the closing axis to equal penetrations before it sticks."""
+    def _centre_between_pads(self, body: int) -> float | None:
+        """Seat a squeezed part as two flat, parallel, equally stiff pads do: a flat face of the
+        part pressed by a pad ends flush with it (the squeeze's torque turns it), and the part
+        ends centred between the pads (equal forces, equal sinking). pybullet's soft contacts
+        settle neither (a cube stuck 0.6 deg off flush and 0.5 mm off centre, with 40 N on one
+        pad and 80 N on the other), so before the part sticks it is turned flush (only when a
+        pad touches a flat patch of it: a cylinder's line contact is left as it is) and moved
+        along the closing axis to the middle. Its rotation about the closing axis, which the pads
+        do not constrain, is kept."""
         w = self.world
         n = w.link_pose(self.palm)[:3, 1]        # closing axis, towards the left finger
-        pen = []
+        mid = float(n @ w.link_pose(self.palm)[:3, 3])
+        faces = []
         for j in self.fingers:
-            cs = [c for c in p.getContactPoints(bodyA=w.arm_body, linkIndexA=j, bodyB=body,
-                                                physicsClientId=w.client)]
-            f = sum(c[9] for c in cs)
-            pen.append(-sum(c[8] * c[9] for c in cs) / f if f > 0 else 0.0)
-        shift = 0.5 * (pen[0] - pen[1])          # the left pad sinks deeper: move towards -n
-        if abs(shift) > 1e-6:
-            pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=w.client)
-            p.resetBasePositionAndOrientation(body, (np.asarray(pos) - shift * n).tolist(), orn,
-                                              physicsClientId=w.client)
+            pts = np.array([c[6] for c in p.getContactPoints(bodyA=w.arm_body, linkIndexA=j, bodyB=body,
+                                                                physicsClientId=w.client)])
+            faces.append(pts)
+        pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=w.client)
+        pos = np.asarray(pos, dtype=float)
+        rot = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+        normals = []
+        for sign, pts in zip((1.0, -1.0), faces):
+            if len(pts) >= 3:
+                c = pts - pts.mean(axis=0)
+                _, sv, vt = np.linalg.svd(c)
+                if sv[1] > 1e-3 * math.sqrt(len(pts)):     # a patch, not a line of contact
+                    nf = vt[2] if vt[2] @ n * sign > 0 else -vt[2]
+                    normals.append(sign * nf)
+        if normals:
+            nf = np.mean(normals, axis=0)
+            nf /= np.linalg.norm(nf)
+            axis = np.cross(nf, n)
+            ang = math.asin(min(1.0, float(np.linalg.norm(axis))))
+            if ang > 1e-5 and ang < math.radians(10.0):
+                from scipy.spatial.transform import Rotation
+
+                r = Rotation.from_rotvec(axis / np.linalg.norm(axis) * ang).as_matrix()
+                rot = r @ rot
+                faces = [(r @ (pts - pos).T).T + pos if len(pts) else pts for pts in faces]
+        # a squeeze (forces along n) has no moment about n: undo what the solver turned about it
+        # since the part was first touched
+        r0 = self.first_touch.get(body)
+        if r0 is not None:
+            t_palm = self._palm_com()[0][:3, :3]
+            r_d = (t_palm.T @ rot) @ r0.T                # rotation since first touch, palm frame
+            n_p = t_palm.T @ n
+            twist = _twist(r_d, n_p)
+            if abs(twist) < math.radians(10.0):
+                from scipy.spatial.transform import Rotation
+
+                r = Rotation.from_rotvec(-twist * n).as_matrix()
+                rot = r @ rot
+                faces = [(r @ (pts - pos).T).T + pos if len(pts) else pts for pts in faces]
+        width = None
+        if len(faces[0]) and len(faces[1]):
+            part_mid = 0.5 * (float(np.mean(faces[0] @ n)) + float(np.mean(faces[1] @ n)))
+            width = float(np.mean(faces[0] @ n)) - float(np.mean(faces[1] @ n))
+            pos = pos - (part_mid - mid) * n
+        from scipy.spatial.transform import Rotation
+
+        p.resetBasePositionAndOrientation(body, pos.tolist(), Rotation.from_matrix(rot).as_quat().tolist(),
+                                          physicsClientId=w.client)
+        return width
+
+    def _orientation_in_palm(self, body: int) -> np.ndarray:
+        orn = p.getBasePositionAndOrientation(body, physicsClientId=self.world.client)[1]
+        rot = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+        return self._palm_com()[0][:3, :3].T @ rot
 
     def _release_hold(self) -> None:
         w = self.world
@@ -381,6 +477,8 @@ class SimGripper(Gripper):
         self.force = float(np.clip(force, self.cfg.min_force, self.cfg.max_force))
         self.latency_left = self.cfg.command_latency_s
         self.stalled_for = 0.0
+        if self.target > self.width_true():
+            self.first_touch.clear()  # opening: the next squeeze starts afresh
         self.object_detected = False
         job = Job(desc, device=self.name)
         job._on_cancel = self._stop
