@@ -2,6 +2,7 @@
 its real adapter over loopback to its protocol emulator, the world stepped in real time.
 
     python bench/hil.py [--parts 3] [--brush-time 20]    -> bench/results/hil.json
+      (--parts N: N decaking cycles on the cell's 10-part pile, as the thesis' bin held many)
     python bench/hil.py --write-cell                      -> regenerate cells/hil.yaml
 
 Figures: parts stowed, cycle time per part and its breakdown (from the journal, wall clock),
@@ -96,8 +97,7 @@ def run(parts: int, brush_time_s: float, out: Path) -> dict:
     from cell.runner import run_tree
 
     out.mkdir(parents=True, exist_ok=True)
-    cell = out / f"hil_{parts}parts.yaml"
-    cell.write_text(hil_cell(parts=parts))
+    cell = ROOT / "cells" / "hil.yaml"  # the 10-part pile; `parts` cycles are run on it
     journal = out / "journal.sqlite"
     for f in out.glob("journal.sqlite*"):
         f.unlink()
@@ -116,6 +116,7 @@ def run(parts: int, brush_time_s: float, out: Path) -> dict:
     load0 = os.getloadavg()
     t0 = time.monotonic()
     res = run_tree(ROOT / "trees" / "decaking.yaml", cell, params={"brush_time_s": brush_time_s},
+                   cycles=parts,
                    journal_path=journal, on_run=on_run, params_from_cli=False, tick_hooks=[tick],
                    max_sim_s=240.0 * parts + 120.0, log=lambda m: print(m, flush=True))
     wall = time.monotonic() - t0
@@ -143,7 +144,8 @@ def run(parts: int, brush_time_s: float, out: Path) -> dict:
                                    + (protocol["spool_frames_failed"] or 0))
     result = {
         "command": f"python bench/hil.py --parts {parts} --brush-time {brush_time_s:g}",
-        "cell": "cells/hil.yaml (generated: bench/hil.py --write-cell)",
+        "cell": "cells/hil.yaml (generated: bench/hil.py --write-cell), its 10-part pile; "
+                f"{parts} cycles",
         "exit_code": res.exit_code, "exit_reason": res.exit_reason,
         "parts": parts, "parts_stowed": rep["parts_stowed"], "parts_rejected": rep["parts_rejected"],
         "cycle_time_mean_s": rep["cycle_time_mean_s"], "cycle_time_sd_s": rep["cycle_time_sd_s"],

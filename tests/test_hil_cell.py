@@ -175,20 +175,14 @@ def test_localize_and_pick_with_every_device_on_its_real_adapter(tmp_path: Path)
     assert seen["arm"].emulator.requests > 50
 
 
-def _one_part_cell(tmp_path: Path) -> Path:
-    cfg = yaml.safe_load(HIL.read_text())
-    cfg["world"]["scene"]["parts"] = {"insole": 1}
-    path = tmp_path / "hil_1part.yaml"
-    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
-    return path
-
-
 @pytest.mark.slow
 def test_decaking_tree_stows_one_part_on_the_hil_cell(tmp_path: Path) -> None:
     journal = tmp_path / "journal.sqlite"
     pace = _Pace()
     with time_bound(600):
-        r = run_tree(ROOT / "trees" / "decaking.yaml", _one_part_cell(tmp_path), cycles=1,
+        # one cycle on the cell's pile (a lone insole lying flat on the bin floor: see
+        # docs/drivers_devices.md, HIL limits)
+        r = run_tree(ROOT / "trees" / "decaking.yaml", HIL, cycles=1,
                      params={"brush_time_s": 3.0}, journal_path=journal, params_from_cli=False,
                      max_sim_s=500, tick_hooks=[pace])
     pace.skip_if_starved(r.exit_code == 0)

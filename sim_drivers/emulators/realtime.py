@@ -13,6 +13,7 @@ HIL cell is backed by the same world advancing in real time.
 """
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from typing import Callable
@@ -94,9 +95,23 @@ class SimSideResources(CellResources):
         self.parent = parent
 
 
+# A HIL process runs the executive (planning, perception: CPU-bound, minutes of GIL per hour),
+# the world stepper, every emulator and every adapter's stream thread in one interpreter. With
+# CPython's default 5 ms switch interval, a stream thread that needs the GIL a few times per
+# 8 ms cycle waits up to 5 ms each time behind a busy thread: the Denso set-point stream ran dry
+# while Localize computed. 0.5 ms (as bench/drivers_arm.py's emulator process uses) hands the
+# GIL over ten times as often, at the cost of more switches for the CPU-bound threads.
+HIL_SWITCH_INTERVAL_S = 0.0005
+
+
 def realtime_driver(resources: CellResources, rate_hz: float = 500.0) -> RealTimeDriver:
-    """The cell's one real-time driver (created and started on first use, closed with the cell)."""
-    return resources.shared(SHARED_KEY, lambda: RealTimeDriver(rate_hz).start())
+    """The cell's one real-time driver (created and started on first use, closed with the cell).
+    Creating it also lowers the interpreter's GIL switch interval to HIL_SWITCH_INTERVAL_S."""
+    def make() -> RealTimeDriver:
+        if sys.getswitchinterval() > HIL_SWITCH_INTERVAL_S:
+            sys.setswitchinterval(HIL_SWITCH_INTERVAL_S)
+        return RealTimeDriver(rate_hz).start()
+    return resources.shared(SHARED_KEY, make)
 
 
 def sim_side_resources(resources: CellResources, rate_hz: float = 500.0) -> SimSideResources:
