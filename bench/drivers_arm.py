@@ -95,6 +95,7 @@ def bench_rtde(seconds: float = 10.0, rt_priority: int | None = None) -> dict:
     """The stream for `seconds`; `rt_priority`: SCHED_FIFO for the emulator's threads and the
     client's RTDE reader (drivers/rt.py), None: the default scheduler."""
     from drivers.ur.adapter import URArm, UROptions
+    load = round(os.getloadavg()[0], 2)  # the machine's load next to the figures
     proc, pipe, (rtde_port, dash_port, script_port) = _start("ur", seconds, rt_priority)
     try:
         arm = URArm("ur", UROptions(host="127.0.0.1", rtde_port=rtde_port,
@@ -132,6 +133,7 @@ def bench_rtde(seconds: float = 10.0, rt_priority: int | None = None) -> dict:
         "rtde_seconds": seconds,
         "rtde_stream_error": str(err) if err else None,
         "rtde_rt_priority": rt_priority, "rtde_client_rt_error": client_rt_error,
+        "rtde_load_avg_1min": load,
         **{f"rtde_{k}": v for k, v in info.items()},
     }
     return out
