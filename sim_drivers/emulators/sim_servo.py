@@ -52,6 +52,7 @@ class _ServoMotion(_motion_base()):  # type: ignore[misc]
         self.started = False
         self.ending = False
         self.dry = 0
+        self.ahead = 0     # cycles extrapolated ahead of the stream
         self.cycles = 0
         self.late = 0      # cycles that found the buffer empty while streaming
         self.skipped = 0   # set-points dropped to bound the delay
@@ -64,17 +65,32 @@ class _ServoMotion(_motion_base()):  # type: ignore[misc]
         a = self.arm
         self.started = self.started or len(self.queue) >= self.PREFILL or self.ending
         if self.started:
+            # the newest set-points win: a client faster than this arm's control cycle (UR
+            # servoj at 500 Hz on a 125 Hz sim controller) or a burst leaves at most PREFILL
             while len(self.queue) > self.PREFILL:
                 self.queue.popleft()
                 self.skipped += 1
-            if self.queue:
+            # after extrapolating, the set-points that come late are behind the command:
+            # playing them would stop the arm for a cycle and start it again (a jerk); skip
+            # them while newer ones wait, else keep going at the same velocity
+            while self.ahead > 0 and len(self.queue) >= 2 and not self.ending:
+                self.queue.popleft()
+                self.ahead -= 1
+                self.skipped += 1
+            if self.queue and (self.ahead == 0 or self.ending):
                 self.target = self.queue.popleft()
                 self.dry = 0
+                self.ahead = 0
+            elif self.queue:  # one late set-point, behind us: drop it, go on
+                self.queue.popleft()
+                self.ahead -= 1
+                self.target = self.target + self.v * dt
             elif not self.ending:
                 self.late += 1
                 self.dry += 1
                 if self.dry <= self.EXTRAPOLATE:
                     self.target = self.target + self.v * dt
+                    self.ahead += 1
         q0 = np.asarray(a.q_cmd, dtype=float)
         v = np.clip((self.target - q0) / dt, -a.vmax, a.vmax)
         if self.dry > self.EXTRAPOLATE:
