@@ -1,8 +1,8 @@
 """The hardware-in-the-loop cell (cells/hil.yaml): every device of the decaking cell behind its REAL
 adapter, on loopback, to its protocol emulator, backed by the pybullet world stepped in real time.
 
-Fast tests: the cell is in sync with cells/sim.yaml; each device answers over its protocol; a short
-tree segment (Localize + Pick) runs with every device on its real adapter. Slow (marked): the
+Fast tests: the cell is in sync with cells/sim.yaml; on one cell build, each device answers over its
+protocol, then a short tree segment (Localize + Pick) runs with every device on its real adapter. Slow (marked): the
 decaking tree for one part (about 70 s of real time per part, more on a loaded machine)."""
 from __future__ import annotations
 
@@ -16,8 +16,6 @@ import numpy as np
 import pytest
 import yaml
 
-from cell.cellconfig import build_cell, close_cell, load_cell_config
-from cell.clock import WallClock
 from cell.runner import run_tree
 from drivers.ati_ft import NetFTSensor
 from drivers.denso.adapter import DensoArm
@@ -87,53 +85,6 @@ def test_hil_cell_has_the_world_and_stations_of_the_sim_cell() -> None:
     assert set(hil["devices"]) >= {"arm", "vacuum", "ft", "camera"}
 
 
-@pytest.fixture(scope="module")
-def cell():
-    with time_bound(120):
-        cfg = load_cell_config(HIL)
-        devices, res = build_cell(cfg, WallClock())
-    yield devices, res
-    close_cell(devices, res)
-
-
-def test_every_device_is_its_real_adapter_on_loopback(cell) -> None:
-    devices, res = cell
-    arm, vac, ft, cam = (devices[k] for k in ("arm", "vacuum", "ft", "camera"))
-    assert isinstance(arm, DensoArm) and isinstance(vac, ModbusVacuum)
-    assert isinstance(ft, NetFTSensor) and isinstance(cam, ReplayDepthCamera)
-    assert vac.opts.host == ft.opts.host == "127.0.0.1" and cam.opts.mode == "spool"
-    assert arm._force_source() is ft  # the RC8 closes its force loops on the Net F/T
-    with time_bound(60):
-        # vacuum: Modbus TCP coils written and read back; nothing under the cup, so no seal
-        n0 = vac.link.requests
-        vac.set_vacuum(True)
-        assert vac.outputs_readback() == (True, False)
-        time.sleep(0.3)
-        st = vac.state()
-        assert st.on and not st.seal_ok and st.vacuum_level < 5.0
-        vac.set_vacuum(False)
-        assert vac.link.requests > n0
-        # F/T: RDT records over UDP, scaled with the counts READCALINFO reported; the hanging
-        # tool weighs on the sensor (a few N along the tool axis), then the box biases it away
-        w = np.asarray(ft.wrench().force)
-        assert 2.0 < np.linalg.norm(w) < 10.0
-        ft.tare()
-        time.sleep(0.05)
-        assert np.linalg.norm(ft.wrench().force) < 1.0
-        assert ft.stats()["received"] > 50 and ft.stats()["malformed"] == 0
-        # camera: a frame through the spool, rendered from the real-time world by the mirror
-        job = cam.capture()
-        t = time.monotonic()
-        while job.poll() is JobState.RUNNING and time.monotonic() - t < 30:
-            time.sleep(0.02)
-        assert job.state is JobState.SUCCEEDED, job.error
-        f = job.result
-        assert f.depth.shape == (cam.intrinsics.height, cam.intrinsics.width)
-        z = f.depth[np.isfinite(f.depth)]
-        assert z.size > 0.5 * f.depth.size and 1.0 < float(np.median(z)) < 1.5  # the cell floor
-    assert res.get("emulators.realtime_driver").steps > 0
-
-
 SEGMENT = """
 tree: hil_segment
 blackboard:
@@ -149,19 +100,63 @@ root:
 """
 
 
-def test_localize_and_pick_with_every_device_on_its_real_adapter(tmp_path: Path) -> None:
+def _check_devices(devices: dict) -> None:
+    """Each device of the HIL cell is its real adapter on loopback and answers over its wire."""
+    arm, vac, ft, cam = (devices[k] for k in ("arm", "vacuum", "ft", "camera"))
+    assert isinstance(arm, DensoArm) and isinstance(vac, ModbusVacuum)
+    assert isinstance(ft, NetFTSensor) and isinstance(cam, ReplayDepthCamera)
+    assert vac.opts.host == ft.opts.host == "127.0.0.1" and cam.opts.mode == "spool"
+    assert getattr(arm._force_source(), "_inner", arm._force_source()) is ft  # the RC8's force
+    # loops close on the Net F/T
+    # vacuum: Modbus TCP coils written and read back; nothing under the cup, so no seal
+    n0 = vac.link.requests
+    vac.set_vacuum(True)
+    assert vac.outputs_readback() == (True, False)
+    time.sleep(0.3)
+    st = vac.state()
+    assert st.on and not st.seal_ok and st.vacuum_level < 5.0
+    vac.set_vacuum(False)
+    assert vac.link.requests > n0
+    # F/T: RDT records over UDP, scaled with the counts READCALINFO reported; the hanging tool
+    # weighs on the sensor (a few N along the tool axis), then the box biases it away
+    w = np.asarray(ft.wrench().force)
+    assert 2.0 < np.linalg.norm(w) < 10.0
+    ft.tare()
+    time.sleep(0.05)
+    assert np.linalg.norm(ft.wrench().force) < 1.0
+    assert ft.stats()["received"] > 50 and ft.stats()["malformed"] == 0
+    # camera: a frame through the spool, rendered from the real-time world by the mirror
+    job = cam.capture()
+    t = time.monotonic()
+    while job.poll() is JobState.RUNNING and time.monotonic() - t < 30:
+        time.sleep(0.02)
+    assert job.state is JobState.SUCCEEDED, job.error
+    f = job.result
+    assert f.depth.shape == (cam.intrinsics.height, cam.intrinsics.width)
+    z = f.depth[np.isfinite(f.depth)]
+    assert z.size > 0.5 * f.depth.size and 1.0 < float(np.median(z)) < 1.5  # the cell floor
+
+
+def test_every_device_on_its_real_adapter_then_localize_and_pick(tmp_path: Path) -> None:
     tree = tmp_path / "segment.yaml"
     tree.write_text(SEGMENT)
     journal = tmp_path / "journal.sqlite"
     seen: dict = {}
 
-    def on_run(run) -> None:
+    def on_run(run) -> None:  # the cell is built and connected, the tree not started yet
         seen.update({k: getattr(d, "_inner", d) for k, d in run.context.devices.items()})
+        try:
+            _check_devices(seen)
+        except AssertionError as e:  # reported after the run (run_tree would swallow it)
+            seen["device_check"] = e
+            run.stop_signal = 2
 
     pace = _Pace()
-    with time_bound(150):
+    with time_bound(180):
         r = run_tree(tree, HIL, cycles=1, journal_path=journal, on_run=on_run, max_sim_s=120,
                      tick_hooks=[pace])
+    if "device_check" in seen:
+        raise seen["device_check"]
     pace.skip_if_starved(r.exit_code == 0)
     assert r.exit_code == 0, (r.exit_reason, _events(journal, "fault"), _events(journal, "safety"),
                               _events(journal, "failure_detail"))
