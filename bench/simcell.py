@@ -12,6 +12,16 @@ realtime_factor = simulated seconds / wall seconds for the whole sequence (physi
 sensors, adapters; no rendering: the camera is not captured here).
 
 Run: .venv/bin/python bench/simcell.py [--cell cells/sim.yaml] [--repeats 1]
+     (figures under scripted_sequence_* and, with --no-scene, arm_tool_*)
+
+The issue's figure is the decaking *job* (the tree of `cell demo`, perception and planning
+included), measured by
+
+     nice -n 15 .venv/bin/python bench/simcell.py --decaking --parts 3
+
+realtime_factor = simulated s / wall s of the job, realtime_factor_cpu = simulated s / CPU s
+of this process (less sensitive to the other agents sharing the 2 cores), with the load average
+before and after and where the CPU went (pybullet's stepSimulation, camera renders, the rest).
 Writes bench/results/simcell.json (keeps keys other benchmarks wrote, e.g. flip_success_rate).
 """
 from __future__ import annotations
@@ -224,7 +234,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--no-scene", action="store_true",
                     help="do not build sim_drivers.scene (proxy part and brush instead)")
+    ap.add_argument("--decaking", action="store_true",
+                    help="time the decaking job of `cell demo` instead of the scripted sequence")
+    ap.add_argument("--parts", type=int, default=3, help="--decaking: insoles in the pile")
     args = ap.parse_args(argv)
+    if args.decaking:
+        return decaking_job(args, argv)
     factors, cpu_factors, sims = [], [], []
     last = None
     for k in range(args.repeats):
@@ -256,17 +271,101 @@ def main(argv: list[str] | None = None) -> int:
         "host": f"{platform.node()} {platform.machine()}, 2 cores shared with other agents "
                 f"(load average {os.getloadavg()[0]:.1f} at the end)",
     }
-    if last["scene"] or args.no_scene is False:
-        # the full cell (scene content included when sim_drivers.scene exists)
-        data.update(figures)
-        data["scene_built"] = last["scene"]
+    # the issue's realtime_factor is the decaking job's (--decaking); this sequence keeps its own
+    # names. Keys it wrote under the plain names before are dropped when they are not the job's.
+    if "decaking_job" not in str(data.get("realtime_factor_source", "")):
+        data.pop("realtime_factor", None)
+    for stale in ("realtime_factor_runs", "decaking_sim_seconds", "physics_steps", "scene_built",
+                  "all_jobs_succeeded", "first_failure", "command", "host"):
+        data.pop(stale, None)
+    if not data.get("realtime_factor_cpu_source"):
+        data.pop("realtime_factor_cpu", None)
+    if last["scene"] and not args.no_scene:
+        data.update({f"scripted_sequence_{k}": v for k, v in figures.items()})
+        data["scripted_sequence_scene_built"] = last["scene"]
     if args.no_scene or not last["scene"]:
         data.update({f"arm_tool_{k}": v for k, v in figures.items()})
-    data["realtime_factor_note"] = (
-        "realtime_factor: simulated s per wall s of the scripted decaking sequence on cells/sim.yaml "
-        "(scene_built says whether sim_drivers.scene content was in the world); *_cpu: per CPU "
-        "second of this process (the host is shared, wall time includes other agents' load); "
+    data["scripted_sequence_note"] = (
+        "scripted_sequence_*: simulated s per wall s of the scripted decaking-like sequence on "
+        "cells/sim.yaml (no perception, no planning); *_cpu: per CPU second of this process; "
         "arm_tool_*: the same sequence with --no-scene (arm, suction, F/T only, proxy part/brush)")
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(data, indent=2) + "\n")
+    print(f"wrote {RESULTS.relative_to(ROOT)}")
+    return 0
+
+
+def decaking_job(args: argparse.Namespace, argv: list[str] | None) -> int:
+    """The decaking job of `cell demo` (tree, perception, planning, physics), timed by wall and by
+    this process' CPU, with the CPU split into pybullet's stepSimulation, camera renders and the
+    rest (Python: tree, behaviours, device models, perception, planning)."""
+    from cell.demo import run_demo
+
+    split = {"physics": 0.0, "physics_steps": 0, "render": 0.0, "renders": 0}
+    step0, render0 = p.stepSimulation, p.getCameraImage
+
+    def step(*a, **k):
+        c = time.process_time()
+        try:
+            return step0(*a, **k)
+        finally:
+            split["physics"] += time.process_time() - c
+            split["physics_steps"] += 1
+
+    def render(*a, **k):
+        c = time.process_time()
+        try:
+            return render0(*a, **k)
+        finally:
+            split["render"] += time.process_time() - c
+            split["renders"] += 1
+
+    import cell.runner
+
+    run_tree0 = cell.runner.run_tree
+    cpu_box = [0.0]
+
+    def run_tree(*a, **k):  # the CPU of what run_demo's wall time covers (not its report/plot)
+        c = time.process_time()
+        try:
+            return run_tree0(*a, **k)
+        finally:
+            cpu_box[0] = time.process_time() - c
+
+    load0 = os.getloadavg()
+    p.stepSimulation, p.getCameraImage, cell.runner.run_tree = step, render, run_tree
+    try:
+        rep = run_demo(args.parts, 20.0, None, ROOT / "runs" / "bench_simcell_decaking",
+                       rerun=False, quiet=True)
+    finally:
+        p.stepSimulation, p.getCameraImage, cell.runner.run_tree = step0, render0, run_tree0
+    cpu = cpu_box[0]
+    load1 = os.getloadavg()
+    sim, wall = float(rep["sim_time_s"]), float(rep["wall_time_s"])
+    rtf, rtf_cpu = sim / wall, sim / cpu
+    other = cpu - split["physics"] - split["render"]
+    print(f"decaking job, {args.parts} parts ({rep['parts_stowed']} stowed): {sim:.1f} s simulated "
+          f"in {wall:.1f} s wall ({rtf:.2f}x) and {cpu:.1f} s CPU ({rtf_cpu:.2f}x per CPU second); "
+          f"load average {load0[0]:.1f} -> {load1[0]:.1f}")
+    print(f"  CPU: physics {split['physics']:.1f} s ({split['physics_steps']} steps, "
+          f"{1e3 * split['physics'] / max(split['physics_steps'], 1):.3f} ms/step), camera "
+          f"{split['render']:.1f} s ({split['renders']} renders), the rest {other:.1f} s")
+    data = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    cmd = "nice -n 15 .venv/bin/python bench/simcell.py " + " ".join(argv or sys.argv[1:])
+    data.update({
+        "realtime_factor": round(rtf, 3),
+        "realtime_factor_cpu": round(rtf_cpu, 3),
+        "realtime_factor_source": (f"decaking_job: {args.parts} parts ({rep['parts_stowed']} stowed), "
+                                   f"{sim:.1f} s simulated in {wall:.1f} s wall, {cpu:.1f} s CPU"),
+        "realtime_factor_cpu_source": "simulated s per CPU s of the benchmark process",
+        "realtime_factor_command": cmd,
+        "realtime_factor_load": (f"load average {load0[0]:.1f} before, {load1[0]:.1f} after "
+                                 f"({os.cpu_count()} cores shared with other agents)"),
+        "realtime_factor_cpu_split_s": {"physics": round(split["physics"], 2),
+                                        "camera_render": round(split["render"], 2),
+                                        "rest": round(other, 2)},
+        "realtime_factor_physics_steps": split["physics_steps"],
+    })
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(data, indent=2) + "\n")
     print(f"wrote {RESULTS.relative_to(ROOT)}")
