@@ -71,6 +71,9 @@ class PartAccounting:
 
     # --- the invariant, on every event ---
     def observe(self, kind: str, data: dict) -> None:
+        if kind == "safety":
+            self._vacuum_lost(data)
+            return
         if kind != "part_state":
             return
         tag, state, place, t = data.get("part"), data.get("state"), data.get("place"), data.get("t")
@@ -96,6 +99,27 @@ class PartAccounting:
             rec["history"].append((t, state, place))
             if state in HELD and tag not in self.truth:
                 self._record_truth(tag)
+
+    def _vacuum_lost(self, data: dict) -> None:
+        """The supervisor saw the cup's vacuum drop (vacuum-loss policy) while the journal has a part
+        in the cup, and no behaviour was watching the seal (the arm stopped between moves, e.g.
+        after a protective stop): the part fell below the cup. Journal it lost there, or the
+        journal keeps a part in a cup that is empty."""
+        if "vacuum lost" not in str(data.get("message", "")) or self._emit is None:
+            return
+        for tag in [t for t, rec in self.parts.items() if rec["state"] in HELD]:
+            place = "below the cup"
+            for dev in getattr(self.context, "devices", {}).values():
+                if getattr(dev, "kind", None) == "arm":
+                    try:
+                        pos = dev.state().tcp_pose.position
+                        place = f"below [{pos[0]:.3f}, {pos[1]:.3f}, {pos[2]:.3f}]"
+                    except Exception:  # noqa: BLE001 -- the place is a best effort, the loss is not
+                        pass
+                    break
+            # through the run's (tapped) emit: this accounting and the fault matcher see it too
+            self.context.emit("part_state", node="accounting", part=tag, state="lost", place=place,
+                              reason=f"vacuum lost while the journal had {tag} in the cup")
 
     def _violation(self, msg: str, tag: Any, state: Any, place: Any, t: Any, node: Any) -> None:
         v = {"message": msg, "part": tag, "state": state, "place": place, "t": t, "node": node}

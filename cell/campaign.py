@@ -126,6 +126,9 @@ def run_jobs(jobs: list[dict], n_jobs: int = 2, ray_address: str | None = None,
     return results
 
 
+MILESTONE = "in_flipper"   # the first part's first side brushed and flipped
+
+
 def summarize(results: list[dict]) -> dict:
     by_type: dict[str, Counter] = defaultdict(Counter)
     latencies: dict[str, list[float]] = defaultdict(list)
@@ -141,6 +144,8 @@ def summarize(results: list[dict]) -> dict:
     errors = []
     baseline_symptoms: list = []
     baseline_runs = 0
+    milestone_t: dict[str, list[float]] = defaultdict(list)
+    milestone_runs: Counter = Counter()
     for r in results:
         if "error" in r:
             errors.append({"label": r["job"].get("label"), "seed": r["job"].get("seed"), "error": r["error"]})
@@ -159,6 +164,12 @@ def summarize(results: list[dict]) -> dict:
         if base:
             baseline_symptoms.extend(r.get("symptoms") or [])
             baseline_runs += 1
+        ms = (r.get("milestones") or {}).get(MILESTONE)
+        types_here = {f["type"] for f in r["faults"] if f["outcome"] != "not_applied"}
+        for key in (["baseline"] if base else sorted(types_here)):
+            milestone_runs[key] += 1
+            if ms is not None:
+                milestone_t[key].append(float(ms))
         for f in r["faults"]:
             c = by_type[f["type"]]
             if f["outcome"] == "not_applied":
@@ -197,6 +208,8 @@ def summarize(results: list[dict]) -> dict:
                        "mean_time_to_recover_s": (sum(rs) / len(rs)) if rs else None,
                        "hit_cycle_s": (sum(cyc_hit[name]) / len(cyc_hit[name])) if cyc_hit.get(name) else None,
                        "hit_cycles_n": len(cyc_hit.get(name, [])),
+                       "first_flip_s": (sum(milestone_t[name]) / len(milestone_t[name])) if milestone_t.get(name) else None,
+                       "first_flip_reached": f"{len(milestone_t.get(name, []))}/{milestone_runs.get(name, 0)}",
                        "detected_by": [{"node": n, "count": k, "example": evidence_text.get((name, n), "")}
                                        for n, k in evidence[name].most_common()]}
     injected = sum(t["injected"] for t in types.values())
@@ -231,7 +244,10 @@ def summarize(results: list[dict]) -> dict:
                          "with_faults_n": len(cyc_fault), "baseline_n": len(cyc_base),
                          # a part's cycle (SUCCESS: stowed); failed cycles end in milliseconds
                          "baseline_part_mean": mean(ok_base), "baseline_part_n": len(ok_base),
-                         "with_faults_part_mean": mean(ok_fault), "with_faults_part_n": len(ok_fault)},
+                         "with_faults_part_mean": mean(ok_fault), "with_faults_part_n": len(ok_fault),
+                         # the first part's arrival in the flipper (end of its first side), every run
+                         "baseline_first_flip_mean": mean(milestone_t.get("baseline", [])),
+                         "baseline_first_flip_reached": f"{len(milestone_t.get('baseline', []))}/{milestone_runs.get('baseline', 0)}"},
         "node_coverage_pct": 100.0 * n_vis / n_all if n_all else 0.0,
         "coverage": coverage, "by_type": types,
         "signature_false_alarms": signature_false_alarms(baseline_symptoms, baseline_runs),
@@ -273,17 +289,22 @@ def format_report(s: dict) -> str:
                  f"{f(ct['with_faults_mean'])} (n={ct['with_faults_n']}), baseline {f(ct['baseline_mean'])} "
                  f"(n={ct['baseline_n']})")
     lines.append("")
+    if ct.get("baseline_first_flip_reached"):
+        lines.append(f"  first part into the flipper: baseline {f(ct.get('baseline_first_flip_mean'))} "
+                     f"(reached in {ct['baseline_first_flip_reached']} runs); per type below (flip s)")
     hdr = (f"  {'type':30s} {'inj':>4s} {'det':>4s} {'rec':>4s} {'oper':>4s} {'rej':>4s} {'stop':>4s} "
-           f"{'unrec':>5s} {'ttd s':>7s} {'ttr s':>7s} {'hit cycle s':>12s}")
+           f"{'unrec':>5s} {'ttd s':>7s} {'ttr s':>7s} {'hit cycle s':>12s} {'flip s':>13s}")
     lines.append(hdr)
     g = (lambda v, d=2: "-" if v is None else f"{v:.{d}f}")
     for name, t in s["by_type"].items():
         hit = "-" if not t.get("hit_cycles_n") else f"{t['hit_cycle_s']:.1f} (n={t['hit_cycles_n']})"
         lines.append(f"  {name:30s} {t['injected']:4d} {t['detected']:4d} {t['recovered']:4d} "
                      f"{t.get('operator', 0):4d} {t['rejected']:4d} {t['stopped']:4d} {t['unrecovered']:5d} "
-                     f"{g(t['mean_time_to_detect_s'], 3):>7s} {g(t.get('mean_time_to_recover_s'), 1):>7s} {hit:>12s}")
+                     f"{g(t['mean_time_to_detect_s'], 3):>7s} {g(t.get('mean_time_to_recover_s'), 1):>7s} {hit:>12s} "
+                     f"{g(t.get('first_flip_s'), 1) + ' (' + t.get('first_flip_reached', '-') + ')':>13s}")
     lines.append("  (rec: the tree recovered alone; oper: recovered after the operator resumed a pause; "
-                 "ttr: detection to recovery; hit cycle: a finished part's cycle the fault fired in)")
+                 "ttr: detection to recovery; hit cycle: a finished part's cycle the fault fired in; "
+                 "flip s: when the first part reached the flipper, mean over the runs that got there)")
     for tree, c in s["coverage"].items():
         lines += ["", f"  node coverage of tree {tree!r}: {c['visited']}/{c['nodes']} nodes ({c['pct']:.1f} %)"]
         if c["recovery_never_exercised"]:

@@ -72,3 +72,15 @@ def test_dropped_while_lifting_then_repicked():
     assert violations(ctx) == []
     out = acc.finish()
     assert {"part": "part-1", "state": "dropped", "place": "below [0.4, -0.2, 0.1]"} in out["flagged"]
+
+
+def test_vacuum_lost_with_a_part_in_the_cup_journals_it_lost():
+    acc, ctx = setup()
+    ctx.emit("part_state", node="n", part="part-1", state="in_cup", place="cup")
+    ctx.emit("safety", node="safety/stop", message="vacuum lost on vacuum (policy stop)")
+    lost = [d for k, d in ctx.events if k == "part_state" and d["state"] == "lost"]
+    assert len(lost) == 1 and lost[0]["part"] == "part-1" and lost[0]["node"] == "accounting"
+    ctx.emit("part_state", node="n", part="part-2", state="in_cup", place="cup")
+    assert violations(ctx) == []                     # the cup was empty: no "holds part-1 already"
+    ctx.emit("safety", node="safety/stop", message="F/T reads 400 N above the contact force limit")
+    assert len([d for k, d in ctx.events if k == "part_state" and d["state"] == "lost"]) == 1

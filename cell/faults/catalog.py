@@ -47,7 +47,7 @@ FAULT_TYPES: dict[str, FaultType] = {t.name: t for t in [
               r"vacuum release not within", 3.0),
     FaultType("ft_spike", "world", "ft",
               "the F/T signal carries a large force spike for a moment (EMI, cable knock)",
-              r"F/T reads .* above|force jump|collision|from the expected part height|no contact with",
+              r"F/T reads .* above|force jump",
               0.05, {"force_n": (400.0, "spike added to Fz (N)")}),
     FaultType("ft_dropout", "world", "ft",
               "the F/T sensor stops delivering samples (cable, UDP stream lost)",

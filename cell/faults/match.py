@@ -110,6 +110,11 @@ def analyse_run(journal: str, run_id: int) -> dict[str, Any]:
         "rejected": acc.get("rejected", 0),
         "safety": [d for k, t, n, d in events if k == "safety"],
         "symptoms": symptom_texts(events),
+        # when the first part first reached each station: a run too short to finish a part still
+        # shows how much a fault delayed the first cycle
+        "milestones": {st: min((t for k, t, n, d in events if k == "part_state" and d.get("state") == st),
+                               default=None)
+                       for st in ("in_cup", "on_brush", "in_flipper", "stowed")},
         "operator": [dict(d, kind=k, t=t) for k, t, n, d in events
                      if k in ("operator_request", "operator_response")],
     }
