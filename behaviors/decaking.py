@@ -9,6 +9,7 @@ Part accounting: each behaviour that changes where a part is emits a `part_state
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import time
 from typing import Any, Literal
@@ -169,7 +170,7 @@ class PickParams(MotionParams):
     approach_height: float = param(0.03, unit="m", ge=0.01, le=0.3,
                                    doc="start of the guarded descent, along the normal (the planned "
                                        "move's straight approach line ends here)")
-    approach_speed: float = param(0.08, unit="m/s", gt=0, le=0.3, doc="guarded descent speed")
+    approach_speed: float = param(0.12, unit="m/s", gt=0, le=0.3, doc="guarded descent speed")
     contact_force: float = param(4.0, unit="N", gt=0.5, le=80, doc="force that means 'in contact' (the cup bellows compresses ~2.5 mm)")
     overtravel: float = param(0.015, unit="m", gt=0, le=0.2,
                               doc="travel past the expected contact height before giving up")
@@ -181,6 +182,8 @@ class PickParams(MotionParams):
     collision_force: float = param(60.0, unit="N", gt=1, le=300,
                                    doc="force jump while lifting that means a collision")
     new_part: bool = param(True, doc="picking a new part from the bin (assigns a new part tag)")
+    max_tilt_deg: float = param(15.0, unit="deg", ge=0, le=45,
+                                doc="steepest approach from vertical (steeper patches: this far)")
 
 
 @behavior("Pick")
@@ -194,6 +197,8 @@ class Pick(MovesMixin, ProcessBehaviour):
     ports = {"target": Port.input(PartCandidate, "part to pick (from Localize)"),
              "part_tag": Port.input(str, "tag of the part when re-picking it", required=False),
              "held": Port.output(str, "tag of the part now in the cup"),
+             "held_offset": Port.output(list, "the part's seen centroid relative to the cup, tool "
+                                              "frame (m)"),
              "failed_picks": Port.inout(list, "pick points that failed (Localize avoids them)")}
     devices = {"arm": Arm, "vacuum": Vacuum, "ft": ForceTorque}
 
@@ -219,7 +224,17 @@ class Pick(MovesMixin, ProcessBehaviour):
         if target is None:
             raise Failed("no target part on the blackboard")
         arm, vac, ft = self.device("arm"), self.device("vacuum"), self.device("ft")
-        n = target.normal / np.linalg.norm(target.normal)
+        n = np.asarray(target.normal, float) / np.linalg.norm(target.normal)
+        tilt = float(np.arccos(np.clip(n[2], -1.0, 1.0)))
+        if tilt > np.radians(p.max_tilt_deg):
+            # a steep patch (a part leaning in the tray): approach tilted only so far (the bellows
+            # lip takes the rest, within the cup's normal tolerance); the arm may not reach the
+            # full tilt next to a station
+            side = n - n[2] * np.array([0.0, 0.0, 1.0])
+            side /= np.linalg.norm(side)
+            a = np.radians(p.max_tilt_deg)
+            n = np.array([0.0, 0.0, np.cos(a)]) + side * np.sin(a)
+            target = dataclasses.replace(target, normal=n)
         pick_pose = target.pick_pose
         above = Pose(tuple(np.asarray(target.pick_point) + n * p.approach_height), pick_pose.quaternion)
         yield from self.transit_to(arm, above)
@@ -252,6 +267,11 @@ class Pick(MovesMixin, ProcessBehaviour):
         tag = self.read("part_tag") if not p.new_part else None
         tag = tag or _next_part_tag(self.context)
         self.write("held", tag)
+        # where the part hangs from the cup (the pick point is the flattest patch, not the
+        # centroid): DropInFlipper centres the part, not the cup, on the drop point
+        seen = pick_pose.as_matrix()[:3, :3].T @ (np.asarray(target.centroid, float)
+                                                  - np.asarray(target.pick_point, float))
+        self.write("held_offset", [float(seen[0]), float(seen[1]), 0.0])
         self.emit("part_state", part=tag, state="in_cup", place="cup")
         baseline = ft.wrench().force_norm()
 
@@ -292,7 +312,7 @@ class BrushParams(MotionParams):
     hover: float = param(0.03, unit="m", gt=0, le=0.4,
                          doc="start of the descent above the bristles (the planner keeps the held part 10 mm clear)")
     contact_force: float = param(3.0, unit="N", gt=0.5, le=60, doc="force that means 'on the brush'")
-    approach_speed: float = param(0.08, unit="m/s", gt=0, le=0.3, doc="descent speed onto the brush")
+    approach_speed: float = param(0.15, unit="m/s", gt=0, le=0.3, doc="descent speed onto the brush")
     area_margin: float = param(0.01, unit="m", ge=0, le=0.1, doc="keep the path this far inside")
 
 
@@ -376,6 +396,8 @@ class DropParams(MotionParams):
                                  doc="vacuum level under which the part counts as released")
     approach_height: float = param(0.06, unit="m", ge=0, le=0.3,
                                    doc="come over the entrance this far above the release point")
+    max_centring: float = param(0.04, unit="m", ge=0, le=0.15,
+                                doc="largest shift of the release point that centres the part on it")
 
 
 @behavior("DropInFlipper")
@@ -385,6 +407,8 @@ class DropInFlipper(MovesMixin, ProcessBehaviour):
 
     Params = DropParams
     ports = {"held": Port.inout(str, "tag of the part in the cup (cleared once released)"),
+             "held_offset": Port.input(list, "the part's centroid relative to the cup, tool frame "
+                                             "(from Pick)", required=False),
              "in_flipper": Port.output(str, "tag of the part now in the flipping station")}
     devices = {"arm": Arm, "vacuum": Vacuum}
 
@@ -396,9 +420,20 @@ class DropInFlipper(MovesMixin, ProcessBehaviour):
         # the part's long axis (the tool's X since Pick) along the chute, toe or heel first,
         # whichever needs the smaller wrist turn
         chute = drop.rpy()[2]
-        current = arm.state().tcp_pose.rpy()[2]
-        yaw = min((chute, chute + np.pi), key=lambda a: abs(np.angle(np.exp(1j * (a - current)))))
-        target = tool_down(drop.position, yaw)
+        offset = self.read("held_offset")
+        if offset is not None and abs(float(offset[0])) > 0.005:
+            # the heavier end down the chute (tool X at the chute's yaw points down-slope), and
+            # the part's centroid, not the cup, over the drop point: a part held by its up-slope
+            # end with the cup at the drop point hangs over the chute's top edge and falls out
+            yaw = chute if float(offset[0]) > 0 else chute + np.pi
+            offset = np.clip(np.asarray(offset, float), -p.max_centring, p.max_centring)
+            c, s_ = np.cos(yaw), np.sin(yaw)
+            shift = np.array([c * offset[0] + s_ * offset[1], s_ * offset[0] - c * offset[1], 0.0])  # tool X, Y
+            target = tool_down(tuple(np.asarray(drop.position, float) - shift), yaw)
+        else:
+            current = arm.state().tcp_pose.rpy()[2]
+            yaw = min((chute, chute + np.pi), key=lambda a: abs(np.angle(np.exp(1j * (a - current)))))
+            target = tool_down(drop.position, yaw)
         watch = self.seal_watch(vac, arm, tag, f"on the way to {p.station}")
         # over the entrance from above (the chute's side walls stand up to the drop height)
         yield from self.transit_to(arm, target.translated(0, 0, p.approach_height), watch=watch)

@@ -50,13 +50,15 @@ class MovesMixin:
         goal = target.translated(0, 0, approach) if approach else target
         if st.tcp_pose.distance_to(goal) < 1e-3 and st.tcp_pose.angle_to(goal) < 0.01:
             return  # already there (e.g. Park again on a retry): a zero-length move is no move
-        self._lift_first = True
+        self._near = 2
         svc = self._planner()
         if svc is not None:
-            # a start in open space (e.g. over the flipper tray, waiting for the part) goes
-            # straight into the planned move; one on or just above something lifts first
-            self._lift_first = svc.near_support(st.joint_positions, held=self._held_tag()).result()
-        if self._lift_first and st.tcp_pose.position[2] < self.params.transit_z - 0.005:
+            # a start in open space (e.g. waiting beside the flipper tray) goes straight into the
+            # planned move; one just above something starts it with a straight retreat line; one
+            # within the planner's clearance margin (on the bristles, a part on the bin floor)
+            # first leaves with a guarded lift
+            self._near = svc.near_support(st.joint_positions, held=self._held_tag()).result()
+        if self._near == 2 and st.tcp_pose.position[2] < self.params.transit_z - 0.005:
             # straight up off whatever the tool is near (a bin floor, the bristles) before a
             # transit: the planner refuses a start inside its clearance margin
             up = min(0.03, self.params.transit_z - st.tcp_pose.position[2])
@@ -117,7 +119,7 @@ class MovesMixin:
         final = target.translated(0, 0, approach) if approach else target
         lift = svc.config.transit_z or self.params.transit_z
         retreat = float(min(0.06, max(0.0, lift - z))) if z < lift - 0.005 else 0.0
-        if not getattr(self, "_lift_first", True):
+        if getattr(self, "_near", 2) == 0:
             retreat = 0.0
         descent = float(min(0.06, max(0.0, lift - final.position[2])))
         held = self._held_tag()

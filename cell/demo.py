@@ -178,7 +178,9 @@ def run_demo(parts: int = 3, brush_time_s: float = 20.0, seed: int | None = None
 
     say = None if quiet else (lambda m: print(m, flush=True))
     t0 = time.monotonic()
-    result = run_tree(TREE, cell, seed=seed, params={"brush_time_s": brush_time_s},
+    result = run_tree(TREE, cell, seed=seed, params={"brush_time_s": brush_time_s,
+                                                     # nobody answers an operator pause in the demo
+                                                     "operator_timeout_s": 10.0},
                       journal_path=journal, rerun_path=(out_dir / "decaking.rrd") if rerun else None,
                       on_run=on_run, log=say, params_from_cli=False,
                       max_sim_s=max_sim_s or 120.0 * parts + 60.0)

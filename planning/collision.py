@@ -108,6 +108,9 @@ class CollisionModel:
             if name == "table":  # the base is mounted on the table
                 p.setCollisionFilterPair(self.arm, body, -1, -1, 0, physicsClientId=cid)
         self.allowed: set[frozenset[str]] = set()  # pairs allowed to touch (held part on its support)
+        # the cell's safety workspace (min, max corners, world m): the safety layer refuses a
+        # trajectory whose TCP leaves it, so a plan must stay inside (set by the planner service)
+        self.workspace: tuple[np.ndarray, np.ndarray] | None = None
         self.held: int | None = None
         self.held_name = ""
         self.held_T = np.eye(4)
@@ -197,6 +200,13 @@ class CollisionModel:
         self.checks += 1
         cid = self.client
         self.set_joints(q)
+        if self.workspace is not None:
+            tcp = np.asarray(p.getLinkState(self.arm, self.tcp_link, computeForwardKinematics=True,
+                                            physicsClientId=cid)[4])
+            lo, hi = self.workspace
+            out = float(max(np.max(lo - tcp), np.max(tcp - hi)))
+            if out > 0.0:
+                return Contact("tcp", "the safety workspace boundary", -out)
         p.performCollisionDetection(physicsClientId=cid)
         best = None
         for c in p.getContactPoints(physicsClientId=cid):

@@ -398,9 +398,18 @@ class Planner:
             if hit is not None:
                 raise StartInCollision(str(hit), hit.distance, self.model.margin)
             if retreat > 0:
-                T = self.kin.fk(q0)
-                T[2, 3] += retreat
-                line = self.cartesian_line(q0, T, "retreat")
+                q_lift = q0
+                for length in (retreat, 2.0 * retreat):
+                    # a held part still over its bin's wall at the end of the line: lift further
+                    T = self.kin.fk(q_lift)
+                    T[2, 3] += length
+                    line = self.cartesian_line(q_lift, T, "retreat")
+                    saved, self.model.allowed = self.model.allowed, set()
+                    clear = self.model.check(line[-1]) is None
+                    self.model.allowed = saved
+                    if clear:
+                        break
+                retreat = length
                 pieces.append(line)
                 q0 = line[-1]
                 method.append("retreat")

@@ -28,6 +28,10 @@ class PlannerService:
         scale = float(((world.get("limits") or {}).get("joint_accel_scale", 1.0))
                       if isinstance(world, dict) else 1.0)
         safety = getattr(cell_config, "safety", None)
+        lo, hi = getattr(safety, "workspace_min", None), getattr(safety, "workspace_max", None)
+        if lo is not None and hi is not None:
+            # a little inside the limit: the executed trajectory is sampled between checks
+            self.model.workspace = (np.asarray(lo, float) + 0.005, np.asarray(hi, float) - 0.005)
         self.planner = Planner(self.model, planning, accel_scale=scale,
                                max_tcp_speed=getattr(safety, "max_tcp_speed", None))
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner")
@@ -54,20 +58,21 @@ class PlannerService:
                                           goal_is_pose=goal_is_pose)
         return self._pool.submit(run)
 
-    def near_support(self, q, *, held: str | None = None, probe: float = 0.03) -> "Future[bool]":
-        """Whether the arm at `q` is on or just above something (within the clearance margin, or
-        would be `probe` m lower): such a start needs a straight lift before a free move; a start
-        in open space does not."""
+    def near_support(self, q, *, held: str | None = None, probe: float = 0.03) -> "Future[int]":
+        """How close the arm at `q` is to what lies below it: 2 = within the clearance margin (the
+        planner refuses such a start: first a guarded lift), 1 = clear but less than `probe` m above
+        something (the plan starts with a straight retreat line), 0 = open space (straight into the
+        free move)."""
         q0 = np.asarray(q, float).copy()
 
-        def run() -> bool:
+        def run() -> int:
             self._set_held(held)
             if self.model.check(q0) is not None:
-                return True
+                return 2
             T = self.planner.kin.fk(q0)
             T[2, 3] -= probe
             q1 = self.planner.kin.ik(T, seed=q0, restarts=0)
-            return q1 is None or self.model.check(q1) is not None
+            return 1 if q1 is None or self.model.check(q1) is not None else 0
         return self._pool.submit(run)
 
     def prefetch(self, key: str, q_start, goal: np.ndarray, **kw: Any) -> None:

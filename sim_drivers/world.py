@@ -318,9 +318,12 @@ def world_from_resources(resources: Any) -> SimWorld:
         world_cfg = _section(cfg, "world")
         if hasattr(world_cfg, "model_dump"):
             world_cfg = world_cfg.model_dump()
-        seed = _section(cfg, "seed")
-        world = SimWorld(world_cfg or {}, resources.clock,
-                         seed=int(seed if seed is not None else getattr(resources, "seed", 0)),
+        # the run's seed (build_cell: `cell run --seed`, campaigns; it defaults to the cell
+        # config's), so that another seed gives another pile
+        seed = getattr(resources, "seed", None)
+        if seed is None:
+            seed = _section(cfg, "seed")
+        world = SimWorld(world_cfg or {}, resources.clock, seed=int(seed or 0),
                          stations=_section(cfg, "stations"))
         world.safety = _section(cfg, "safety")
         return world

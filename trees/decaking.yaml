@@ -73,9 +73,12 @@ root:
                           name: wait_near_exit_and_relocalize
                           success: all
                           children:
-                            - MoveTo: {name: near_exit, station: flipper_wait}
+                            # (not before the part has left the cup and the chute's top)
+                            - delay:
+                                seconds: 0.4
+                                child: {MoveTo: {name: near_exit, station: flipper_wait}}
                             - Localize: {name: relocalize, region: flipper_exit, segmenter: "${segmenter}",
-                                         settle_time: 0.3, wait_for_part: 4.0,
+                                         settle_time: 0.3, wait_for_part: 4.0, retry_period: 0.2,
                                          ports: {target: /flipped_target, empty: /flipper_empty}}
                       - Pick: {name: pick_2, new_part: false, transit_speed: "${transit_speed}",
                                joint_speed: "${joint_speed}",
@@ -104,12 +107,16 @@ root:
       - sequence:
           name: handle_failed_part
           children:
-            - selector:
-                name: reject_if_held
-                children:
-                  - CheckBlackboard: {name: nothing_held, key: /held, op: "==", value: null}
-                  - Place: {name: reject, station: reject_bin, final_state: rejected,
-                            transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
+            # a reject that fails (arm in protective stop with the part in the cup) must still be
+            # counted, or the cell retries for ever without asking the operator
+            - force_success:
+                child:
+                  selector:
+                    name: reject_if_held
+                    children:
+                      - CheckBlackboard: {name: nothing_held, key: /held, op: "==", value: null}
+                      - Place: {name: reject, station: reject_bin, final_state: rejected,
+                                transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
             - selector:
                 name: stop_or_count
                 children:
