@@ -256,7 +256,7 @@ class Run:
             return False
         self._mtimes = now
         new = load_tree(self.tree_path, self.params, device_kinds=self.config.device_kinds,
-                        cell_file=self.config.file)
+                        cell_file=self.config.file, stations=set(self.config.stations or {}))
         self._mtimes.update(self._file_mtimes(new.files))
         if new.problems:
             self.log(f"--watch: edited tree rejected, the old tree keeps running:\n{new.problems.format()}")
@@ -303,7 +303,7 @@ def run_tree(tree_path: str | Path, cell_path: str | Path, seed: int | None = No
     except ValidationFailed as e:
         return _fail(EXIT_INVALID, f"invalid cell config {cell_path}", e.problems)
     spec = load_tree(tree_path, params, from_cli=params_from_cli, device_kinds=config.device_kinds,
-                     cell_file=str(cell_path))
+                     cell_file=str(cell_path), stations=set(config.stations or {}))
     if spec.problems:
         return _fail(EXIT_INVALID, f"invalid tree {tree_path}", spec.problems)
     for p in spec.problems.sorted():  # only warnings are left

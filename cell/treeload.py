@@ -704,9 +704,27 @@ def check_devices(root: NodeSpec, device_kinds: dict[str, str], cell_file: str, 
                              f"{dname!r} is a {kind}", n.path)
 
 
+STATION_PARAMS = ("station", "region", "next_station")  # behaviour params that name a station
+
+
+def check_stations(root: NodeSpec, stations: set[str], cell_file: str, problems: Problems) -> None:
+    """Leaves' station parameters (`station`, `region`, `next_station`) name stations of the cell
+    config (`stations:`), so a typo or a station missing from one cell fails before anything moves."""
+    for n in root.walk():
+        if n.type != "leaf" or n.params is None:
+            continue
+        for field in STATION_PARAMS:
+            name = getattr(n.params, field, None)
+            if isinstance(name, str) and name and name not in stations:
+                problems.add(n.src, f"{n.behavior.name} {field} {name!r}: {cell_file} has no such "
+                             f"station{closest(name, stations)} (have: {', '.join(sorted(stations)) or 'none'})",
+                             n.path)
+
+
 def load_tree(path: str | Path, params: dict[str, Any] | None = None, *, from_cli: bool = True,
               device_kinds: dict[str, str] | None = None, cell_file: str = "cell config",
-              registry: dict[str, BehaviorSpec] | None = None, subtree_ok: bool = False) -> TreeSpec:
+              registry: dict[str, BehaviorSpec] | None = None, subtree_ok: bool = False,
+              stations: set[str] | None = None) -> TreeSpec:
     """Load and validate a tree. Never raises for bad input: check `spec.problems`.
     `subtree_ok`: the file may be a subtree, so parameters without default are only warnings."""
     problems = Problems()
@@ -724,6 +742,8 @@ def load_tree(path: str | Path, params: dict[str, Any] | None = None, *, from_cl
         _dataflow(root, set(loader.bb_all), problems, "warning" if is_subtree else "error")
     if root is not None and device_kinds is not None:
         check_devices(root, device_kinds, cell_file, problems)
+    if root is not None and stations is not None:
+        check_stations(root, stations, cell_file, problems)
     try:
         content = p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError):

@@ -29,11 +29,12 @@ def kind_of(path: str) -> str:
 def validate_files(files: list[str], cell: str | None = None, params: dict | None = None
                    ) -> dict[str, Problems]:
     out: dict[str, Problems] = {}
-    kinds = None
+    kinds = stations = None
     if cell:
         cfg, probs = check_cell_config(cell)
         out[cell] = probs
         kinds = cfg.device_kinds if cfg is not None else None
+        stations = set(cfg.stations or {}) if cfg is not None else None
     for f in files:
         if f == cell:
             continue
@@ -41,7 +42,7 @@ def validate_files(files: list[str], cell: str | None = None, params: dict | Non
             _, probs = check_cell_config(f)
         else:
             probs = load_tree(f, params, device_kinds=kinds, cell_file=cell or "cell config",
-                              subtree_ok=True).problems
+                              subtree_ok=True, stations=stations).problems
         out[f] = probs
     return out
 

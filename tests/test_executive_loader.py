@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import pytest
 
@@ -341,3 +342,21 @@ def test_fuzz_loader_never_raises(tmp_path):
             assert isinstance(p.message, str)
 
     check()
+
+
+def test_station_names_are_checked_against_the_cell(tmp_path):
+    """A tree leaf naming a station the cell config lacks (a typo, or a layout without it) is a
+    validation error with file:line and the closest names, before anything moves."""
+    from cell.validate import validate_files
+
+    root = Path(__file__).resolve().parents[1]
+    good = validate_files([str(root / "trees" / "decaking.yaml")], str(root / "cells" / "sim.yaml"))
+    assert not any(p.errors for p in good.values())
+    text = (root / "cells" / "sim.yaml").read_text().replace("flipper_wait:", "flipper_wayt:")
+    bad_cell = tmp_path / "sim_typo.yaml"
+    bad_cell.write_text(text)
+    res = validate_files([str(root / "trees" / "decaking.yaml")], str(bad_cell))
+    errs = [e for p in res.values() for e in p.errors]
+    assert len(errs) == 1
+    msg = str(errs[0])
+    assert "MoveTo station 'flipper_wait'" in msg and "flipper_wayt" in msg and "decaking.yaml:" in msg
