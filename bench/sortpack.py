@@ -508,78 +508,92 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
-
 
 # --- the job on the full simulated cell -------------------------------------------------------------
-def cell_e2e(workdir: Path, use_refinement: bool, seed: int = 0, hole: float = 0.0316,
-             pattern_id: int = 7, max_sim_s: float = 120.0, cube_mass: float = 0.028) -> dict:
-    """Run trees/sort_pack.yaml on cells/sortpack_sim.yaml (UR5e-like arm, Hand-E-like gripper,
-    sim.tactile) for one pattern-augmented cube. The cell's scene has no pattern-augmented parts
-    yet, so this hook adds them before the first tick: a pedestal at `pick_area` with the cube on
-    it (pattern on its -x face, visual mesh = the augmented STL) and a box with a square hole at
-    `shadow_box`. Everything else is the executive, the behaviours and the simulated devices.
-
-    `cube_mass` is the real 28 g (sim.gripper holds light parts since its friction hold).
-    See docs/sortpack.md for what this run shows."""
+def patterned_cube_hook(workdir: Path, lib: PatternLibrary, pattern_id: int, station: str = "pick_area"):
+    """An `on_run` hook for run_tree on cells/sortpack_sim.yaml, standing in for what the scene
+    cannot do yet (docs/sortpack.md, "Running the job on the full cell"):
+    - the scene's cube (`cube_0`) is rebuilt with pattern `pattern_id` cut into its -x face (its
+      visual mesh, which sim.tactile renders; collision pieces unchanged) and put at `station`,
+      where the cell config says it is (this cell has no camera: the station is the estimate; the
+      tree's grasp perturbation is the estimate's error);
+    - the label file maps the pattern to `cube` with its placement;
+    - pybullet's default 1 mm collision margin of convex mesh shapes is removed from the shadow
+      boxes (it grows them outwards: the 31.6 mm hole would be 29.4 mm wide), and the cube's
+      collision is a box primitive (its convex piece is 32.2 mm wide with the margin).
+    Returns (hook, labels path, info dict filled during the run)."""
     import pybullet as p
+    import trimesh
 
-    from cell.runner import run_tree
+    import workpieces
     from tactile.augment import augment, write_labels
 
-    workdir.mkdir(parents=True, exist_ok=True)
-    lib = generate(PatternParams(), seed=seed)
-    lib_path = lib.save(workdir / "library.json")
-    cube = cube_mesh()
-    aug, pl = augment(cube, lib.triangles_mm(pattern_id), face="-x")
+    model = workpieces.get("cube")
+    mesh = trimesh.load(model.mesh_path, force="mesh")
+    aug, pl = augment(mesh, lib.triangles_mm(pattern_id), face="-x")
+    mesh_path = workdir / f"cube_p{pattern_id}.obj"
+    aug.export(mesh_path)
     labels = write_labels(workdir / "labels.json", [{"pattern_id": pattern_id, "part": "cube",
                                                      "placement": pl.to_dict()}])
     info: dict = {}
 
-    def on_run(run) -> None:
+    def hook(run) -> None:
         w = run.context.devices["tactile"].world
-        cid = w.client
-        st = run.context.stations
-        px, py, pz = st["pick_area"]["position"] if isinstance(st["pick_area"], dict) else \
-            st["pick_area"].position
-        bx, by, bz = st["shadow_box"]["position"] if isinstance(st["shadow_box"], dict) else \
-            st["shadow_box"].position
-        ped = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.03, 0.03, pz / 2], physicsClientId=cid)
-        p.createMultiBody(0, ped, basePosition=(px, py, pz / 2), physicsClientId=cid)
-        vis = p.createVisualShape(p.GEOM_MESH, vertices=(aug.vertices - [0, 0, CUBE / 2]).tolist(),
-                                  indices=aug.faces.ravel().tolist(), physicsClientId=cid)
-        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[CUBE / 2] * 3, physicsClientId=cid)
-        body = p.createMultiBody(cube_mass, col, vis, basePosition=(px, py, pz + CUBE / 2),
+        cid, scene = w.client, w.scene
+        part = scene.parts["cube_0"]
+        from behaviors.common import station_pose
+
+        pose = Pose(station_pose(run.context, station).position, (0.0, 0.0, 0.0, 1.0))
+        p.removeBody(part.body, physicsClientId=cid)
+        # the cube's collision is pybullet's box primitive, its exact shape (its convex-hull
+        # piece with the default margin is 2 mm too wide, and without it the pads sink through)
+        half = [d / 2 for d in model.dims]
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
+        vis = p.createVisualShape(p.GEOM_MESH, fileName=str(mesh_path), rgbaColor=(0.3, 0.3, 0.32, 1),
+                                  visualFramePosition=(0, 0, -half[2]), physicsClientId=cid)
+        body = p.createMultiBody(model.mass_kg, col, vis, basePosition=(pose.position[0], pose.position[1],
+                                                                        pose.position[2] + half[2]),
                                  physicsClientId=cid)
         p.changeDynamics(body, -1, lateralFriction=0.5, physicsClientId=cid)
-        h, t = hole / 2, 0.02
-        for (cx, cy), (hx, hy) in [((-h - t / 2, 0), (t / 2, h + t)), ((h + t / 2, 0), (t / 2, h + t)),
-                                   ((0, -h - t / 2), (h, t / 2)), ((0, h + t / 2), (h, t / 2))]:
-            c = p.createCollisionShape(p.GEOM_BOX, halfExtents=[hx, hy, bz / 2], physicsClientId=cid)
-            p.createMultiBody(0, c, basePosition=(bx + cx, by + cy, bz / 2), physicsClientId=cid)
-        info["cube"], info["world"], info["box"] = body, w, (bx, by, bz)
+        part.body = body
+        w.bodies[part.id] = body
+        for sinfo in scene.stations.values():
+            if sinfo.kind == "shadow_box":
+                for b in sinfo.bodies:
+                    p.changeDynamics(b, -1, collisionMargin=0.0, physicsClientId=cid)
+        info.update(world=w, scene=scene, part=part)
 
-    def track(run) -> None:  # the world closes with the run: record the cube every tick
-        if "world" in info:
-            w = info["world"]
-            info["pos"] = p.getBasePositionAndOrientation(info["cube"], physicsClientId=w.client)[0]
-            info["time"] = w.time
+    return hook, labels, info
+
+
+def cell_e2e(workdir: Path, use_refinement: bool, seed: int = 0, pattern_id: int = 7,
+             max_sim_s: float = 120.0) -> dict:
+    """Run trees/sort_pack.yaml on cells/sortpack_sim.yaml (UR5e-like arm, Hand-E-like gripper,
+    sim.tactile, the scene's table and shadow boxes) for the scene's cube, with the pattern hook
+    above: reference, perturbed grasp, identify, refine, transit to the cube's shadow box
+    (`box_cube`, 31.6 mm), compliant insertion, release. Everything else is the executive, the
+    behaviours and the simulated devices; where the cube ends is the scene's ground truth."""
+    from cell.runner import run_tree
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    lib = generate(PatternParams(), seed=seed)
+    lib_path = lib.save(workdir / "library.json")
+    hook, labels, info = patterned_cube_hook(workdir, lib, pattern_id)
+
+    def track(run) -> None:  # the world closes with the run: read the part's place every tick
+        if "scene" in info:
+            info["place"] = info["scene"].locate(info["part"])
+            info["time"] = info["world"].time
 
     t0 = time.perf_counter()
     res = run_tree(str(ROOT / "trees" / "sort_pack.yaml"), str(ROOT / "cells" / "sortpack_sim.yaml"),
                    seed=seed, params={"parts": "1", "library": str(lib_path), "labels": str(labels),
                                       "use_refinement": str(use_refinement).lower()},
-                   journal_path=workdir / f"journal_{int(use_refinement)}.db", on_run=on_run,
+                   journal_path=workdir / f"journal_{int(use_refinement)}.db", on_run=hook,
                    max_sim_s=max_sim_s, tick_hooks=[track], cycles=1)
-    out = {"exit_code": res.exit_code, "exit_reason": res.exit_reason,
-           "wall_s": round(time.perf_counter() - t0, 1)}
-    if "pos" in info:
-        pos = info["pos"]
-        bx, by, bz = info["box"]
-        out["cube_final_mm"] = [round((pos[0] - bx) * 1e3, 2), round((pos[1] - by) * 1e3, 2),
-                                round((pos[2] - CUBE / 2 - bz) * 1e3, 2)]
-        out["inserted"] = bool(pos[2] - CUBE / 2 < bz - 0.005 and abs(pos[0] - bx) < hole / 2
-                               and abs(pos[1] - by) < hole / 2)
-        out["sim_time_s"] = round(info["time"], 2)
-    return out
+    return {"exit_code": res.exit_code, "exit_reason": res.exit_reason,
+            "wall_s": round(time.perf_counter() - t0, 1), "cube_place": info.get("place"),
+            "inserted": info.get("place") == "box_cube", "sim_time_s": round(info.get("time", 0.0), 2)}
+
+if __name__ == "__main__":
+    sys.exit(main())

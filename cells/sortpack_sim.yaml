@@ -21,10 +21,17 @@ world:
     layout: sortpack
     parts: {cube: 1, cylinder: 1, stairs: 1}
 
+# Stations. A shadow box station is the centre of its hole at the box top (MoveToShadowBox): the
+# scene's default sortpack row (sim_drivers/scene.py) puts the 90 x 90 x 45 mm boxes at
+# x = -0.45, y = 0.10 / 0.21 / 0.32 on the table (z = 0). `pick_area` is the cube's estimated base
+# centre (no camera in this cell; the tree's grasp perturbation is the estimate's error).
 stations:
-  pick_area:  {position: [-0.45, -0.15, 0.05], rpy_deg: [180, 0, 0]}
-  shadow_box: {position: [-0.45, 0.20, 0.05], rpy_deg: [180, 0, 0]}
-  home:       {position: [-0.40, 0.00, 0.30], rpy_deg: [180, 0, 0]}
+  pick_area:    {position: [-0.45, -0.25, 0.0], rpy_deg: [180, 0, 0]}
+  box_cube:     {position: [-0.45, 0.10, 0.045], rpy_deg: [0, 0, 0]}
+  box_cylinder: {position: [-0.45, 0.21, 0.045], rpy_deg: [0, 0, 0]}
+  box_stairs:   {position: [-0.45, 0.32, 0.045], rpy_deg: [0, 0, 0]}
+  shadow_box:   {position: [-0.45, 0.10, 0.045], rpy_deg: [0, 0, 0]}
+  home:         {position: [-0.40, 0.00, 0.30], rpy_deg: [180, 0, 0]}
 
 safety:
   workspace_min: [-0.85, -0.85, -0.02]

@@ -41,6 +41,7 @@ root:
                                         ports: {label: /label}}
                     - Refine: {name: refine, library: "${library}", labels: "${labels}"}
           - MoveToShadowBox: {name: to_shadow_box, use_refinement: "${use_refinement}",
+                              boxes: {cube: box_cube, cylinder: box_cylinder, stairs: box_stairs},
                               ports: {label: /label}}
           - Insert: {name: insert, depth: "${insert_depth}", jam_force: "${jam_force_n}"}
           - Release: {name: release, ports: {label: /label}}

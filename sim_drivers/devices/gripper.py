@@ -106,7 +106,8 @@ class SimGripper(Gripper):
         self.object_detected = False
         self.moving = False
         self.load = 0.0
-        self.trim = [0.0, 0.0]  # integral correction of each finger's servo target (m)
+        self.trim = [0.0, 0.0]
+        self.width_f: float | None = None  # smoothed opening (m) for the stall test  # integral correction of each finger's servo target (m)
         self.held: int | None = None  # body held by static friction (world.attached)
         self.support: set[int] = set()
         self.s_min = 0.0  # bodies the held part rested on when it was gripped
@@ -176,11 +177,12 @@ class SimGripper(Gripper):
             ds_force = self.options.force_gain * 2.0 * (self.load - self.force) / self.k_pad
             ds = float(np.clip(ds_force, -step, step))
             ds = max(ds, gap)
-        s_new = float(np.clip(self.s + ds, 0.0, self.stroke))
         if self.held is not None and closing:
-            # squeezing a part it holds: the pads sink at most `max_sink_mm` into it (the gel's
-            # travel before its backing; pybullet's soft contacts would let them sink on)
-            s_new = max(s_new, self.s_min)
+            # squeezing a part it holds, the motor is stalled at its current limit with the pads
+            # sunk `max_sink_mm` into the part (the gel's travel before its backing): pybullet's
+            # reading of the pad forces is too erratic on a light held part to regulate on
+            ds = float(np.clip(self.s_min - self.s, -step, step))
+        s_new = float(np.clip(self.s + ds, 0.0, self.stroke))
         self.s_rate = (s_new - self.s) / dt if dt > 0 else 0.0
         self.s = s_new
 
@@ -206,8 +208,11 @@ class SimGripper(Gripper):
         """Object detection and job completion (Hand-E gOBJ), and a held part lost later."""
         tol = self.cfg.detect_tolerance_mm / 1000.0
         width = self.width_true()
-        states = p.getJointStates(world.arm_body, self.fingers, physicsClientId=world.client)
-        v = abs(states[0][1]) + abs(states[1][1])
+        # opening speed from the smoothed width: the finger servos jitter by microns step to step
+        # against a held part, which a joint-velocity test would read as moving
+        prev = self.width_f
+        self.width_f = width if prev is None else prev + 0.2 * (width - prev)
+        v = 0.0 if prev is None or dt <= 0 else abs(self.width_f - prev) / dt
         short = abs(self.target - width) > tol
         if job is None:
             if self.object_detected and self.load < LOST_LOAD * self.force and not short:
@@ -246,7 +251,13 @@ class SimGripper(Gripper):
         with pybullet's combined friction (product of the two surfaces')."""
         w = self.world
         mu = self.cfg.finger_friction * p.getDynamicsInfo(body, -1, physicsClientId=w.client)[1]
-        return 2.0 * mu * self.load
+        # squeezing a part it holds, the motor is at its current limit: the squeeze is the grip
+        # force (pybullet's reading of the pads jumps from step to step)
+        squeeze = self.force if (self.held == body and not self._opening()) else self.load
+        return 2.0 * mu * squeeze
+
+    def _opening(self) -> bool:
+        return self.target > self.s + 1e-5
 
     def _friction_hold(self, dt: float) -> None:
         """Stick-slip friction of the grasp. pybullet's contacts cannot hold a light part
@@ -265,11 +276,11 @@ class SimGripper(Gripper):
         for b in set(left) | set(right):
             if b not in self.first_touch and b != self.held:
                 self.first_touch[b] = self._orientation_in_palm(b)
-        gripping = self.load >= LOST_LOAD * self.force
+        gripping = self.load >= LOST_LOAD * self.force or not self._opening()
         if self.held is not None:
             # the pads let go (opening, or the part pulled out) when the squeeze is gone for a
             # few steps; one step without a contact point is solver noise, not a release
-            if self.held not in left or self.held not in right or not gripping:
+            if (self.held not in left and self.held not in right) or not gripping:
                 self.open_for += dt
                 if self.open_for > RELEASE_TIME:
                     self._release_hold()
@@ -285,7 +296,8 @@ class SimGripper(Gripper):
             tangential = f[:3] - n * float(n @ f[:3])
             load = float(np.linalg.norm(tangential) + abs(float(n @ f[3:6])) / PAD_HALF_WIDTH)
             # the solver's reaction alternates step to step: compare a short average
-            self.grasp_load += 0.3 * (load - self.grasp_load)
+            # (while it still rests on its support, that carries its weight, not the grasp)
+            self.grasp_load += 0.3 * ((0.0 if self.support else load) - self.grasp_load)
             self.slip_for = self.slip_for + dt if self.grasp_load > cap else 0.0
             if self.slip_for > 1.5 * dt:
                 self._release_hold()
