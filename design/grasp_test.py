@@ -163,7 +163,7 @@ class RigSpec:
     weld_force: float = 2000.0   # [N] of the finger-to-slide weld
     weld_erp: float = 0.8
     gear_erp: float = 0.2
-    solver_iterations: int = 60
+    solver_iterations: int = 150  # 60 left 0.04-0.14 mm of penetration: 0.52 deg of spread
     engine: dict = field(default_factory=dict)  # more setPhysicsEngineParameter settings
 
 

@@ -246,7 +246,7 @@ def test_flat_fingers_hold_by_coulomb_friction():
     pytest.importorskip("pybullet")
     from design import grasp_test as gt
     plan, _ = _cube_plan(flat=True)
-    rig = gt.RigSpec(dt=1 / 240)  # coarse step: friction capacity does not need the fine one
+    rig = gt.RigSpec(dt=1 / 240, solver_iterations=60)  # friction capacity needs no fine step
     st = gt.stability_test(plan, rig, max_force=20.0, ramp_s=1.0, yaws=(0.0,), lift=0.02)
     coulomb = rig.mu * 2 * rig.grip_force  # 12 N
     assert st.slipped == [True]
