@@ -51,6 +51,9 @@ def main() -> int:
                     help="also run the decaking cell (cells/sim.yaml, caked insoles) with each segmenter "
                          "in Localize and count parts picked / failed picks")
     ap.add_argument("--localize-seeds", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--localize-variants", nargs="+", default=list(LOCALIZE_VARIANTS),
+                    choices=list(LOCALIZE_VARIANTS), help="segmenters to run in Localize")
+    ap.add_argument("--brush-time", type=float, default=5.0, help="brushing per side in --localize runs (s)")
     ap.add_argument("--only-localize", action="store_true",
                     help="run only the --localize comparison (other entries of the results file kept)")
     args = ap.parse_args()
@@ -62,7 +65,10 @@ def main() -> int:
     res = REPO / "bench/results/perception.json"
     if args.only_localize:
         out = json.loads(res.read_text()) if res.exists() else {}
-        out["localize"] = localize_in_cell(args.localize or 5, args.localize_seeds)
+        loc = dict(out.get("localize", {}))
+        loc.update(localize_in_cell(args.localize or 5, args.localize_seeds, args.brush_time,
+                                    args.localize_variants))
+        out["localize"] = loc
         res.write_text(json.dumps(out, indent=1))
         print(f"wrote {res}")
         return 0
@@ -133,7 +139,8 @@ def main() -> int:
     if args.cell_camera:
         out["cell_camera"] = cell_camera(REPO / "models/maskrcnn_default.pt", args.cell_camera)
     if args.localize:
-        out["localize"] = localize_in_cell(args.localize, args.localize_seeds)
+        out["localize"] = localize_in_cell(args.localize, args.localize_seeds, args.brush_time,
+                                           args.localize_variants)
     res.parent.mkdir(parents=True, exist_ok=True)
     res.write_text(json.dumps(out, indent=1))
     print(f"wrote {res}")
@@ -200,7 +207,13 @@ def cell_camera(model: Path, n: int = 10) -> dict:
     return out
 
 
-def localize_in_cell(parts: int, seeds: list[int], brush_time_s: float = 5.0) -> dict:
+# Localize variants: (tree parameter `segmenter`, give the network the camera's fx)
+LOCALIZE_VARIANTS = {"classical": ("classical", False), "maskrcnn_no_fx": ("maskrcnn", False),
+                     "maskrcnn_fx": ("maskrcnn", True)}
+
+
+def localize_in_cell(parts: int, seeds: list[int], brush_time_s: float = 5.0,
+                     variants: list[str] | None = None) -> dict:
     """The decaking job of `cell demo` (cells/sim.yaml: its camera, origin bin, `parts` caked
     insoles) run once per seed with each segmenter in Localize: the classical one, the network as
     Localize builds it today (`MaskRCNNSegmenter()`, no intrinsics) and the network given the
@@ -214,9 +227,8 @@ def localize_in_cell(parts: int, seeds: list[int], brush_time_s: float = 5.0) ->
 
     out: dict = {"parts": parts, "seeds": seeds, "brush_time_s": brush_time_s,
                  "cell": "cells/sim.yaml (via cell.demo.derived_cell)", "tree": "trees/decaking.yaml"}
-    variants = {"classical": ("classical", False), "maskrcnn_no_fx": ("maskrcnn", False),
-                "maskrcnn_fx": ("maskrcnn", True)}
-    for name, (segmenter, give_fx) in variants.items():
+    for name in variants or list(LOCALIZE_VARIANTS):
+        segmenter, give_fx = LOCALIZE_VARIANTS[name]
         rows = []
         for seed in seeds:
             out_dir = REPO / "runs/perception/localize" / f"{name}_s{seed}"
@@ -261,7 +273,7 @@ def localize_in_cell(parts: int, seeds: list[int], brush_time_s: float = 5.0) ->
                          **info})
             print("localize", name, rows[-1], flush=True)
         ok = [r for r in rows if "error" not in r]
-        out[name] = {"runs": rows,
+        out[name] = {"runs": rows, "model": "models/maskrcnn_default.pt" if segmenter == "maskrcnn" else None,
                      "parts_stowed": sum(r["parts_stowed"] for r in ok),
                      "pick_failures": sum(r["pick_failures"] for r in ok),
                      "parts_total": parts * len(ok)}

@@ -18,7 +18,6 @@ by up to the given factor (the network input size stays the same, so it costs no
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
@@ -29,7 +28,8 @@ import numpy as np
 import torch
 
 from perception.dataset import CocoScenes
-from perception.models.maskrcnn import ModelConfig, build_model, config_from_dict, n_parameters, save_export, to_input
+from perception.models.maskrcnn import (TRAIN_PX_PER_M, ModelConfig, build_model, config_from_dict, n_parameters,
+                                        save_export, to_input)
 
 
 def _targets(masks: np.ndarray, labels: np.ndarray) -> dict:
@@ -145,6 +145,8 @@ def train(data: list[str], out: str, input_mode: str = "grey+depth", max_iters: 
     phases = (st.get("phases", []) if st is not None else [])
     if not phases or phases[-1] != phase:
         phases = phases + [phase]
+    if zoom > 1.0:  # parts were seen up to `zoom` times larger: rescale camera images to the centre
+        cfg.px_per_m = max(cfg.px_per_m, TRAIN_PX_PER_M * math.sqrt(zoom))
     model.to(device).train()
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     if st is not None:

@@ -120,3 +120,14 @@ def test_segment_takes_fx_per_call(tmp_path):
         assert i.mask.shape == (64, 80)
     with pytest.raises(ValueError, match="fx must be a positive"):
         seg.segment(g, d, fx=-1.0)
+
+
+def test_config_px_per_m_defaults_for_old_files_and_roundtrips():
+    from dataclasses import asdict
+
+    from perception.models.maskrcnn import TRAIN_PX_PER_M, config_from_dict
+
+    d = asdict(TINY); d.pop("px_per_m")                  # a model file written before the field
+    assert config_from_dict(d).px_per_m == TRAIN_PX_PER_M
+    d["px_per_m"] = 511.0
+    assert config_from_dict(d).px_per_m == 511.0

@@ -43,6 +43,11 @@ class ModelConfig:
     # camera image and pastes the masks back at full resolution): ~45 % less compute per image.
     min_size: int = 192
     max_size: int = 240
+    # Pixel scale (px/m at the parts, at the network input) that `Predictor.predict(fx=...)`
+    # rescales a camera image to: the centre of the scales the network was trained on.
+    # TRAIN_PX_PER_M for the plain training camera; a network trained with crop-zoom up to z saw
+    # scales up to z times larger, so its centre is TRAIN_PX_PER_M * sqrt(z) (see train.py).
+    px_per_m: float = TRAIN_PX_PER_M
     extra: dict = field(default_factory=dict)
 
     @property
@@ -193,7 +198,7 @@ class Predictor:
     def predict(self, grey: np.ndarray, depth: np.ndarray, score_threshold: float = 0.5,
                 fx: float | None = None) -> list[Instance]:
         """Segment one image. With the camera's `fx` (px), the image is rescaled so the parts have
-        the pixel size the network was trained at; without it, the training camera is assumed.
+        the pixel size the network was trained at (`ModelConfig.px_per_m`); without it, the training camera is assumed.
         If the caller blanked (NaN) the depth outside a region of interest, only that region's
         bounding box is processed (faster; masks are returned at full image size)."""
         check_inputs(grey, depth)
@@ -209,7 +214,7 @@ class Predictor:
         t = self.model.transform
         saved = (t.min_size, t.max_size)
         if fx is not None and valid.any():
-            scale = TRAIN_PX_PER_M / (float(fx) / float(np.median(depth[valid])))
+            scale = self.cfg.px_per_m / (float(fx) / float(np.median(depth[valid])))
             ch, cw = g.shape
             t.min_size, t.max_size = (max(32, round(min(ch, cw) * scale)),), max(32, round(max(ch, cw) * scale))
         try:
