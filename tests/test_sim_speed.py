@@ -147,3 +147,33 @@ def test_kinematics_memo_hands_out_fresh_arrays():
     q2 = q + 1e-3
     assert not np.array_equal(kin.fk(q2), T2)
     assert np.array_equal(kin.fk(q), T2)
+
+
+def _chain_reference(kin: Kinematics, q):
+    """The chain as it was computed before (every origin and axis product done)."""
+    from sim_drivers.robots import _axis_rotation
+
+    R, t = kin._R0.copy(), kin._t0.copy()
+    P, Z = [], []
+    for Ro, to, axis, qi in zip(kin._oR, kin._ot, kin._axes, q):
+        t = t + R @ to
+        R = R @ Ro
+        P.append(t)
+        Z.append(R @ axis)
+        R = R @ _axis_rotation(axis, float(qi))
+    T = np.eye(4)
+    T[:3, :3] = R @ kin._eR
+    T[:3, 3] = t + R @ kin._et
+    return np.array(P), np.array(Z), T
+
+
+@pytest.mark.parametrize("model", ["vs060", "ur5e"])
+def test_chain_shortcuts_are_bit_identical(model):
+    kin = Kinematics(model, tool=transform((0.0, 0.0, 0.18), (0.0, 0.1, 0.0)),
+                     base=transform((0.2, 0.1, 0.0), (0.0, 0.0, 0.4)))
+    rng = np.random.default_rng(9)
+    for _ in range(300):
+        q = rng.uniform(kin.lower, kin.upper)
+        ref = _chain_reference(kin, q)
+        got = kin._chain_compute(q)
+        assert all(np.array_equal(a, b) for a, b in zip(ref, got))

@@ -189,6 +189,9 @@ class Kinematics:
         end = self._flange @ self.tool
         self._eR, self._et = end[:3, :3].copy(), end[:3, 3].copy()
         self._memo: tuple[bytes, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._oR_used = [None if np.array_equal(R, np.eye(3)) else R for R in self._oR]
+        self._axis_col = [next((k for k in range(3) if np.array_equal(a, np.eye(3)[k])), None)
+                          for a in self._axes]
 
     def frames(self, q: Sequence[float]) -> tuple[list[np.ndarray], np.ndarray]:
         """Joint frames (after each joint's origin, before its rotation) and the TCP, in world."""
@@ -222,11 +225,14 @@ class Kinematics:
         t = self._t0.copy()
         P = np.empty((len(self._axes), 3))
         Z = np.empty((len(self._axes), 3))
-        for i, (Ro, to, axis, qi) in enumerate(zip(self._oR, self._ot, self._axes, q)):
+        for i, (Ro, to, axis, col, qi) in enumerate(zip(self._oR_used, self._ot, self._axes,
+                                                        self._axis_col, q)):
             t = t + R @ to
-            R = R @ Ro
+            if Ro is not None:  # an identity origin rotation is skipped (R @ I is R, exactly)
+                R = R @ Ro
             P[i] = t
-            Z[i] = R @ axis
+            # a unit frame axis picks a column of R (the product with 0s and a 1 is that column)
+            Z[i] = R[:, col] if col is not None else R @ axis
             R = R @ _axis_rotation(axis, float(qi))
         T = np.empty((4, 4))
         T[3] = (0.0, 0.0, 0.0, 1.0)
