@@ -209,15 +209,16 @@ def cell_camera(model: Path, n: int = 10) -> dict:
 
 # Localize variants: (tree parameter `segmenter`, give the network the camera's fx)
 LOCALIZE_VARIANTS = {"classical": ("classical", False), "maskrcnn_no_fx": ("maskrcnn", False),
-                     "maskrcnn_fx": ("maskrcnn", True)}
+                     "maskrcnn_fx": ("maskrcnn", True), "maskrcnn_fx_insole": ("maskrcnn", "insole")}
 
 
 def localize_in_cell(parts: int, seeds: list[int], brush_time_s: float = 5.0,
                      variants: list[str] | None = None) -> dict:
     """The decaking job of `cell demo` (cells/sim.yaml: its camera, origin bin, `parts` caked
     insoles) run once per seed with each segmenter in Localize: the classical one, the network as
-    Localize builds it today (`MaskRCNNSegmenter()`, no intrinsics) and the network given the
-    camera's fx (the change proposed for behaviors/decaking.py). Counts parts stowed, pick
+    Localize builds it today (`MaskRCNNSegmenter()`, no intrinsics), the network given the
+    camera's fx (the change proposed for behaviors/decaking.py) and the same keeping only the
+    job's class (insole). Counts parts stowed, pick
     failures and what Localize saw. Brushing is shortened (it does not involve perception)."""
     import numpy as np
 
@@ -242,7 +243,8 @@ def localize_in_cell(parts: int, seeds: list[int], brush_time_s: float = 5.0,
                 k = k() if callable(k) else k
                 info["fx"] = float(k.fx)
                 # what `Localize._segmenter` would build if it passed the frame's fx
-                run.context.services["segmenter:maskrcnn"] = MaskRCNNSegmenter(fx=float(k.fx))
+                labels = ("insole",) if give_fx == "insole" else None  # the job's only part class
+                run.context.services["segmenter:maskrcnn"] = MaskRCNNSegmenter(fx=float(k.fx), labels=labels)
 
             journal = out_dir / "journal.sqlite"
             if journal.exists():

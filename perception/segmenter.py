@@ -74,15 +74,19 @@ class MaskRCNNSegmenter:
     """
 
     def __init__(self, model_path: str | Path = DEFAULT_MODEL, score_threshold: float = 0.5,
-                 device: str | None = None, fx: float | None = None) -> None:
+                 device: str | None = None, fx: float | None = None,
+                 labels: "tuple[str, ...] | list[str] | None" = None) -> None:
         """`fx`: the camera's focal length in pixels (DepthFrame.intrinsics.fx). Give it when the
         camera differs from the training camera (320 x 256, fx = 500 px, ~0.9 m): the image is
         then rescaled so parts have the pixel size the network learnt. Blank (NaN) the depth
-        outside the bin to have only the bin processed."""
+        outside the bin to have only the bin processed. `labels`: keep only instances of these
+        classes (a job that handles insoles only drops pump-class detections, which on the cell's
+        bin floor are false positives; see docs/perception.md)."""
         self.model_path = Path(model_path)
         self.score_threshold = float(score_threshold)
         self.device = device
         self.fx = fx
+        self.labels = tuple(labels) if labels is not None else None
         self._predictor = None
 
     def _load(self):
@@ -100,4 +104,9 @@ class MaskRCNNSegmenter:
         fx = self.fx if fx is None else fx
         if fx is not None and not (np.isfinite(fx) and fx > 0):
             raise ValueError(f"fx must be a positive focal length in pixels, got {fx!r}")
-        return self._load().predict(grey, depth, score_threshold=self.score_threshold, fx=fx)
+        pred = self._load()
+        if self.labels is not None and not set(self.labels) <= set(pred.cfg.classes):
+            raise ValueError(f"labels {sorted(set(self.labels) - set(pred.cfg.classes))} are not classes of "
+                             f"{self.model_path} (it has {list(pred.cfg.classes)})")
+        out = pred.predict(grey, depth, score_threshold=self.score_threshold, fx=fx)
+        return out if self.labels is None else [i for i in out if i.label in self.labels]

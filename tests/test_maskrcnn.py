@@ -131,3 +131,16 @@ def test_config_px_per_m_defaults_for_old_files_and_roundtrips():
     assert config_from_dict(d).px_per_m == TRAIN_PX_PER_M
     d["px_per_m"] = 511.0
     assert config_from_dict(d).px_per_m == 511.0
+
+
+def test_segmenter_label_filter(tmp_path):
+    torch.manual_seed(2)
+    g, d, _ = _sample()
+    path = tmp_path / "m.pt"
+    save_export(build_model(TINY), TINY, path)
+    everything = MaskRCNNSegmenter(path, 0.0, "cpu").segment(g, d)
+    assert any(i.label != "insole" for i in everything)   # the untrained net gives all classes
+    kept = MaskRCNNSegmenter(path, 0.0, "cpu", labels=["insole"]).segment(g, d)
+    assert [i.label for i in kept] == ["insole"] * sum(i.label == "insole" for i in everything)
+    with pytest.raises(ValueError, match="not classes"):
+        MaskRCNNSegmenter(path, 0.0, "cpu", labels=["gear"]).segment(g, d)
