@@ -131,7 +131,10 @@ class Localize(ProcessBehaviour):
         roi = roi_mask(frame, region, margin=0.01)
         depth = np.where(roi, frame.depth, np.nan).astype(np.float32)
         grey = frame.image if frame.image.ndim == 2 else cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
-        instances = self._segmenter().segment(grey, depth)
+        seg = self._segmenter()
+        # the network rescales the image to the pixel scale it was trained at: it needs fx
+        instances = (seg.segment(grey, depth, fx=frame.intrinsics.fx) if p.segmenter == "maskrcnn"
+                     else seg.segment(grey, depth))
         lp = LocalizeParams(cup_radius_m=p.cup_radius, min_area_factor=p.min_area_factor)
         self._dropped: list[dict] = []   # instances too thinly seen to be candidates (journaled)
         candidates = localize_parts(frame, [i.mask for i in instances], [i.label for i in instances],

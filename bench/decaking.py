@@ -34,24 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     print(format_decaking(rep))
     Path(args.out).write_text(json.dumps(rep, indent=2, default=float))
     print(f"wrote {args.out}")
-    merge_simcell(rep)
+    # the simulated cell's realtime_factor (simcell.json) comes from bench/simcell.py --decaking,
+    # which also gives it per CPU second and with the load; this run's wall figure stays here
     return 0
-
-
-def merge_simcell(rep: dict) -> None:
-    """The simulated cell's figures file carries the decaking job's real-time factor (issue: sim
-    seconds per wall second of the decaking job, headless); bench/simcell.py's scripted-motion
-    figure stays beside it under its own name."""
-    path = ROOT / "bench" / "results" / "simcell.json"
-    data = json.loads(path.read_text()) if path.exists() else {}
-    if "realtime_factor" in data and "decaking_job" not in str(data.get("realtime_factor_source", "")):
-        data["scripted_sequence_realtime_factor"] = data.pop("realtime_factor")
-    data["realtime_factor"] = round(rep["realtime_factor"], 3)
-    data["realtime_factor_source"] = (f"decaking_job: {rep['parts']} parts, "
-                                      f"{rep['sim_time_s']:.1f} s simulated in {rep['wall_time_s']:.1f} s wall")
-    data["realtime_factor_command"] = rep["command"]
-    path.write_text(json.dumps(data, indent=2))
-    print(f"merged realtime_factor {data['realtime_factor']} into {path}")
 
 
 if __name__ == "__main__":

@@ -211,7 +211,7 @@ def run_demo(parts: int = 3, brush_time_s: float = 20.0, seed: int | None = None
 
 def add_subcommand(subparsers: Any) -> None:
     p = subparsers.add_parser("demo", help="run the simulated decaking demo and print its report")
-    p.add_argument("--parts", type=int, default=3, help="caked insoles in the pile (default 3)")
+    p.add_argument("--parts", type=int, default=10, help="caked insoles in the pile (default 10, as the thesis; 624 s simulated: 2-3 min of wall time on an idle 2-core machine)")
     p.add_argument("--brush-time", type=float, default=20.0, help="brushing time per side (s)")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--out", default=str(ROOT / "runs" / "demo"), help="folder for journal, PNG, RRD")
