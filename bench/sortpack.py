@@ -361,6 +361,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cell", action="store_true",
                     help="only run the tree on the full simulated cell (cell_e2e), print, exit")
     ap.add_argument("--cube-mass", type=float, default=0.028, help="cube mass for --cell (kg)")
+    ap.add_argument("--insertion-only", action="store_true",
+                    help="keep the identification sweep of the existing --out file (same code), "
+                    "rerun Table 6.3 and the insertion trials, and rewrite it")
     ap.add_argument("--supersample", type=int, default=4,
                     help="depth-map supersampling of the synthetic imprints (4: anti-aliased)")
     args = ap.parse_args(argv)
@@ -376,7 +379,8 @@ def main(argv: list[str] | None = None) -> int:
     global SS
     SS = args.supersample
     rng = np.random.default_rng(args.seed)
-    res: dict = {"supersample": SS, "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+    res: dict = {"run_started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+                 "supersample": SS, "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                              "load_avg_1min_at_start": os.getloadavg()[0]}}
 
     size = 200 if args.quick else 1095
@@ -392,18 +396,29 @@ def main(argv: list[str] | None = None) -> int:
     res["identifier_prepare_s"] = round(time.perf_counter() - t0, 3)
 
     # 1. identification over the whole library, then 30 random at one grasp position (6.3.2)
-    ids = np.arange(len(lib)) if not args.quick else rng.choice(len(lib), 60, replace=False)
+    if args.insertion_only:
+        prev = json.loads(Path(args.out).read_text())
+        keep = ("identification_trials", "identification_rate", "identification_loss_mean",
+                "identification_margin_min", "identify_time_s_mean", "identification_30_random")
+        res.update({k: prev[k] for k in keep})
+        res["identification_from"] = prev.get("run_started", "an earlier run") + " (same code)"
+        rng = np.random.default_rng(args.seed + 1)     # fresh draws for the new trials
+    ids = (np.arange(0) if args.insertion_only else np.arange(len(lib)) if not args.quick
+           else rng.choice(len(lib), 60, replace=False))
     ok, losses, margins, times = bench_identification(lib, ident, ids, rng)
-    res["identification_trials"] = int(len(ids))
-    res["identification_rate"] = ok / len(ids)
-    res["identification_loss_mean"] = float(np.mean(losses))
-    res["identification_margin_min"] = float(np.min(margins))
-    res["identify_time_s_mean"] = float(np.mean(times))
-    ok30, *_ = bench_identification(lib, ident, rng.choice(len(lib), 30, replace=False), rng,
-                                    fixed_grasp=True)
-    res["identification_30_random"] = f"{ok30}/30"
-    print(f"identification: {ok}/{len(ids)} (loss mean {np.mean(losses):.3f}, min margin "
-          f"{np.min(margins):.3f}), 30 random at one grasp: {ok30}/30")
+    if not args.insertion_only:
+        res["identification_trials"] = int(len(ids))
+        res["identification_rate"] = ok / len(ids)
+        res["identification_loss_mean"] = float(np.mean(losses))
+        res["identification_margin_min"] = float(np.min(margins))
+        res["identify_time_s_mean"] = float(np.mean(times))
+        ok30, *_ = bench_identification(lib, ident, rng.choice(len(lib), 30, replace=False), rng,
+                                        fixed_grasp=True)
+        res["identification_30_random"] = f"{ok30}/30"
+    print(f"identification: {res['identification_rate']:.3f} of {res['identification_trials']} "
+          f"(loss mean {res['identification_loss_mean']:.3f}, min margin "
+          f"{res['identification_margin_min']:.3f}), 30 random at one grasp: "
+          f"{res['identification_30_random']}")
 
     # 2. refinement accuracy for known Y offsets (Table 6.3)
     cube = cube_mesh()
