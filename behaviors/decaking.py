@@ -317,6 +317,9 @@ class BrushParams(MotionParams):
     contact_force: float = param(3.0, unit="N", gt=0.5, le=60, doc="force that means 'on the brush'")
     approach_speed: float = param(0.15, unit="m/s", gt=0, le=0.3, doc="descent speed onto the brush")
     area_margin: float = param(0.01, unit="m", ge=0, le=0.1, doc="keep the path this far inside")
+    min_force_share: float = param(0.75, ge=0, le=1,
+                                   doc="mean brushing force below this share of the set force means "
+                                       "the part is no longer between cup and bristles (0: no check)")
 
 
 @behavior("Brush")
@@ -382,6 +385,18 @@ class Brush(MovesMixin, ProcessBehaviour):
             s = yield from self.wait(arm.force_path(path, p.normal_force, p.brush_speed,
                                                     min(t, remaining)), watch=watch_seal)
             stats.append(s)
+            force = (s or {}).get("mean_force_n") if isinstance(s, dict) else None
+            if force is not None and force < p.min_force_share * p.normal_force:
+                # the force loop could not reach the set force: the cup is pressing the bristles
+                # without the part (it slid off the cup and the seal reading did not tell).
+                # Vacuum off and look for it on the brush: if it was still in the cup after all,
+                # it drops there and is found and picked again
+                vac.set_vacuum(False)
+                self.write("lost", True)
+                self.write("held", None)
+                self.emit("part_state", part=tag, state="lost", place=p.station)
+                raise Failed(f"brushing force {force:.1f} N stayed below {p.min_force_share:.0%} of the "
+                             f"set {p.normal_force:.1f} N: the part has slipped off the cup", part=tag)
         self.emit("brushed", part=tag, side=p.side, duration_s=round(self.now - began, 3),
                   segments=stats)
         # off the bristles with a guarded straight lift, seal watched (the next move plans from there)
