@@ -133,7 +133,13 @@ class SimTactileSensor(TactileSensor):
         if w.faults.get("tactile_timeout"):
             return _CaptureJob(self, ready, None)
         depth = self.depth_from_finger_mm()
-        pen = min(self.contact_force() / self.options.stiffness_n_per_mm,
+        # how far the object sinks into the gel: the larger of the pad's force-based sink and
+        # what the depth buffer shows in front of the gel plane (negative depth). pybullet's
+        # contact force on a finger in the coupled gripper reads 5-7 N under a 60 N grip, while
+        # the geometry shows the true ~0.45 mm sink
+        finite = np.isfinite(depth)
+        seen = float(-np.min(depth[finite])) if finite.any() else 0.0
+        pen = min(max(self.contact_force() / self.options.stiffness_n_per_mm, seen, 0.0),
                   self.gel.max_penetration_mm)
         hmap = gs.press(depth, self.mm_per_pixel, pen, self.gel)
         img = gs.render(hmap, self.mm_per_pixel, self.rng, self.gel)
