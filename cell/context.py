@@ -54,6 +54,20 @@ class RunContext:
             self.services[name] = factory()
         return self.services[name]
 
+    def close_services(self) -> list[str]:
+        """Close every service that has a close() (the planner's worker thread and its pybullet
+        client): a run must not leave threads or physics clients behind in the process."""
+        errors = []
+        for name, svc in reversed(list(self.services.items())):
+            close = getattr(svc, "close", None)
+            if callable(close):
+                try:
+                    close()
+                except Exception as e:  # noqa: BLE001 -- the others must still close
+                    errors.append(f"{name}: {type(e).__name__}: {e}")
+        self.services.clear()
+        return errors
+
     def request_stop(self, reason: str = "done") -> None:
         """Ask the runner to end the run after this tick (behaviour StopRun, operator, hooks)."""
         if self.stop_reason is None:

@@ -410,7 +410,8 @@ def run_tree(tree_path: str | Path, cell_path: str | Path, seed: int | None = No
                 if journal is not None:
                     journal.event("error", {"message": f"part accounting failed: {e}",
                                             "traceback": traceback.format_exc()})
-        errors = close_cell(devices, resources)
+        errors = run.context.close_services() if run is not None else []
+        errors += close_cell(devices, resources)
         if errors and journal is not None:
             journal.event("error", {"message": "closing devices: " + "; ".join(errors)})
         result.sim_time = clock.now()

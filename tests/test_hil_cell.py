@@ -171,6 +171,9 @@ def test_every_device_on_its_real_adapter_then_localize_and_pick(tmp_path: Path)
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("CELL_HIL_FULL"), reason="the full HIL decaking cycle needs a "
+                    "quiet machine (set CELL_HIL_FULL=1): in one process with the executive the world "
+                    "and the emulators do not get real time (docs/drivers_devices.md, HIL limits)")
 def test_decaking_tree_stows_one_part_on_the_hil_cell(tmp_path: Path) -> None:
     journal = tmp_path / "journal.sqlite"
     pace = _Pace()

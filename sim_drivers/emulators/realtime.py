@@ -24,12 +24,53 @@ from drivers.registry import CellResources
 SHARED_KEY = "emulators.realtime_driver"
 
 
+class WorldLock:
+    """The world's lock, reentrant, that lets waiting emulator threads in between two steps.
+
+    A plain RLock is not fair: when the world runs behind real time the stepper releases it and
+    takes it again at once, and an emulator thread waiting for it (a Modbus read, a b-CAP call)
+    got it only every few hundred ms -- the adapters' replies then came late by as much (measured
+    in the HIL segment: 0.4-0.5 s per Modbus read during Pick). Threads other than the stepper
+    announce themselves; the stepper, before its next step, yields until they have been served
+    (at most `max_yield_s`, so a thread that holds the lock for long cannot stop the world)."""
+
+    def __init__(self, max_yield_s: float = 0.002):
+        self._lock = threading.RLock()
+        self._count = threading.Lock()
+        self._waiting = 0
+        self.max_yield_s = max_yield_s
+
+    def __enter__(self) -> "WorldLock":
+        with self._count:
+            self._waiting += 1
+        try:
+            self._lock.acquire()
+        finally:
+            with self._count:
+                self._waiting -= 1
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._lock.release()
+
+    def acquire_for_step(self) -> None:
+        """The stepper's acquire: waiting threads go first (bounded)."""
+        if self._waiting:
+            deadline = time.monotonic() + self.max_yield_s
+            while self._waiting and time.monotonic() < deadline:
+                time.sleep(0.0001)
+        self._lock.acquire()
+
+    def release(self) -> None:
+        self._lock.release()
+
+
 class RealTimeDriver:
     def __init__(self, rate_hz: float = 500.0, clock: SimClock | None = None,
                  max_catch_up: int = 5):
         self.period = 1.0 / float(rate_hz)
         self.clock = clock or SimClock()
-        self.lock = threading.RLock()
+        self.lock = WorldLock()
         self.max_catch_up = max_catch_up
         self.steps = 0
         self.overruns = 0
@@ -54,7 +95,8 @@ class RealTimeDriver:
         nxt = time.monotonic()
         while not self._stop.is_set():
             nxt += self.period
-            with self.lock:
+            self.lock.acquire_for_step()
+            try:
                 if self._stop.is_set():
                     return
                 try:
@@ -63,6 +105,8 @@ class RealTimeDriver:
                     self.error = f"{type(e).__name__}: {e}"
                     return
                 self.steps += 1
+            finally:
+                self.lock.release()
             delay = nxt - time.monotonic()
             if delay > 0:
                 self._stop.wait(delay)
