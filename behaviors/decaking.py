@@ -57,6 +57,14 @@ class Park(MovesMixin, ProcessBehaviour):
 class LocalizeParamsModel(BehaviorParams):
     region: str = param("origin_bin", doc="station whose volume to look into")
     segmenter: Literal["classical", "maskrcnn"] = param("classical", doc="instance segmenter")
+    network_pad: float = param(0.05, unit="m", ge=0, le=0.3,
+                               doc="maskrcnn: the network sees the region grown by this much (a part "
+                                   "larger than a small region, the insole on the exit tray, is seen whole)")
+    network_classes: str = param("insole", doc="maskrcnn: comma list of the network's classes to keep "
+                                               "(the job's parts; empty: all)")
+    network_min_inside: float = param(0.4, ge=0, le=1,
+                                      doc="maskrcnn: a detection counts for the region when its centroid "
+                                          "or this share of its mask lies in the region")
     settle_time: float = param(0.0, unit="s", ge=0, le=10, doc="wait before the capture")
     wait_for_part: float = param(0.0, unit="s", ge=0, le=30,
                                  doc="keep capturing until a pickable part appears (0: one capture)")
@@ -132,9 +140,10 @@ class Localize(ProcessBehaviour):
         depth = np.where(roi, frame.depth, np.nan).astype(np.float32)
         grey = frame.image if frame.image.ndim == 2 else cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
         seg = self._segmenter()
-        # the network rescales the image to the pixel scale it was trained at: it needs fx
-        instances = (seg.segment(grey, depth, fx=frame.intrinsics.fx) if p.segmenter == "maskrcnn"
-                     else seg.segment(grey, depth))
+        if p.segmenter == "maskrcnn":
+            instances = self._network_instances(seg, frame, grey, region, roi)
+        else:
+            instances = seg.segment(grey, depth)
         lp = LocalizeParams(cup_radius_m=p.cup_radius, min_area_factor=p.min_area_factor)
         self._dropped: list[dict] = []   # instances too thinly seen to be candidates (journaled)
         candidates = localize_parts(frame, [i.mask for i in instances], [i.label for i in instances],
@@ -147,6 +156,33 @@ class Localize(ProcessBehaviour):
             for c in candidates:
                 rec.log_points(f"parts/{p.region}/{c.index}", c.centroid[None, :])
         return candidates, len(instances)
+
+    def _network_instances(self, seg, frame: DepthFrame, grey: np.ndarray, region: Region,
+                           roi: np.ndarray) -> list:
+        """The network on a window around the region grown by `network_pad` (perception/window.py:
+        the cell-like training scenes are cut the same way), given the camera's fx so it rescales
+        the image to its pixel scale; detections of the job's classes whose centroid (or
+        `network_min_inside` of their mask) lies in the region, clipped to it as the classical
+        segmenter's masks are."""
+        from perception.segmenter import Instance
+        from perception.window import centroid_inside, region_pixels
+
+        p = self.params
+        grown = region_pixels(frame.intrinsics, frame.camera_pose, region.lo, region.hi,
+                              grow=p.network_pad, shape=frame.depth.shape)
+        found = seg.segment(grey, np.where(grown, frame.depth, np.nan).astype(np.float32),
+                            fx=frame.intrinsics.fx)
+        keep = {c.strip() for c in p.network_classes.split(",") if c.strip()}
+        out = []
+        for inst in found:
+            if keep and inst.label not in keep:
+                continue
+            clipped = inst.mask & roi
+            n = int(clipped.sum())
+            if n == 0 or not (centroid_inside(inst.mask, roi) or n >= p.network_min_inside * inst.area):
+                continue
+            out.append(Instance.from_mask(clipped, inst.score, inst.label))
+        return out
 
 
 def roi_mask(frame: DepthFrame, region: Region, margin: float = 0.0) -> np.ndarray:

@@ -22,7 +22,10 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-TEST_SETS = {"insole": REPO / "data/perception/test_insole", "pump": REPO / "data/perception/test_pump"}
+TEST_SETS = {"insole": REPO / "data/perception/test_insole", "pump": REPO / "data/perception/test_pump",
+             # cell-like held-out set (synth --style cell --test): the decaking cell's camera and
+             # stations, the segmenter's window around the origin bin / the flipper's exit tray
+             "cell": REPO / "data/perception/test_cell"}
 ABLATION = ("clean", "naive", "enhanced", "enhanced_grey")
 SCENE_FX = 500.0  # px, the synthetic camera (perception/synth/scene.py SceneConfig)
 
@@ -54,6 +57,10 @@ def main() -> int:
     ap.add_argument("--localize-variants", nargs="+", default=list(LOCALIZE_VARIANTS),
                     choices=list(LOCALIZE_VARIANTS), help="segmenters to run in Localize")
     ap.add_argument("--brush-time", type=float, default=5.0, help="brushing per side in --localize runs (s)")
+    ap.add_argument("--localize-model", default=None, help="model file for the maskrcnn Localize runs "
+                    "(default models/maskrcnn_default.pt)")
+    ap.add_argument("--localize-key", default=None, help="store the --localize results under this key "
+                    "of the results file (default: localize)")
     ap.add_argument("--only-localize", action="store_true",
                     help="run only the --localize comparison (other entries of the results file kept)")
     args = ap.parse_args()
@@ -65,10 +72,12 @@ def main() -> int:
     res = REPO / "bench/results/perception.json"
     if args.only_localize:
         out = json.loads(res.read_text()) if res.exists() else {}
-        loc = dict(out.get("localize", {}))
+        key = args.localize_key or "localize"
+        loc = dict(out.get(key, {}))
         loc.update(localize_in_cell(args.localize or 5, args.localize_seeds, args.brush_time,
-                                    args.localize_variants))
-        out["localize"] = loc
+                                    args.localize_variants,
+                                    Path(args.localize_model) if args.localize_model else None))
+        out[key] = loc
         res.write_text(json.dumps(out, indent=1))
         print(f"wrote {res}")
         return 0
@@ -87,7 +96,8 @@ def main() -> int:
     for task, d in ([] if args.no_classical else TEST_SETS.items()):
         # The classical segmenter expects the depth blanked outside the bin (its contract);
         # it has no classes, so it is scored class-agnostic. Also scored on the raw image.
-        r = evaluate(classical, d, blank_outside_bin=True)
+        # (the cell-like set is stored with the depth already blanked outside the station's region)
+        r = evaluate(classical, d, blank_outside_bin=task != "cell")
         raw = evaluate(classical, d)
         out.setdefault(task, {})["classical_map50"] = r["ap50_class_agnostic"]
         out[task]["classical_map50_no_roi"] = raw["ap50_class_agnostic"]
@@ -207,13 +217,16 @@ def cell_camera(model: Path, n: int = 10) -> dict:
     return out
 
 
-# Localize variants: (tree parameter `segmenter`, give the network the camera's fx)
-LOCALIZE_VARIANTS = {"classical": ("classical", False), "maskrcnn_no_fx": ("maskrcnn", False),
-                     "maskrcnn_fx": ("maskrcnn", True), "maskrcnn_fx_insole": ("maskrcnn", "insole")}
+# Localize variants: (tree parameter `segmenter`, segmenter service override). Since session 3
+# Localize itself gives the network the camera's fx, a window around the region grown by
+# `network_pad`, and keeps the job's classes (behaviors/decaking.py `_network_instances`), so
+# "maskrcnn" is the tree as it is; the session-2 variants (maskrcnn_no_fx, maskrcnn_fx,
+# maskrcnn_fx_insole) were overrides of a Localize that did none of that and are no longer run.
+LOCALIZE_VARIANTS = {"classical": ("classical", None), "maskrcnn": ("maskrcnn", None)}
 
 
 def localize_in_cell(parts: int, seeds: list[int], brush_time_s: float = 5.0,
-                     variants: list[str] | None = None) -> dict:
+                     variants: list[str] | None = None, model: Path | None = None) -> dict:
     """The decaking job of `cell demo` (cells/sim.yaml: its camera, origin bin, `parts` caked
     insoles) run once per seed with each segmenter in Localize: the classical one, the network as
     Localize builds it today (`MaskRCNNSegmenter()`, no intrinsics), the network given the
@@ -229,22 +242,15 @@ def localize_in_cell(parts: int, seeds: list[int], brush_time_s: float = 5.0,
     out: dict = {"parts": parts, "seeds": seeds, "brush_time_s": brush_time_s,
                  "cell": "cells/sim.yaml (via cell.demo.derived_cell)", "tree": "trees/decaking.yaml"}
     for name in variants or list(LOCALIZE_VARIANTS):
-        segmenter, give_fx = LOCALIZE_VARIANTS[name]
+        segmenter, _ = LOCALIZE_VARIANTS[name]
         rows = []
         for seed in seeds:
             out_dir = REPO / "runs/perception/localize" / f"{name}_s{seed}"
             info: dict = {}
 
-            def on_run(run, give_fx=give_fx, info=info) -> None:
-                if not give_fx:
-                    return
-                cams = [d for d in run.context.devices.values() if hasattr(d, "intrinsics") and hasattr(d, "capture")]
-                k = cams[0].intrinsics
-                k = k() if callable(k) else k
-                info["fx"] = float(k.fx)
-                # what `Localize._segmenter` would build if it passed the frame's fx
-                labels = ("insole",) if give_fx == "insole" else None  # the job's only part class
-                run.context.services["segmenter:maskrcnn"] = MaskRCNNSegmenter(fx=float(k.fx), labels=labels)
+            def on_run(run, info=info) -> None:
+                if model is not None:   # another model file than the default (a candidate)
+                    run.context.services["segmenter:maskrcnn"] = MaskRCNNSegmenter(model)
 
             journal = out_dir / "journal.sqlite"
             if journal.exists():
@@ -275,7 +281,8 @@ def localize_in_cell(parts: int, seeds: list[int], brush_time_s: float = 5.0,
                          **info})
             print("localize", name, rows[-1], flush=True)
         ok = [r for r in rows if "error" not in r]
-        out[name] = {"runs": rows, "model": "models/maskrcnn_default.pt" if segmenter == "maskrcnn" else None,
+        mname = str(Path(model).resolve().relative_to(REPO)) if model is not None else "models/maskrcnn_default.pt"
+        out[name] = {"runs": rows, "model": mname if segmenter == "maskrcnn" else None,
                      "parts_stowed": sum(r["parts_stowed"] for r in ok),
                      "pick_failures": sum(r["pick_failures"] for r in ok),
                      "parts_total": parts * len(ok)}
@@ -349,13 +356,12 @@ def learning_curve(n_images: int) -> list[dict]:
             continue
         t = torch.load(sp, map_location="cpu", weights_only=False)["train_s"]
         key = f"{sp.name}@{t:.1f}/{n_images}"
-        if key in cache:
-            row = cache[key]
-        else:
+        row = dict(cache.get(key, {"snapshot": sp.name, "train_min": round(t / 60, 1)}))
+        missing = [task for task in TEST_SETS if task not in row]   # e.g. a test set added later
+        if missing:
             seg = make_segmenter(str(sp), False)
-            row = {"snapshot": sp.name, "train_min": round(t / 60, 1)}
-            for task, d in TEST_SETS.items():
-                row[task] = evaluate(seg, d, limit=n_images)["map50"]
+            for task in missing:
+                row[task] = evaluate(seg, TEST_SETS[task], limit=n_images)["map50"]
             cache[key] = row
             cache_path.write_text(json.dumps(cache, indent=1))
         pts.append(row)
@@ -363,11 +369,14 @@ def learning_curve(n_images: int) -> list[dict]:
     pts.sort(key=lambda r: r["train_min"])
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
     for task in TEST_SETS:
-        ax.plot([p["train_min"] for p in pts], [p[task] for p in pts], "o-", label=f"{task} test set")
+        ax.plot([p["train_min"] for p in pts], [p[task] for p in pts], "o-",
+                label="cell-like test set" if task == "cell" else f"{task} test set")
+    ax.axvline(122.0, color="grey", ls=":", lw=1)
+    ax.text(123.0, 0.03, "session 3: + cell-like scenes", fontsize=7, color="grey")
     ax.set_xlabel("training time (min, 2 shared CPU cores)")
     ax.set_ylabel(f"mask mAP@0.5 (first {n_images} test images)")
     ax.set_ylim(0, 1); ax.grid(alpha=0.3); ax.legend()
-    ax.set_title("default network (grey+depth, enhanced powder)")
+    ax.set_title("default network (grey+depth, enhanced powder; cell-like scenes from 122 min)")
     fig.tight_layout()
     png = REPO / "docs/figures/perception_learning_curve.png"
     png.parent.mkdir(parents=True, exist_ok=True)

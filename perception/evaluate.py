@@ -72,10 +72,15 @@ def evaluate(segmenter: Segmenter, data: str | Path, limit: int | None = None, w
             if roi is None:
                 raise ValueError(f"{data}: image {im['file_name']} has no bin opening in its metadata")
             depth = np.where(roi, depth, np.nan).astype(np.float32)
+        # cell-like sets (synth --style cell) store the segmenter's window around a station; the
+        # network is given the focal length that makes it see the whole window, as in training
+        kw = {}
+        if im.get("meta", {}).get("fx") and getattr(segmenter, "accepts_fx", False):
+            kw = {"fx": float(im["meta"]["fx"])}
         if i < warmup:  # first call loads the model / allocates: not part of the per-image time
-            segmenter.segment(grey, depth)
+            segmenter.segment(grey, depth, **kw)
         t0 = time.perf_counter()
-        insts = segmenter.segment(grey, depth)
+        insts = segmenter.segment(grey, depth, **kw)
         times.append(time.perf_counter() - t0)
         for inst in insts:
             rle = mask_util.encode(np.asfortranarray(inst.mask.astype(np.uint8)))

@@ -73,6 +73,8 @@ class MaskRCNNSegmenter:
     stays cheap for code that only needs the interface.
     """
 
+    accepts_fx = True   # segment(..., fx=) rescales to the network's pixel scale
+
     def __init__(self, model_path: str | Path = DEFAULT_MODEL, score_threshold: float = 0.5,
                  device: str | None = None, fx: float | None = None,
                  labels: "tuple[str, ...] | list[str] | None" = None) -> None:

@@ -199,24 +199,30 @@ class Predictor:
                 fx: float | None = None) -> list[Instance]:
         """Segment one image. With the camera's `fx` (px), the image is rescaled so the parts have
         the pixel size the network was trained at (`ModelConfig.px_per_m`); without it, the training camera is assumed.
-        If the caller blanked (NaN) the depth outside a region of interest, only that region's
-        bounding box is processed (faster; masks are returned at full image size)."""
+        If the caller blanked (NaN) the depth outside a region of interest, only a window around
+        it is processed (perception/window.py: with `fx`, a window of the network's aspect at its
+        pixel scale, grey kept in all of it; without, the region's bounding box). Masks come back
+        at full image size."""
         check_inputs(grey, depth)
+        from perception.window import window
+
         h, w = grey.shape
         valid = np.isfinite(depth) & (depth > 0)
         y0, y1, x0, x1 = 0, h, 0, w
-        if valid.any() and valid.mean() < 0.6:  # an ROI was blanked around: crop to it
-            ys, xs = np.nonzero(valid)
-            m = 8
-            y0, y1 = max(0, ys.min() - m), min(h, ys.max() + 1 + m)
-            x0, x1 = max(0, xs.min() - m), min(w, xs.max() + 1 + m)
-        g, d = grey[y0:y1, x0:x1], depth[y0:y1, x0:x1]
         t = self.model.transform
         saved = (t.min_size, t.max_size)
+        roi = valid.any() and valid.mean() < 0.6   # an ROI was blanked around: crop to it
+        scale = None
         if fx is not None and valid.any():
             scale = self.cfg.px_per_m / (float(fx) / float(np.median(depth[valid])))
-            ch, cw = g.shape
-            t.min_size, t.max_size = (max(32, round(min(ch, cw) * scale)),), max(32, round(max(ch, cw) * scale))
+        if roi:
+            # with fx: a window of the network's aspect around the ROI, at least the network's
+            # input at its pixel scale (perception/window.py; the cell-like training scenes are cut
+            # the same way), resized to the network input; without fx: the ROI's bounding box
+            y0, y1, x0, x1 = window(valid, scale, net_hw=(self.cfg.min_size, self.cfg.max_size))
+        elif scale is not None:
+            t.min_size, t.max_size = (max(32, round(h * scale)),), max(32, round(w * scale))
+        g, d = grey[y0:y1, x0:x1], depth[y0:y1, x0:x1]
         try:
             x = to_input(g, d, self.cfg).to(self.device)
             out = self.model([x])[0]

@@ -77,14 +77,24 @@ def _render_one(job: tuple) -> dict:
 
     from perception.synth.scene import SceneRenderer
 
-    out_dir, index, seed, pool, task, camera = job
-    if "renderer" not in _WORKER:
-        _WORKER["renderer"] = SceneRenderer()
-        _WORKER["pools"] = {}
+    out_dir, index, seed, pool, task, camera = job[:6]
+    style = job[6] if len(job) > 6 else "bin"
+    _WORKER.setdefault("pools", {})
     key = (pool, task)
     if key not in _WORKER["pools"]:
-        _WORKER["pools"][key] = build_pool(pool, task)
-    scene = _WORKER["renderer"].render(seed, _WORKER["pools"][key], _job_config(pool, task, camera))
+        _WORKER["pools"][key] = build_pool(pool, task) + (_cad_variants(task) if pool == "test" and style == "cell" else [])
+    if style == "cell":
+        from perception.synth.cell_scene import STATIONS, CellSceneRenderer
+
+        if "cell_renderer" not in _WORKER:
+            _WORKER["cell_renderer"] = CellSceneRenderer()
+        # the cell's Localize regions in turn: origin bin, flipper exit tray (and the brush)
+        stations = job[7] if len(job) > 7 else STATIONS[:2]
+        scene = _WORKER["cell_renderer"].render(seed, _WORKER["pools"][key], stations[index % len(stations)], camera)
+    else:
+        if "renderer" not in _WORKER:
+            _WORKER["renderer"] = SceneRenderer()
+        scene = _WORKER["renderer"].render(seed, _WORKER["pools"][key], _job_config(pool, task, camera))
     name = f"{index:06d}.png"
     cv2.imwrite(str(Path(out_dir) / "grey" / name), scene.grey)
     cv2.imwrite(str(Path(out_dir) / "depth" / name), encode_depth(scene.depth))
@@ -94,15 +104,28 @@ def _render_one(job: tuple) -> dict:
     return {"image": image, "annotations": coco_annotations(scene, index + 1, 0)}
 
 
+def _cad_variants(task: str) -> list:
+    """The CAD meshes of a task (the cell-like held-out set adds them to the test pool: the
+    simulated cell renders its parts with the CAD mesh)."""
+    return [v for v in build_pool("clean", task)]
+
+
 def _init_worker() -> None:
     # One BLAS/torch thread per worker: the workers are the parallelism.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def generate(out_dir: str | Path, n_images: int, pool: str, tasks: tuple[str, ...] = ("insole", "pump"),
-             seed: int = 0, workers: int = 2, camera: CameraRange = TRAIN_CAMERA,
-             ray_address: str | None = None, progress: bool = True) -> Path:
-    """Generate a data set; scenes alternate between `tasks`. Returns the annotations path."""
+             seed: int = 0, workers: int = 2, camera=TRAIN_CAMERA,
+             ray_address: str | None = None, progress: bool = True, style: str = "bin",
+             stations: tuple[str, ...] = ("origin_bin", "flipper_exit")) -> Path:
+    """Generate a data set; scenes alternate between `tasks`. Returns the annotations path.
+    `style="cell"`: cell-like scenes (perception/synth/cell_scene.py; insole task only, the
+    camera a `CellCameraRange`), taking `stations` in turn (origin_bin, flipper_exit, brush)."""
+    if style not in ("bin", "cell"):
+        raise ValueError(f"unknown style {style!r}; expected bin or cell")
+    if style == "cell" and tuple(tasks) != ("insole",):
+        raise ValueError("style cell: the decaking cell handles insoles only (use --tasks insole)")
     from tqdm import tqdm
 
     for t in tasks:
@@ -113,7 +136,8 @@ def generate(out_dir: str | Path, n_images: int, pool: str, tasks: tuple[str, ..
     (out / "depth").mkdir(parents=True, exist_ok=True)
     for t in tasks:  # build powdered meshes once in the parent, not in every worker
         build_pool(pool, t)
-    jobs = [(str(out), i, scene_seed(seed, i), pool, tasks[i % len(tasks)], camera) for i in range(n_images)]
+    jobs = [(str(out), i, scene_seed(seed, i), pool, tasks[i % len(tasks)], camera, style, tuple(stations))
+            for i in range(n_images)]
     results: list[dict] = []
     bar = tqdm(total=n_images, desc=f"synth {pool}", disable=not progress)
     if ray_address:
@@ -143,7 +167,8 @@ def generate(out_dir: str | Path, n_images: int, pool: str, tasks: tuple[str, ..
         for a in r["annotations"]:
             a["id"] = len(anns) + 1
             anns.append(a)
-    coco = {"info": {"pool": pool, "tasks": list(tasks), "seed": seed, "n_images": n_images,
+    coco = {"info": {"pool": pool, "tasks": list(tasks), "seed": seed, "n_images": n_images, "style": style,
+                     "stations": list(stations) if style == "cell" else None,
                      "camera": asdict(camera), "depth_unit_m": DEPTH_UNIT_M},
             "images": images, "annotations": anns,
             "categories": [{"id": i + 1, "name": c} for i, c in enumerate(CLASSES)]}
@@ -161,6 +186,10 @@ def add_subcommand(subparsers) -> None:
     p.add_argument("--tasks", default="insole,pump", help="comma list of: insole, pump")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--test", action="store_true", help="use the held-out test camera range")
+    p.add_argument("--style", default="bin", choices=["bin", "cell"],
+                   help="bin: domain-randomised bin scenes; cell: the decaking cell's stations and camera")
+    p.add_argument("--stations", default="origin_bin,flipper_exit",
+                   help="style cell: comma list of origin_bin, flipper_exit, brush (taken in turn)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--ray", default=None, metavar="ADDRESS", help="run on a Ray cluster")
     p.set_defaults(func=_run)
@@ -171,8 +200,15 @@ def _run(args) -> int:
         print("error: --n must be positive")
         return 2
     try:
+        if args.style == "cell":
+            from perception.synth.cell_scene import TEST_CELL_CAMERA, TRAIN_CELL_CAMERA
+
+            camera = TEST_CELL_CAMERA if args.test else TRAIN_CELL_CAMERA
+        else:
+            camera = TEST_CAMERA if args.test else TRAIN_CAMERA
         path = generate(args.out, args.n, args.pool, tuple(args.tasks.split(",")), args.seed,
-                        args.workers, TEST_CAMERA if args.test else TRAIN_CAMERA, args.ray)
+                        args.workers, camera, args.ray, style=args.style,
+                        stations=tuple(x for x in args.stations.split(",") if x))
     except ValueError as e:
         print(f"error: {e}")
         return 2
