@@ -367,7 +367,9 @@ class Brush(MovesMixin, ProcessBehaviour):
 
     Params = BrushParams
     ports = {"held": Port.inout(str, "tag of the part in the cup (cleared if it is lost)"),
-             "lost": Port.output(bool, "True when the part was lost from the cup while brushing")}
+             "lost": Port.output(bool, "True when the part was lost from the cup while brushing"),
+             "lost_part": Port.output(str, "tag of the part lost while brushing (the recovery re-picks "
+                                           "it under the same tag)")}
     devices = {"arm": Arm, "vacuum": Vacuum, "ft": ForceTorque}
 
     def process(self):
@@ -386,6 +388,7 @@ class Brush(MovesMixin, ProcessBehaviour):
                 arm.stop()
                 vac.set_vacuum(False)
                 self.write("lost", True)
+                self.write("lost_part", tag)
                 self.write("held", None)
                 self.emit("part_state", part=tag, state="lost", place=p.station)
                 raise Failed("part lost from the cup during brushing", part=tag)
@@ -429,6 +432,7 @@ class Brush(MovesMixin, ProcessBehaviour):
                 # it drops there and is found and picked again
                 vac.set_vacuum(False)
                 self.write("lost", True)
+                self.write("lost_part", tag)
                 self.write("held", None)
                 self.emit("part_state", part=tag, state="lost", place=p.station)
                 raise Failed(f"brushing force {force:.1f} N stayed below {p.min_force_share:.0%} of the "

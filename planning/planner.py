@@ -313,6 +313,49 @@ class Planner:
             out.append(qk)
         return np.array(out)
 
+    def thin_line(self, line: np.ndarray, tol_m: float = 0.0005, tol_rad: float = 0.005
+                  ) -> np.ndarray:
+        """The joint path of a Cartesian line with the vertices dropped that a straight joint
+        chord can skip while the TCP stays within `tol_m` of the line (and the tool within
+        `tol_rad` of its orientation there). Why: the timing passes every vertex at zero
+        acceleration, so a 60 mm approach cut into 5 mm steps peaked at 0.13 m/s and took
+        0.7 s; one or two chords take it at the arm's limits. Chords are collision-checked
+        (with whatever `model.allowed` holds); if one is not clear the line is kept as it is."""
+        W = np.asarray(line, float)
+        if len(W) <= 2:
+            return W
+        Ts = [self.kin.fk(q) for q in W]
+        a, b = Ts[0][:3, 3], Ts[-1][:3, 3]
+        u = b - a
+        u = u / max(float(np.linalg.norm(u)), 1e-12)
+
+        def chord_ok(i: int, j: int) -> bool:
+            for s in np.linspace(0.0, 1.0, 2 * (j - i) + 1)[1:-1]:
+                T = self.kin.fk(W[i] + s * (W[j] - W[i]))
+                x = T[:3, 3] - a
+                if float(np.linalg.norm(x - np.dot(x, u) * u)) > tol_m:
+                    return False
+                # orientation against the line's at the same place (the nearer vertex)
+                k = i + int(round(s * (j - i)))
+                R = Ts[k][:3, :3].T @ T[:3, :3]
+                if math.acos(max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0))) > tol_rad:
+                    return False
+            return True
+
+        keep, i = [0], 0
+        while i < len(W) - 1:
+            j = i + 1
+            while j + 1 < len(W) and chord_ok(i, j + 1):
+                j += 1
+            keep.append(j)
+            i = j
+        if len(keep) == len(W):
+            return W
+        for i, j in zip(keep[:-1], keep[1:]):
+            if j > i + 1 and not self.model.segment_clear(W[i], W[j], self.cfg.resolution_rad)[0]:
+                return W
+        return W[keep]
+
     # --- whole moves ------------------------------------------------------------------------------
     def ik(self, T: np.ndarray, seed: Sequence[float], what: str = "the goal pose") -> np.ndarray:
         """IK near `seed`; then from the home pose turned towards the target about J1 (fast to
@@ -403,7 +446,7 @@ class Planner:
                     # a held part still over its bin's wall at the end of the line: lift further
                     T = self.kin.fk(q_lift)
                     T[2, 3] += length
-                    line = self.cartesian_line(q_lift, T, "retreat")
+                    line = self.thin_line(self.cartesian_line(q_lift, T, "retreat"))
                     saved, self.model.allowed = self.model.allowed, set()
                     clear = self.model.check(line[-1]) is None
                     self.model.allowed = saved
@@ -434,6 +477,7 @@ class Planner:
         method.append(how)
         pieces.append(free)
         if approach_line is not None:
+            approach_line = self.thin_line(approach_line)
             pieces.append(approach_line)
             method.append("approach")
         path = pieces[0]

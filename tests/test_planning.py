@@ -225,3 +225,27 @@ def test_bad_planning_section_is_reported_with_file_and_line(tmp_path):
     assert any("time_limt_s" in m and "time_limit_s" in m for m in msgs)
     assert any("resolution_rad" in m and "greater than 0" in m for m in msgs)
     assert all(line > 0 for line in msgs.values())
+
+
+def test_thinned_cartesian_line_stays_on_the_line_and_is_faster(planner, empty_hand):
+    """An approach line cut into 5 mm steps is timed through every vertex at zero acceleration;
+    thin_line keeps only the chords a straight joint move can take within 0.5 mm of the line."""
+    from behaviors.common import tool_down
+    goal = tool_down((0.36, -0.18, 0.05), 0.3).as_matrix()
+    above = goal.copy()
+    above[2, 3] += 0.06
+    q_above = planner.ik(above, np.radians([-30, 20, 90, 0, 70, 0]))
+    line = planner.cartesian_line(q_above, goal, "approach")
+    thin = planner.thin_line(line)
+    assert 2 <= len(thin) < len(line) // 3
+    assert np.allclose(thin[0], line[0]) and np.allclose(thin[-1], line[-1])
+    # the executed chords (dense samples) stay within the tolerance of the straight TCP line
+    a, b = planner.kin.fk(line[0])[:3, 3], planner.kin.fk(line[-1])[:3, 3]
+    u = (b - a) / np.linalg.norm(b - a)
+    for q0, q1 in zip(thin[:-1], thin[1:]):
+        for s in np.linspace(0, 1, 21):
+            x = planner.kin.fk(q0 + s * (q1 - q0))[:3, 3] - a
+            assert np.linalg.norm(x - np.dot(x, u) * u) <= 0.0005 + 1e-6
+    slow, fast = planner.time(line), planner.time(thin)
+    _limits_ok(planner, fast)
+    assert fast.duration < 0.75 * slow.duration
