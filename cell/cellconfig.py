@@ -70,7 +70,9 @@ class DeviceEntry(_Strict):
 class CellConfig(_Strict):
     name: str = Field(..., min_length=1)
     tick_hz: float = Field(50.0, gt=0, le=1000.0, description="executive tick rate (Hz)")
-    clock: Literal["sim", "wall"] = "sim"
+    # sim: lock-step; wall: real time; world: real time following the HIL device side's world
+    # (cell/clock.py FollowerClock)
+    clock: Literal["sim", "wall", "world"] = "sim"
     seed: int = 0
     world: Optional[dict] = None
     # optional motion planning (planning/planner.py PlanningConfig; validated when first used)
@@ -195,7 +197,7 @@ def check_cell_config(path: str | Path, *, check_adapters: bool = True
         _pydantic(problems, e, doc, doc.src, (), "cell config", top_fields, CellConfig)
     world = doc.get("world")
     clock = data.get("clock", "sim")
-    if world is not None and clock == "sim":
+    if world is not None and clock in ("sim", "world"):
         model = _world_model()
         if model is not None and isinstance(world, dict):
             try:
@@ -238,9 +240,9 @@ def check_cell_config(path: str | Path, *, check_adapters: bool = True
                 except ValidationError as e:
                     _pydantic(problems, e, doc, doc.src, ("devices", dname, "options"),
                               f"{adapter} options", list(opts_model.model_fields), opts_model)
-            if clock == "wall" and adapter.startswith("sim."):
+            if clock in ("wall", "world") and adapter.startswith("sim."):
                 problems.add(entry.loc("driver"), f"device {dname!r} uses simulated adapter {adapter!r} "
-                             "but the cell's clock is 'wall' (simulated devices need clock: sim)",
+                             f"but the cell's clock is {clock!r} (simulated devices need clock: sim)",
                              f"devices.{dname}.driver")
     if cfg is not None:
         cfg._file, cfg._raw, cfg._kinds = file, doc, kinds

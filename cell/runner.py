@@ -35,7 +35,7 @@ from drivers.errors import DriverError
 
 from .builder import build
 from .cellconfig import CellConfig, build_cell, close_cell, load_cell_config
-from .clock import SimClock, WallClock
+from .clock import FollowerClock, SimClock, WallClock
 from .context import RunContext
 from .diagnostics import Problems, ValidationFailed
 from .journal import Journal
@@ -309,7 +309,8 @@ def run_tree(tree_path: str | Path, cell_path: str | Path, seed: int | None = No
     for p in spec.problems.sorted():  # only warnings are left
         say(str(p))
     seed = config.seed if seed is None else int(seed)
-    clock = SimClock(realtime=realtime) if config.clock == "sim" else WallClock()
+    clock = (SimClock(realtime=realtime) if config.clock == "sim"
+             else FollowerClock() if config.clock == "world" else WallClock())
     try:
         journal = Journal(journal_path) if journal_path else None
     except (sqlite3.Error, OSError) as e:

@@ -16,6 +16,7 @@ default, sched_rt_runtime_us).
 from __future__ import annotations
 
 import os
+import threading  # noqa: F401 -- for the annotation
 
 
 def set_thread_rt_priority(priority: int | None) -> str | None:
@@ -28,6 +29,26 @@ def set_thread_rt_priority(priority: int | None) -> str | None:
     try:
         lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(max(int(priority), lo), hi)))
+    except (OSError, PermissionError) as e:
+        return f"SCHED_FIFO refused: {e}"
+    return None
+
+
+def set_other_thread_rt_priority(thread: "threading.Thread", priority: int | None) -> str | None:
+    """SCHED_FIFO at `priority` for another (started) thread of this process, by its native id
+    (Linux: sched_setscheduler with a thread id acts on that thread). For threads an adapter
+    starts itself (a stream job's worker) that the caller wants in real time. None on success,
+    else why not (never raised)."""
+    if not priority:
+        return None
+    tid = getattr(thread, "native_id", None)
+    if tid is None or not thread.is_alive():
+        return "thread not running"
+    if not hasattr(os, "sched_setscheduler"):
+        return "no sched_setscheduler on this platform"
+    try:
+        lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(min(max(int(priority), lo), hi)))
     except (OSError, PermissionError) as e:
         return f"SCHED_FIFO refused: {e}"
     return None

@@ -1,7 +1,8 @@
 """HIL: cells/hil.yaml's arm -- the real DensoArm over b-CAP, through the emulator, onto the
-pybullet SimArm (VS060) stepped in real time by the RealTimeDriver -- and its wrist F/T, the real
+pybullet SimArm (VS060) stepped in real time by the RealTimeDriver in the device-side process -- and its wrist F/T, the real
 Net F/T adapter over UDP on which the arm closes its force loops. Kept short: the physics runs
 in real time (slower on a loaded machine), so only small motions."""
+import os
 import time
 
 import numpy as np
@@ -19,7 +20,9 @@ def hil():
     cfg.devices = {k: cfg.devices[k] for k in ("arm", "ft")}  # the arm and its force sensor
     devices, res = cellconfig.build_cell(cfg, WallClock())
     yield devices["arm"], res
+    proc = devices["arm"].side.process
     cellconfig.close_cell(devices, res)
+    assert not proc.is_alive() and proc.exitcode == 0  # the device side ended cleanly
 
 
 def run(job, limit):
@@ -33,11 +36,13 @@ def run(job, limit):
 def test_state_over_bcap_matches_the_sim_arm(hil):
     arm, res = hil
     s = arm.state()
-    with arm.driver.lock:
-        truth = arm.sim_arm.state()
+    truth = arm.sim_arm.state()  # asked of the device-side process, under its world lock
     assert np.allclose(s.joint_positions, truth.joint_positions, atol=1e-3)
     assert s.tcp_pose.distance_to(truth.tcp_pose) < 2e-3
-    assert res.get("emulators.realtime_driver").steps > 0  # the world advances on its own
+    steps = arm.driver.steps
+    time.sleep(0.1)
+    assert arm.driver.steps > steps  # the world advances on its own, in its own process
+    assert arm.side.process.pid != os.getpid() and arm.side.process.is_alive()
 
 
 def test_small_joint_move_moves_the_sim_arm(hil):
@@ -46,8 +51,7 @@ def test_small_joint_move_moves_the_sim_arm(hil):
     target = q0 + np.radians([3, 0, 0, 0, 0, 0])
     job = run(arm.move_joints(target, 1.0, 2.0), limit=40)
     assert job.state is JobState.SUCCEEDED, job.error
-    with arm.driver.lock:
-        q = np.array(arm.sim_arm.state().joint_positions)
+    q = np.array(arm.sim_arm.state().joint_positions)
     assert np.allclose(q, target, atol=np.radians(0.5))
 
 

@@ -1,14 +1,19 @@
 """The hardware-in-the-loop cell (cells/hil.yaml): every device of the decaking cell behind its REAL
-adapter, on loopback, to its protocol emulator, backed by the pybullet world stepped in real time.
+adapter, on loopback, to its protocol emulator, backed by the pybullet world stepped in real time
+in the device-side process (sim_drivers/emulators/device_side.py); the executive's clock follows
+that world (`clock: world`).
 
-Fast tests: the cell is in sync with cells/sim.yaml; on one cell build, each device answers over its
-protocol, then a short tree segment (Localize + Pick) runs with every device on its real adapter. Slow (marked): the
-decaking tree for one part (about 70 s of real time per part, more on a loaded machine)."""
+Fast tests: the cell is in sync with cells/sim.yaml; the follower clock; on one cell build, each
+device answers over its protocol, then a short tree segment (Localize + Pick) runs with every
+device on its real adapter, and the device-side process is gone after the run. Slow (marked):
+the decaking tree for one part (about 70 s of real time per part, more on a loaded machine)."""
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import sqlite3
+import threading
 import time
 from pathlib import Path
 
@@ -22,6 +27,7 @@ from drivers.denso.adapter import DensoArm
 from drivers.depth_replay import ReplayDepthCamera
 from drivers.modbus_vacuum import ModbusVacuum
 from drivers.types import JobState
+from cell.clock import FollowerClock
 
 from bounds import time_bound
 
@@ -50,7 +56,7 @@ class _Pace:
 
     def __call__(self, run) -> None:
         arm = run.context.devices["arm"]
-        drv = getattr(arm, "_inner", arm).driver
+        drv = getattr(arm, "_inner", arm).driver  # the device side's (sim time: shared memory)
         pt = (time.monotonic(), drv.clock.now())
         if self.last is not None:
             self.max_gap = max(self.max_gap, pt[0] - self.last[0])
@@ -80,9 +86,40 @@ def test_hil_cell_has_the_world_and_stations_of_the_sim_cell() -> None:
     sim = yaml.safe_load((ROOT / "cells" / "sim.yaml").read_text())
     for key in ("world", "stations", "safety", "planning"):
         assert hil[key] == sim[key], f"cells/hil.yaml `{key}` drifted from cells/sim.yaml"
-    assert hil["clock"] == "wall"
+    assert hil["clock"] == "world"  # wall time that follows the device side's world
     assert all(d["driver"].startswith("hil.") for d in hil["devices"].values())
     assert set(hil["devices"]) >= {"arm", "vacuum", "ft", "camera"}
+
+
+def test_follower_clock_follows_its_source_and_never_hangs() -> None:
+    """`clock: world` (cell/clock.py FollowerClock): the executive's time is the world's once the
+    device side attaches it; now() does not jump at the switches; a stalled source does not hang
+    the tick loop."""
+    src = {"t": 100.0}
+    c = FollowerClock(stall_s=0.2)
+    t0 = c.now()
+    c.follow(lambda: src["t"])
+    assert c.following and abs(c.now() - t0) < 0.05
+    src["t"] += 0.5
+    assert abs(c.now() - t0 - 0.5) < 0.05  # the source's time, not the wall's
+
+    def advance() -> None:
+        for _ in range(10):
+            time.sleep(0.01)
+            src["t"] += 0.002  # a world at 0.2 x real time
+    th = threading.Thread(target=advance)
+    th.start()
+    w = time.monotonic()
+    c.wait_tick(0.02)  # 20 ms of the source's time: about 0.1 s of wall time
+    th.join()
+    assert time.monotonic() - w > 0.06
+    w = time.monotonic()
+    c.wait_tick(0.02)  # the source stopped: back after stall_s
+    assert 0.15 < time.monotonic() - w < 1.0 and c.stalls == 1
+    c.follow(None)
+    t1 = c.now()
+    time.sleep(0.05)
+    assert not c.following and 0.04 < c.now() - t1 < 0.2  # wall time again, continuous
 
 
 SEGMENT = """
@@ -152,9 +189,20 @@ def test_every_device_on_its_real_adapter_then_localize_and_pick(tmp_path: Path)
             run.stop_signal = 2
 
     pace = _Pace()
+    threads_before = {t.ident for t in threading.enumerate()}
     with time_bound(180):
         r = run_tree(tree, HIL, cycles=1, journal_path=journal, on_run=on_run, max_sim_s=120,
                      tick_hooks=[pace])
+    # the device side (world, stepper, emulators, mirror) ran in its own process, which is gone
+    # now, having closed every thread of its own; no thread of the run is left here either
+    side = seen["arm"].side
+    assert side.pid != os.getpid() and seen["vacuum"].side is side is seen["camera"].side
+    assert not side.process.is_alive() and side.process.exitcode == 0
+    assert side.threads_left_at_close == []
+    assert not multiprocessing.active_children()
+    time.sleep(0.2)
+    left = [t.name for t in threading.enumerate() if t.ident not in threads_before]
+    assert not left, f"threads of the run still alive: {left}"
     if "device_check" in seen:
         raise seen["device_check"]
     pace.skip_if_starved(r.exit_code == 0)

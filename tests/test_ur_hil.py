@@ -25,8 +25,10 @@ def hil():
     arm = create_device("arm", "hil.ur", opts, res)
     arm.connect()
     yield arm
+    proc = arm.side.process
     arm.close()
     res.close()
+    assert not proc.is_alive() and proc.exitcode == 0  # the device side ended cleanly
 
 
 def run(job, limit):
@@ -39,8 +41,7 @@ def run(job, limit):
 
 def test_rtde_state_matches_the_sim_arm(hil):
     s = hil.state()
-    with hil.driver.lock:
-        truth = hil.sim_arm.state()
+    truth = hil.sim_arm.state()  # asked of the device-side process, under its world lock
     assert np.allclose(s.joint_positions, truth.joint_positions, atol=1e-3)
     assert s.tcp_pose.distance_to(truth.tcp_pose) < 2e-3
     assert hil.emulator.program_running
@@ -51,8 +52,7 @@ def test_small_moves_through_the_register_protocol(hil):
     target = q0 + np.radians([0, 0, 0, 0, 0, 5])
     job = run(hil.move_joints(target, 1.0, 2.0), limit=40)
     assert job.state is JobState.SUCCEEDED, job.error
-    with hil.driver.lock:
-        q = np.array(hil.sim_arm.state().joint_positions)
+    q = np.array(hil.sim_arm.state().joint_positions)
     assert np.allclose(q, target, atol=np.radians(0.5))
     p = hil.state().tcp_pose.translated(0.0, 0.0, 0.01)
     job = run(hil.move_linear(p, 0.1, 0.5), limit=40)

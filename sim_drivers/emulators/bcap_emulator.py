@@ -59,9 +59,13 @@ class BCAPEmulator:
     def __init__(self, backing: Arm, lock: Any = None, host: str = "127.0.0.1", port: int = 0,
                  base: Pose = Pose(), euler: str = "xyz", max_joint_speed: float = 3.0,
                  max_linear_speed: float = 1.0, slave_cycle: float = 0.008,
-                 executing_interval: float = 0.1, faults: FaultHooks | None = None):
+                 executing_interval: float = 0.1, faults: FaultHooks | None = None,
+                 state_source: Callable[[], Any] | None = None):
         self.arm = backing
         self.lock = lock if lock is not None else nullcontext()
+        # the arm's state as of the last world step, read without the lock (realtime.LatestState);
+        # None: `arm.state()` under the lock
+        self.state_source = state_source
         self.base = base
         self.euler = euler
         self.max_joint_speed = max_joint_speed
@@ -187,19 +191,23 @@ class BCAPEmulator:
             raise _Failure(E_NOT_TAKEN if self.taken_by is None else E_TAKEN_ELSEWHERE)
         if motor and not self.motor_on:
             raise _Failure(E_MOTOR_OFF)
-        if motor:
-            with self.lock:
+        if motor and self._state().protective_stop:
+            with self.lock:  # the snapshot may be a step old (a reset just now): ask the arm
                 if self.arm.state().protective_stop:
                     raise _Failure(E_PROTECTIVE_STOP)
 
-    def _current_p(self) -> list[float]:
+    def _state(self) -> Any:
+        if self.state_source is not None:
+            return self.state_source()
         with self.lock:
-            pose = self.arm.state().tcp_pose
+            return self.arm.state()
+
+    def _current_p(self) -> list[float]:
+        pose = self._state().tcp_pose
         return pose_to_p(self.base.inverse() @ pose, self.euler) + [-1.0]
 
     def _current_j(self) -> list[float]:
-        with self.lock:
-            q = self.arm.state().joint_positions
+        q = self._state().joint_positions
         return joints_to_deg(q) + [0.0, 0.0]
 
     def _execute(self, cid: int, cmd: str, param: Any) -> Any:
@@ -322,9 +330,9 @@ class BCAPEmulator:
                 depth = getattr(self.arm, "DEPTH", 2)
                 deadline = time.monotonic() + self.slave_wait_limit_s
                 while time.monotonic() < deadline:
-                    with self.lock:
-                        n = backlog()
-                    if n < depth:
+                    # a buffer length, read without the world lock: polling under it made the
+                    # stepper yield to this thread every step
+                    if backlog() < depth:
                         break
                     time.sleep(0.001)
             else:

@@ -1,34 +1,47 @@
-"""Hardware-in-the-loop arm adapters: the REAL adapter code (`URArm`, `DensoArm`) talking over
-loopback TCP to a protocol emulator that is backed by a simulated arm on the cell's pybullet world,
-advanced in real time by the cell's `RealTimeDriver`.
+"""Hardware-in-the-loop adapters: the REAL adapter code (`URArm`, `DensoArm`, `ModbusVacuum`,
+`NetFTSensor`, `ReplayDepthCamera`) talking over loopback to a protocol emulator backed by a
+simulated device on the cell's pybullet world, advanced in real time by a `RealTimeDriver`.
 
-`hil.ur` / `hil.denso` take the real adapter's options plus:
-- `backing_driver` / `backing_options`: the simulated arm behind the emulator (default `sim.arm`);
-- `rate_hz`: the real-time driver's step rate (default: the world's physics_hz, else 500).
-They start the emulator on ephemeral loopback ports and point the real adapter at it, so the
-executive (on a WallClock) drives the arm through RTDE/URScript/dashboard or b-CAP exactly as on
-the real cell. The emulator and the real-time driver are shared objects of the cell's resources,
-closed with it.
+The device side -- the world, the backing sim devices, the real-time driver, the emulators and
+the camera's render mirror -- runs in a process of its own (device_side.py), as the robot
+controller, the I/O coupler and the F/T box are other computers on a real cell. The first `hil.*`
+device of a cell starts it; each `hil.*` device asks it to build its backing sim device and its
+emulator, gets the emulator's ports back and points the real adapter at them, so the executive
+(on a WallClock) drives every device through its real protocol. Everything after construction is
+the real adapter's code.
+
+Options: the real adapter's, plus
+- `backing_driver` / `backing_options`: the simulated device behind the emulator;
+- `rate_hz` (`world_rate_hz` for `hil.ft`, whose `rate_hz` is the box's RDT rate): the real-time
+  driver's step rate (default: the world's physics_hz, else 500); the first device's wins;
+- `device_rt_priority`: SCHED_FIFO priority of the device-side process (None: the normal
+  scheduler; refused by the OS: normal, silently -- `DeviceSide.rt_error` says why); the first
+  device's wins.
+
+What the executive still needs from the device side (`self.side`): `self.driver`
+(`RemoteDriver`: sim time `driver.clock.now()`, `steps`, `overruns`, `realtime_factor()` from
+shared memory), `self.emulator` (the emulator's counters and `faults` hooks, over the control
+pipe), `self.sim_arm` / `self.sim_device` (the sim device: calls run in the child under the world
+lock).
 
 Kinematics: the real adapters carry a kinematic model of the robot (URArm: UR DH parameters
 configured per robot) or ask the controller (DensoArm: P2J/J2P). In HIL the "robot" is the
-simulated arm, so `HilURArm` answers IK/FK with the simulated arm's model (what configuring the
-adapter with the robot's calibrated model does on a real cell).
+simulated arm, so `HilURArm` answers IK/FK with the simulated arm's model, asked over the control
+pipe (what configuring the adapter with the robot's calibrated model does on a real cell).
 
 Force sensing for the Denso arm (the RC8 has no force input): `force_sensor: ft` with
 `force_frame: tool` closes the force loop on the cell's F/T device (in cells/hil.yaml the Net F/T
 adapter over UDP, below). If `force_sensor` names no device, the simulated wrist sensor of the world
-is read directly, in the world frame (kept for the arm-only tests).
+is read over the control pipe, in the world frame (kept for the arm-only tests).
 
-The other devices of the decaking cell, each the REAL adapter against its emulator on loopback,
-backed by the sim device on the same real-time world (every call into it under `driver.lock`):
+The devices, each the REAL adapter against its emulator on loopback:
+- `hil.ur`: URArm (RTDE, URScript, dashboard) -> URControllerEmulator -> sim.arm;
+- `hil.denso`: DensoArm (b-CAP, slave mode) -> BCAPEmulator -> sim.arm (through sim_servo.ServoArm);
 - `hil.vacuum`: ModbusVacuum (pymodbus client) -> Modbus TCP I/O coupler emulator -> sim.vacuum;
 - `hil.ft`: NetFTSensor (RDT over UDP, READCALINFO over TCP) -> NetFTEmulator -> sim.ft (raw,
   untared: the box applies its own bias on command);
-- `hil.camera`: ReplayDepthCamera in spool mode -> DepthSpoolEmulator -> sim.camera (no wire
-  protocol to emulate for an Ensenso: see depth_spool_emulator.py);
-- `hil.io`: ModbusDigitalIO (named inputs/outputs on a coupler) -> Modbus emulator -> sim.io.
-Each takes `backing_driver` / `backing_options` (the sim device behind the emulator) and `rate_hz`.
+- `hil.camera`: ReplayDepthCamera in spool mode -> DepthSpoolEmulator -> sim.camera rendered by
+  the mirror process (no wire protocol to emulate for an Ensenso: see depth_spool_emulator.py).
 """
 from __future__ import annotations
 
@@ -43,18 +56,14 @@ from drivers.denso.adapter import DensoArm, DensoOptions
 from drivers.errors import DriverError
 from drivers.depth_replay import ReplayDepthCamera, ReplayOptions
 from drivers.modbus_vacuum import ModbusVacuum, ModbusVacuumOptions
-from drivers.registry import CellResources, create_device
+from drivers.job import Job
+from drivers.registry import CellResources
+from drivers.rt import set_other_thread_rt_priority
 from drivers.types import Pose, Wrench
+
 from drivers.ur.adapter import URArm, UROptions
 
-from .ati_ft_emulator import NetFTEmulator
-from .bcap_emulator import BCAPEmulator
-from .depth_spool_emulator import DepthSpoolEmulator
-from .mirror_camera import MirroredDepthCamera
-from .sim_servo import ServoArm
-from .modbus_io_emulator import vacuum_emulator
-from .realtime import realtime_driver, sim_side_resources
-from .ur_emulator import URControllerEmulator
+from .device_side import DEFAULT_RT_PRIORITY, DeviceSide, device_side
 
 
 def _world_rate(resources: CellResources, override: float | None) -> float:
@@ -72,33 +81,47 @@ def _world_rate(resources: CellResources, override: float | None) -> float:
     return float(hz or 500.0)
 
 
-def _backing(name: str, driver: str, options: dict, resources: CellResources, rate: float):
-    """The simulated device behind an emulator, on the cell's one world, and the real-time
-    driver that steps that world (created and started by the first HIL device)."""
-    drv = realtime_driver(resources, rate)
-    with drv.lock:  # the world may be created now: never while the driver steps it
-        dev = create_device(f"{name}.sim", driver, options, sim_side_resources(resources, rate))
-        dev.connect()
-    return dev, drv
+def _side(resources: CellResources, rate: float | None, rt_priority: int | None) -> DeviceSide:
+    """The cell's device-side process (started by the first hil device)."""
+    return device_side(resources, _world_rate(resources, rate), rt_priority)
 
 
-def _streamable(arm: Any) -> Any:
-    """The arm the emulator drives: with `servo_joints` for streamed set-points (sim_servo.py)."""
-    return arm if hasattr(arm, "servo_joints") else ServoArm(arm)
+def _rt_field() -> Any:
+    return Field(DEFAULT_RT_PRIORITY, ge=1, le=99,
+                 description="SCHED_FIFO priority of the device-side process (None: normal)")
 
 
-def _sim_wrench(arm: Any):
-    """World-frame wrench of the simulated wrist sensor behind `arm` (None if it has none)."""
-    sensor = getattr(arm, "sensor", None)
-    if sensor is None or not hasattr(sensor, "world_force"):
-        return None
+# SCHED_FIFO priority of the adapters' own stream threads in the executive's process (the Denso
+# slave-mode stream, the Net F/T receiver), below the device side's: on a shared machine a
+# starved stream thread let the set-point buffer run dry for 0.2 s of world time in the middle of
+# a guarded descent, and the restart's jerk read as a contact 20 mm above the part (measured in
+# the HIL segment at load 5-6). ur_rtde raises its receive thread the same way (rt_priority).
+STREAM_RT_PRIORITY = 10
 
-    def wrench() -> Wrench:
-        s = np.asarray(sensor.latest, dtype=float)
-        f = sensor.world_force(s)
-        R = sensor.world.tcp_pose()[:3, :3]
-        return Wrench(tuple(f), tuple(R @ s[3:6]), float(sensor.latest_stamp))
-    return wrench
+
+def _stream_rt_field() -> Any:
+    return Field(STREAM_RT_PRIORITY, ge=1, le=99,
+                 description="SCHED_FIFO priority of this adapter's stream thread (None: normal)")
+
+
+class _HilArm:
+    """What the two HIL arms share: the device side, its driver, the emulator, the sim arm."""
+
+    def _hil_setup(self, kind: str, name: str, o: Any, resources: CellResources,
+                   spec: dict) -> dict:
+        self.side = _side(resources, o.rate_hz, o.device_rt_priority)
+        spec = dict(spec, backing_driver=o.backing_driver, backing_options=o.backing_options)
+        info = self.side.add(kind, name, spec)
+        self._hil_name = name
+        self.driver = self.side.driver
+        self.sim_arm = self.side.remote(name, "device")   # calls under the world lock
+        self.emulator = self.side.remote(name, "emulator")
+        lo, hi = info["joint_limits"]
+        self._hil_limits = (np.asarray(lo, float), np.asarray(hi, float))
+        return info
+
+    def _hil_close(self) -> None:
+        self.side.release(self._hil_name)  # the emulator stops the sim arm
 
 
 class HilUROptions(UROptions):
@@ -107,44 +130,34 @@ class HilUROptions(UROptions):
     backing_options: dict = {}
     rate_hz: float | None = None
     emulator_spin_s: float = 0.0
+    device_rt_priority: int | None = _rt_field()
 
 
-class HilURArm(URArm):
+class HilURArm(_HilArm, URArm):
     Options = HilUROptions
 
     def __init__(self, name: str, options: HilUROptions, resources: CellResources):
-        super().__init__(name, options, resources)
-        rate = _world_rate(resources, options.rate_hz)
-        self.sim_arm, self.driver = _backing(name, options.backing_driver,
-                                             options.backing_options, resources, rate)
-        if not hasattr(self.sim_arm, "tcp_wrench"):
-            w = _sim_wrench(self.sim_arm)
-            if w is not None:
-                self.sim_arm.tcp_wrench = w  # type: ignore[attr-defined]
-        self.emulator = resources.shared(
-            f"emulator.ur.{name}",
-            lambda: URControllerEmulator(_streamable(self.sim_arm), self.driver.lock, base=self.base,
-                                         spin_s=options.emulator_spin_s))
-        self.opt.rtde_port = self.emulator.rtde_port
-        self.opt.dashboard_port = self.emulator.dashboard_port
-        self.opt.script_port = self.emulator.script_port
+        URArm.__init__(self, name, options, resources)
+        info = self._hil_setup("ur", name, options, resources,
+                               {"base": self.base, "spin_s": options.emulator_spin_s})
+        self.opt.rtde_port = info["rtde_port"]
+        self.opt.dashboard_port = info["dashboard_port"]
+        self.opt.script_port = info["script_port"]
 
     def close(self) -> None:
-        super().close()
-        self.driver.close()  # stop stepping before the cell closes the world
-        self.emulator.close()
+        URArm.close(self)
+        self._hil_close()
 
     def inverse_kinematics(self, pose: Pose, seed: Sequence[float] | None = None
                            ) -> np.ndarray | None:
-        with self.driver.lock:
-            return self.sim_arm.inverse_kinematics(pose, seed)
+        q = self.sim_arm.inverse_kinematics(pose, None if seed is None else np.asarray(seed))
+        return None if q is None else np.asarray(q)
 
     def forward_kinematics(self, q: Sequence[float]) -> Pose:
-        with self.driver.lock:
-            return self.sim_arm.forward_kinematics(q)
+        return self.sim_arm.forward_kinematics(np.asarray(q, float))
 
     def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.sim_arm.joint_limits()
+        return self._hil_limits[0].copy(), self._hil_limits[1].copy()
 
 
 class HilDensoOptions(DensoOptions):
@@ -153,39 +166,46 @@ class HilDensoOptions(DensoOptions):
     backing_driver: str = "sim.arm"
     backing_options: dict = {}
     rate_hz: float | None = None
+    device_rt_priority: int | None = _rt_field()
+    stream_rt_priority: int | None = _stream_rt_field()
 
 
-class HilDensoArm(DensoArm):
+class _RemoteWrist:
+    """The world's wrist sensor, read in the device side (world frame)."""
+
+    def __init__(self, side: DeviceSide, name: str):
+        self._side, self._path = side, f"{name}/wrist.wrench"
+
+    def wrench(self) -> Wrench:
+        return self._side.call(self._path)
+
+
+class HilDensoArm(_HilArm, DensoArm):
     Options = HilDensoOptions
 
     def __init__(self, name: str, options: HilDensoOptions, resources: CellResources):
-        super().__init__(name, options, resources)
-        rate = _world_rate(resources, options.rate_hz)
-        self.sim_arm, self.driver = _backing(name, options.backing_driver,
-                                             options.backing_options, resources, rate)
-        self.emulator = resources.shared(
-            f"emulator.bcap.{name}",
-            lambda: BCAPEmulator(_streamable(self.sim_arm), self.driver.lock, base=self.base,
-                                 euler=options.euler, slave_cycle=options.slave_cycle_s))
-        self.opt.port = self.emulator.port
-        lo, hi = self.sim_arm.joint_limits()
+        DensoArm.__init__(self, name, options, resources)
+        info = self._hil_setup("denso", name, options, resources,
+                               {"base": self.base, "euler": options.euler,
+                                "slave_cycle": options.slave_cycle_s})
+        self.opt.port = info["port"]
+        lo, hi = self._hil_limits
         self.opt.joint_lower_deg = list(np.degrees(lo))
         self.opt.joint_upper_deg = list(np.degrees(hi))
-        if not options.force_sensor:
-            w = _sim_wrench(self.sim_arm) or getattr(self.sim_arm, "tcp_wrench", None)
-            if w is not None:
-                lock = self.driver.lock
+        if not options.force_sensor and info.get("wrist"):
+            self.attach_force_sensor(_RemoteWrist(self.side, name))  # type: ignore[arg-type]
 
-                class _Wrist:
-                    def wrench(self_inner) -> Wrench:
-                        with lock:
-                            return w()
-                self.attach_force_sensor(_Wrist())  # type: ignore[arg-type]
+    def _stream(self, description: str, setpoints, joint_mode: bool, finish=None) -> Job:
+        job = super()._stream(description, setpoints, joint_mode, finish)
+        thread = getattr(job, "_thread", None)
+        if thread is not None:
+            self.stream_rt_error = set_other_thread_rt_priority(thread,
+                                                                self.opt.stream_rt_priority)
+        return job
 
     def close(self) -> None:
-        super().close()
-        self.driver.close()  # stop stepping before the cell closes the world
-        self.emulator.close()
+        DensoArm.close(self)
+        self._hil_close()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -197,6 +217,7 @@ class HilModbusVacuumOptions(ModbusVacuumOptions):
     backing_driver: str = "sim.vacuum"
     backing_options: dict = {}
     rate_hz: float | None = None
+    device_rt_priority: int | None = _rt_field()
 
 
 class HilModbusVacuum(ModbusVacuum):
@@ -207,8 +228,6 @@ class HilModbusVacuum(ModbusVacuum):
     def __init__(self, name: str, options: HilModbusVacuumOptions, resources: CellResources):
         super().__init__(name, options, resources)
         o = options
-        self.sim_device, self.driver = _backing(name, o.backing_driver, o.backing_options,
-                                                resources, _world_rate(resources, o.rate_hz))
         mapping = dict(coil_vacuum=o.coil_vacuum,
                        coil_blowoff=o.coil_blowoff if o.coil_blowoff is not None else 0xFFFF,
                        di_vacuum_switch=(o.di_vacuum_switch if o.di_vacuum_switch is not None
@@ -217,10 +236,19 @@ class HilModbusVacuum(ModbusVacuum):
                        raw_zero=o.pressure_raw_zero, raw_full_scale=o.pressure_raw_full_scale,
                        kpa_full_scale=o.pressure_kpa_full_scale,
                        n_coils=max(16, o.coil_vacuum + 2), n_inputs=16)
-        self.emulator = resources.shared(
-            f"emulator.modbus.{name}",
-            lambda: vacuum_emulator(self.sim_device, lock=self.driver.lock, **mapping).start())
-        self.opts.host, self.opts.port = "127.0.0.1", self.emulator.port
+        self.side = _side(resources, o.rate_hz, o.device_rt_priority)
+        info = self.side.add("vacuum", name, {"backing_driver": o.backing_driver,
+                                              "backing_options": o.backing_options,
+                                              "mapping": mapping})
+        self.driver = self.side.driver
+        self.sim_device = self.side.remote(name, "device")
+        self.emulator = self.side.remote(name, "emulator")
+        self._hil_name = name
+        self.opts.host, self.opts.port = "127.0.0.1", info["port"]
+
+    def close(self) -> None:
+        super().close()
+        self.side.release(self._hil_name)
 
 
 class HilNetFTOptions(NetFTOptions):
@@ -233,6 +261,8 @@ class HilNetFTOptions(NetFTOptions):
     world_rate_hz: float | None = None
     emulator_cpf: int = Field(1_000_000, gt=0, description="counts per N the box reports")
     emulator_cpt: int = Field(1_000_000, gt=0, description="counts per N-m the box reports")
+    device_rt_priority: int | None = _rt_field()
+    stream_rt_priority: int | None = _stream_rt_field()
 
 
 class HilNetFT(NetFTSensor):
@@ -243,15 +273,28 @@ class HilNetFT(NetFTSensor):
     def __init__(self, name: str, options: HilNetFTOptions, resources: CellResources):
         super().__init__(name, options, resources)
         o = options
-        self.sim_device, self.driver = _backing(name, o.backing_driver, o.backing_options,
-                                                resources, _world_rate(resources, o.world_rate_hz))
+        self.side = _side(resources, o.world_rate_hz, o.device_rt_priority)
         # the box streams at the rate it is configured for (the adapter's rate_hz)
-        self.emulator = resources.shared(
-            f"emulator.netft.{name}",
-            lambda: NetFTEmulator(self.sim_device, rate_hz=o.rate_hz, cpf=o.emulator_cpf,
-                                  cpt=o.emulator_cpt, lock=self.driver.lock).start())
+        info = self.side.add("ft", name, {"backing_driver": o.backing_driver,
+                                          "backing_options": o.backing_options,
+                                          "rate_hz": o.rate_hz, "cpf": o.emulator_cpf,
+                                          "cpt": o.emulator_cpt})
+        self.driver = self.side.driver
+        self.sim_device = self.side.remote(name, "device")
+        self.emulator = self.side.remote(name, "emulator")
+        self._hil_name = name
         self.opts.host = "127.0.0.1"
-        self.opts.port, self.opts.calinfo_port = self.emulator.port, self.emulator.calinfo_port
+        self.opts.port, self.opts.calinfo_port = info["port"], info["calinfo_port"]
+
+    def connect(self) -> None:
+        super().connect()
+        if self._thread is not None:  # the RDT receiver
+            self.stream_rt_error = set_other_thread_rt_priority(self._thread,
+                                                                self.opts.stream_rt_priority)
+
+    def close(self) -> None:
+        super().close()
+        self.side.release(self._hil_name)
 
 
 class HilSpoolCameraOptions(ReplayOptions):
@@ -261,7 +304,9 @@ class HilSpoolCameraOptions(ReplayOptions):
     backing_options: dict = {}
     rate_hz: float | None = None
     mirror: bool = Field(True, description="render in a mirror process (mirror_camera.py); "
-                                           "False: in the world step, which pauses the process")
+                                           "False: in the world step, which pauses the world")
+    mirror_start_timeout_s: float = Field(60.0, gt=0)
+    device_rt_priority: int | None = _rt_field()
 
 
 class HilSpoolCamera(ReplayDepthCamera):
@@ -278,18 +323,24 @@ class HilSpoolCamera(ReplayDepthCamera):
             options.path = self._tmp.name
         super().__init__(name, options, resources)
         o = options
-        self.sim_device, self.driver = _backing(name, o.backing_driver, o.backing_options,
-                                                resources, _world_rate(resources, o.rate_hz))
-        self.source = (MirroredDepthCamera(self.sim_device, resources.config, self.driver.lock,
-                                           name=name) if o.mirror else self.sim_device)
-        self.emulator = resources.shared(
-            f"emulator.spool.{name}",
-            lambda: DepthSpoolEmulator(self.source, o.path, lock=self.driver.lock).start())
+        self.side = _side(resources, o.rate_hz, o.device_rt_priority)
+        self.side.add("camera", name, {"backing_driver": o.backing_driver,
+                                       "backing_options": o.backing_options,
+                                       "path": o.path, "mirror": o.mirror,
+                                       "mirror_start_timeout_s": o.mirror_start_timeout_s})
+        self.driver = self.side.driver
+        self.sim_device = self.side.remote(name, "device")
+        self.emulator = self.side.remote(name, "emulator")
+        self.source = self.side.remote(name, "source") if o.mirror else self.sim_device
+        self._hil_name = name
+        self._mirror = o.mirror
+        self._mirror_timeout = o.mirror_start_timeout_s
 
     def connect(self) -> None:
-        if self.source is not self.sim_device:
-            try:
-                self.source._wait_ready()  # the mirror world is built (a few s on a busy machine)
+        if self._mirror:
+            try:  # the mirror world is built (a few s on a busy machine)
+                self.side.call(f"{self._hil_name}/source._wait_ready",
+                               timeout_s=self._mirror_timeout + 10.0)
             except DriverError as e:
                 e.device = self.name
                 raise
@@ -297,9 +348,7 @@ class HilSpoolCamera(ReplayDepthCamera):
 
     def close(self) -> None:
         super().close()
-        self.emulator.close()
-        if self.source is not self.sim_device:
-            self.source.close()
+        self.side.release(self._hil_name)
         if self._tmp is not None:
             self._tmp.cleanup()
             self._tmp = None

@@ -72,6 +72,16 @@ def _apply(world: Any, snap: dict) -> None:
 
 def _serve(conn: Any, config: dict, camera_options: dict, name: str) -> None:
     """Child process: the mirror world and its camera; one frame per snapshot received."""
+    import os
+
+    # started from the HIL device side, which runs in SCHED_FIFO (device_side.py) and whose
+    # policy a child inherits: a render is 0.2-0.5 s of CPU, back to the normal scheduler
+    if hasattr(os, "sched_setscheduler"):
+        try:
+            if os.sched_getscheduler(0) != os.SCHED_OTHER:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
     from cell.clock import SimClock
     from drivers.registry import CellResources
     from sim_drivers.devices.camera import SimDepthCamera
@@ -114,7 +124,7 @@ class MirroredDepthCamera:
     world) rendered in a child process from snapshots taken under `lock`."""
 
     def __init__(self, camera: Any, config: Any, lock: Any, name: str = "camera",
-                 start_timeout_s: float = 60.0):
+                 start_timeout_s: float = 60.0, seed: int | None = None):
         self.camera = camera
         self.world = camera.world
         self.lock = lock
@@ -126,6 +136,8 @@ class MirroredDepthCamera:
                                   else config.get("stations")),
                "seed": getattr(config, "seed", None) if not isinstance(config, dict)
                else config.get("seed")}
+        if seed is not None:  # the run's seed (the world's), which may not be the config's
+            cfg["seed"] = int(seed)
         ctx = mp.get_context("spawn")  # no fork of a process holding a pybullet client
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_serve, args=(child, cfg, self.options.model_dump(), name),

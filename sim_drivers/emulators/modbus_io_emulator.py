@@ -85,8 +85,11 @@ class _ModelContext(_context_base()):  # type: ignore[misc]
         exc = await self._fault()
         if exc is not None:
             return exc
-        with self.lock:
+        if getattr(self.model, "lock_free_reads", False):  # reads from a state snapshot
             res = self.model.read(func_code, address, count)
+        else:
+            with self.lock:
+                res = self.model.read(func_code, address, count)
         return ExcCodes(res) if isinstance(res, int) else list(res)
 
     async def async_setValues(self, device_id, func_code, address, values):
@@ -261,14 +264,21 @@ class VacuumIOModel(ModbusModel):
     def __init__(self, backend: Any, coil_vacuum: int = 0, coil_blowoff: int = 1,
                  di_vacuum_switch: int = 0, ir_pressure: int = 0, readback_offset: int = 0x0200,
                  raw_zero: int = 0, raw_full_scale: int = 0x7FF8, kpa_full_scale: float = 100.0,
-                 n_coils: int = 16, n_inputs: int = 16):
+                 n_coils: int = 16, n_inputs: int = 16, state_source: Any = None):
         self.backend = backend
+        # the backend's state as of the last world step (realtime.LatestState): reads then need
+        # no lock (the coupler answers from its last I/O cycle); None: backend.state()
+        self.state_source = state_source
+        self.lock_free_reads = state_source is not None
         self.coil_vacuum, self.coil_blowoff = coil_vacuum, coil_blowoff
         self.di_switch, self.ir_pressure = di_vacuum_switch, ir_pressure
         self.readback = readback_offset
         self.raw_zero, self.raw_fs, self.kpa_fs = raw_zero, raw_full_scale, kpa_full_scale
         self.coils = [False] * n_coils
         self.n_inputs = n_inputs
+
+    def _state(self) -> Any:
+        return self.state_source() if self.state_source is not None else self.backend.state()
 
     def _pressure_raw(self, kpa: float) -> int:
         raw = self.raw_zero + (self.raw_fs - self.raw_zero) * kpa / self.kpa_fs
@@ -285,13 +295,13 @@ class VacuumIOModel(ModbusModel):
         if fc == 2:
             if address + count > self.n_inputs:
                 return 2
-            st = self.backend.state()
+            st = self._state()
             return [bool(st.seal_ok) if address + i == self.di_switch else False
                     for i in range(count)]
         if fc in (3, 4):
             if address + count > self.n_inputs:
                 return 2
-            st = self.backend.state()
+            st = self._state()
             return [self._pressure_raw(st.vacuum_level) if address + i == self.ir_pressure else 0
                     for i in range(count)]
         return 1

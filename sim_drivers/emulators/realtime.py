@@ -16,7 +16,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
-from typing import Callable
+from typing import Any, Callable
 
 from cell.clock import SimClock
 from drivers.registry import CellResources
@@ -67,17 +67,37 @@ class WorldLock:
 
 class RealTimeDriver:
     def __init__(self, rate_hz: float = 500.0, clock: SimClock | None = None,
-                 max_catch_up: int = 5):
+                 max_catch_up: int = 5, shared: Any = None):
         self.period = 1.0 / float(rate_hz)
+        # shared-memory block (device_side.py) written after each step: sim time, steps,
+        # overruns, the monotonic start; None in one process
+        self.shared = shared
+        # sleep at least this long after each step, even behind real time: a real-time
+        # (SCHED_FIFO) stepper that cannot keep up must not take the whole core
+        self.min_sleep_s = 0.0
         self.clock = clock or SimClock()
         self.lock = WorldLock()
         self.max_catch_up = max_catch_up
         self.steps = 0
         self.overruns = 0
+        # where the stepper's time goes: in the physics (advance), waiting for the world lock
+        self.step_s = 0.0
+        self.lock_wait_s = 0.0
+        self.max_step_s = 0.0
+        self.max_lock_wait_s = 0.0
+        self.late_wakeups = 0     # woke more than 2 periods after the sleep's end
+        self.max_late_wakeup_s = 0.0
         self.error: str | None = None
         self._t_start = time.monotonic()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._after_step: list[Callable[[], None]] = []
+        self.after_step_errors = 0
+
+    def after_step(self, fn: Callable[[], None]) -> None:
+        """Call `fn` after every step, in the stepper thread, with the world lock held (e.g.
+        `LatestState`'s snapshot). An error in `fn` is counted, not raised."""
+        self._after_step.append(fn)
 
     def add_stepper(self, stepper: Callable[[float], None]) -> None:
         self.clock.add_stepper(stepper)
@@ -86,6 +106,7 @@ class RealTimeDriver:
         if self._thread is None:
             self._stop.clear()
             self._t_start = time.monotonic() - self.clock.now()
+            self._publish()
             self._thread = threading.Thread(target=self._run, name="realtime-driver",
                                             daemon=True)
             self._thread.start()
@@ -95,24 +116,73 @@ class RealTimeDriver:
         nxt = time.monotonic()
         while not self._stop.is_set():
             nxt += self.period
+            t0 = time.monotonic()
             self.lock.acquire_for_step()
             try:
                 if self._stop.is_set():
                     return
+                t1 = time.monotonic()
                 try:
                     self.clock.advance(self.period)
                 except Exception as e:  # noqa: BLE001 -- a closed world: stop stepping, say why
                     self.error = f"{type(e).__name__}: {e}"
                     return
+                for fn in self._after_step:
+                    try:
+                        fn()
+                    except Exception:  # noqa: BLE001 -- a snapshot must not stop the world
+                        self.after_step_errors += 1
+                dt = time.monotonic() - t1
+                self.lock_wait_s += t1 - t0
+                self.max_lock_wait_s = max(self.max_lock_wait_s, t1 - t0)
+                self.step_s += dt
+                self.max_step_s = max(self.max_step_s, dt)
                 self.steps += 1
             finally:
                 self.lock.release()
+            if self.shared is not None:
+                self._publish()
             delay = nxt - time.monotonic()
             if delay > 0:
                 self._stop.wait(delay)
-            elif -delay > self.max_catch_up * self.period:
-                self.overruns += 1
-                nxt = time.monotonic()  # drop the missed steps: simulated time lags, no burst
+                late = time.monotonic() - nxt
+                if late > 2 * self.period:
+                    self.late_wakeups += 1
+                    self.max_late_wakeup_s = max(self.max_late_wakeup_s, late)
+            else:
+                if -delay > self.max_catch_up * self.period:
+                    self.overruns += 1
+                    nxt = time.monotonic()  # drop the missed steps: simulated time lags, no burst
+                if self.min_sleep_s > 0:
+                    self._stop.wait(self.min_sleep_s)
+
+    def _publish(self) -> None:
+        if self.shared is not None:
+            sh = self.shared
+            sh[0], sh[1], sh[2], sh[3] = (self.clock.now(), float(self.steps),
+                                          float(self.overruns), self._t_start)
+
+    def reset_stats(self) -> None:
+        """Start the step figures afresh (after the cell is built: creating the world holds the
+        lock for seconds)."""
+        self.step_s = self.lock_wait_s = self.max_step_s = self.max_lock_wait_s = 0.0
+        self.max_late_wakeup_s = 0.0
+        self.late_wakeups = 0
+        self._stats_from = (self.steps, self.overruns, time.monotonic(), self.clock.now())
+
+    def stats(self) -> dict:
+        """Steps, overruns, the mean and longest physics step, the time spent waiting for the
+        world lock, the real-time factor."""
+        steps0, overruns0, wall0, sim0 = getattr(self, "_stats_from", (0, 0, self._t_start, 0.0))
+        n = max(self.steps - steps0, 1)
+        wall = time.monotonic() - wall0
+        return {"steps": self.steps - steps0, "overruns": self.overruns - overruns0,
+                "step_mean_ms": 1e3 * self.step_s / n, "step_max_ms": 1e3 * self.max_step_s,
+                "lock_wait_mean_ms": 1e3 * self.lock_wait_s / n,
+                "lock_wait_max_ms": 1e3 * self.max_lock_wait_s,
+                "late_wakeups": self.late_wakeups,
+                "late_wakeup_max_ms": 1e3 * self.max_late_wakeup_s,
+                "realtime_factor": (self.clock.now() - sim0) / wall if wall > 0 else 0.0}
 
     def realtime_factor(self) -> float:
         """Simulated seconds per wall second since start (1.0 = keeping up)."""
@@ -127,6 +197,27 @@ class RealTimeDriver:
 
     def now(self) -> float:
         return self.clock.now()
+
+
+class LatestState:
+    """`device.state()` as of the end of the last world step, taken by the stepper (under the
+    world lock) and read by emulator threads without the lock: a controller or an I/O coupler
+    answers status reads from its last cycle, it does not stop its servo loop for them. Without
+    it a status read waited for the step in progress -- 5-9 ms per step while the pile is in
+    contact during a pick, so each b-CAP CurJnt or Modbus read of the executive's tick took
+    5-6 ms (measured in the HIL segment)."""
+
+    def __init__(self, device: Any, driver: RealTimeDriver):
+        self.device = device
+        with driver.lock:
+            self.value = device.state()
+        driver.after_step(self._take)
+
+    def _take(self) -> None:
+        self.value = self.device.state()
+
+    def __call__(self) -> Any:
+        return self.value
 
 
 class SimSideResources(CellResources):
