@@ -95,15 +95,58 @@ def grasp_pose(target: Pose, part_height: float, pad_below_top: float, dx: float
 
 
 def insert_start_pose(box: Pose, y_ref: float, part_height: float, pad_below_top: float,
-                      clearance: float) -> Pose:
+                      clearance: float, part_in_grasp: Pose | None = None) -> Pose:
     """TCP pose that puts the held part's base `clearance` above the hole centre of `box`, yaw
     aligned with the box, for a part offset by `y_ref` along x_tool in the hand (centred between
-    the fingers, its base `part_height - pad_below_top` below the TCP)."""
-    t_tool_part = np.eye(4)
-    t_tool_part[:3, :3] = R_TOOL_PART
-    t_tool_part[:3, 3] = (y_ref, 0.0, part_height - pad_below_top)
+    the fingers, its base `part_height - pad_below_top` below the TCP).
+
+    The hand holds the part's grasp frame (tactile.augment.grasp_frame: base below the pattern,
+    x = the pattern face's inward normal); `part_in_grasp` is the part frame in it (from the label
+    file; None: they coincide, a cube with its pattern on the -x face). The part frame, not the
+    grasp frame, goes onto the hole frame: the stairs, grasped across its width over its tall
+    step, goes in lengthwise."""
+    t_tool_grasp = np.eye(4)
+    t_tool_grasp[:3, :3] = R_TOOL_PART
+    t_tool_grasp[:3, 3] = (y_ref, 0.0, part_height - pad_below_top)
+    t_tool_part = t_tool_grasp if part_in_grasp is None else t_tool_grasp @ part_in_grasp.as_matrix()
     goal_part = Pose.from_xyz_rpy(*box.translated(dz=clearance).position, 0.0, 0.0, _yaw(box))
     return Pose.from_matrix(goal_part.as_matrix() @ np.linalg.inv(t_tool_part))
+
+
+# --- SelectPick ---------------------------------------------------------------------------------
+
+class SelectPickParams(BehaviorParams):
+    stations: list[str] = Field(..., min_length=1,
+                                description="stations of the parts' estimated grasp frames, in "
+                                "picking order (base below the pattern, x = the pattern face's "
+                                "inward normal)")
+
+
+@behavior("SelectPick")
+class SelectPick(ProcessBehaviour):
+    """The next part to pick: the station `stations[index]` becomes the `target` of Grasp and
+    `index` counts on, whatever then happens to that part (a part that cannot be packed is not
+    tried forever). FAILS once every station has been used. This cell has no camera: the stations
+    are the parts' estimated poses, and Grasp's perturbation is the estimate's error."""
+
+    Params = SelectPickParams
+    ports = {"index": Port.inout(int, "parts selected so far (start 0)"),
+             "target": Port.output(Pose, "the part's estimated grasp frame (world)"),
+             "station": Port.output(str, "the station picked from")}
+    devices = {}
+
+    def process(self):
+        st = self.params.stations
+        i = int(self.read("index") or 0)
+        if i >= len(st):
+            raise Failed(f"all {len(st)} pick stations used")
+        target = station_pose(self.context, st[i])
+        self.write("index", i + 1)
+        self.write("target", target)
+        self.write("station", st[i])
+        self.emit("pick_selected", station=st[i], index=i)
+        yield
+        return Status.SUCCESS
 
 
 # --- TactileReference ---------------------------------------------------------------------------
@@ -297,7 +340,8 @@ class Refine(ProcessBehaviour):
     ports = {"identification": Port.input(Identification, "from TactileIdentify"),
              "grasp": Port.input(GraspInfo, "from Grasp"),
              "in_hand": Port.output(Any, "tactile.refine.InHandEstimate (tool frame)"),
-             "y_ref": Port.output(float, "correction along the pad (m)")}
+             "y_ref": Port.output(float, "correction along the pad (m)"),
+             "part_in_grasp": Port.output(Pose, "part frame in the grasp frame (label file)")}
     devices = {}
 
     def process(self):
@@ -323,14 +367,23 @@ class Refine(ProcessBehaviour):
             box = trimesh.creation.box((grasp.part_height,) * 3)
             box.apply_translation((0, 0, grasp.part_height / 2))
             pl = placement(box, "-x", lib.params.size_mm)
-        # registration gives sensor <- part; the part frame's axes in the sensor frame are fixed
-        # by the grasp convention (module doc)
+        # the hand holds the grasp frame (label file; absent: the part frame, a -x face pattern):
+        # Y_ref is that frame's offset along the pad
+        t_part_grasp = np.eye(4)
+        if entry and entry.get("grasp_frame") is not None:
+            t_part_grasp = np.asarray(entry["grasp_frame"], dtype=float)
+            if t_part_grasp.shape != (4, 4):
+                raise Failed(f"label of pattern {idn.pattern_id}: grasp_frame is not a 4x4 matrix")
+            pl = pl.in_frame(t_part_grasp)
+        # registration gives sensor <- pattern; the grasp frame's axes in the sensor frame are
+        # fixed by the grasp convention (module doc)
         est = part_in_gripper(reg, pl, _sensor_for_part(grasp.width))
         if abs(est.y_ref) * 1e3 > p.max_correction_mm:
             raise Failed(f"Y_ref {est.y_ref * 1e3:.2f} mm exceeds {p.max_correction_mm} mm")
         yield
         self.write("in_hand", est)
         self.write("y_ref", est.y_ref)
+        self.write("part_in_grasp", Pose.from_matrix(np.linalg.inv(t_part_grasp)))
         self.emit("refined", y_ref_mm=round(est.y_ref * 1e3, 4), rmse_mm=round(reg.rmse_mm, 4),
                   roll_deg=round(math.degrees(est.roll_measured), 3))
         return Status.SUCCESS
@@ -371,6 +424,8 @@ class MoveToShadowBox(MovesMixin, ProcessBehaviour):
     ports = {"label": Port.input(str, "part label"),
              "grasp": Port.input(GraspInfo, "from Grasp"),
              "y_ref": Port.input(float, "from Refine", required=False),
+             "part_in_grasp": Port.input(Pose, "from Refine (the label's grasp frame)",
+                                         required=False),
              "insert_start": Port.output(Pose, "TCP pose where the insertion starts")}
     devices = {"arm": Arm, "gripper": Gripper}
 
@@ -383,7 +438,8 @@ class MoveToShadowBox(MovesMixin, ProcessBehaviour):
         box = station_pose(self.context, p.boxes.get(label, p.default_box))
         grip = self.device("gripper")
         y_ref = float(self.read("y_ref") or 0.0) if p.use_refinement else 0.0
-        tcp = insert_start_pose(box, y_ref, grasp.part_height, grasp.pad_below_top, p.clearance)
+        tcp = insert_start_pose(box, y_ref, grasp.part_height, grasp.pad_below_top, p.clearance,
+                                self.read("part_in_grasp"))
         arm = self.device("arm")
         # transit to above the box, then the last few centimetres slowly, straight down
         yield from self.transit_to(arm, tcp, approach=p.approach)
@@ -469,6 +525,7 @@ class ReleaseParams(BehaviorParams):
     open_width: float = param(0.045, unit="m", gt=0.005, le=0.05, doc="opening to release")
     retreat: float = param(0.05, unit="m", ge=0.0, le=0.3, doc="lift after releasing")
     speed: float = param(0.05, unit="m/s", gt=0, le=0.5, doc="retreat speed")
+    announce: bool = param(False, doc="journal `part_packed` (the release after an insertion)")
 
 
 @behavior("Release")
@@ -486,5 +543,7 @@ class Release(ProcessBehaviour):
         st = arm.state()
         if p.retreat:
             yield from self.wait(arm.move_linear(st.tcp_pose.translated(dz=p.retreat), p.speed, 1.0))
-        self.emit("part_state", part=self.read("label") or "part", state="packed", place="box")
+        if p.announce:
+            # not a `part_state`: the cell's part accounting knows the decaking states only
+            self.emit("part_packed", part=self.read("label") or "part")
         return Status.SUCCESS

@@ -359,8 +359,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="smaller run (CI smoke)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "sortpack.json"))
     ap.add_argument("--cell", action="store_true",
-                    help="only run the tree on the full simulated cell (cell_e2e), print, exit")
-    ap.add_argument("--cube-mass", type=float, default=0.028, help="cube mass for --cell (kg)")
+                    help="only run the tree on the full simulated cell (cell_e2e) for --seeds, "
+                    "merge the figures into --out under `full_cell`, exit")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds for --cell")
+    ap.add_argument("--cell-unrefined", action="store_true",
+                    help="--cell also without Y_ref (use_refinement false)")
     ap.add_argument("--insertion-only", action="store_true",
                     help="keep the identification sweep of the existing --out file (same code), "
                     "rerun Table 6.3 and the insertion trials, and rewrite it")
@@ -368,13 +371,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="depth-map supersampling of the synthetic imprints (4: anti-aliased)")
     args = ap.parse_args(argv)
     if args.cell:
-        import tempfile
-
-        with tempfile.TemporaryDirectory() as d:
-            for refined in (True, False):
-                r = cell_e2e(Path(d) / str(refined), refined, seed=args.seed,
-                             cube_mass=args.cube_mass)
-                print(json.dumps({"use_refinement": refined, **r}))
+        bench_cell(args.seeds, Path(args.out), refined_only=not args.cell_unrefined)
         return 0
     global SS
     SS = args.supersample
@@ -518,6 +515,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{res['identify_refine_time_s']:.3f} s per imprint")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    if out.exists():       # the full-cell figures (--cell) are another run's: keep them
+        prev = json.loads(out.read_text())
+        if "full_cell" in prev:
+            res["full_cell"] = prev["full_cell"]
     out.write_text(json.dumps(res, indent=1))
     print(f"-> {out}")
     return 0
@@ -525,90 +526,92 @@ def main(argv: list[str] | None = None) -> int:
 
 
 # --- the job on the full simulated cell -------------------------------------------------------------
-def patterned_cube_hook(workdir: Path, lib: PatternLibrary, pattern_id: int, station: str = "pick_area"):
-    """An `on_run` hook for run_tree on cells/sortpack_sim.yaml, standing in for what the scene
-    cannot do yet (docs/sortpack.md, "Running the job on the full cell"):
-    - the scene's cube (`cube_0`) is rebuilt with pattern `pattern_id` cut into its -x face (its
-      visual mesh, which sim.tactile renders; collision pieces unchanged) and put at `station`,
-      where the cell config says it is (this cell has no camera: the station is the estimate; the
-      tree's grasp perturbation is the estimate's error);
-    - the label file maps the pattern to `cube` with its placement;
-    - pybullet's default 1 mm collision margin of convex mesh shapes is removed from the shadow
-      boxes (it grows them outwards: the 31.6 mm hole would be 29.4 mm wide), and the cube's
-      collision is a box primitive (its convex piece is 32.2 mm wide with the margin).
-    Returns (hook, labels path, info dict filled during the run)."""
-    import pybullet as p
-    import trimesh
-
-    import workpieces
-    from tactile.augment import augment, write_labels
-
-    model = workpieces.get("cube")
-    mesh = trimesh.load(model.mesh_path, force="mesh")
-    aug, pl = augment(mesh, lib.triangles_mm(pattern_id), face="-x")
-    mesh_path = workdir / f"cube_p{pattern_id}.obj"
-    aug.export(mesh_path)
-    labels = write_labels(workdir / "labels.json", [{"pattern_id": pattern_id, "part": "cube",
-                                                     "placement": pl.to_dict()}])
-    info: dict = {}
-
-    def hook(run) -> None:
-        w = run.context.devices["tactile"].world
-        cid, scene = w.client, w.scene
-        part = scene.parts["cube_0"]
-        from behaviors.common import station_pose
-
-        pose = Pose(station_pose(run.context, station).position, (0.0, 0.0, 0.0, 1.0))
-        p.removeBody(part.body, physicsClientId=cid)
-        # the cube's collision is pybullet's box primitive, its exact shape (its convex-hull
-        # piece with the default margin is 2 mm too wide, and without it the pads sink through)
-        half = [d / 2 for d in model.dims]
-        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
-        vis = p.createVisualShape(p.GEOM_MESH, fileName=str(mesh_path), rgbaColor=(0.3, 0.3, 0.32, 1),
-                                  visualFramePosition=(0, 0, -half[2]), physicsClientId=cid)
-        body = p.createMultiBody(model.mass_kg, col, vis, basePosition=(pose.position[0], pose.position[1],
-                                                                        pose.position[2] + half[2]),
-                                 physicsClientId=cid)
-        p.changeDynamics(body, -1, lateralFriction=0.5, physicsClientId=cid)
-        part.body = body
-        w.bodies[part.id] = body
-        for sinfo in scene.stations.values():
-            if sinfo.kind == "shadow_box":
-                for b in sinfo.bodies:
-                    p.changeDynamics(b, -1, collisionMargin=0.0, physicsClientId=cid)
-        info.update(world=w, scene=scene, part=part)
-
-    return hook, labels, info
-
-
-def cell_e2e(workdir: Path, use_refinement: bool, seed: int = 0, pattern_id: int = 7,
-             max_sim_s: float = 120.0) -> dict:
-    """Run trees/sort_pack.yaml on cells/sortpack_sim.yaml (UR5e-like arm, Hand-E-like gripper,
-    sim.tactile, the scene's table and shadow boxes) for the scene's cube, with the pattern hook
-    above: reference, perturbed grasp, identify, refine, transit to the cube's shadow box
-    (`box_cube`, 31.6 mm), compliant insertion, release. Everything else is the executive, the
-    behaviours and the simulated devices; where the cube ends is the scene's ground truth."""
+def cell_e2e(workdir: Path, use_refinement: bool = True, seed: int = 0, max_sim_s: float = 240.0,
+             parts: int | None = None, cell: Path | None = None) -> dict:
+    """`cell run trees/sort_pack.yaml --cell cells/sortpack_sim.yaml` through cell.runner.run_tree
+    with no hook: the scene spawns the patterned cube, cylinder and stairs at their pick stations
+    and writes the label file; the tree picks each station in turn, identifies the part by touch,
+    refines, inserts it into that part's box and releases. Where each part ends is the scene's
+    ground truth (`scene.locate`, read every tick: the world closes with the run); a part is
+    packed when it ends in its own box (`box_<part>`) and no longer in the hand."""
     from cell.runner import run_tree
 
     workdir.mkdir(parents=True, exist_ok=True)
-    lib = generate(PatternParams(), seed=seed)
-    lib_path = lib.save(workdir / "library.json")
-    hook, labels, info = patterned_cube_hook(workdir, lib, pattern_id)
+    info: dict = {"places": {}}
 
-    def track(run) -> None:  # the world closes with the run: read the part's place every tick
-        if "scene" in info:
-            info["place"] = info["scene"].locate(info["part"])
+    def grab(run) -> None:
+        w = run.context.devices["tactile"].world
+        info.update(world=w, scene=w.scene)
+
+    def track(run) -> None:
+        sc = info.get("scene")
+        if sc is not None:
+            info["places"] = sc.locations()
             info["time"] = info["world"].time
 
+    params = {"use_refinement": str(use_refinement).lower()}
+    if parts is not None:
+        params["parts"] = str(parts)
     t0 = time.perf_counter()
-    res = run_tree(str(ROOT / "trees" / "sort_pack.yaml"), str(ROOT / "cells" / "sortpack_sim.yaml"),
-                   seed=seed, params={"parts": "1", "library": str(lib_path), "labels": str(labels),
-                                      "use_refinement": str(use_refinement).lower()},
-                   journal_path=workdir / f"journal_{int(use_refinement)}.db", on_run=hook,
-                   max_sim_s=max_sim_s, tick_hooks=[track], cycles=1)
-    return {"exit_code": res.exit_code, "exit_reason": res.exit_reason,
-            "wall_s": round(time.perf_counter() - t0, 1), "cube_place": info.get("place"),
-            "inserted": info.get("place") == "box_cube", "sim_time_s": round(info.get("time", 0.0), 2)}
+    res = run_tree(str(ROOT / "trees" / "sort_pack.yaml"),
+                   str(cell or ROOT / "cells" / "sortpack_sim.yaml"), seed=seed, params=params,
+                   journal_path=workdir / f"journal_{seed}_{int(use_refinement)}.db", on_run=grab,
+                   max_sim_s=max_sim_s, tick_hooks=[track])
+    sc = info.get("scene")
+    per_part = {}
+    for pid, place in info["places"].items():
+        name = sc.parts[pid].model.name
+        per_part[pid] = {"place": place, "packed": place == f"box_{name}"}
+    return {"seed": seed, "use_refinement": use_refinement, "exit_code": res.exit_code,
+            "exit_reason": res.exit_reason, "outcomes": list(res.outcomes),
+            "wall_s": round(time.perf_counter() - t0, 1),
+            "sim_time_s": round(info.get("time", 0.0), 2), "parts": per_part,
+            "packed": sum(v["packed"] for v in per_part.values()), "attempted": len(per_part)}
+
+
+def bench_cell(seeds: list[int], out: Path, refined_only: bool = True) -> dict:
+    """Full-cell runs over seeds (each: every part of the scene once); merged into `out` under
+    `full_cell` (the other figures of the file are kept)."""
+    import tempfile
+
+    runs = []
+    modes = (True,) if refined_only else (True, False)
+    with tempfile.TemporaryDirectory() as d:
+        for seed in seeds:
+            for refined in modes:
+                r = cell_e2e(Path(d), refined, seed=seed)
+                runs.append(r)
+                print(json.dumps(r), flush=True)
+    fig: dict = {"run_started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+                 "command": "python bench/sortpack.py --cell --seeds " + " ".join(map(str, seeds))
+                 + ("" if refined_only else " --cell-unrefined"),
+                 "tree": "trees/sort_pack.yaml", "cell": "cells/sortpack_sim.yaml",
+                 "load_avg_1min_at_end": os.getloadavg()[0]}
+    for refined in modes:
+        rs = [r for r in runs if r["use_refinement"] is refined]
+        key = "refined" if refined else "unrefined"
+        by_part: dict = {}
+        for r in rs:
+            for pid, v in r["parts"].items():
+                b = by_part.setdefault(pid, {"packed": 0, "attempted": 0, "places": []})
+                b["packed"] += int(v["packed"])
+                b["attempted"] += 1
+                b["places"].append(v["place"])
+        fig[f"{key}_packed"] = sum(r["packed"] for r in rs)
+        fig[f"{key}_attempted"] = sum(r["attempted"] for r in rs)
+        fig[f"{key}_by_part"] = by_part
+        fig[f"{key}_runs"] = [{k: r[k] for k in ("seed", "exit_code", "exit_reason", "outcomes",
+                                                 "packed", "attempted", "wall_s", "sim_time_s")}
+                              for r in rs]
+    prev = json.loads(out.read_text()) if out.exists() else {}
+    prev["full_cell"] = fig
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(prev, indent=1))
+    print(f"full cell: refined {fig['refined_packed']}/{fig['refined_attempted']} packed"
+          + ("" if refined_only else f", unrefined {fig['unrefined_packed']}/"
+             f"{fig['unrefined_attempted']}") + f" -> {out}")
+    return fig
+
 
 if __name__ == "__main__":
     sys.exit(main())

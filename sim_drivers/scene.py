@@ -28,7 +28,7 @@ from typing import Any, Literal
 
 import numpy as np
 import pybullet as p
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from drivers.types import Pose
 from sim_drivers import powder as pw
@@ -121,6 +121,39 @@ class SpawnCfg(_Strict):
     max_tilt_deg: float = Field(12.0, ge=0, le=90)
 
 
+# The sort-and-pack layout's collision margin (mm). At exactly 0 pybullet's ray tests miss a
+# convex piece; 0.01 mm keeps the geometry exact to 0.01 mm (box pieces are box primitives, whose
+# margin is inside the box) and the contacts working (docs/scene.md, "Collision margin")
+SORTPACK_MARGIN_MM = 0.01
+
+
+class PatternedPartCfg(_Strict):
+    """One part of the sort-and-pack job with a library pattern cut into a side face
+    (tactile.augment: 1 mm deep, grid top 1 mm below the top edge), placed on the table so that
+    its grasp frame (tactile.augment.grasp_frame: base below the pattern, x = the face's inward
+    normal) is at the cell station `at`, the estimate the tree grasps at."""
+
+    part: str = Field(..., min_length=1, description="workpieces model (cube, cylinder, stairs)")
+    pattern: int = Field(..., ge=0, description="pattern id in the library")
+    face: Literal["+x", "-x", "+y", "-y"] = "-x"
+    offset_mm: float = Field(0.0, ge=-100, le=100,
+                             description="pattern centre this far from the face centre along the "
+                             "face (pattern x)")
+    at: str = Field(..., min_length=1, description="cell station of the grasp frame")
+    jitter_mm: float = Field(0.0, ge=0, le=20, description="seeded X, Y offset from the station")
+    jitter_deg: float = Field(0.0, ge=0, le=30, description="seeded yaw offset from the station")
+
+
+class PatternsCfg(_Strict):
+    """The patterned parts and the label file the tree's TactileIdentify/Refine read."""
+
+    library: str = ""                      # library.json; empty: generate size/seed (as the tree)
+    library_size: int = Field(1095, ge=1, le=20000)
+    library_seed: int = 0
+    labels_file: str = "runs/sortpack/labels.json"   # written at build time (atomically)
+    parts: list[PatternedPartCfg] = Field(..., min_length=1)
+
+
 class SceneConfig(_Strict):
     layout: Literal["decaking", "sortpack", "empty"] = "decaking"
     parts: dict[str, int] = {"insole": 10}
@@ -128,6 +161,32 @@ class SceneConfig(_Strict):
     powder: PowderCfg = PowderCfg()
     spawn: SpawnCfg = SpawnCfg()
     caked: bool = True                     # parts come out of the powder bed caked
+    # sort and pack: parts with tactile patterns at cell stations (instead of `parts`)
+    patterned: PatternsCfg | None = None
+    # pybullet's collision margin of the parts' and shadow boxes' convex pieces (mm). Its default
+    # (~1 mm for a mesh hull) grows every piece outwards: a 30.2 mm cube collides as 32.2 mm and
+    # the 31.6 mm shadow-box hole as 29.6 mm. A number sets it (0 = the exact geometry),
+    # "pybullet" keeps pybullet's default, null = the layout's default: 0 for sortpack (the
+    # chapter-6 clearances are 0.25-1.15 mm a side), pybullet's for decaking (measured: 3 insoles
+    # at 0 gave 0/3 stowed, every pick refused for "no flat patch", against 3/3 with the default;
+    # docs/scene.md)
+    collision_margin_mm: float | Literal["pybullet"] | None = None
+
+    @field_validator("collision_margin_mm")
+    @classmethod
+    def _margin_range(cls, v: Any) -> Any:
+        if isinstance(v, (int, float)) and not 0.0 <= float(v) <= 5.0:
+            raise ValueError(f"collision margin {v} mm outside [0, 5] mm")
+        return v
+
+    def margin_m(self) -> float | None:
+        """The collision margin for part_body (m; None: pybullet's default)."""
+        mm = self.collision_margin_mm
+        if mm is None:
+            mm = SORTPACK_MARGIN_MM if self.layout == "sortpack" else "pybullet"
+        if mm == "pybullet":
+            return None
+        return float(mm) / 1e3
 
 
 # --- parts ----------------------------------------------------------------------------------------
@@ -137,22 +196,56 @@ PART_RGBA = (0.3, 0.3, 0.32, 1.0)         # printed PA12: dark grey
 
 
 def part_body(client: int, model: Any, pose: Pose, mass: float | None = None,
-              rgba=PART_RGBA, friction: float = 0.5) -> int:
-    """A pybullet body for a PartModel: compound of its convex pieces, visual mesh, COM/inertia."""
+              rgba=PART_RGBA, friction: float = 0.5, margin: float | None = None,
+              visual: Any = None, sleeping: bool = True) -> int:
+    """A pybullet body for a PartModel: compound of its convex pieces, visual mesh, COM/inertia.
+
+    `margin` (m) is the collision margin of the convex pieces: pybullet gives a mesh hull a
+    default margin (~1 mm here) that grows it outwards. None (default) keeps pybullet's hulls and
+    margin (the decaking layout); a number asks for the exact geometry (the scene passes
+    `SceneConfig.margin_m()`): box pieces become box primitives, the other hulls get this margin,
+    and the body's link frame is its centre of mass (shapes placed relative to it), which is how
+    the gripper's pads read their squeeze on a held part (with the COM as an inertial offset of a
+    link frame at the base, pybullet's pad forces on a held cube read ~1 N under a 60 N grip and
+    the grasp never completed). `visual`: a trimesh (part frame, metres) shown instead of the
+    model's mesh, e.g. the mesh with a tactile pattern cut into it. `sleeping`: let the body sleep
+    once settled (a settled decaking pile costs ~100x less asleep); the sort-and-pack layout
+    keeps its parts awake."""
     if len(model.collision_paths) > 16:
         # createCollisionShapeArray silently keeps only the first 16 children
         raise ValueError(f"{model.name}: {len(model.collision_paths)} collision pieces, pybullet "
                          "keeps at most 16 per compound shape")
-    col = p.createCollisionShapeArray([p.GEOM_MESH] * len(model.collision_paths),
-                                      fileNames=[str(f) for f in model.collision_paths],
-                                      physicsClientId=client)
-    vis = p.createVisualShape(p.GEOM_MESH, fileName=str(model.mesh_path), rgbaColor=rgba,
-                              physicsClientId=client)
     m = model.mass_kg if mass is None else mass
-    body = p.createMultiBody(m, col, vis, basePosition=pose.position, baseOrientation=pose.quaternion,
-                             baseInertialFramePosition=model.com if m > 0 else (0, 0, 0),
-                             physicsClientId=client)
-    if m > 0:
+    exact = margin is not None
+    # exact: the link frame at the COM (shapes offset by -com); else the part frame, COM inertial
+    off = -np.asarray(model.com, dtype=float) if exact and m > 0 else np.zeros(3)
+    if not exact:
+        col = p.createCollisionShapeArray([p.GEOM_MESH] * len(model.collision_paths),
+                                          fileNames=[str(f) for f in model.collision_paths],
+                                          physicsClientId=client)
+    else:
+        col, all_boxes = _exact_compound(client, model.collision_paths, off)
+        if all_boxes:
+            margin = None      # box primitives are exact with their own (inner) margin
+    vis_kw = dict(rgbaColor=rgba, visualFramePosition=off.tolist(), physicsClientId=client)
+    if visual is None:
+        vis = p.createVisualShape(p.GEOM_MESH, fileName=str(model.mesh_path), **vis_kw)
+    else:
+        vis = p.createVisualShape(p.GEOM_MESH, vertices=np.asarray(visual.vertices).tolist(),
+                                  indices=np.asarray(visual.faces).ravel().tolist(), **vis_kw)
+    if exact and m > 0:
+        body = p.createMultiBody(m, col, vis, basePosition=pose.transform_point(model.com),
+                                 baseOrientation=pose.quaternion, physicsClientId=client)
+    else:
+        body = p.createMultiBody(m, col, vis, basePosition=pose.position, baseOrientation=pose.quaternion,
+                                 baseInertialFramePosition=model.com if m > 0 else (0, 0, 0),
+                                 physicsClientId=client)
+    if m > 0 and not sleeping:
+        p.changeDynamics(body, -1, lateralFriction=friction, spinningFriction=0.001,
+                         rollingFriction=0.0005, localInertiaDiagonal=[
+                             v * m / model.mass_kg for v in model.inertia_diag],
+                         physicsClientId=client)
+    elif m > 0:
         # sleeping on (pybullet's default is off): a settled pile of 10 insoles costs ~4 s of wall
         # time per simulated second awake and ~0.04 s asleep; a low threshold so a part sliding
         # slowly down a chute never freezes. Contacts and constraints wake a body.
@@ -163,7 +256,51 @@ def part_body(client: int, model: Any, pose: Pose, mass: float | None = None,
                          physicsClientId=client)
     else:
         p.changeDynamics(body, -1, lateralFriction=friction, physicsClientId=client)
+    if margin is not None:
+        p.changeDynamics(body, -1, collisionMargin=float(margin), physicsClientId=client)
     return body
+
+
+def _box_piece(path: Any) -> tuple[list[float], list[float]] | None:
+    """(half extents, centre) when an OBJ piece is an axis-aligned box (8 corners), else None."""
+    v = []
+    with open(path) as fh:
+        for line in fh:
+            if line.startswith("v "):
+                v.append([float(t) for t in line.split()[1:4]])
+    v = np.unique(np.round(np.asarray(v), 9), axis=0)
+    if len(v) != 8 or any(len(np.unique(v[:, k])) != 2 for k in range(3)):
+        return None
+    lo, hi = v.min(0), v.max(0)
+    return ((hi - lo) / 2).tolist(), ((hi + lo) / 2).tolist()
+
+
+def _exact_compound(client: int, paths: list, offset: np.ndarray) -> tuple[int, bool]:
+    """The compound collision shape with exact geometry: a piece that is an axis-aligned box is
+    pybullet's box primitive (its margin lies inside the box: exact, and box-box contacts give
+    full contact manifolds, so the gripper's pads seat on a cube as on the exact solid); other
+    pieces stay convex hulls, whose margin part_body sets. Returns (shape, all pieces boxes)."""
+    boxes = [_box_piece(f) for f in paths]
+    if len(paths) == 1 and boxes[0] is not None:
+        return p.createCollisionShape(p.GEOM_BOX, halfExtents=boxes[0][0],
+                                      collisionFramePosition=(np.asarray(boxes[0][1]) + offset).tolist(),
+                                      physicsClientId=client), True
+    types, halves, frames, files = [], [], [], []
+    for f in paths:
+        box = _box_piece(f)
+        if box is None:
+            types.append(p.GEOM_MESH)
+            halves.append([0.0, 0.0, 0.0])
+            frames.append(offset.tolist())
+            files.append(str(f))
+        else:
+            types.append(p.GEOM_BOX)
+            halves.append(box[0])
+            frames.append((np.asarray(box[1]) + offset).tolist())
+            files.append("")
+    return p.createCollisionShapeArray(types, halfExtents=halves, fileNames=files,
+                                       collisionFramePositions=frames,
+                                       physicsClientId=client), all(b is not None for b in boxes)
 
 
 @dataclass
@@ -208,6 +345,7 @@ class Scene:
         self.powder_removed_log: list[tuple[float, str, float]] = []
         self._sub = 0
         self._mass_synced: dict[str, float] = {}
+        self.labels: list[dict] = []             # sort and pack: the label entries written
 
     # --- queries ---
     def part_by_body(self, body: int) -> ScenePart | None:
@@ -398,8 +536,12 @@ def build_stations(client: int, cfg: SceneConfig) -> dict[str, st.StationInfo]:
         boxes = {"box_cube": ShadowBoxCfg(position=(-0.45, 0.10, 0.0), model="shadow_box_cube"),
                  "box_cylinder": ShadowBoxCfg(position=(-0.45, 0.21, 0.0), model="shadow_box_cylinder"),
                  "box_stairs": ShadowBoxCfg(position=(-0.45, 0.32, 0.0), model="shadow_box_stairs")}
+    margin = cfg.margin_m()
     for name, bc in boxes.items():
         out[name] = st.shadow_box(client, bc.pose(), bc.model, name=name)
+        if margin is not None:       # the hole's walls at their exact place (SceneConfig)
+            for b in out[name].bodies:
+                p.changeDynamics(b, -1, collisionMargin=margin, physicsClientId=client)
     return out
 
 
@@ -413,7 +555,10 @@ def build_scene(world: Any, scene_cfg: dict) -> Scene:
     if cfg.layout == "decaking":
         spawn_pile(scene, cfg)
     elif cfg.layout == "sortpack":
-        spawn_on_table(scene, cfg)
+        if cfg.patterned is not None:
+            spawn_patterned(scene, cfg)
+        else:
+            spawn_on_table(scene, cfg)
     if cfg.powder.enabled and any(pt.powder for pt in scene.parts.values()):
         world.add_controller(scene._powder_step)
     if hasattr(world, "stations") and isinstance(world.stations, dict):
@@ -423,13 +568,16 @@ def build_scene(world: Any, scene_cfg: dict) -> Scene:
     return scene
 
 
-def _new_part(scene: Scene, name: str, idx: int, pose: Pose, rng: np.random.Generator) -> ScenePart:
+def _new_part(scene: Scene, name: str, idx: int, pose: Pose, rng: np.random.Generator,
+              visual: Any = None) -> ScenePart:
     import workpieces
 
     model = workpieces.get(name)
     layer = pw.layer_for(name, rng) if (scene.cfg.caked and model.powder) else None
     mass = layer.part_mass_kg if layer else model.mass_kg
-    body = part_body(scene.client, model, pose, mass=mass, rgba=POWDER_RGBA if layer else PART_RGBA)
+    body = part_body(scene.client, model, pose, mass=mass, rgba=POWDER_RGBA if layer else PART_RGBA,
+                     margin=scene.cfg.margin_m(), visual=visual,
+                     sleeping=scene.cfg.layout != "sortpack")
     pid = f"{name}_{idx}"
     part = ScenePart(pid, body, model, layer, _client=scene.client)
     scene.parts[pid] = part
@@ -495,6 +643,84 @@ def spawn_on_table(scene: Scene, cfg: SceneConfig) -> None:
             del model
     settle(scene.client, list(pt.body for pt in scene.parts.values()), 0.5,
            getattr(scene.world, "dt_phys", 1 / 240))
+
+
+_LIBRARIES: dict[tuple, Any] = {}
+
+
+def _pattern_library(pc: PatternsCfg) -> Any:
+    """The library the patterns come from (the same one the tree identifies against: the file,
+    or the generated one for size/seed, as TactileIdentify generates it). Cached per process."""
+    from tactile.patterns import PatternLibrary, PatternParams, generate
+
+    key = (pc.library, pc.library_size, pc.library_seed)
+    if key not in _LIBRARIES:
+        _LIBRARIES[key] = (PatternLibrary.load(pc.library) if pc.library
+                           else generate(PatternParams(size=pc.library_size), pc.library_seed))
+    return _LIBRARIES[key]
+
+
+def spawn_patterned(scene: Scene, cfg: SceneConfig) -> list[dict]:
+    """Sort-and-pack with tactile patterns (`scene.patterned`): each part's mesh gets its library
+    pattern cut into the named face (tactile.augment, manifold3d; the visual mesh, which
+    sim.tactile renders; the collision pieces stay the part's exact convex pieces: the 1 mm
+    recess does not change how the pads hold it), the part is put on the table with its grasp
+    frame at its cell station (plus the seeded jitter) and the label file (pattern id -> part,
+    placement, grasp frame) is written to `labels_file`. Returns the label entries."""
+    import trimesh
+
+    import workpieces
+    from tactile.augment import augment, grasp_frame, write_labels
+
+    pc = cfg.patterned
+    if cfg.parts != SceneConfig.model_fields["parts"].default:
+        raise ValueError("scene: give the sort-and-pack parts either as `parts` (unpatterned, "
+                         "random) or as `patterned.parts`, not both")
+    lib = _pattern_library(pc)
+    rng = _rng(scene.world, "scene.spawn")
+    stations = getattr(scene.world, "stations", {}) or {}
+    entries: list[dict] = []
+    seen: dict[int, str] = {}
+    count: dict[str, int] = {}
+    for k, item in enumerate(pc.parts):
+        if item.pattern >= len(lib):
+            raise ValueError(f"scene.patterned.parts[{k}]: pattern {item.pattern} is not in the "
+                             f"library ({len(lib)} patterns)")
+        if item.pattern in seen:
+            raise ValueError(f"scene.patterned.parts[{k}]: pattern {item.pattern} is already on "
+                             f"{seen[item.pattern]}: a pattern identifies one part")
+        st_cfg = stations.get(item.at)
+        if st_cfg is None:
+            raise ValueError(f"scene.patterned.parts[{k}]: no cell station {item.at!r} "
+                             f"(have: {', '.join(sorted(stations)) or 'none'})")
+        if item.part not in workpieces.names():
+            raise ValueError(f"scene.patterned.parts[{k}]: unknown part {item.part!r}")
+        model = workpieces.get(item.part)
+        mesh = trimesh.load(model.mesh_path, force="mesh")
+        aug, pl = augment(mesh, lib.triangles_mm(item.pattern), face=item.face,
+                          size_mm=lib.params.size_mm, depth_mm=lib.params.depth_mm,
+                          offset_mm=item.offset_mm)
+        t_part_grasp = grasp_frame(mesh, pl, lib.params.size_mm)
+        # the station's x axis heading and position (its roll/pitch are the tool's: ignored)
+        sp = Pose.from_xyz_rpy(*st_cfg["position"], *np.radians(st_cfg.get("rpy_deg") or (0, 0, 0)))
+        r = sp.rotation_matrix()
+        yaw = math.atan2(r[1, 0], r[0, 0]) + math.radians(rng.uniform(-1, 1) * item.jitter_deg)
+        dx, dy = rng.uniform(-1, 1, 2) * item.jitter_mm * 1e-3
+        x, y, z = sp.position
+        t_world_grasp = Pose.from_xyz_rpy(x + dx, y + dy, z, 0.0, 0.0, yaw).as_matrix()
+        pose = Pose.from_matrix(t_world_grasp @ np.linalg.inv(t_part_grasp))
+        idx = count.get(item.part, 0)
+        count[item.part] = idx + 1
+        part = _new_part(scene, item.part, idx, pose, rng, visual=aug)
+        seen[item.pattern] = part.id
+        entries.append({"pattern_id": item.pattern, "part": item.part, "part_id": part.id,
+                        "station": item.at, "placement": pl.to_dict(),
+                        "grasp_frame": np.round(t_part_grasp, 9).tolist()})
+    write_labels(pc.labels_file, entries)
+    scene.labels = entries
+    # no settling: each part is put flat on the table top at its pose (settling left the cube
+    # tilted 0.2 deg on its base, and the gripper then never read its squeeze)
+    return entries
 
 
 def settle(client: int, bodies: list[int], max_s: float, dt: float,

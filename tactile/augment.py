@@ -85,12 +85,46 @@ class Placement:
         return Placement(d["face"], tuple(d["origin"]), tuple(d["u"]), tuple(d["v"]),
                          tuple(d["w"]))
 
+    def in_frame(self, frame_in_part: np.ndarray) -> "Placement":
+        """The same placement expressed in another frame F of the part, given F's pose in the
+        part frame (4x4, metres): what `part_in_gripper` needs to estimate F instead of the part
+        frame (the grasp frame below)."""
+        inv = np.linalg.inv(np.asarray(frame_in_part, dtype=float))
+        r, t = inv[:3, :3], inv[:3, 3]
+        return Placement(self.face, tuple(r @ np.asarray(self.origin) + t),
+                         *(tuple(r @ np.asarray(a)) for a in (self.u, self.v, self.w)))
+
+
+def grasp_frame(part: trimesh.Trimesh, pl: Placement, size_mm: float = 5.0) -> np.ndarray:
+    """The frame a top grasp that reads this pattern is planned in (4x4, pose in the part frame):
+    origin on the part's base (its lowest z), midway across the part along the pattern face's
+    normal (the closing axis: the fingers centre the part there) and level with the pattern's
+    centre along the face (the gel's centre over the pattern); x = the face's inward normal, z up.
+    For a cube with its pattern on the -x face this is the part frame itself; for the stairs
+    (pattern on a long side, over the tall step) it is turned 90 deg and 15.4 mm off the centre.
+    The sort-and-pack behaviours' "part frame" (gel on the part's -x side) is this frame."""
+    w = np.asarray(pl.w, dtype=float)               # into the part = grasp x
+    x = np.array([w[0], w[1], 0.0])
+    x /= np.linalg.norm(x)
+    z = np.array([0.0, 0.0, 1.0])
+    y = np.cross(z, x)
+    lo, hi = part.bounds
+    centre = (lo + hi) / 2
+    c = pl.matrix() @ np.array([size_mm / 2, size_mm / 2, 0.0, 1.0])
+    along = float(np.dot(c[:3] - centre, y))
+    origin = centre + along * y
+    origin[2] = lo[2]
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, y, z, origin
+    return m
+
 
 def placement(part: trimesh.Trimesh, face: str = "+x", size_mm: float = 5.0,
-              edge_offset_mm: float = 1.0) -> Placement:
-    """Placement of a `size_mm` pattern on `face` of `part` (metres): face centre horizontally,
-    grid-square top `edge_offset_mm` below the top edge. The surface point is found by a ray along
-    -normal at the placement height, so curved faces (the cylinder) work too."""
+              edge_offset_mm: float = 1.0, offset_mm: float = 0.0) -> Placement:
+    """Placement of a `size_mm` pattern on `face` of `part` (metres): face centre horizontally
+    (shifted `offset_mm` along the pattern's x, e.g. onto the stairs' tall step), grid-square top
+    `edge_offset_mm` below the top edge. The surface point is found by a ray along -normal at the
+    placement height, so curved faces (the cylinder) work too."""
     if face not in FACES:
         raise ValueError(f"face must be one of {sorted(FACES)}, got {face!r}")
     n = np.asarray(FACES[face], dtype=float)
@@ -98,7 +132,7 @@ def placement(part: trimesh.Trimesh, face: str = "+x", size_mm: float = 5.0,
     w = -n                                      # into the part
     v = np.array([0.0, 0.0, -1.0])              # down
     u = np.cross(v, w)                          # x_s = y_s x z_s
-    centre = (lo + hi) / 2
+    centre = (lo + hi) / 2 + u * offset_mm * MM
     z_top = hi[2]
     z_mid = z_top - (edge_offset_mm + size_mm / 2) * MM
     # surface point on the face at the pattern centre (ray from outside along -n)
@@ -114,14 +148,14 @@ def placement(part: trimesh.Trimesh, face: str = "+x", size_mm: float = 5.0,
 
 
 def augment(part: trimesh.Trimesh, tri_xy_mm: np.ndarray, face: str = "+x",
-            size_mm: float = 5.0, depth_mm: float = 1.0, edge_offset_mm: float = 1.0
-            ) -> tuple[trimesh.Trimesh, Placement]:
+            size_mm: float = 5.0, depth_mm: float = 1.0, edge_offset_mm: float = 1.0,
+            offset_mm: float = 0.0) -> tuple[trimesh.Trimesh, Placement]:
     """Boolean difference of a pattern into `part` (watertight, metres). Returns the augmented
     mesh and the pattern's placement. The cutter starts 0.5 mm outside the surface so that a
     curved face is cut cleanly; its depth below the tangent plane is `depth_mm`."""
     if not part.is_watertight:
         raise ValueError("part mesh is not watertight; repair it before augmentation")
-    pl = placement(part, face, size_mm, edge_offset_mm)
+    pl = placement(part, face, size_mm, edge_offset_mm, offset_mm)
     cutter = pattern_manifold(tri_xy_mm, -0.5, depth_mm).transform(pl.matrix()[:3, :])
     out = _to_manifold(part) - cutter
     result = _to_trimesh(out)
@@ -131,10 +165,19 @@ def augment(part: trimesh.Trimesh, tri_xy_mm: np.ndarray, face: str = "+x",
 
 
 def write_labels(path: str | Path, entries: list[dict]) -> Path:
-    """Label file: one entry per augmented part {pattern_id, part, stl, placement}."""
+    """Label file: one entry per augmented part {pattern_id, part, stl, placement, and optionally
+    grasp_frame (4x4 rows, `grasp_frame()`)}. Written atomically (a temporary file renamed), so
+    a reader never sees half a file."""
+    import os
+    import tempfile
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"format": "tactile-labels/1", "labels": entries}, indent=1))
+    text = json.dumps({"format": "tactile-labels/1", "labels": entries}, indent=1)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
     return path
 
 

@@ -1,10 +1,10 @@
-"""The sort-and-pack job on the full simulated cell: trees/sort_pack.yaml on cells/sortpack_sim.yaml
-through the executive, with the bench's hook that gives the scene's cube a pattern (the scene
-spawns unpatterned parts): grasp, tactile identification, refinement, box, insertion, release. It
-failed at identification until sim.tactile took the gel's sink from the depth buffer as well as
-from pybullet's contact-force reading on its finger (which reads 5-7 N for the held cube under a
-60 N grip; docs/sortpack.md, "Running the job on the full cell")."""
+"""The sort-and-pack job on the full simulated cell, on its own: `trees/sort_pack.yaml` on
+`cells/sortpack_sim.yaml` through the executive, no hook. The scene spawns the patterned cube,
+cylinder and stairs at their pick stations and writes the label file; the tree picks each station
+in turn, identifies the part by touch, refines, inserts it into that part's box and releases.
+Where each part ends is the scene's ground truth."""
 import importlib.util
+import os
 import sys
 from pathlib import Path
 
@@ -18,7 +18,19 @@ spec.loader.exec_module(bench)
 
 
 @pytest.mark.slow
-def test_full_cell_packs_the_patterned_cube(tmp_path):
-    out = bench.cell_e2e(tmp_path, use_refinement=True, seed=0, max_sim_s=60.0)
-    assert out["exit_code"] == 0, out
-    assert out["inserted"] and out["cube_place"] == "box_cube"
+def test_full_cell_packs_the_parts_on_its_own(tmp_path, monkeypatch):
+    # the scene writes the label file where the tree's default reads it (relative to the cwd)
+    monkeypatch.chdir(tmp_path)
+    out = bench.cell_e2e(tmp_path, use_refinement=True, seed=0, max_sim_s=200.0)
+    assert out["exit_code"] == 0 and out["exit_reason"] == "all parts tried", out
+    assert (tmp_path / "runs" / "sortpack" / "labels.json").exists()
+    parts = out["parts"]
+    assert set(parts) == {"cube_0", "cylinder_0", "stairs_0"}
+    # seed 0: the cube (31.6 mm hole) and the stairs (48.5 x 22.3 mm hole, grasped across its
+    # width) go into their own boxes; every part ends in its own box or back on the table
+    assert parts["cube_0"]["place"] == "box_cube", out
+    assert parts["stairs_0"]["place"] == "box_stairs", out
+    # the cylinder is not packed yet: held leaning between the pads' line contacts, the gel sees
+    # only its lower edge (docs/sortpack.md); it must at least stay in the cell
+    for pid, v in parts.items():
+        assert v["place"] in (f"box_{pid.rsplit('_', 1)[0]}", "table"), out

@@ -222,7 +222,11 @@ class SimGripper(Gripper):
         # a part the pads already hold has stopped the fingers (gOBJ), whatever pybullet's split
         # of the squeeze between the pads reads
         loaded = self.load >= CONTACT_LOAD * self.force or self.held is not None
-        if short and loaded and v < STALL_SPEED:
+        # the motor of a part the pads hold has stopped once it reached its squeeze position:
+        # that is the stall, whatever the finger servos' jitter against the part (on the scene's
+        # cube the smoothed width kept moving > 2 mm/s and the grasp never completed)
+        motor_stopped = self.held is not None and abs(self.s - self.s_min) < 1e-7
+        if short and loaded and (v < STALL_SPEED or motor_stopped):
             self.stalled_for += dt
         else:
             self.stalled_for = 0.0
