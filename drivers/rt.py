@@ -16,7 +16,8 @@ default, sched_rt_runtime_us).
 from __future__ import annotations
 
 import os
-import threading  # noqa: F401 -- for the annotation
+import collections
+import threading
 
 
 def set_thread_rt_priority(priority: int | None) -> str | None:
@@ -52,3 +53,63 @@ def set_other_thread_rt_priority(thread: "threading.Thread", priority: int | Non
     except (OSError, PermissionError) as e:
         return f"SCHED_FIFO refused: {e}"
     return None
+
+
+class FairRLock:
+    """A reentrant lock handed to the threads waiting for it in the order they came.
+
+    `threading.RLock` is not fair: a thread that releases it and asks again at once (a stream
+    that sends one request after the other on a shared link) usually gets it back before a woken
+    waiter runs, and with the stream thread in SCHED_FIFO the waiter (the executive's tick
+    reading the arm's state over the same b-CAP link) waited for the whole stream: 0.3-0.8 s in
+    the HIL segment. Here a release hands the lock to the oldest waiter directly."""
+
+    def __init__(self) -> None:
+        self._mutex = threading.Lock()
+        self._owner: int | None = None
+        self._count = 0
+        self._waiters: collections.deque = collections.deque()
+
+    def acquire(self, blocking: bool = True, timeout: float = -1) -> bool:
+        me = threading.get_ident()
+        with self._mutex:
+            if self._owner == me:
+                self._count += 1
+                return True
+            if self._owner is None and not self._waiters:
+                self._owner, self._count = me, 1
+                return True
+            if not blocking:
+                return False
+            gate = threading.Lock()
+            gate.acquire()
+            entry = (me, gate)
+            self._waiters.append(entry)
+        if gate.acquire(timeout=timeout if timeout is not None and timeout >= 0 else -1):
+            return True  # handed over by the releaser: we own it
+        with self._mutex:
+            if self._owner == me:  # handed over just as we gave up
+                return True
+            self._waiters.remove(entry)
+            return False
+
+    def release(self) -> None:
+        with self._mutex:
+            if self._owner != threading.get_ident():
+                raise RuntimeError("cannot release un-acquired lock")
+            self._count -= 1
+            if self._count:
+                return
+            if self._waiters:
+                owner, gate = self._waiters.popleft()
+                self._owner, self._count = owner, 1
+                gate.release()
+            else:
+                self._owner = None
+
+    def __enter__(self) -> "FairRLock":
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()

@@ -28,6 +28,7 @@ from drivers.depth_replay import ReplayDepthCamera
 from drivers.modbus_vacuum import ModbusVacuum
 from drivers.types import JobState
 from cell.clock import FollowerClock
+from drivers.rt import FairRLock
 
 from bounds import time_bound
 
@@ -42,17 +43,28 @@ def _events(journal: Path, kind: str) -> list[dict]:
 
 
 class _Pace:
-    """Tick hook: how well the machine let the HIL process run -- the world's real-time factor
-    over the run (simulated s per wall s) and the longest wall-clock gap between two ticks of
-    the executive (50 Hz nominal: 20 ms)."""
+    """Tick hooks: how well the machine let the HIL run -- the world's real-time factor over the
+    run (simulated s per wall s), the longest wall-clock gap between two ticks of the executive
+    (50 Hz nominal: 20 ms) and the longest gap from the end of one tick to the start of the next
+    (the tree's own computation inside a tick, Localize's 0.3-2 s, left out: what is left is the
+    executive process waiting for the CPU, the supervisor's device reads and the tick wait)."""
 
-    MIN_RTF = 0.8
-    MAX_GAP_S = 0.2
+    # with `clock: world` the tree's time is the world's, so a world slower than real time (its
+    # physics costs 5-9 ms per 4 ms step while the pile is in contact) is no starvation; a
+    # device side that is not scheduled shows as a world far below real time
+    MIN_RTF = 0.5
+    MAX_BETWEEN_S = 0.5
 
     def __init__(self) -> None:
         self.first: tuple[float, float] | None = None
         self.last: tuple[float, float] | None = None
         self.max_gap = 0.0
+        self.max_between = 0.0
+        self._end: float | None = None
+
+    def pre(self, run) -> None:
+        if self._end is not None:
+            self.max_between = max(self.max_between, time.monotonic() - self._end)
 
     def __call__(self, run) -> None:
         arm = run.context.devices["arm"]
@@ -62,6 +74,7 @@ class _Pace:
             self.max_gap = max(self.max_gap, pt[0] - self.last[0])
         self.first = self.first or pt
         self.last = pt
+        self._end = time.monotonic()
 
     def rtf(self) -> float:
         if self.first is None or self.last is None or self.last[0] <= self.first[0]:
@@ -69,15 +82,15 @@ class _Pace:
         return (self.last[1] - self.first[1]) / (self.last[0] - self.first[0])
 
     def skip_if_starved(self, ok: bool) -> None:
-        """A HIL run needs its process scheduled in real time: the adapters stream set-points
-        at 125 Hz and the tree's waits are wall-clock. On a machine too loaded to give it that
-        (the world slower than real time, or the whole process not scheduled for 0.2 s: the
-        set-point stream then runs dry and the arm jerks, exactly as a real arm would), a
-        failed run says nothing about the adapters: skip, saying so. A failure in a run that
+        """A HIL run needs the device side and the adapters' streams scheduled in real time: the
+        Denso arm streams set-points every 8 ms of world time. On a machine too loaded to give
+        it that (the world far below real time, or the executive not scheduled between ticks for
+        0.5 s: the set-point stream then runs dry and the arm jerks, exactly as a real arm would),
+        a failed run says nothing about the adapters: skip, saying so. A failure in a run that
         got real time stands."""
-        if not ok and (self.rtf() < self.MIN_RTF or self.max_gap > self.MAX_GAP_S):
+        if not ok and (self.rtf() < self.MIN_RTF or self.max_between > self.MAX_BETWEEN_S):
             pytest.skip(f"machine too loaded for real-time HIL: world at {self.rtf():.2f} x "
-                        f"real time, longest pause of the process {self.max_gap:.2f} s "
+                        f"real time, longest pause between ticks {self.max_between:.2f} s "
                         f"(load {os.getloadavg()[0]:.1f})")
 
 
@@ -120,6 +133,40 @@ def test_follower_clock_follows_its_source_and_never_hangs() -> None:
     t1 = c.now()
     time.sleep(0.05)
     assert not c.following and 0.04 < c.now() - t1 < 0.2  # wall time again, continuous
+
+
+def test_fair_lock_hands_over_in_arrival_order() -> None:
+    """drivers/rt.py FairRLock (the HIL Denso arm's b-CAP link): a thread that releases and asks
+    again at once does not overtake the threads already waiting; reentrant; a timed-out waiter
+    withdraws."""
+    lock, order = FairRLock(), []
+    lock.acquire()
+    assert lock.acquire(timeout=0.01)  # reentrant
+    lock.release()
+
+    def waiter(i: int) -> None:
+        with lock:
+            order.append(i)
+    threads = [threading.Thread(target=waiter, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+        time.sleep(0.02)  # queued in this order
+    lock.release()
+    lock.acquire()  # asks again at once: after the three
+    order.append("again")
+    lock.release()
+    for t in threads:
+        t.join(2.0)
+    assert order == [0, 1, 2, "again"]
+    lock.acquire()
+    out: dict = {}
+    t = threading.Thread(target=lambda: out.update(got=lock.acquire(timeout=0.05)))
+    t.start()
+    t.join(2.0)
+    assert out["got"] is False
+    lock.release()
+    assert lock.acquire(blocking=False)  # the withdrawn waiter left no one in the queue
+    lock.release()
 
 
 SEGMENT = """
@@ -192,7 +239,7 @@ def test_every_device_on_its_real_adapter_then_localize_and_pick(tmp_path: Path)
     threads_before = {t.ident for t in threading.enumerate()}
     with time_bound(180):
         r = run_tree(tree, HIL, cycles=1, journal_path=journal, on_run=on_run, max_sim_s=120,
-                     tick_hooks=[pace])
+                     pre_tick_hooks=[pace.pre], tick_hooks=[pace])
     # the device side (world, stepper, emulators, mirror) ran in its own process, which is gone
     # now, having closed every thread of its own; no thread of the run is left here either
     side = seen["arm"].side
@@ -219,10 +266,10 @@ def test_every_device_on_its_real_adapter_then_localize_and_pick(tmp_path: Path)
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not os.environ.get("CELL_HIL_FULL"), reason="the full HIL decaking cycle needs a "
-                    "quiet machine (set CELL_HIL_FULL=1): in one process with the executive the world "
-                    "and the emulators do not get real time (docs/drivers_devices.md, HIL limits)")
 def test_decaking_tree_stows_one_part_on_the_hil_cell(tmp_path: Path) -> None:
+    # opt-in (CELL_HIL_FULL=1) while the device side shared the executive's process; with the
+    # device side in its own process it passed 3 runs in a row at load 5-6 on the 2-core build
+    # machine (about 55 s each), so it runs again by default
     journal = tmp_path / "journal.sqlite"
     pace = _Pace()
     with time_bound(600):
@@ -230,7 +277,7 @@ def test_decaking_tree_stows_one_part_on_the_hil_cell(tmp_path: Path) -> None:
         # docs/drivers_devices.md, HIL limits)
         r = run_tree(ROOT / "trees" / "decaking.yaml", HIL, cycles=1,
                      params={"brush_time_s": 3.0}, journal_path=journal, params_from_cli=False,
-                     max_sim_s=500, tick_hooks=[pace])
+                     max_sim_s=500, pre_tick_hooks=[pace.pre], tick_hooks=[pace])
     pace.skip_if_starved(r.exit_code == 0)
     assert r.exit_code == 0, (r.exit_reason, _events(journal, "fault"), _events(journal, "safety"),
                               _events(journal, "failure_detail"))

@@ -58,7 +58,7 @@ from drivers.depth_replay import ReplayDepthCamera, ReplayOptions
 from drivers.modbus_vacuum import ModbusVacuum, ModbusVacuumOptions
 from drivers.job import Job
 from drivers.registry import CellResources
-from drivers.rt import set_other_thread_rt_priority
+from drivers.rt import FairRLock, set_other_thread_rt_priority
 from drivers.types import Pose, Wrench
 
 from drivers.ur.adapter import URArm, UROptions
@@ -185,6 +185,10 @@ class HilDensoArm(_HilArm, DensoArm):
 
     def __init__(self, name: str, options: HilDensoOptions, resources: CellResources):
         DensoArm.__init__(self, name, options, resources)
+        if options.stream_rt_priority:
+            # the b-CAP link in arrival order: a SCHED_FIFO stream thread re-took the adapter's
+            # RLock before the tick's state() read could (drivers/rt.py FairRLock)
+            self._io = FairRLock()
         info = self._hil_setup("denso", name, options, resources,
                                {"base": self.base, "euler": options.euler,
                                 "slave_cycle": options.slave_cycle_s})
