@@ -23,6 +23,7 @@ from drivers.interfaces import Arm, DepthCamera, ForceTorque, Vacuum
 from drivers.types import ContactResult, DepthFrame, Pose
 from perception.localize import LocalizeParams, PartCandidate, Region, localize_parts, rejected_instances
 from planning.brush_paths import clip_to_area, rectangle_path, spiral_path
+from planning.cell_moves import INSOLE_HALF
 
 from .common import Failed, ProcessBehaviour, station_pose, station_region, tool_down
 from .motion import MotionParams, MovesMixin
@@ -518,6 +519,44 @@ class PlaceParams(MotionParams):
     release_level: float = param(5.0, unit="kPa", ge=0, le=80, doc="vacuum level for 'released'")
     spread: float = param(0.05, unit="m", ge=0, le=0.3,
                           doc="successive parts are placed on a small grid this far apart")
+    wall_margin: float = param(0.01, unit="m", ge=0, le=0.1,
+                               doc="the placed part's outline stays this far inside the bin walls")
+
+
+def place_point(region: Region, grid: np.ndarray, held_offset, current_yaw: float,
+                margin: float, half=INSOLE_HALF) -> tuple[float, float, float]:
+    """Where the cup goes (x, y) and its yaw so that the held part -- its long axis along the
+    tool's X since Pick, its centroid `held_offset` (tool frame) from the cup -- lands with its
+    centroid on the bin centre + `grid` and its whole outline `margin` inside the walls.
+    Why: a 250 mm insole held 30 mm off its centre and placed by its cup on a 50 mm grid in a
+    280 mm bin came down on the wall, and the blow broke the seal (seed 2 of the robustness
+    bench). The yaw: tool X radial from the robot base (the natural wrist orientation) when
+    the part fits so, else the bin's diagonal or the turn by 90 deg that fits best; of the two
+    equivalent yaws the one nearer the current wrist."""
+    size = np.asarray(region.hi[:2], float) - np.asarray(region.lo[:2], float)
+    centre = (np.asarray(region.lo[:2], float) + np.asarray(region.hi[:2], float)) / 2
+    want = centre + np.asarray(grid, float)
+    hx, hy = float(half[0]), float(half[1])
+
+    def slack(yaw: float) -> float:
+        c, s_ = abs(np.cos(yaw)), abs(np.sin(yaw))
+        ext = np.array([c * hx + s_ * hy, s_ * hx + c * hy])
+        return float(np.min(size / 2 - margin - ext))
+
+    radial = float(np.arctan2(want[1], want[0]))
+    diagonal = float(np.arctan2(size[1], size[0]))
+    options = [radial, radial + np.pi / 2, diagonal, -diagonal]
+    yaw = radial if slack(radial) >= 0 else max(options, key=slack)
+    yaw = min((yaw, yaw + np.pi), key=lambda a: abs(np.angle(np.exp(1j * (a - current_yaw)))))
+    c, s_ = np.cos(yaw), np.sin(yaw)
+    ext = np.array([abs(c) * hx + abs(s_) * hy, abs(s_) * hx + abs(c) * hy])
+    lo = np.asarray(region.lo[:2], float) + margin + ext
+    hi = np.asarray(region.hi[:2], float) - margin - ext
+    target = np.where(lo <= hi, np.clip(want, lo, hi), centre)  # too big: centre it
+    off = np.zeros(2) if held_offset is None else np.asarray(held_offset, float)[:2]
+    shift = np.array([c * off[0] + s_ * off[1], s_ * off[0] - c * off[1]])  # tool X, Y (tool_down)
+    cup = target - shift
+    return float(cup[0]), float(cup[1]), float(yaw)
 
 
 @behavior("Place")
@@ -527,7 +566,9 @@ class Place(MovesMixin, ProcessBehaviour):
     retreat."""
 
     Params = PlaceParams
-    ports = {"held": Port.inout(str, "tag of the part in the cup (cleared once placed)")}
+    ports = {"held": Port.inout(str, "tag of the part in the cup (cleared once placed)"),
+             "held_offset": Port.input(list, "the part's centroid relative to the cup, tool frame "
+                                             "(from Pick)", required=False)}
     devices = {"arm": Arm, "vacuum": Vacuum}
 
     def process(self):
@@ -537,12 +578,9 @@ class Place(MovesMixin, ProcessBehaviour):
         region = station_region(self.context, p.station)
         count = self.context.service(f"place_count:{p.station}", lambda: itertools.count())
         k = next(count)
-        offset = np.array([((k % 3) - 1) * p.spread, (((k // 3) % 3) - 1) * p.spread])
-        cx = (region.lo[0] + region.hi[0]) / 2 + offset[0]
-        cy = (region.lo[1] + region.hi[1]) / 2 + offset[1]
-        # tool X radial from the robot base: the natural wrist orientation there, so the move
-        # needs no wrist flip (any yaw fits: the bin is wider than the part is long)
-        yaw = float(np.arctan2(cy, cx))
+        grid = np.array([((k % 3) - 1) * p.spread, (((k // 3) % 3) - 1) * p.spread])
+        held = self.read("held_offset")
+        cx, cy, yaw = place_point(region, grid, held, arm.state().tcp_pose.rpy()[2], p.wall_margin)
         over = tool_down((cx, cy, region.hi[2] + 0.05), yaw)
         yield from self.transit_to(arm, over, watch=self.seal_watch(vac, arm, tag, f"on the way to {p.station}"))
         descent = max(0.0, over.position[2] - (region.lo[2] + p.drop_height))

@@ -1,0 +1,47 @@
+"""Place's place_point: the held part's whole outline inside the bin, whatever the grid slot and
+wherever the cup holds it (behaviors/decaking.py)."""
+import itertools
+
+import numpy as np
+
+from behaviors.decaking import place_point
+from perception.localize import Region
+from planning.cell_moves import INSOLE_HALF
+
+
+def _outline(cx, cy, yaw, held):
+    """World xy corners of the part's 250 x 92 mm outline for the cup at (cx, cy, yaw)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    X, Y = np.array([c, s]), np.array([s, -c])          # tool X, Y of tool_down(yaw)
+    centroid = np.array([cx, cy]) + held[0] * X + held[1] * Y
+    hx, hy = INSOLE_HALF[:2]
+    return np.array([centroid + a * hx * X + b * hy * Y for a in (-1, 1) for b in (-1, 1)])
+
+
+def test_outline_inside_the_destination_bin_for_every_slot_and_offset():
+    region = Region(np.array([-0.42, -0.36, 0.0]), np.array([-0.14, -0.08, 0.10]))  # 280 x 280
+    for k, held, yaw0 in itertools.product(range(9), ([0, 0, 0], [0.03, -0.01, 0], [-0.04, 0.01, 0]),
+                                           (0.0, 2.0, -2.5)):
+        grid = np.array([((k % 3) - 1) * 0.05, (((k // 3) % 3) - 1) * 0.05])
+        cx, cy, yaw = place_point(region, grid, held, yaw0, 0.01)
+        pts = _outline(cx, cy, yaw, held)
+        assert np.all(pts >= region.lo[:2] + 0.01 - 1e-9) and np.all(pts <= region.hi[:2] - 0.01 + 1e-9), (k, held)
+
+
+def test_cup_placement_alone_would_have_hit_the_wall():
+    """The old rule (cup on centre + grid, radial yaw) puts a part held 40 mm off centre over the wall."""
+    region = Region(np.array([-0.42, -0.36, 0.0]), np.array([-0.14, -0.08, 0.10]))
+    held, grid = [-0.04, 0.0, 0.0], np.array([-0.05, -0.05])
+    want = (region.lo[:2] + region.hi[:2]) / 2 + grid
+    old = _outline(want[0], want[1], float(np.arctan2(want[1], want[0])), held)
+    assert np.any(old < region.lo[:2]) or np.any(old > region.hi[:2])
+    cx, cy, yaw = place_point(region, grid, held, 0.0, 0.01)
+    new = _outline(cx, cy, yaw, held)
+    assert np.all(new >= region.lo[:2]) and np.all(new <= region.hi[:2])
+
+
+def test_a_bin_smaller_than_the_part_gets_it_centred_on_its_best_yaw():
+    region = Region(np.array([-0.07, -0.51, 0.0]), np.array([0.15, -0.33, 0.08]))   # 220 x 180
+    cx, cy, yaw = place_point(region, np.zeros(2), [0, 0, 0], 0.0, 0.01)
+    assert np.allclose([cx, cy], (region.lo[:2] + region.hi[:2]) / 2)
+    assert abs(np.cos(yaw)) > 0.9            # the long axis along the bin's longer side
