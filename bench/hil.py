@@ -5,11 +5,15 @@ its real adapter over loopback to its protocol emulator, the world stepped in re
       (--parts N: N decaking cycles on the cell's 10-part pile, as the thesis' bin held many)
     python bench/hil.py --write-cell                      -> regenerate cells/hil.yaml
 
-Figures: parts stowed, cycle time per part and its breakdown (from the journal, wall clock),
+The device side (world, stepper, emulators, render mirror) runs in its own process
+(sim_drivers/emulators/device_side.py); the executive's clock follows the world (clock: world), so
+cycle times are in the world's seconds and `wall_time_s` is what the run took.
+
+Figures: parts stowed, cycle time per part and its breakdown (from the journal, world time),
 protocol errors (typed wire errors the tree saw: journal faults of kind protocol / disconnected,
 F/T malformed datagrams, spool frames lost; F/T sequence gaps and the tree's timeouts listed
-apart), safety stops, the world's real-time factor and dropped steps, the longest pause of the
-executive, and the load average before and after.
+apart), safety stops, the world's real-time factor, dropped steps and physics step time (from the
+built cell on), the longest pause of the executive, and the load average before and after.
 
 cells/hil.yaml is cells/sim.yaml (world, stations, safety, planning) with the HIL devices below;
 tests/test_hil_cell.py fails when the two drift.
@@ -109,22 +113,37 @@ def run(parts: int, brush_time_s: float, out: Path) -> dict:
     for f in out.glob("journal.sqlite*"):
         f.unlink()
     seen: dict = {}
-    gaps = {"last": None, "max": 0.0}
+    gaps = {"last": None, "max": 0.0, "max_at": "", "between": 0.0, "between_at": "",
+            "inside": 0.0, "inside_at": "", "start": 0.0, "leaf": ""}
 
-    def on_run(r) -> None:
+    def on_run(r) -> None:  # the cell is built: the world's step figures from here on
         seen.update({k: getattr(d, "_inner", d) for k, d in r.context.devices.items()})
+        drv = getattr(seen.get("arm"), "driver", None)
+        if hasattr(drv, "reset_stats"):
+            drv.reset_stats()
+
+    def pre(r) -> None:  # from the end of one tick to the start of the next
+        if gaps["last"] is not None:
+            b = time.monotonic() - gaps["last"]
+            if b > gaps["between"]:
+                gaps["between"], gaps["between_at"] = b, gaps["leaf"]
+        gaps["start"] = time.monotonic()
 
     def tick(r) -> None:  # longest wall-clock pause of the executive (50 Hz nominal)
         now = time.monotonic()
-        if gaps["last"] is not None:
-            gaps["max"] = max(gaps["max"], now - gaps["last"])
-        gaps["last"] = now
+        leaf = ",".join(n.name for n in getattr(r, "_running", []) if not n.children)
+        if gaps["last"] is not None and now - gaps["last"] > gaps["max"]:
+            gaps["max"], gaps["max_at"] = now - gaps["last"], leaf or gaps["leaf"]
+        if now - gaps["start"] > gaps["inside"]:
+            gaps["inside"], gaps["inside_at"] = now - gaps["start"], leaf or gaps["leaf"]
+        gaps["last"], gaps["leaf"] = now, leaf or gaps["leaf"]
 
     load0 = os.getloadavg()
     t0 = time.monotonic()
     res = run_tree(ROOT / "trees" / "decaking.yaml", cell, params={"brush_time_s": brush_time_s},
                    cycles=parts,
                    journal_path=journal, on_run=on_run, params_from_cli=False, tick_hooks=[tick],
+                   pre_tick_hooks=[pre],
                    max_sim_s=240.0 * parts + 120.0, log=lambda m: print(m, flush=True))
     wall = time.monotonic() - t0
     load1 = os.getloadavg()
@@ -136,6 +155,8 @@ def run(parts: int, brush_time_s: float, out: Path) -> dict:
     arm, cam, vac = seen.get("arm"), seen.get("camera"), seen.get("vacuum")
     drv = getattr(arm, "driver", None)
     mirror = getattr(cam, "source", None)
+    side = getattr(arm, "side", None)
+    world = drv.stats() if hasattr(drv, "stats") else {}
     protocol = {
         "comm_errors_seen_by_tree": len(j["comm_errors"]),
         "timeouts_seen_by_tree": len(j["timeouts"]),
@@ -145,6 +166,8 @@ def run(parts: int, brush_time_s: float, out: Path) -> dict:
         "spool_frames_failed": getattr(getattr(cam, "emulator", None), "failed", None),
         "modbus_requests": getattr(getattr(vac, "link", None), "requests", None),
         "bcap_requests": getattr(getattr(arm, "emulator", None), "requests", None),
+        # control cycles the sim arm held in a stream for want of a set-point (sim_servo.py)
+        "servo_underrun_cycles": getattr(getattr(arm, "sim_arm", None), "underrun_cycles", None),
     }
     protocol["protocol_errors"] = (protocol["comm_errors_seen_by_tree"]
                                    + (ft.get("malformed") or 0)
@@ -164,10 +187,26 @@ def run(parts: int, brush_time_s: float, out: Path) -> dict:
         "timeouts": j["timeouts"][:20],
         "safety_stops": j["safety_stops"][:20],
         "failures_handled": rep["failures"],
-        "world_realtime_factor": drv.realtime_factor() if drv is not None else None,
-        "world_steps": getattr(drv, "steps", None),
-        "world_overruns": getattr(drv, "overruns", None),
+        "world_realtime_factor": world.get("realtime_factor"),
+        "world_steps": world.get("steps"),
+        "world_overruns": world.get("overruns"),
+        "world_step_mean_ms": world.get("step_mean_ms"),
+        "world_step_max_ms": world.get("step_max_ms"),
+        "world_lock_wait_mean_ms": world.get("lock_wait_mean_ms"),
+        "device_side": {"pid": getattr(side, "pid", None),
+                        "sched_fifo": side is not None and side.rt_error is None,
+                        "rt_error": getattr(side, "rt_error", None),
+                        "exit_code": side.process.exitcode if side is not None else None,
+                        "threads_left_at_close": getattr(side, "threads_left_at_close", None)},
+        "executive_clock": "world (cell/clock.py FollowerClock): cycle times are world seconds",
         "executive_longest_pause_s": round(gaps["max"], 3),
+        "executive_longest_pause_in": gaps["max_at"],
+        # the tree's own computation inside one tick (Localize, a plan) ...
+        "executive_longest_tick_s": round(gaps["inside"], 3),
+        "executive_longest_tick_in": gaps["inside_at"],
+        # ... and the rest: supervisor reads, the tick wait, the process waiting for the CPU
+        "executive_longest_between_ticks_s": round(gaps["between"], 3),
+        "executive_longest_between_ticks_after": gaps["between_at"],
         "mirror_render_mean_s": (sum(mirror.render_s) / len(mirror.render_s)
                                  if getattr(mirror, "render_s", None) else None),
         "wall_time_s": wall,

@@ -234,7 +234,7 @@ class Run:
             self.recorder.log_text("cycles", f"cycle {len(self.outcomes)}: {outcome}",
                                    level="info" if outcome == "SUCCESS" else "warn")
         self.log(f"cycle {len(self.outcomes)}: {outcome} in {sim_t - self._cycle_start_sim:.2f} s "
-                 f"({'sim' if self.clock.simulated else 'wall'})")
+                 f"({'sim' if self.clock.simulated else 'world' if getattr(self.clock, 'following', False) else 'wall'})")
         self._cycle_start_sim, self._cycle_start_wall = sim_t, wall
 
     @staticmethod

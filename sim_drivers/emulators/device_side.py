@@ -264,7 +264,7 @@ def _child_main(conn: Any, config: dict, seed: int, rate_hz: float, rt_priority:
                 pass
         snap = {}
         for k in [k for k in objects if k.startswith(f"{name}/")]:
-            if not k.endswith(("/device", "/wrist")):
+            if not k.endswith("/wrist"):
                 snap[k] = _counters(objects[k])
             del objects[k]
         return snap

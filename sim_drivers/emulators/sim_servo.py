@@ -55,7 +55,9 @@ class _ServoMotion(_motion_base()):  # type: ignore[misc]
         self.ahead = 0     # cycles extrapolated ahead of the stream
         self.cycles = 0
         self.late = 0      # cycles that found the buffer empty while streaming
+        self.holds = 0     # of those, cycles past the extrapolation: the arm held, then jerked on
         self.skipped = 0   # set-points dropped to bound the delay
+        self.owner: Any = None  # the ServoArm (its underrun count)
 
     def push(self, target: np.ndarray) -> None:
         self.queue.append(target)
@@ -87,6 +89,8 @@ class _ServoMotion(_motion_base()):  # type: ignore[misc]
                 self.target = self.target + self.v * dt
             elif not self.ending:
                 self.late += 1
+                if self.owner is not None:
+                    self.owner.late_cycles += 1
                 self.dry += 1
                 if self.dry <= self.EXTRAPOLATE:
                     self.target = self.target + self.v * dt
@@ -95,6 +99,10 @@ class _ServoMotion(_motion_base()):  # type: ignore[misc]
         v = np.clip((self.target - q0) / dt, -a.vmax, a.vmax)
         if self.dry > self.EXTRAPOLATE:
             v = np.zeros(6)
+            if not self.ending:
+                self.holds += 1
+                if self.owner is not None:
+                    self.owner.underrun_cycles += 1
         a.q_cmd = q0 + v * dt
         a.qd_cmd = v
         if self.started:
@@ -116,6 +124,10 @@ class ServoArm:
     def __init__(self, arm: Any):
         self._arm = arm
         self._motion: _ServoMotion | None = None
+        # control cycles the arm held in a stream for want of a set-point (the client fell more
+        # than PREFILL + EXTRAPOLATE cycles behind): each is a stop and a jerk on
+        self.underrun_cycles = 0
+        self.late_cycles = 0  # cycles that found the buffer empty in a stream (extrapolated)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._arm, name)
@@ -136,6 +148,7 @@ class ServoArm:
 
         def make(job: Job) -> _ServoMotion:
             holder["m"] = _ServoMotion(a, job, target)
+            holder["m"].owner = self
             return holder["m"]
 
         job = a._start("servo stream", make)
