@@ -44,6 +44,10 @@ class LocalizeParams:
     min_area_factor: float = 2.0  # exposed area must exceed this many cup areas
     min_cup_coverage: float = 0.97  # share of the cup disc the visible part must cover
     centre_preference: float = 0.01  # m of non-flatness traded per m away from the centroid
+    # the pick point stays this far from the region's side walls (bin, exit tray): the 50 mm
+    # bellows cup plus 10 mm, so its straight descent clears the wall (a part lying against the
+    # tray wall was picked 9 mm from it: the planner refused the approach, the part stayed)
+    wall_clearance_m: float = 0.035
     # a part has thickness: its visible top stands above the lower surfaces around it (floor,
     # powder, tray). An instance level with them is that surface itself, not a part (a
     # segmentation false positive). Measured in the simulated decaking cell (24 scenes, see
@@ -142,7 +146,7 @@ def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str]
         cam = np.asarray(frame.camera_pose.position)
         rng_m = float(np.median(np.linalg.norm(pts - cam, axis=1)))
         px_area = (rng_m / frame.intrinsics.fx) * (rng_m / frame.intrinsics.fy)
-        pick, flat_rms = _best_patch(pts, centroid, params, axis, px_area)
+        pick, flat_rms = _best_patch(pts, centroid, params, axis, px_area, keep_in=bin_region)
         patch = np.linalg.norm(pts[:, :2] - pick[:2], axis=1) < params.cup_radius_m
         if patch.sum() >= 10:
             pn = _plane_normal(pts[patch])
@@ -276,16 +280,20 @@ def _non_flatness(pts: np.ndarray, centre_xy: np.ndarray, r: float) -> float:
 
 
 def _best_patch(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
-                axis: np.ndarray | None = None, pixel_area: float | None = None
-                ) -> tuple[np.ndarray, float]:
+                axis: np.ndarray | None = None, pixel_area: float | None = None,
+                keep_in: Region | None = None) -> tuple[np.ndarray, float]:
     """The cup position near the centroid whose footprint lies fully on the part and is flattest.
 
     Candidates run along the part's long axis (an insole is flat and wide at the forefoot, narrow at
     the arch) and a little across it; a candidate counts only if the points inside the cup's disc
     cover it (point count against the count the camera's pixel footprint predicts) and reach all 8
     sectors of its rim. Among those, the flattest wins, with a small preference for staying near the
-    centroid (less peeling moment on the cup while brushing)."""
+    centroid (less peeling moment on the cup while brushing). With `keep_in`, only candidates
+    at least `wall_clearance_m` inside its side walls."""
     r = params.cup_radius_m
+    if keep_in is not None:
+        inner_lo = np.asarray(keep_in.lo[:2], float) + params.wall_clearance_m
+        inner_hi = np.asarray(keep_in.hi[:2], float) - params.wall_clearance_m
     xy = pts[:, :2]
     a = np.asarray(axis[:2] if axis is not None else (1.0, 0.0), float)
     a = a / max(np.linalg.norm(a), 1e-9)
@@ -294,6 +302,8 @@ def _best_patch(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
     for along in np.linspace(-3 * r, 3 * r, 13):
         for across in (-0.4 * r, 0.0, 0.4 * r):
             c = centroid[:2] + along * a + across * b
+            if keep_in is not None and (np.any(c < inner_lo) or np.any(c > inner_hi)):
+                continue
             dist = np.linalg.norm(xy - c, axis=1)
             inside = dist < r
             if inside.sum() < 15:

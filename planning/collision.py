@@ -26,6 +26,7 @@ What is checked:
 """
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 from typing import Any, Sequence
@@ -108,6 +109,7 @@ class CollisionModel:
             if name == "table":  # the base is mounted on the table
                 p.setCollisionFilterPair(self.arm, body, -1, -1, 0, physicsClientId=cid)
         self.allowed: set[frozenset[str]] = set()  # pairs allowed to touch (held part on its support)
+        self._slack = 0.0  # > 0: clearances down to margin - slack pass (reduced_margin)
         # the cell's safety workspace (min, max corners, world m): the safety layer refuses a
         # trajectory whose TCP leaves it, so a plan must stay inside (set by the planner service)
         self.workspace: tuple[np.ndarray, np.ndarray] | None = None
@@ -209,8 +211,12 @@ class CollisionModel:
                 return Contact("tcp", "the safety workspace boundary", -out)
         p.performCollisionDetection(physicsClientId=cid)
         best = None
+        slack = self._slack
         for c in p.getContactPoints(physicsClientId=cid):
-            if c[8] < 0.0 and (best is None or c[8] < best[8]):
+            limit = 0.0
+            if slack:
+                limit = -slack * (2 if (c[1] in (self.arm, self.held) and c[2] in (self.arm, self.held)) else 1)
+            if c[8] < limit and (best is None or c[8] < best[8]):
                 if self.allowed and frozenset((self._name(c[1], c[3]), self._name(c[2], c[4]))) in self.allowed:
                     continue
                 best = c
@@ -220,6 +226,18 @@ class CollisionModel:
         both = best[1] in (self.arm, self.held) and best[2] in (self.arm, self.held)
         distance = float(best[8]) + self.margin * (2 if both else 1)
         return Contact(self._name(best[1], best[3]), self._name(best[2], best[4]), distance)
+
+    @contextlib.contextmanager
+    def reduced_margin(self, margin: float):
+        """Within this block a clearance of `margin` (< the model's) is enough: for the slow
+        straight approach and retreat lines at a station, where a pick point 9 mm from a tray
+        wall is reachable although the free moves keep 10 mm."""
+        saved = self._slack
+        self._slack = max(0.0, self.margin - float(margin))
+        try:
+            yield self
+        finally:
+            self._slack = saved
 
     def _name(self, body: int, link: int) -> str:
         if body == self.arm:

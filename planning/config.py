@@ -11,6 +11,9 @@ class PlanningConfig(BaseModel):
 
     enabled: bool = True
     margin_m: float = Field(0.01, ge=0.0, le=0.1, description="clearance to every body")
+    line_margin_m: float = Field(0.004, ge=0.0, le=0.1,
+                                 description="clearance along the straight approach/retreat lines "
+                                             "(slow, at a station; the free moves keep margin_m)")
     time_limit_s: float = Field(1.0, gt=0, le=30, description="RRT-Connect time limit per move")
     resolution_rad: float = Field(0.01, gt=0, le=0.1,
                                   description="largest joint step between checked configurations")

@@ -306,7 +306,8 @@ class Planner:
             where = np.round(T[:3, 3], 3).tolist()
             if qk is None or float(np.max(np.abs(qk - out[-1]))) > 0.2:
                 raise IKFailed(f"the {what} line at {where} (no continuous joint solution)")
-            clear, hit, _ = self.model.segment_clear(out[-1], qk, self.cfg.resolution_rad)
+            with self.model.reduced_margin(min(self.cfg.line_margin_m, self.model.margin)):
+                clear, hit, _ = self.model.segment_clear(out[-1], qk, self.cfg.resolution_rad)
             if not clear:
                 raise GoalInCollision(str(hit), hit.distance, self.model.margin,
                                       where=f"{what} line at {where}")
@@ -320,7 +321,8 @@ class Planner:
         `tol_rad` of its orientation there). Why: the timing passes every vertex at zero
         acceleration, so a 60 mm approach cut into 5 mm steps peaked at 0.13 m/s and took
         0.7 s; one or two chords take it at the arm's limits. Chords are collision-checked
-        (with whatever `model.allowed` holds); if one is not clear the line is kept as it is."""
+        (with whatever `model.allowed` holds, at the line margin); if one is not clear the line
+        is kept as it is."""
         W = np.asarray(line, float)
         if len(W) <= 2:
             return W
@@ -351,9 +353,10 @@ class Planner:
             i = j
         if len(keep) == len(W):
             return W
-        for i, j in zip(keep[:-1], keep[1:]):
-            if j > i + 1 and not self.model.segment_clear(W[i], W[j], self.cfg.resolution_rad)[0]:
-                return W
+        with self.model.reduced_margin(min(self.cfg.line_margin_m, self.model.margin)):
+            for i, j in zip(keep[:-1], keep[1:]):
+                if j > i + 1 and not self.model.segment_clear(W[i], W[j], self.cfg.resolution_rad)[0]:
+                    return W
         return W[keep]
 
     # --- whole moves ------------------------------------------------------------------------------
@@ -404,15 +407,26 @@ class Planner:
 
     def _approach(self, T_goal: np.ndarray, approach: float, seed: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray]:
-        """(configuration above the goal, joint path of the straight descent onto it)."""
-        T_above = T_goal.copy()
-        T_above[2, 3] += approach
+        """(configuration above the goal, joint path of the straight descent onto it).
+
+        The line is checked at `line_margin_m`, its top (where the free move ends) at the full
+        margin; when the top is too near something (a cup beside a tray wall), the line starts
+        higher, up to 3x `approach`."""
         error: Exception | None = None
-        for q_above in self.ik_candidates(T_above, seed, "the point above the goal"):
+        for k, length in enumerate((approach, 2.0 * approach, 3.0 * approach)):
+            T_above = T_goal.copy()
+            T_above[2, 3] += length
             try:
-                return q_above, self.cartesian_line(q_above, T_goal, "approach")
-            except (GoalInCollision, IKFailed) as e:
-                error = e
+                candidates = self.ik_candidates(T_above, seed, "the point above the goal")
+            except GoalInCollision as e:
+                if error is None or k == 0:
+                    error = e
+                continue
+            for q_above in candidates:
+                try:
+                    return q_above, self.cartesian_line(q_above, T_goal, "approach")
+                except (GoalInCollision, IKFailed) as e:
+                    error = e
         assert error is not None
         raise error
 
@@ -435,6 +449,12 @@ class Planner:
             start_contact = {frozenset((hit.a, hit.b))}
             self.model.allowed = set(start_contact)
             hit = self.model.check(q0)
+        if hit is not None and retreat > 0 and hit.distance > 0:
+            # closer than the margin to something (a cup 9 mm from a tray wall after a pick) but
+            # clear at the line margin: the straight retreat line leaves it, its end must be clear
+            with self.model.reduced_margin(min(self.cfg.line_margin_m, self.model.margin)):
+                if self.model.check(q0) is None:
+                    hit = None
         pieces: list[np.ndarray] = []
         method = []
         try:

@@ -45,3 +45,23 @@ def test_a_bin_smaller_than_the_part_gets_it_centred_on_its_best_yaw():
     cx, cy, yaw = place_point(region, np.zeros(2), [0, 0, 0], 0.0, 0.01)
     assert np.allclose([cx, cy], (region.lo[:2] + region.hi[:2]) / 2)
     assert abs(np.cos(yaw)) > 0.9            # the long axis along the bin's longer side
+
+
+def test_pick_point_keeps_clear_of_the_region_walls():
+    """Localize's pick point stays wall_clearance_m inside the region (a part lying against the
+    exit tray's wall was picked 9 mm from it: the cup's descent could not clear the wall)."""
+    from perception.localize import LocalizeParams, _best_patch
+    prm = LocalizeParams()
+    rng = np.random.default_rng(0)
+    # a flat part 52 mm wide (an insole's heel) lying along x, its edge 3 mm from the +y wall
+    region = Region(np.array([-0.01, 0.295, 0.0]), np.array([0.134, 0.425, 0.05]))
+    x = rng.uniform(-0.06, 0.19, 20000)
+    y = rng.uniform(0.422 - 0.052, 0.422, 20000)
+    pts = np.c_[x, y, np.full_like(x, 0.02)]
+    centroid = pts.mean(axis=0)
+    free, _ = _best_patch(pts, centroid, prm, np.array([1.0, 0, 0]))
+    kept, flat = _best_patch(pts, centroid, prm, np.array([1.0, 0, 0]), keep_in=region)
+    assert np.isfinite(flat)
+    assert kept[1] <= region.hi[1] - prm.wall_clearance_m + 1e-9
+    assert kept[0] >= region.lo[0] + prm.wall_clearance_m - 1e-9
+    assert free[1] > region.hi[1] - prm.wall_clearance_m or free[0] < region.lo[0] + prm.wall_clearance_m

@@ -249,3 +249,20 @@ def test_thinned_cartesian_line_stays_on_the_line_and_is_faster(planner, empty_h
     slow, fast = planner.time(line), planner.time(thin)
     _limits_ok(planner, fast)
     assert fast.duration < 0.75 * slow.duration
+
+
+def test_station_lines_keep_the_line_margin_not_the_free_move_margin(model, empty_hand):
+    """A pick point beside the exit tray's wall: the cup's straight descent passes 8 mm from the
+    flipper, inside the free moves' 10 mm margin; the line is checked at line_margin_m (4 mm) and
+    starts higher where its top would be too near (planning/planner.py _approach)."""
+    from behaviors.common import tool_down
+    goal = tool_down((0.054, 0.391, 0.059), 1.57).as_matrix()
+    q = np.asarray(model.home, float)
+    strict = Planner(model, PlanningConfig(margin_m=MARGIN, line_margin_m=MARGIN))
+    with pytest.raises(GoalInCollision):
+        strict.plan_move(q, goal, approach=0.03)
+    r = Planner(model, PlanningConfig(margin_m=MARGIN)).plan_move(q, goal, approach=0.03)
+    assert "approach" in r.method
+    with model.reduced_margin(0.004):                  # the line's end holds the line margin
+        model.check(q)                                 # (fresh contacts: see docs/planning.md)
+        assert model.check(r.path[-1]) is None
