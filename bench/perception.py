@@ -376,7 +376,7 @@ def learning_curve(n_images: int) -> list[dict]:
     ax.set_xlabel("training time (min, 2 shared CPU cores)")
     ax.set_ylabel(f"mask mAP@0.5 (first {n_images} test images)")
     ax.set_ylim(0, 1); ax.grid(alpha=0.3); ax.legend()
-    ax.set_title("default network (grey+depth, enhanced powder; cell-like scenes from 122 min)")
+    ax.set_title("default network, grey+depth (+ cell-like scenes from 122 min)", fontsize=10)
     fig.tight_layout()
     png = REPO / "docs/figures/perception_learning_curve.png"
     png.parent.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,8 @@
 """What the network sees in the decaking cell: run the decaking tree on cells/sim.yaml with the
-network in Localize (given the camera's fx), save every Localize input and the detections, and draw
-chosen frames (grey and depth inside the region of interest, detections with score >= 0.3).
+network in Localize, save every input the network gets (Localize blanks the depth outside the
+region grown by `network_pad` and gives the camera's fx) and its detections, and draw chosen frames
+(grey and depth inside the blanked area's box, detections with score >= 0.3, before Localize keeps
+those inside the region and clips them).
 
     python -m perception.cell_frames runs/perception/cellframes --frames 0,2,27 \
         --png docs/figures/perception_cell_frames.png
@@ -24,8 +26,8 @@ class _Recording:
 
         self.seg, self.out, self.n = MaskRCNNSegmenter(fx=fx, score_threshold=0.3), out, 0
 
-    def segment(self, grey: np.ndarray, depth: np.ndarray) -> list:
-        ins = self.seg.segment(grey, depth)
+    def segment(self, grey: np.ndarray, depth: np.ndarray, fx: float | None = None) -> list:
+        ins = self.seg.segment(grey, depth, fx=fx)
         masks = np.array([i.mask for i in ins]) if ins else np.zeros((0, *grey.shape), bool)
         np.savez_compressed(self.out / f"f{self.n:03d}.npz", grey=grey, depth=depth, masks=masks,
                             scores=np.array([i.score for i in ins]), labels=np.array([i.label for i in ins]))
@@ -68,8 +70,8 @@ def draw(out: Path, frames: list[int], png: Path) -> None:
         lab = np.zeros(g.shape)
         for k, mk in enumerate(m):
             lab[mk] = k + 1
-        row[0].imshow(g[sl], cmap="gray"); row[0].set_title(f"Localize input {i}: grey (ROI box)", fontsize=8)
-        row[1].imshow(np.where(v, d, np.nan)[sl]); row[1].set_title("depth (NaN outside the ROI)", fontsize=8)
+        row[0].imshow(g[sl], cmap="gray"); row[0].set_title(f"network input {i}: grey (box of the grown region)", fontsize=8)
+        row[1].imshow(np.where(v, d, np.nan)[sl]); row[1].set_title("depth (NaN outside the region + network_pad)", fontsize=8)
         row[2].imshow(lab[sl], cmap="tab20", vmin=0, vmax=20)
         row[2].set_title(" ".join(f"{str(l).replace('pump_', '')} {s:.2f}" for l, s in zip(z["labels"], z["scores"]))
                          or "no detection >= 0.3", fontsize=7)
