@@ -81,19 +81,22 @@ class _Pace:
             return 0.0
         return (self.last[1] - self.first[1]) / (self.last[0] - self.first[0])
 
-    def skip_if_starved(self, ok: bool, underruns: int = 0) -> None:
+    def skip_if_starved(self, ok: bool, arm) -> None:
         """A HIL run needs the device side and the adapters' streams scheduled in real time: the
         Denso arm streams set-points every 8 ms of world time. On a machine too loaded to give
         it that -- the world far below real time, the executive not scheduled between ticks for
-        0.5 s, or the arm's set-point buffer run dry in a stream (`underruns`: control cycles the
-        sim arm held for want of a set-point, sim_servo.py; the arm then jerks on, exactly as a
-        real arm would, and the wrist reads the jerk as a contact) -- a failed run says nothing
-        about the adapters: skip, saying so. A failure in a run that got real time stands."""
-        if not ok and (self.rtf() < self.MIN_RTF or self.max_between > self.MAX_BETWEEN_S
-                       or underruns > 0):
+        0.5 s, or a set-point of a stream late at the arm (`arm.sim_arm.late_cycles`: control
+        cycles that found the sim arm's buffer empty, sim_servo.py; the arm extrapolates, then
+        holds and jerks on, exactly as a real arm would, and a streamed descent is sensitive to
+        it: docs/drivers_devices.md, HIL limits) -- a failed run says nothing about the adapters:
+        skip, saying so. A failure in a run that got real time stands."""
+        if ok:
+            return
+        late, held = arm.sim_arm.late_cycles, arm.sim_arm.underrun_cycles
+        if self.rtf() < self.MIN_RTF or self.max_between > self.MAX_BETWEEN_S or late > 0:
             pytest.skip(f"machine too loaded for real-time HIL: world at {self.rtf():.2f} x "
                         f"real time, longest pause between ticks {self.max_between:.2f} s, "
-                        f"{underruns} control cycles without a set-point "
+                        f"{late} stream cycles without a fresh set-point ({held} held) "
                         f"(load {os.getloadavg()[0]:.1f})")
 
 
@@ -255,7 +258,7 @@ def test_every_device_on_its_real_adapter_then_localize_and_pick(tmp_path: Path)
     assert not left, f"threads of the run still alive: {left}"
     if "device_check" in seen:
         raise seen["device_check"]
-    pace.skip_if_starved(r.exit_code == 0, seen["arm"].sim_arm.underrun_cycles)
+    pace.skip_if_starved(r.exit_code == 0, seen["arm"])
     assert r.exit_code == 0, (r.exit_reason, _events(journal, "fault"), _events(journal, "safety"),
                               _events(journal, "failure_detail"))
     loc = _events(journal, "localized")
@@ -287,7 +290,7 @@ def test_decaking_tree_stows_one_part_on_the_hil_cell(tmp_path: Path) -> None:
                      params={"brush_time_s": 3.0}, journal_path=journal, params_from_cli=False,
                      max_sim_s=500, pre_tick_hooks=[pace.pre], tick_hooks=[pace], on_run=on_run)
     assert "arm" in seen, r.exit_reason
-    pace.skip_if_starved(r.exit_code == 0, seen["arm"].sim_arm.underrun_cycles)
+    pace.skip_if_starved(r.exit_code == 0, seen["arm"])
     assert r.exit_code == 0, (r.exit_reason, _events(journal, "fault"), _events(journal, "safety"),
                               _events(journal, "failure_detail"))
     states = [e["state"] for e in _events(journal, "part_state")]
