@@ -557,16 +557,38 @@ def cell_e2e(workdir: Path, use_refinement: bool = True, seed: int = 0, max_sim_
                    str(cell or ROOT / "cells" / "sortpack_sim.yaml"), seed=seed, params=params,
                    journal_path=workdir / f"journal_{seed}_{int(use_refinement)}.db", on_run=grab,
                    max_sim_s=max_sim_s, tick_hooks=[track])
+    # what the journal says: identifications (and failed ones: regrasps), insertions and whether
+    # the first guarded descent went in, the parts the tree released in their box
+    import sqlite3
+
+    con = sqlite3.connect(str(workdir / f"journal_{seed}_{int(use_refinement)}.db"))
+    ev = [(k, json.loads(d)) for k, d in con.execute(
+        "select kind, data from events where run = (select max(run) from events) order by rowid")]
+    con.close()
+    identified = [d["label"] for k, d in ev if k == "identified"]
+    inserted = [d for k, d in ev if k == "inserted"]
+    released = {d.get("part") for k, d in ev if k == "part_packed"}
     sc = info.get("scene")
     per_part = {}
     for pid, place in info["places"].items():
         name = sc.parts[pid].model.name
-        per_part[pid] = {"place": place, "packed": place == f"box_{name}"}
+        # packed: in its own box by ground truth and inserted + released there by the tree (a
+        # part whose insertion failed stays in the fingers over the box, and the next cycle's
+        # opening drops it: in the box, but not packed)
+        in_box = place == f"box_{name}"
+        per_part[pid] = {"place": place, "packed": in_box and name in released,
+                         "dropped_in_box": in_box and name not in released}
     return {"seed": seed, "use_refinement": use_refinement, "exit_code": res.exit_code,
             "exit_reason": res.exit_reason, "outcomes": list(res.outcomes),
             "wall_s": round(time.perf_counter() - t0, 1),
             "sim_time_s": round(info.get("time", 0.0), 2), "parts": per_part,
-            "packed": sum(v["packed"] for v in per_part.values()), "attempted": len(per_part)}
+            "packed": sum(v["packed"] for v in per_part.values()), "attempted": len(per_part),
+            "identified": identified,
+            "imprint_failures": sum(1 for k, d in ev if k == "failure" and "imprint" in d.get("reason", "")),
+            "inserted_first_attempt": sum(1 for d in inserted if d.get("retries") == 0),
+            "inserted_after_search": sum(1 for d in inserted if d.get("retries", 0) > 0),
+            "jams": sum(1 for k, _ in ev if k == "jam"),
+            "dropped_in_box": sum(v["dropped_in_box"] for v in per_part.values())}
 
 
 def bench_cell(seeds: list[int], out: Path, refined_only: bool = True) -> dict:
@@ -600,8 +622,16 @@ def bench_cell(seeds: list[int], out: Path, refined_only: bool = True) -> dict:
         fig[f"{key}_packed"] = sum(r["packed"] for r in rs)
         fig[f"{key}_attempted"] = sum(r["attempted"] for r in rs)
         fig[f"{key}_by_part"] = by_part
+        fig[f"{key}_first_attempt"] = sum(r["inserted_first_attempt"] for r in rs)
+        fig[f"{key}_after_search"] = sum(r["inserted_after_search"] for r in rs)
+        fig[f"{key}_imprint_failures"] = sum(r["imprint_failures"] for r in rs)
+        fig[f"{key}_dropped_in_box"] = sum(r["dropped_in_box"] for r in rs)
         fig[f"{key}_runs"] = [{k: r[k] for k in ("seed", "exit_code", "exit_reason", "outcomes",
-                                                 "packed", "attempted", "wall_s", "sim_time_s")}
+                                                 "packed", "attempted", "identified",
+                                                 "imprint_failures", "inserted_first_attempt",
+                                                 "inserted_after_search", "jams",
+                                                 "dropped_in_box", "wall_s",
+                                                 "sim_time_s")}
                               for r in rs]
     prev = json.loads(out.read_text()) if out.exists() else {}
     prev["full_cell"] = fig

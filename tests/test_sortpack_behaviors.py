@@ -213,3 +213,46 @@ def test_identify_without_reference_or_imprint_fails_clearly():
     tick(node(sp.TactileReference, ctx))
     n = node(sp.TactileIdentify, ctx)            # fingers open: no imprint
     assert tick(n) == Status.FAILURE and "no pattern imprint" in n.failure_reason
+
+
+def test_select_pick_walks_the_stations_then_fails():
+    w = FakeWorld(0.0, 0.0316)
+    ctx = make(w)
+    ctx.stations.update({"pick_1": {"position": [-0.45, -0.25, 0.0]},
+                         "pick_3": {"position": [-0.45, -0.05, 0.0], "rpy_deg": [180, 0, 90]}})
+    targets = []
+    for _ in range(2):
+        n = node(sp.SelectPick, ctx, stations=["pick_1", "pick_3"])
+        assert tick(n) == Status.SUCCESS
+        targets.append(py_trees.blackboard.Blackboard.get("/target"))
+    assert py_trees.blackboard.Blackboard.get("/index") == 2
+    assert targets[0].position == pytest.approx((-0.45, -0.25, 0.0))
+    assert math.degrees(sp._yaw(targets[1])) == pytest.approx(90.0)
+    n = node(sp.SelectPick, ctx, stations=["pick_1", "pick_3"])
+    assert tick(n) == Status.FAILURE and "all 2 pick stations used" in n.failure_reason
+
+
+def test_insert_start_puts_the_part_frame_on_the_hole_for_a_turned_grasp_frame():
+    # the stairs: held in its grasp frame (x = +y_part, 15.4 mm along the part's x from its
+    # centre); the part frame, not the grasp frame, must land on the box frame
+    import trimesh as tm
+
+    import workpieces
+    from tactile.augment import augment, grasp_frame
+
+    mesh = tm.load(workpieces.get("stairs").mesh_path, force="mesh")
+    _, pl = augment(mesh, LIB.triangles_mm(3), face="-y", offset_mm=15.4)
+    g = grasp_frame(mesh, pl)
+    part_in_grasp = Pose.from_matrix(np.linalg.inv(g))
+    box = Pose.from_xyz_rpy(-0.45, 0.32, 0.045, 0, 0, 0)
+    y_ref, h, pad, clr = 0.0012, 0.0302, 0.004, 0.005
+    tcp = sp.insert_start_pose(box, y_ref, h, pad, clr, part_in_grasp)
+    t_tool_grasp = np.eye(4)
+    t_tool_grasp[:3, :3] = sp.R_TOOL_PART
+    t_tool_grasp[:3, 3] = (y_ref, 0.0, h - pad)
+    part = tcp.as_matrix() @ t_tool_grasp @ part_in_grasp.as_matrix()
+    assert part[:3, 3] == pytest.approx((-0.45, 0.32, 0.05), abs=1e-9)
+    assert part[:3, 0] == pytest.approx((1, 0, 0), abs=1e-9)     # lengthwise along the hole
+    # the tool is turned 90 deg from the cube's: the fingers close across the stairs' width
+    cube_tcp = sp.insert_start_pose(box, y_ref, h, pad, clr)
+    assert abs(math.degrees(sp._yaw(tcp) - sp._yaw(cube_tcp))) % 180 == pytest.approx(90.0, abs=1e-6)

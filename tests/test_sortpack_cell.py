@@ -26,11 +26,10 @@ def test_full_cell_packs_the_parts_on_its_own(tmp_path, monkeypatch):
     assert (tmp_path / "runs" / "sortpack" / "labels.json").exists()
     parts = out["parts"]
     assert set(parts) == {"cube_0", "cylinder_0", "stairs_0"}
-    # seed 0: the cube (31.6 mm hole) and the stairs (48.5 x 22.3 mm hole, grasped across its
-    # width) go into their own boxes; every part ends in its own box or back on the table
-    assert parts["cube_0"]["place"] == "box_cube", out
-    assert parts["stairs_0"]["place"] == "box_stairs", out
-    # the cylinder is not packed yet: held leaning between the pads' line contacts, the gel sees
-    # only its lower edge (docs/sortpack.md); it must at least stay in the cell
+    # seed 0: each part identified by touch, refined, inserted at the first descent and released
+    # in its own box: the cube (31.6 mm hole), the cylinder (31.5 mm round hole) and the stairs
+    # (48.5 x 22.3 mm hole, grasped across its width over its tall step)
+    assert out["identified"] == ["cube", "cylinder", "stairs"], out
     for pid, v in parts.items():
-        assert v["place"] in (f"box_{pid.rsplit('_', 1)[0]}", "table"), out
+        assert v["packed"] and v["place"] == f"box_{pid.rsplit('_', 1)[0]}", out
+    assert out["inserted_first_attempt"] == 3 and out["jams"] == 0, out

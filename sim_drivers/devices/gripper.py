@@ -355,6 +355,7 @@ class SimGripper(Gripper):
         t_b[:3, 3] = pos
         rel = np.linalg.inv(t_com) @ t_b
         self.hold_rel = rel
+        w.gripper_squeeze_n = self.force      # what the pads squeeze a held part with (sim.tactile)
         self.hold_constraint = p.createConstraint(
             w.arm_body, self.palm, body, -1, p.JOINT_FIXED, [0, 0, 0],
             parentFramePosition=rel[:3, 3].tolist(), childFramePosition=[0, 0, 0],
@@ -439,6 +440,23 @@ class SimGripper(Gripper):
         # a squeeze (forces along n) has no moment about n: undo what the solver turned about it
         # since the part was first touched
         r0 = self.first_touch.get(body)
+        if r0 is not None and not normals:
+            # no flat patch (a cylinder on two line contacts): the pad pushing it before the other
+            # arrives tips it over on the table (measured: 30.8 mm between the pads for a 30.2 mm
+            # cylinder, the gel touching only its lower edge). Two parallel pads squeezing a
+            # tilted cylinder (top on one, bottom on the other) form a couple that rights it:
+            # undo the tilt since first touch, keep its turn about the approach axis
+            t_palm = self._palm_com()[0][:3, :3]
+            r_d = (t_palm.T @ rot) @ r0.T                # rotation since first touch, palm frame
+            a_p = t_palm.T @ w.link_pose(self.palm)[:3, 2]   # approach axis, palm frame
+            from scipy.spatial.transform import Rotation
+
+            keep = Rotation.from_rotvec(_twist(r_d, a_p) * a_p).as_matrix()
+            swing = keep @ r_d.T                         # palm frame: removes the tilt
+            if Rotation.from_matrix(swing).magnitude() < math.radians(10.0):
+                r = t_palm @ swing @ t_palm.T
+                rot = r @ rot
+                faces = [(r @ (pts - pos).T).T + pos if len(pts) else pts for pts in faces]
         if r0 is not None:
             t_palm = self._palm_com()[0][:3, :3]
             r_d = (t_palm.T @ rot) @ r0.T                # rotation since first touch, palm frame
@@ -470,6 +488,7 @@ class SimGripper(Gripper):
         w = self.world
         if self.hold_constraint is not None:
             p.removeConstraint(self.hold_constraint, physicsClientId=w.client)
+        w.gripper_squeeze_n = None
         if self.held is not None:
             w.attached.pop(self.held, None)
             for j in self.fingers:  # sliding (or released): contact friction again

@@ -3,10 +3,12 @@
 Capture: a tiny pybullet camera sits `camera_distance` behind the gel, looking through the pad
 along the sensor's z_s; its near plane is just behind the gel surface and its far plane
 `depth_range_mm` in front of it, so the finger itself and everything farther than the grasped face
-are clipped. The linearised depth buffer is the object's surface as seen from inside the finger
-(`depth_from_finger_mm`); `tactile.gelsight_sim.press` turns it into the gel's height map with a
-penetration set by the finger's contact force (pads of stiffness `stiffness_n_per_mm`), and
-`render` into the RGB image. The frame arrives as a Job after the Mini's frame period plus the USB
+are clipped (the near plane is the gel's maximum penetration behind it). The linearised depth
+buffer is the object's surface as seen from inside the finger (`depth_from_finger_mm`);
+`tactile.gelsight_sim.press` turns it into the gel's height map with a penetration that is the
+larger of the sink the depth buffer shows and the gel's sink under the squeeze (`gel_sink_mm`, a
+Winkler gel of `stiffness_n_per_mm` over the whole view: the gripper's grip force on a part it
+holds, else pybullet's contact force on the finger), and `render` into the RGB image. The frame arrives as a Job after the Mini's frame period plus the USB
 latency, on the sim clock. Faults (world.faults): `tactile_disconnected` (capture fails with
 Disconnected), `tactile_timeout` (no frame: DeviceTimeout after `timeout_s`).
 
@@ -95,6 +97,31 @@ class SimTactileSensor(TactileSensor):
                                                           physicsClientId=w.client)
                          if c[2] != w.arm_body))
 
+    def gel_sink_mm(self, depth_mm: np.ndarray, force_n: float) -> float:
+        """The gel's sink (mm) under `force_n` on the object seen in `depth_mm`, the gel as a
+        Winkler foundation: pressure = k x local indentation, with k such that a flat face over the
+        whole view sinks force / `stiffness_n_per_mm` (60 N -> 0.4 mm). A flat face covering part
+        of the view sinks a little more, a cylinder's line contact much more (a 30.2 mm cylinder
+        at 60 N: ~1 mm, at the gel's maximum), so the contact strip is as wide as the pattern
+        (at 0.45 mm it was ~5 mm, narrower than the 5 mm pattern, and no imprint was seen)."""
+        finite = np.isfinite(depth_mm)
+        if force_n <= 0.0 or not finite.any():
+            return 0.0
+        rel = depth_mm[finite] - float(depth_mm[finite].min())
+        a_px = self.mm_per_pixel ** 2
+        k = self.options.stiffness_n_per_mm / (depth_mm.size * a_px)        # N/mm^3
+        need = force_n / k                                                  # mm^3 displaced
+        lo, hi = 0.0, self.gel.max_penetration_mm
+        if np.clip(hi - rel, 0.0, None).sum() * a_px <= need:
+            return hi
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            if np.clip(mid - rel, 0.0, None).sum() * a_px < need:
+                lo = mid
+            else:
+                hi = mid
+        return 0.5 * (lo + hi)
+
     def depth_from_finger_mm(self) -> np.ndarray:
         """Depth (mm) of whatever is within `depth_range_mm` in front of the gel, NaN elsewhere."""
         w, o = self.world, self.options
@@ -106,7 +133,10 @@ class SimTactileSensor(TactileSensor):
         h, wd = gs.HEIGHT_PX, gs.WIDTH_PX
         half_h = h * self.mm_per_pixel / 2 * 1e-3
         fov = math.degrees(2 * math.atan(half_h / o.camera_distance))
-        near = o.camera_distance - 0.0005
+        # the near plane as far behind the gel as its maximum penetration: a held part pressed
+        # deeper than 0.5 mm was clipped away (only its pattern's recess was seen, and read as a
+        # raised contact); the finger's own faces are not seen (back faces from this camera)
+        near = o.camera_distance - self.gel.max_penetration_mm * 1e-3
         far = o.camera_distance + o.depth_range_mm * 1e-3
         proj = p.computeProjectionMatrixFOV(fov, wd / h, near, far)
         _, _, _, depth, _ = p.getCameraImage(wd, h, view, proj, renderer=p.ER_TINY_RENDERER,
@@ -133,14 +163,17 @@ class SimTactileSensor(TactileSensor):
         if w.faults.get("tactile_timeout"):
             return _CaptureJob(self, ready, None)
         depth = self.depth_from_finger_mm()
-        # how far the object sinks into the gel: the larger of the pad's force-based sink and
-        # what the depth buffer shows in front of the gel plane (negative depth). pybullet's
-        # contact force on a finger in the coupled gripper reads 5-7 N under a 60 N grip, while
-        # the geometry shows the true ~0.45 mm sink
+        # how far the object sinks into the gel: the larger of what the depth buffer shows in
+        # front of the gel plane (negative depth: the pads' sink into a held part, ~0.45 mm) and
+        # the gel's own sink under the squeeze (`gel_sink_mm`: a curved face sinks deeper than a
+        # flat one under the same force). The squeeze is the gripper's grip force on a part it
+        # holds (pybullet's contact force on the finger reads 1-7 N under a 60 N grip), else
+        # that contact force
         finite = np.isfinite(depth)
         seen = float(-np.min(depth[finite])) if finite.any() else 0.0
-        pen = min(max(self.contact_force() / self.options.stiffness_n_per_mm, seen, 0.0),
-                  self.gel.max_penetration_mm)
+        squeeze = getattr(w, "gripper_squeeze_n", None)
+        force = float(squeeze) if squeeze is not None else self.contact_force()
+        pen = min(max(self.gel_sink_mm(depth, force), seen, 0.0), self.gel.max_penetration_mm)
         hmap = gs.press(depth, self.mm_per_pixel, pen, self.gel)
         img = gs.render(hmap, self.mm_per_pixel, self.rng, self.gel)
         frame = TactileFrame(image=img, height_map=hmap, mm_per_pixel=self.mm_per_pixel,
