@@ -76,6 +76,33 @@ class LocalizeParamsModel(BehaviorParams):
     min_area_factor: float = param(2.0, ge=1.0, le=50, doc="exposed area must exceed this many cups")
     avoid_radius: float = param(0.04, unit="m", ge=0, le=0.3,
                                 doc="skip candidates this close to a pick point that just failed")
+    max_spot_failures: int = param(3, ge=1, le=20,
+                                   doc="when no other part is pickable, a spot that failed fewer "
+                                       "times than this is tried again")
+
+
+def apply_avoid(candidates: list[PartCandidate], avoid: list, radius: float,
+                max_spot_failures: int) -> list[PartCandidate]:
+    """Mark candidates within `radius` of a recently failed pick point unpickable and return the
+    pickable ones. When every pickable part sits where a pick failed, the spot that failed least
+    (fewer than `max_spot_failures` times) is tried again: the last part in the bin stays where it
+    is, so without this the avoid list never clears and the cell stops at a part it can see."""
+    pts = [np.asarray(a, float) for a in avoid]
+    failures: dict[int, int] = {}
+    for c in candidates:
+        n = int(sum(np.linalg.norm(c.pick_point[:2] - a[:2]) < radius for a in pts))
+        if c.pickable and n:
+            failures[id(c)] = n
+            c.pickable, c.reasons = False, c.reasons + ["a pick failed here just now"]
+    pickable = [c for c in candidates if c.pickable]
+    if not pickable and failures:
+        retry = min((c for c in candidates if id(c) in failures),
+                    key=lambda c: (failures[id(c)], -c.exposed_area_m2))
+        if failures[id(retry)] < max_spot_failures:
+            retry.pickable = True
+            retry.reasons = [f"retrying: no other part, {failures[id(retry)]} failed pick(s) here"]
+            pickable = [retry]
+    return pickable
 
 
 @behavior("Localize")
@@ -112,12 +139,8 @@ class Localize(ProcessBehaviour):
             compute = time.perf_counter() - started
             if self.context.clock.simulated and p.processing_time > 0:
                 yield from self.sleep(p.processing_time)
-            avoid = [np.asarray(a, float) for a in (self.read("avoid") or [])]
-            for c in candidates:
-                if c.pickable and any(np.linalg.norm(c.pick_point[:2] - a[:2]) < p.avoid_radius
-                                      for a in avoid):
-                    c.pickable, c.reasons = False, c.reasons + ["a pick failed here just now"]
-            pickable = [c for c in candidates if c.pickable]
+            pickable = apply_avoid(candidates, self.read("avoid") or [], p.avoid_radius,
+                                   p.max_spot_failures)
             self.write("candidates", candidates)
             self.write("empty", n_instances == 0)
             self.emit("localized", region=p.region, instances=n_instances, pickable=len(pickable),

@@ -65,3 +65,19 @@ def test_pick_point_keeps_clear_of_the_region_walls():
     assert kept[1] <= region.hi[1] - prm.wall_clearance_m + 1e-9
     assert kept[0] >= region.lo[0] + prm.wall_clearance_m - 1e-9
     assert free[1] > region.hi[1] - prm.wall_clearance_m or free[0] < region.lo[0] + prm.wall_clearance_m
+
+
+def test_avoid_list_retries_the_last_part_instead_of_giving_up():
+    from behaviors.decaking import apply_avoid
+    from perception.localize import PartCandidate
+
+    def cand(x, area=0.01):
+        p = np.array([x, 0.0, 0.02])
+        return PartCandidate(0, p, np.array([0, 0, 1.0]), p, area, 500, "part", 0.9, True, [])
+    a, b = cand(0.30), cand(0.40)
+    assert apply_avoid([a, b], [[0.30, 0.0, 0.02]], 0.04, 3) == [b]          # the other part first
+    assert "failed here" in a.reasons[0]
+    c = cand(0.30)
+    assert apply_avoid([c], [[0.30, 0.0, 0.02]], 0.04, 3) == [c] and c.pickable   # no other: retry
+    d = cand(0.30)
+    assert apply_avoid([d], [[0.30, 0.0, 0.02]] * 3, 0.04, 3) == []        # failed 3 times: leave it
