@@ -564,12 +564,7 @@ class RemoteDriver:
         """The stepper closes with the device side (`DeviceSide.close`)."""
 
 
-def _plain(obj: Any) -> Any:
-    if hasattr(obj, "model_dump"):
-        return obj.model_dump()
-    if isinstance(obj, dict):
-        return {k: _plain(v) for k, v in obj.items()}
-    return obj
+from .mirror_camera import _plain  # noqa: E402 -- the same config-to-plain-dict helper
 
 
 def _config_dict(config: Any) -> dict:
