@@ -124,6 +124,25 @@ class _HilArm:
         self.side.release(self._hil_name)  # the emulator stops the sim arm
 
 
+class _HilDevice:
+    """What the HIL vacuum, F/T and camera share: their backing device and emulator on the
+    device side (`sim_device`, `emulator` are remote handles)."""
+
+    def _hil_setup(self, kind: str, name: str, o: Any, resources: CellResources,
+                   rate: float | None, spec: dict) -> dict:
+        self.side = _side(resources, rate, o.device_rt_priority)
+        spec = dict(spec, backing_driver=o.backing_driver, backing_options=o.backing_options)
+        info = self.side.add(kind, name, spec)
+        self._hil_name = name
+        self.driver = self.side.driver
+        self.sim_device = self.side.remote(name, "device")
+        self.emulator = self.side.remote(name, "emulator")
+        return info
+
+    def _hil_close(self) -> None:
+        self.side.release(self._hil_name)
+
+
 class HilUROptions(UROptions):
     host: str = "127.0.0.1"
     backing_driver: str = "sim.arm"
@@ -224,7 +243,7 @@ class HilModbusVacuumOptions(ModbusVacuumOptions):
     device_rt_priority: int | None = _rt_field()
 
 
-class HilModbusVacuum(ModbusVacuum):
+class HilModbusVacuum(_HilDevice, ModbusVacuum):
     """ModbusVacuum -> Modbus TCP coupler emulator -> the sim suction cup."""
 
     Options = HilModbusVacuumOptions
@@ -240,19 +259,12 @@ class HilModbusVacuum(ModbusVacuum):
                        raw_zero=o.pressure_raw_zero, raw_full_scale=o.pressure_raw_full_scale,
                        kpa_full_scale=o.pressure_kpa_full_scale,
                        n_coils=max(16, o.coil_vacuum + 2), n_inputs=16)
-        self.side = _side(resources, o.rate_hz, o.device_rt_priority)
-        info = self.side.add("vacuum", name, {"backing_driver": o.backing_driver,
-                                              "backing_options": o.backing_options,
-                                              "mapping": mapping})
-        self.driver = self.side.driver
-        self.sim_device = self.side.remote(name, "device")
-        self.emulator = self.side.remote(name, "emulator")
-        self._hil_name = name
+        info = self._hil_setup("vacuum", name, o, resources, o.rate_hz, {"mapping": mapping})
         self.opts.host, self.opts.port = "127.0.0.1", info["port"]
 
     def close(self) -> None:
         super().close()
-        self.side.release(self._hil_name)
+        self._hil_close()
 
 
 class HilNetFTOptions(NetFTOptions):
@@ -269,7 +281,7 @@ class HilNetFTOptions(NetFTOptions):
     stream_rt_priority: int | None = _stream_rt_field()
 
 
-class HilNetFT(NetFTSensor):
+class HilNetFT(_HilDevice, NetFTSensor):
     """NetFTSensor -> Net F/T emulator (RDT/UDP + READCALINFO/TCP) -> the sim wrist sensor."""
 
     Options = HilNetFTOptions
@@ -277,16 +289,9 @@ class HilNetFT(NetFTSensor):
     def __init__(self, name: str, options: HilNetFTOptions, resources: CellResources):
         super().__init__(name, options, resources)
         o = options
-        self.side = _side(resources, o.world_rate_hz, o.device_rt_priority)
         # the box streams at the rate it is configured for (the adapter's rate_hz)
-        info = self.side.add("ft", name, {"backing_driver": o.backing_driver,
-                                          "backing_options": o.backing_options,
-                                          "rate_hz": o.rate_hz, "cpf": o.emulator_cpf,
-                                          "cpt": o.emulator_cpt})
-        self.driver = self.side.driver
-        self.sim_device = self.side.remote(name, "device")
-        self.emulator = self.side.remote(name, "emulator")
-        self._hil_name = name
+        info = self._hil_setup("ft", name, o, resources, o.world_rate_hz,
+                               {"rate_hz": o.rate_hz, "cpf": o.emulator_cpf, "cpt": o.emulator_cpt})
         self.opts.host = "127.0.0.1"
         self.opts.port, self.opts.calinfo_port = info["port"], info["calinfo_port"]
 
@@ -298,7 +303,7 @@ class HilNetFT(NetFTSensor):
 
     def close(self) -> None:
         super().close()
-        self.side.release(self._hil_name)
+        self._hil_close()
 
 
 class HilSpoolCameraOptions(ReplayOptions):
@@ -313,7 +318,7 @@ class HilSpoolCameraOptions(ReplayOptions):
     device_rt_priority: int | None = _rt_field()
 
 
-class HilSpoolCamera(ReplayDepthCamera):
+class HilSpoolCamera(_HilDevice, ReplayDepthCamera):
     """ReplayDepthCamera (spool mode) -> DepthSpoolEmulator -> the sim depth camera."""
 
     Options = HilSpoolCameraOptions
@@ -327,16 +332,10 @@ class HilSpoolCamera(ReplayDepthCamera):
             options.path = self._tmp.name
         super().__init__(name, options, resources)
         o = options
-        self.side = _side(resources, o.rate_hz, o.device_rt_priority)
-        self.side.add("camera", name, {"backing_driver": o.backing_driver,
-                                       "backing_options": o.backing_options,
-                                       "path": o.path, "mirror": o.mirror,
-                                       "mirror_start_timeout_s": o.mirror_start_timeout_s})
-        self.driver = self.side.driver
-        self.sim_device = self.side.remote(name, "device")
-        self.emulator = self.side.remote(name, "emulator")
+        self._hil_setup("camera", name, o, resources, o.rate_hz,
+                        {"path": o.path, "mirror": o.mirror,
+                         "mirror_start_timeout_s": o.mirror_start_timeout_s})
         self.source = self.side.remote(name, "source") if o.mirror else self.sim_device
-        self._hil_name = name
         self._mirror = o.mirror
         self._mirror_timeout = o.mirror_start_timeout_s
 
@@ -352,7 +351,7 @@ class HilSpoolCamera(ReplayDepthCamera):
 
     def close(self) -> None:
         super().close()
-        self.side.release(self._hil_name)
+        self._hil_close()
         if self._tmp is not None:
             self._tmp.cleanup()
             self._tmp = None
