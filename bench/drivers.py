@@ -150,6 +150,8 @@ def bench_arms(rt_priority: int = 10) -> tuple[dict, str | None]:
     else:
         figures.update(plain)
     figures.update(drivers_arm.bench_bcap())
+    # the floor under the stream figures: how late a lone SCHED_FIFO thread wakes on this machine
+    figures["rtde_host_wakeup"] = drivers_arm.bench_wakeup(10.0, rt_priority or None)
     return figures, None
 
 

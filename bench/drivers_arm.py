@@ -8,6 +8,11 @@ kinematic arm stepped in real time; the client side is our real adapter code.
   and of its deviation from the median period (jitter), and missed packages counted two ways: by
   the program's per-cycle counter (an output register) and by the controller timestamp.
 - `bench_bcap(calls)`: DensoArm connects, then `calls` Robot_Execute CurPos round trips; p50/p99.
+- `bench_wakeup(seconds)`: the machine's floor: a lone SCHED_FIFO thread in its own process
+  sleeping to a 2 ms schedule; how late it wakes, and the host's steal time (kept under
+  `rtde_host_wakeup`). A missed RTDE package is a gap in the controller's timestamp / cycle
+  counter, so only the emulator's sender can make one (TCP loses nothing; a late client reader
+  shows as jitter): it skips the cycles it is more than `catch_up_cycles` (5) periods behind.
 
 `python bench/drivers_arm.py [--seconds S] [--calls N] [--rt-priority P]` prints the figures and
 merges rtde_rate_hz, rtde_jitter_p99_ms, rtde_missed_packages, bcap_call_p50_ms (and details) into
@@ -63,7 +68,11 @@ def _serve(kind: str, conn, seconds: float, rt_priority: int | None = None) -> N
     emu.close()
     drv.close()
     info = {"emulator_skipped_cycles": skipped, "driver_overruns": drv.overruns,
-            "emulator_rt_error": rt_error}
+            "emulator_rt_error": rt_error,
+            # sent, but more than a period after the deadline (caught up, not missed)
+            "emulator_late_cycles": getattr(emu, "late_cycles", 0),
+            "emulator_max_late_ms": round(getattr(emu, "max_late_s", 0.0) * 1e3, 3),
+            "driver_late_wakeups": drv.late_wakeups}
     if len(sends) > 2:  # the emulator's own send schedule, before the socket and the client
         dev = np.abs(np.diff(sends) - 1.0 / 500.0)
         info["emulator_send_jitter_p50_ms"] = round(float(np.percentile(dev, 50)) * 1e3, 4)
@@ -139,6 +148,55 @@ def bench_rtde(seconds: float = 10.0, rt_priority: int | None = None) -> dict:
     return out
 
 
+def _wakeup_probe(conn, seconds: float, rt_priority: int | None) -> None:
+    """Child process: one thread alone, in SCHED_FIFO if asked, sleeping to a 2 ms absolute
+    schedule; how late it wakes and the host's steal time meanwhile (/proc/stat)."""
+    from drivers.rt import set_thread_rt_priority
+    err = set_thread_rt_priority(rt_priority)
+
+    def steal() -> int:
+        try:
+            with open("/proc/stat") as f:
+                return int(f.readline().split()[8])
+        except (OSError, IndexError, ValueError):
+            return -1
+    s0 = steal()
+    late = np.empty(int(seconds * 500))
+    nxt = time.monotonic()
+    for i in range(len(late)):
+        nxt += 0.002
+        d = nxt - time.monotonic()
+        if d > 0:
+            time.sleep(d)
+        late[i] = time.monotonic() - nxt
+    s1 = steal()
+    conn.send({"rt_error": err, "late": late, "steal_s": (s1 - s0) / os.sysconf("SC_CLK_TCK")
+               if s0 >= 0 and s1 >= 0 else None})
+
+
+def bench_wakeup(seconds: float = 10.0, rt_priority: int | None = 10) -> dict:
+    """The floor under every stream on this machine: a lone thread (own process, nothing else
+    in it) sleeping to a 500 Hz absolute schedule, in SCHED_FIFO at `rt_priority`. Its late
+    wake-ups are the scheduler's and the host's (a VM's vCPU taken away: steal time), not our
+    code's; an RTDE cycle woken more than one period late is what used to be a missed package."""
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=_wakeup_probe, args=(child, seconds, rt_priority), daemon=True)
+    proc.start()
+    res = parent.recv() if parent.poll(seconds + 30.0) else None
+    proc.join(timeout=5.0)
+    if res is None:
+        return {"wakeup_probe_error": "no result"}
+    late = res["late"] * 1e3
+    return {"wakeup_late_p50_ms": round(float(np.percentile(late, 50)), 4),
+            "wakeup_late_p99_ms": round(float(np.percentile(late, 99)), 4),
+            "wakeup_late_max_ms": round(float(late.max()), 3),
+            "wakeup_late_over_2ms": int((late > 2.0).sum()),
+            "wakeup_seconds": seconds, "wakeup_rt_priority": rt_priority,
+            "wakeup_rt_error": res["rt_error"], "wakeup_host_steal_s": res["steal_s"],
+            "wakeup_load_avg_1min": round(os.getloadavg()[0], 2)}
+
+
 def bench_bcap(calls: int = 1000) -> dict:
     from drivers.denso.adapter import DensoArm, DensoOptions
     proc, pipe, (port,) = _start("bcap", 60.0)
@@ -196,6 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         figs.update(plain)
     figs.update(bench_bcap(a.calls))
+    figs["rtde_host_wakeup"] = bench_wakeup(a.seconds, a.rt_priority or None)
     figs["arm_bench_command"] = f"python bench/drivers_arm.py --seconds {a.seconds:g} " \
                                 f"--calls {a.calls} --rt-priority {a.rt_priority}"
     for k, v in figs.items():

@@ -290,3 +290,47 @@ def test_rt_priority_is_set_on_the_calling_thread_or_says_why_not():
     if out["err"] is None:
         assert out["policy"] == os.SCHED_FIFO
     assert os.sched_getscheduler(0) != os.SCHED_FIFO  # only that thread, not this one
+
+
+class _StallingArm(KinematicArm):
+    """state() blocks the controller cycle once for `stall_s` when armed."""
+
+    def __init__(self):
+        super().__init__()
+        self.stall_s = 0.0
+
+    def state(self):
+        s, self.stall_s = self.stall_s, 0.0
+        if s:
+            time.sleep(s)
+        return super().state()
+
+
+@pytest.mark.parametrize("stall_s, bound, missed", [(0.02, 50, False), (0.06, 5, True)])
+def test_a_late_cycle_is_caught_up_within_the_bound_and_skipped_beyond_it(stall_s, bound,
+                                                                           missed):
+    """A controller cycle woken a few periods late (the host took the CPU) still sends every
+    cycle, late, each with its own timestamp: no gap for the client. Beyond `catch_up_cycles`
+    periods the missed cycles are skipped and the client counts them by the timestamp."""
+    arm = _StallingArm()
+    e = URControllerEmulator(arm, powered=True, catch_up_cycles=bound)
+    c = client_for(e)
+    try:
+        c.negotiate()
+        c.setup_outputs(["timestamp"], 500.0)
+        c.start()
+        time.sleep(0.2)
+        m0, late0, skip0 = c.stats.missed, e.late_cycles, e.skipped_cycles
+        arm.stall_s = stall_s
+        time.sleep(0.3)
+        assert c.error is None
+        assert e.late_cycles > late0  # the stall shows: cycles went out late
+        if missed:
+            assert e.skipped_cycles - skip0 >= 20 and c.stats.missed - m0 >= 20
+        else:
+            # 20 ms = 10 periods, inside a 50-period bound (wide, so that the test thread's
+            # own scheduling on a loaded machine cannot reach it)
+            assert e.skipped_cycles == skip0 and c.stats.missed == m0
+    finally:
+        c.close()
+        e.close()

@@ -12,9 +12,15 @@ before each deadline it steps the program, takes one state snapshot and packs a 
 every started RTDE session (decimated to the session's frequency); then it sleeps, spins the last
 `spin_s` and sends at the deadline (so lock waits and packing are not send jitter).
 `rt_priority` puts that thread in SCHED_FIFO (drivers/rt.py), as a controller's real-time kernel
-runs it. After an overrun longer than one period the missed cycles are skipped, not bursted
+runs it. A cycle whose wake-up came late by up to `catch_up_cycles` periods is still sent, late
+(the cycles it owes go out back to back, each with its own `timestamp` and cycle count): on this
+emulator a late wake-up is the host's doing, not the emulated controller's -- measured on the
+2-core build VM, a lone SCHED_FIFO thread that spins sees gaps of up to 6 ms when the hypervisor
+takes its vCPU (steal time), and those were every "missed package" of bench/drivers_arm.py. After
+a longer overrun (a `delay_s` fault, a stalled process) the missed cycles are skipped, not bursted
 (the controller "sends only the newest"), and `timestamp` and the program's cycle counter jump, so
-a client counts the missed packages.
+a client counts the missed packages. `late_cycles` / `max_late_s` count the cycles sent more than
+one period after their deadline, `skipped_cycles` those never sent.
 
 Frames: actual_q from the backing arm; actual_TCP_pose / actual_TCP_force in the robot base frame
 (`base` = base pose in the world, the same value the adapter is configured with). The contact
@@ -71,7 +77,7 @@ class URControllerEmulator:
                  base: Pose = Pose(), rate_hz: float = 500.0, spin_s: float = 0.0003,
                  version: tuple[int, int, int, int] = (5, 15, 0, 0), powered: bool = False,
                  faults: FaultHooks | None = None, prepare_s: float = 0.0006,
-                 rt_priority: int | None = None):
+                 rt_priority: int | None = None, catch_up_cycles: int = 5):
         self.arm = backing
         self.lock = lock if lock is not None else nullcontext()
         self.base = base
@@ -84,6 +90,9 @@ class URControllerEmulator:
         self.prepare_s = prepare_s      # a cycle's packages are built this long before it
         self.rt_priority = rt_priority  # SCHED_FIFO for the controller thread (drivers/rt.py)
         self.rt_error: str | None = None
+        self.catch_up_cycles = catch_up_cycles  # later than this many periods: skip, not send
+        self.late_cycles = 0      # sent, but more than one period after their deadline
+        self.max_late_s = 0.0     # the latest send after its deadline
         self.version = version
         self.faults = faults or FaultHooks()
         self.reply_filter: Callable[[bytes], bytes] | None = None
@@ -155,7 +164,9 @@ class URControllerEmulator:
         while not self._stop.is_set():
             nxt += self.period
             now = time.monotonic()
-            if now - nxt > self.period:  # overran: skip the missed cycles (send the newest)
+            if now - nxt > self.catch_up_cycles * self.period:
+                # overran by more than the catch-up bound: skip the missed cycles (send the
+                # newest); within the bound the owed cycles go out late, back to back
                 missed = int((now - nxt) / self.period)
                 self.skipped_cycles += missed
                 self.cycles += missed
@@ -178,9 +189,13 @@ class URControllerEmulator:
             if self.faults.delay_s > 0:
                 time.sleep(self.faults.delay_s)
             if out:
-                self.periods.append(time.monotonic())
+                sent = time.monotonic()
+                self.periods.append(sent)
                 if len(self.periods) > 50000:
                     del self.periods[:25000]
+                if sent - nxt > self.period:
+                    self.late_cycles += 1
+                    self.max_late_s = max(self.max_late_s, sent - nxt)
             for sess, payload in out:
                 self._send(sess, rtde.DATA_PACKAGE, payload)
 
