@@ -1,7 +1,9 @@
-"""Sort-and-pack behaviours (thesis chapter 6): TactileReference, Grasp, TactileIdentify, Refine,
-MoveToShadowBox, Insert, Release.
+"""Sort-and-pack behaviours (thesis chapter 6): EstimatePartPose (the depth camera's estimate before
+the grasp), SelectPick (known pick stations instead), TactileReference, Grasp, TactileIdentify,
+Refine, MoveToShadowBox, Insert, Release.
 
-They use driver interfaces only (Arm, Gripper, TactileSensor) and the `tactile` algorithms.
+They use driver interfaces only (Arm, Gripper, TactileSensor, DepthCamera) and the `tactile` and
+`perception.sortpack_pose` algorithms.
 
 Frames (docs/sortpack.md). Tool (TCP) frame: +z out of the flange (down for a top grasp), the
 fingers close along y; the gel is on the +y finger. Sensor frame: x_s = x_tool, y_s = z_tool,
@@ -25,10 +27,10 @@ from py_trees.common import Status
 from pydantic import Field
 
 from cell.behavior import BehaviorParams, Port, behavior, param
-from drivers.interfaces import Arm, Gripper, TactileSensor
+from drivers.interfaces import Arm, DepthCamera, Gripper, TactileSensor
 from drivers.types import ContactResult, Pose, TactileFrame
 
-from .common import Failed, ProcessBehaviour, station_pose, tool_down
+from .common import Failed, ProcessBehaviour, station_pose, station_region, tool_down
 from .motion import MotionParams, MovesMixin
 
 # part frame axes in the tool frame for the nominal grasp (columns x_p, y_p, z_p)
@@ -147,6 +149,126 @@ class SelectPick(ProcessBehaviour):
         self.emit("pick_selected", station=st[i], index=i)
         yield
         return Status.SUCCESS
+
+
+# --- EstimatePartPose ---------------------------------------------------------------------------
+
+class EstimatePoseParams(SortPackMotion):
+    area: str = param("pick_table", doc="station of the pick area: `position` = centre of its "
+                      "floor at table level, `size` = its (x, y, z) extent (m)")
+    labels: str = param("runs/sortpack/labels.json", doc="label file: the parts that may lie on "
+                        "the area (their shapes) and their grasp frames")
+    pattern_heading_deg: float = param(0.0, unit="deg", ge=-180, le=180,
+                                       doc="feeding convention: a part whose footprint is "
+                                       "symmetric lies with its pattern face's inward normal "
+                                       "(grasp frame x) nearest this world heading; a round "
+                                       "part (cylinder) at it")
+    min_height_mm: float = param(4.0, unit="mm", gt=0.5, le=50, doc="above the table: a part")
+    max_height_mm: float = param(80.0, unit="mm", gt=5, le=500,
+                                 doc="above the table inside the area: something hides it")
+    max_score: float = param(0.45, gt=0.0, le=2.0, doc="worst accepted template fit "
+                             "(1 - IoU + mean height error / 10 mm)")
+    clear_station: str = param("", doc="move the arm to this station first, out of the "
+                               "camera's view (empty: capture where the arm is)")
+    avoid_radius_mm: float = param(15.0, unit="mm", ge=0, le=200,
+                                   doc="a part within this of an earlier target (tried before) "
+                                   "is picked after the others")
+    count: bool = param(True, doc="count this estimate as one part tried (`index` + 1)")
+
+
+def _catalogue(context: Any, path: str):
+    from perception.sortpack_pose import catalogue_from_labels
+    from tactile.augment import read_labels
+
+    if not path or not Path(path).exists():
+        raise Failed(f"label file {path!r} not found (it lists the parts and their grasp frames)")
+    stamp = Path(path).stat().st_mtime_ns
+
+    def make():
+        try:
+            return catalogue_from_labels(list(read_labels(path).values()))
+        except ValueError as e:
+            raise Failed(f"label file {path}: {e}") from None
+
+    return context.service(f"sortpack.catalogue:{path}:{stamp}", make)
+
+
+@behavior("EstimatePartPose")
+class EstimatePartPose(MovesMixin, ProcessBehaviour):
+    """The depth camera's estimate of the next part before the grasp (thesis sec 6.3.4): capture
+    depth, segment the parts on the pick area by height above the table, fit each part's top-down
+    height template (minimum-area rectangle of the footprint, the template's symmetry resolved by
+    the feeding convention `pattern_heading_deg`; perception/sortpack_pose.py) and write the
+    chosen part's grasp frame (part pose x the label file's grasp frame) as Grasp's `target`.
+    Parts are taken in order of increasing world y; one near an earlier target goes last.
+    FAILS with the typed reason when no part is seen (`empty` is then True), the area is hidden,
+    or no blob matches a known part. The shape tells where to grasp, not which part it is: the
+    tactile imprint still identifies it (and so its box)."""
+
+    Params = EstimatePoseParams
+    ports = {"index": Port.inout(int, "parts tried so far (start 0)"),
+             "tried": Port.inout(list, "earlier targets' world (x, y)"),
+             "target": Port.output(Pose, "the part's estimated grasp frame (world)"),
+             "estimate": Port.output(Any, "perception.sortpack_pose.PartEstimate of that part"),
+             "empty": Port.output(bool, "True when no part is on the pick area")}
+    devices = {"camera": DepthCamera, "arm": Arm}
+
+    def process(self):
+        from perception import sortpack_pose as spp
+
+        p = self.params
+        cat = _catalogue(self.context, p.labels)
+        region = station_region(self.context, p.area)
+        if p.clear_station:
+            yield from self.transit_to(self.device("arm"), _station_tool(self.context, p.clear_station))
+        frame = yield from self.wait(self.device("camera").capture())
+        ep = spp.EstimateParams(min_height=p.min_height_mm / 1e3, max_height=p.max_height_mm / 1e3,
+                                max_score=p.max_score)
+        heading = math.radians(p.pattern_heading_deg)
+        try:
+            found, rejected = spp.estimate_parts(frame, region.lo, region.hi, list(cat.shapes),
+                                                 cat.grasp_heading(), heading, ep)
+        except spp.NoPartSeen as e:
+            self.write("empty", True)
+            self._count()
+            raise Failed(str(e), kind=e.kind) from None
+        except spp.EstimateError as e:
+            self._count()
+            raise Failed(str(e), kind=e.kind) from None
+        self.write("empty", False)
+        tried = [tuple(t) for t in (self.read("tried") or [])]
+        r = p.avoid_radius_mm / 1e3
+
+        def key(e):
+            x, y = e.pose.position[:2]
+            near = any(math.hypot(x - tx, y - ty) < r for tx, ty in tried)
+            return (near, y)
+
+        best = min(found, key=key)
+        target = Pose.from_matrix(best.pose.as_matrix() @ cat.grasp_frames[best.part])
+        self.write("target", target)
+        self.write("estimate", best)
+        self.write("tried", tried + [tuple(float(v) for v in best.pose.position[:2])])
+        self._count()
+        x, y, _ = best.pose.position
+        self.emit("part_estimated", part=best.part, x_mm=round(x * 1e3, 3), y_mm=round(y * 1e3, 3),
+                  yaw_deg=round(math.degrees(best.yaw), 3), yaw_observable=best.yaw_observable,
+                  candidates=best.candidates, score=round(best.score, 4), iou=round(best.iou, 4),
+                  seen=len(found), rejected=len(rejected),
+                  target_x_mm=round(target.position[0] * 1e3, 3),
+                  target_y_mm=round(target.position[1] * 1e3, 3),
+                  target_yaw_deg=round(math.degrees(_yaw(target)), 3))
+        return Status.SUCCESS
+
+    def _count(self) -> None:
+        if self.params.count:
+            self.write("index", int(self.read("index") or 0) + 1)
+
+
+def _station_tool(context: Any, name: str) -> Pose:
+    """The tool pointing down at a station's position, with its yaw."""
+    st = station_pose(context, name)
+    return tool_down(st.position, st.rpy()[2])
 
 
 # --- TactileReference ---------------------------------------------------------------------------

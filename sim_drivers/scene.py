@@ -141,7 +141,8 @@ class PatternedPartCfg(_Strict):
                              "face (pattern x)")
     at: str = Field(..., min_length=1, description="cell station of the grasp frame")
     jitter_mm: float = Field(0.0, ge=0, le=20, description="seeded X, Y offset from the station")
-    jitter_deg: float = Field(0.0, ge=0, le=30, description="seeded yaw offset from the station")
+    jitter_deg: float = Field(0.0, ge=0, le=180, description="seeded yaw offset from the station "
+                              "(about the grasp frame's origin)")
 
 
 class PatternsCfg(_Strict):

@@ -1,12 +1,15 @@
 # Sort and pack with a tactile gripper (thesis chapter 6, Fig 6.2, sec 6.3.4):
-#   next part's estimated pose -> reference frame -> grasp (with the thesis's perturbation)
-#   -> tactile identify (IoU, eq 6.1) -> refine (ICP, Y_ref) -> move to that part's shadow box
-#   -> compliant insertion (force guard, jam -> one retry with a search motion) -> release.
-# One part per cycle; the run stops once `parts` parts have been tried. Which part lies where is
-# not known to the tree: it grasps at the next pick station and the tactile imprint says which
-# part it holds (and so which box). A grasp whose imprint is not identified is retried once
-# (regrasp); a part that cannot be inserted is lifted out and its cycle fails, the next cycle
-# goes on with the next part.
+#   camera estimate of the next part's pose -> grasp (with the thesis's perturbation on top of the
+#   estimate) -> tactile identify (IoU, eq 6.1) -> refine (ICP, Y_ref) -> move to that part's
+#   shadow box -> compliant insertion (force guard, jam -> one retry with a search motion)
+#   -> release.
+# One part per cycle; the run stops once `parts` parts have been tried or the camera sees the
+# pick area empty. The camera sees where a part lies and its shape (where to grasp it so that the
+# gel meets its pattern: the label file's grasp frame), not which part it is: the tactile imprint
+# says that, and so which box. A grasp whose imprint is not identified is retried once (regrasp,
+# at the same estimate); a part that cannot be inserted is lifted out and its cycle fails, the
+# next cycle goes on with the next part. (SelectPick, the known pick stations of the cell, is
+# still registered for trees without a camera.)
 tree: sort_pack
 params:
   parts: {type: int, default: 3, doc: "parts to pack (cycles); at most the pick stations listed"}
@@ -14,8 +17,11 @@ params:
   labels: {type: str, default: "runs/sortpack/labels.json",
            doc: "label file: pattern id -> part name, placement, grasp frame (the simulated scene writes it there)"}
   part_height: {type: float, default: 0.0302, doc: "part height at the grasp (m)"}
-  perturb_xy_mm: {type: float, default: 2.5, doc: "random grasp offset in X, Y (thesis: 2.5 mm)"}
-  perturb_yaw_deg: {type: float, default: 3.0, doc: "random grasp yaw (thesis: 3 deg)"}
+  perturb_xy_mm: {type: float, default: 2.5,
+                  doc: "random grasp offset in X, Y on top of the camera estimate (thesis: 2.5 mm)"}
+  perturb_yaw_deg: {type: float, default: 3.0, doc: "random grasp yaw on top of the estimate (thesis: 3 deg)"}
+  pattern_heading_deg: {type: float, default: 0.0,
+                        doc: "feeding convention: pattern faces of symmetric parts nearest this heading"}
   use_refinement: {type: bool, default: true, doc: "apply the tactile Y_ref (false: thesis baseline)"}
   insert_depth: {type: float, default: 0.015, doc: "insertion depth below the box top (m)"}
   jam_force_n: {type: float, default: 10.0, doc: "contact force that stops the descent (N)"}
@@ -23,6 +29,8 @@ blackboard:
   /label: null
   /picked: 0
   /pick_target: null
+  /tried: []
+  /area_empty: false
 root:
   selector:
     name: cycle
@@ -33,12 +41,19 @@ root:
             - CheckBlackboard: {name: parts_tried, key: /picked, op: ">=", value: "${parts}"}
             - StopRun: {name: done, reason: "all parts tried"}
       - sequence:
+          name: area_empty
+          children:
+            - CheckBlackboard: {name: nothing_seen, key: /area_empty, op: "true"}
+            - StopRun: {name: empty, reason: "pick area empty"}
+      - sequence:
           name: pack_one
           children:
-            # the parts' estimated grasp frames (this cell has no camera): base below the
-            # pattern, x = the pattern face's inward normal (cells/sortpack_sim.yaml)
-            - SelectPick: {name: next_part, stations: [pick_1, pick_2, pick_3],
-                           ports: {index: /picked, target: /pick_target}}
+            # the depth camera's estimate: the next part's grasp frame (base below the pattern,
+            # x = the pattern face's inward normal; cells/sortpack_sim.yaml `pick_table`)
+            - EstimatePartPose: {name: estimate, labels: "${labels}",
+                                 pattern_heading_deg: "${pattern_heading_deg}",
+                                 ports: {index: /picked, tried: /tried, target: /pick_target,
+                                         empty: /area_empty}}
             - retry:
                 name: grasp_and_identify
                 attempts: 2
