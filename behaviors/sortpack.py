@@ -231,10 +231,10 @@ class EstimatePartPose(MovesMixin, ProcessBehaviour):
         except spp.NoPartSeen as e:
             self.write("empty", True)
             self._count()
-            raise Failed(str(e), kind=e.kind) from None
+            raise Failed(str(e), error=e.kind) from None
         except spp.EstimateError as e:
             self._count()
-            raise Failed(str(e), kind=e.kind) from None
+            raise Failed(str(e), error=e.kind) from None
         self.write("empty", False)
         tried = [tuple(t) for t in (self.read("tried") or [])]
         r = p.avoid_radius_mm / 1e3

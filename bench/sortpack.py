@@ -16,6 +16,12 @@ Writes bench/results/sortpack.json. Measures:
    models, no chamfer) with and without Y_ref and runs the Insert behaviour's guarded descent
    (jam -> one search round). Each grasp is tried in both holes, both ways.
 5. Identify + refine time per imprint (mask -> id -> registration), on this machine.
+
+`--camera --seeds ...` (bench_camera): the depth camera's estimate of the parts before the grasp
+(EstimatePartPose's algorithm, perception/sortpack_pose.py) on the scene of
+cells/sortpack_sim.yaml for each seed (the seed moves and turns the parts), against the
+simulator's truth. `--cell --seeds ...` (bench_cell): the whole tree on the full cell; it reports
+the same estimate errors from the runs' `part_estimated` events.
 """
 from __future__ import annotations
 
@@ -361,7 +367,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cell", action="store_true",
                     help="only run the tree on the full simulated cell (cell_e2e) for --seeds, "
                     "merge the figures into --out under `full_cell`, exit")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds for --cell")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2],
+                    help="seeds for --cell and --camera")
+    ap.add_argument("--camera", action="store_true",
+                    help="only the camera estimate against the truth for --seeds (bench_camera), "
+                    "merged into --out under `camera_estimate`, exit")
     ap.add_argument("--cell-unrefined", action="store_true",
                     help="--cell also without Y_ref (use_refinement false)")
     ap.add_argument("--insertion-only", action="store_true",
@@ -370,6 +380,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--supersample", type=int, default=4,
                     help="depth-map supersampling of the synthetic imprints (4: anti-aliased)")
     args = ap.parse_args(argv)
+    if args.camera:
+        bench_camera(args.seeds, Path(args.out))
+        return 0
     if args.cell:
         bench_cell(args.seeds, Path(args.out), refined_only=not args.cell_unrefined)
         return 0
@@ -548,6 +561,8 @@ def cell_e2e(workdir: Path, use_refinement: bool = True, seed: int = 0, max_sim_
         if sc is not None:
             info["places"] = sc.locations()
             info["time"] = info["world"].time
+            info.setdefault("truth", []).append(
+                (info["world"].time, {pid: _planar(pt.pose()) for pid, pt in sc.parts.items()}))
 
     params = {"use_refinement": str(use_refinement).lower()}
     if parts is not None:
@@ -562,13 +577,21 @@ def cell_e2e(workdir: Path, use_refinement: bool = True, seed: int = 0, max_sim_
     import sqlite3
 
     con = sqlite3.connect(str(workdir / f"journal_{seed}_{int(use_refinement)}.db"))
-    ev = [(k, json.loads(d)) for k, d in con.execute(
-        "select kind, data from events where run = (select max(run) from events) order by rowid")]
+    rows = list(con.execute("select kind, data, sim_t from events where run = "
+                            "(select max(run) from events) order by rowid"))
+    ev = [(k, json.loads(d)) for k, d, _ in rows]
+    ev_t = [t for _, _, t in rows]
     con.close()
     identified = [d["label"] for k, d in ev if k == "identified"]
     inserted = [d for k, d in ev if k == "inserted"]
     released = {d.get("part") for k, d in ev if k == "part_packed"}
     sc = info.get("scene")
+    # the camera estimates against the truth at that tick (parts do not move before their grasp)
+    est_err = []
+    for t_ev, d in [(t, d) for (k, d), t in zip(ev, ev_t) if k == "part_estimated"]:
+        truth = [tr for tt, tr in info.get("truth", []) if tt <= t_ev + 1e-9]
+        if truth:
+            est_err.append(_estimate_error(d, truth[-1], sc))
     per_part = {}
     for pid, place in info["places"].items():
         name = sc.parts[pid].model.name
@@ -588,7 +611,140 @@ def cell_e2e(workdir: Path, use_refinement: bool = True, seed: int = 0, max_sim_
             "inserted_first_attempt": sum(1 for d in inserted if d.get("retries") == 0),
             "inserted_after_search": sum(1 for d in inserted if d.get("retries", 0) > 0),
             "jams": sum(1 for k, _ in ev if k == "jam"),
-            "dropped_in_box": sum(v["dropped_in_box"] for v in per_part.values())}
+            "dropped_in_box": sum(v["dropped_in_box"] for v in per_part.values()),
+            "estimates": est_err}
+
+
+def _planar(pose: Pose) -> tuple[float, float, float]:
+    r = pose.rotation_matrix()
+    return (float(pose.position[0]), float(pose.position[1]), math.atan2(r[1, 0], r[0, 0]))
+
+
+def _estimate_error(d: dict, truth: dict, scene) -> dict:
+    """One `part_estimated` event (or the same fields) against the truth {part id: (x, y, yaw)}:
+    the nearest part; position error of the part frame (mm), yaw error (deg, plain difference
+    wrapped to +-180: a wrong pick among symmetric yaws shows as ~90 deg), shape right or not."""
+    x, y = d["x_mm"] / 1e3, d["y_mm"] / 1e3
+    pid = min(truth, key=lambda k: math.hypot(truth[k][0] - x, truth[k][1] - y))
+    tx, ty, tyaw = truth[pid]
+    name = scene.parts[pid].model.name
+    dyaw = math.degrees(math.remainder(math.radians(d["yaw_deg"]) - tyaw, 2 * math.pi))
+    return {"part": pid, "shape": d["part"], "shape_right": d["part"] == name,
+            "dx_mm": round((x - tx) * 1e3, 3), "dy_mm": round((y - ty) * 1e3, 3),
+            "error_mm": round(math.hypot(x - tx, y - ty) * 1e3, 3),
+            "yaw_observable": bool(d["yaw_observable"]), "yaw_error_deg": round(dyaw, 3)}
+
+
+def estimate_summary(errs: list[dict]) -> dict:
+    """Mean / max of the estimate errors; yaw over the parts whose yaw the camera sees (the
+    cylinder's is the feeding convention's, listed apart)."""
+    if not errs:
+        return {}
+    pos = np.array([e["error_mm"] for e in errs])
+    yaw = np.array([abs(e["yaw_error_deg"]) for e in errs if e["yaw_observable"]])
+    blind = np.array([abs(e["yaw_error_deg"]) for e in errs if not e["yaw_observable"]])
+    out = {"camera_estimates": len(errs),
+           "camera_estimate_shape_right": int(sum(e["shape_right"] for e in errs)),
+           "camera_estimate_error_mean_mm": round(float(pos.mean()), 3),
+           "camera_estimate_error_max_mm": round(float(pos.max()), 3),
+           "camera_estimate_dx_mean_mm": round(float(np.mean([e["dx_mm"] for e in errs])), 3),
+           "camera_estimate_dy_mean_mm": round(float(np.mean([e["dy_mm"] for e in errs])), 3)}
+    if yaw.size:
+        out.update(camera_estimate_yaw_error_mean_deg=round(float(yaw.mean()), 3),
+                   camera_estimate_yaw_error_max_deg=round(float(yaw.max()), 3))
+    if blind.size:
+        out["camera_yaw_unobservable_error_mean_deg"] = round(float(blind.mean()), 3)
+    by: dict = {}
+    for e in errs:
+        b = by.setdefault(e["part"].rsplit("_", 1)[0], {"n": 0, "pos": [], "yaw": []})
+        b["n"] += 1
+        b["pos"].append(e["error_mm"])
+        b["yaw"].append(abs(e["yaw_error_deg"]))
+    out["camera_estimate_by_part"] = {
+        k: {"n": v["n"], "error_mean_mm": round(float(np.mean(v["pos"])), 3),
+            "error_max_mm": round(float(np.max(v["pos"])), 3),
+            "yaw_error_mean_deg": round(float(np.mean(v["yaw"])), 3),
+            "yaw_error_max_deg": round(float(np.max(v["yaw"])), 3)} for k, v in by.items()}
+    return out
+
+
+def bench_camera(seeds: list[int], out: Path | None = None) -> dict:
+    """The camera estimate on the scene of cells/sortpack_sim.yaml for each seed: the cell's
+    camera (sim.camera with the cell's options, its noise model), EstimatePartPose's defaults and
+    algorithm, every part on the pick table against the simulator's truth. Merged into `out`."""
+    import tempfile
+
+    import yaml
+
+    from behaviors.sortpack import EstimatePoseParams
+    from cell.clock import SimClock
+    from perception import sortpack_pose as spp
+    from sim_drivers.devices.camera import SimDepthCamera
+    from sim_drivers.world import SimWorld
+    from tactile.augment import read_labels
+
+    cell = yaml.safe_load((ROOT / "cells" / "sortpack_sim.yaml").read_text())
+    bp = EstimatePoseParams()
+    ep = spp.EstimateParams(min_height=bp.min_height_mm / 1e3, max_height=bp.max_height_mm / 1e3,
+                            max_score=bp.max_score)
+    st = cell["stations"][bp.area]
+    lo = (st["position"][0] - st["size"][0] / 2, st["position"][1] - st["size"][1] / 2,
+          st["position"][2])
+    hi = (st["position"][0] + st["size"][0] / 2, st["position"][1] + st["size"][1] / 2,
+          st["position"][2] + st["size"][2])
+    errs, times, failures = [], [], []
+    with tempfile.TemporaryDirectory() as d:
+        for seed in seeds:
+            wc = dict(cell["world"])
+            scn = dict(wc["scene"])
+            scn["patterned"] = dict(scn["patterned"], labels_file=str(Path(d) / "labels.json"))
+            wc["scene"] = scn
+            w = SimWorld(wc, SimClock(), seed=seed, stations=cell["stations"])
+            try:
+                cam = SimDepthCamera.on_world(
+                    w, SimDepthCamera.Options(**cell["devices"]["camera"]["options"]))
+                cat = spp.catalogue_from_labels(list(read_labels(str(Path(d) / "labels.json")).values()))
+                frame = cam.render()
+                t0 = time.process_time()
+                try:
+                    found, _ = spp.estimate_parts(frame, lo, hi, list(cat.shapes), cat.grasp_heading(),
+                                                  math.radians(bp.pattern_heading_deg), ep)
+                except spp.EstimateError as e:
+                    failures.append({"seed": seed, "kind": e.kind, "reason": str(e)})
+                    continue
+                times.append(time.process_time() - t0)
+                truth = {pid: _planar(pt.pose()) for pid, pt in w.scene.parts.items()}
+                for e in found:
+                    x, y, _ = e.pose.position
+                    errs.append(dict(_estimate_error(
+                        {"x_mm": x * 1e3, "y_mm": y * 1e3, "yaw_deg": math.degrees(e.yaw),
+                         "part": e.part, "yaw_observable": e.yaw_observable}, truth, w.scene),
+                        seed=seed))
+                missed = set(truth) - {e["part"] for e in errs if e["seed"] == seed}
+                if missed:
+                    failures.append({"seed": seed, "kind": "not_seen", "parts": sorted(missed)})
+            finally:
+                w.close()
+    cam_o = cell["devices"]["camera"]["options"]
+    fig = {"run_started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+           "command": "python bench/sortpack.py --camera --seeds " + " ".join(map(str, seeds)),
+           "seeds": len(seeds), "camera": "sim.camera (Ensenso N35-like, 640 x 512, fx = fy = "
+           "754.7 px, stereo depth noise)", "camera_options": cam_o,
+           "scene_jitter": [{k: it.get(k) for k in ("part", "jitter_mm", "jitter_deg")}
+                            for it in cell["world"]["scene"]["patterned"]["parts"]],
+           **estimate_summary(errs),
+           "estimate_cpu_s_mean": round(float(np.mean(times)), 3) if times else None,
+           "failures": failures, "errors": errs}
+    if out is not None:
+        prev = json.loads(out.read_text()) if out.exists() else {}
+        prev["camera_estimate"] = fig
+        for k, v in fig.items():      # the headline figures also at the top level
+            if k.startswith("camera_estimate_") and not isinstance(v, dict):
+                prev[k] = v
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(prev, indent=1))
+    print(json.dumps({k: v for k, v in fig.items() if k not in ("errors",)}, indent=1))
+    return fig
 
 
 def bench_cell(seeds: list[int], out: Path, refined_only: bool = True) -> dict:
@@ -626,12 +782,13 @@ def bench_cell(seeds: list[int], out: Path, refined_only: bool = True) -> dict:
         fig[f"{key}_after_search"] = sum(r["inserted_after_search"] for r in rs)
         fig[f"{key}_imprint_failures"] = sum(r["imprint_failures"] for r in rs)
         fig[f"{key}_dropped_in_box"] = sum(r["dropped_in_box"] for r in rs)
+        fig[f"{key}_camera"] = estimate_summary([e for r in rs for e in r["estimates"]])
         fig[f"{key}_runs"] = [{k: r[k] for k in ("seed", "exit_code", "exit_reason", "outcomes",
                                                  "packed", "attempted", "identified",
                                                  "imprint_failures", "inserted_first_attempt",
                                                  "inserted_after_search", "jams",
                                                  "dropped_in_box", "wall_s",
-                                                 "sim_time_s")}
+                                                 "sim_time_s", "estimates")}
                               for r in rs]
     prev = json.loads(out.read_text()) if out.exists() else {}
     prev["full_cell"] = fig
