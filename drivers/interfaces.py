@@ -57,6 +57,13 @@ class Arm(Device):
     def state(self) -> ArmState:
         """TCP pose (world), joint positions/velocities, TCP speed, protective-stop flag."""
 
+    def heartbeat(self) -> None:
+        """Read the arm just enough to know that it answers; raise the DriverError that
+        `state()` would. The safety supervisor calls it every tick and drops the result, so an
+        adapter whose `state()` computes more than the read (the simulated arm's TCP pose and
+        Jacobian) may make it cheaper. Default: `state()`."""
+        self.state()
+
     @abstractmethod
     def move_joints(self, q: Sequence[float], speed: float, accel: float) -> Job:
         """Joint move to `q` (rad) with max joint speed (rad/s) and acceleration (rad/s^2)."""

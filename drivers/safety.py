@@ -409,7 +409,10 @@ class SafetySupervisor:
             if kind not in ("arm", "vacuum"):
                 continue
             try:
-                d.state()
+                # the arm's heartbeat (Arm.heartbeat: state() unless the adapter has a cheaper
+                # read); a device without one (a vacuum, a test fake) answers state()
+                beat = getattr(d, "heartbeat", None) if kind == "arm" else None
+                (beat if callable(beat) else d.state)()
                 self._lost.pop(n, None)
             except DriverError as e:
                 if n in self._lost:

@@ -72,6 +72,7 @@ class SimWorld:
         self._monitors: list[Controller] = []
         self._closed = False
         self._servo_args: tuple[list, list, list] | None = None
+        self._sent_targets: bytes | None = None  # the last servo setpoint sent (set_joint_targets)
 
         self.client = p.connect(p.DIRECT)
         cid = self.client
@@ -157,7 +158,16 @@ class SimWorld:
         return -p.getJointState(self.arm_body, self.cup_joint, physicsClientId=self.client)[0]
 
     def set_joint_targets(self, q: np.ndarray, qd: np.ndarray) -> None:
-        """Joint servo setpoint (runs every physics step: the constant lists are built once)."""
+        """Joint servo setpoint (runs every physics step: the constant lists are built once).
+        A setpoint bit-for-bit equal to the last one sent is not sent again (an arm at rest
+        repeats it every step): pybullet's motors keep their targets until told otherwise."""
+        if isinstance(q, np.ndarray) and isinstance(qd, np.ndarray):
+            key = q.tobytes() + qd.tobytes()
+            if key == self._sent_targets:
+                return
+            self._sent_targets = key
+        else:
+            self._sent_targets = None
         servo = self._servo_args
         if servo is None:
             arm = self.config.arm
@@ -253,10 +263,10 @@ class SimWorld:
     def link_pose(self, link: int) -> np.ndarray:
         ls = p.getLinkState(self.arm_body, link, computeForwardKinematics=True,
                             physicsClientId=self.client)
-        m = np.eye(4)
-        m[:3, :3] = np.array(p.getMatrixFromQuaternion(ls[5])).reshape(3, 3)
-        m[:3, 3] = ls[4]
-        return m
+        a, b, c, d, e, f, g, h, i = p.getMatrixFromQuaternion(ls[5])
+        x, y, z = ls[4]
+        # one array from the floats (the suction model asks every physics step while holding)
+        return np.array(((a, b, c, x), (d, e, f, y), (g, h, i, z), (0.0, 0.0, 0.0, 1.0)))
 
     def tcp_pose(self) -> np.ndarray:
         """Measured TCP (4x4, world) from the actual joint positions (rigid tool)."""
@@ -268,8 +278,8 @@ class SimWorld:
         bodies other than those (what a robot's collision detection would feel). A body held
         by suction (world.attached) or squeezed between two gripper fingers is part of the tool:
         its contacts with the tool do not count, its contacts with the rest of the world do."""
-        cid = self.client
-        arm_contacts = p.getContactPoints(bodyA=self.arm_body, physicsClientId=cid)
+        cid, arm = self.client, self.arm_body
+        arm_contacts = p.getContactPoints(bodyA=arm, physicsClientId=cid)
         held = set(self.attached)
         if self.finger_links:
             touching: dict[int, set[int]] = {}
@@ -277,13 +287,16 @@ class SimWorld:
                 if c[3] in self.finger_links:
                     touching.setdefault(c[2], set()).add(c[3])
             held |= {b for b, links in touching.items() if len(links) >= 2}
+        # runs every physics step: the same sums in the same order, with the excluded bodies
+        # (the arm and what it holds) in one set
+        skip = held | {arm}
         total = 0.0
         for c in arm_contacts:
-            if c[2] != self.arm_body and c[2] not in held:
+            if c[2] not in skip:
                 total += c[9]
         for body in held:
             for c in p.getContactPoints(bodyA=body, physicsClientId=cid):
-                if c[2] != self.arm_body and c[2] not in held:
+                if c[2] not in skip:
                     total += c[9]
         return total
 

@@ -177,3 +177,116 @@ def test_chain_shortcuts_are_bit_identical(model):
         ref = _chain_reference(kin, q)
         got = kin._chain_compute(q)
         assert all(np.array_equal(a, b) for a, b in zip(ref, got))
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered")
+def test_solve_equals_numpy_linalg_solve_bit_for_bit():
+    from sim_drivers.robots import solve
+
+    rng = np.random.default_rng(5)
+    for _ in range(2000):
+        J = rng.standard_normal((6, 6))
+        e = rng.standard_normal(6)
+        A = J @ J.T + 1e-6 * np.eye(6)
+        assert np.array_equal(solve(A, e), np.linalg.solve(A, e))
+    with pytest.raises(np.linalg.LinAlgError):   # singular: raises as np.linalg.solve does
+        solve(np.zeros((6, 6)), np.ones(6))
+
+
+def test_link_pose_equals_the_matrix_built_from_pybullet():
+    clock = SimClock()
+    res = CellResources(clock, {"tick_hz": 50, "seed": 2, "world": {"physics_hz": 250, "scene": None}}, 2)
+    try:
+        create_device("arm", "sim.arm", {}, res)
+        world = res.get("sim_world")
+        for _ in range(5):
+            clock.wait_tick(0.02)
+        for link in (world.tool_link, world.cup_link, world.arm_joints[2]):
+            ls = p.getLinkState(world.arm_body, link, computeForwardKinematics=True,
+                                physicsClientId=world.client)
+            ref = np.eye(4)
+            ref[:3, :3] = np.array(p.getMatrixFromQuaternion(ls[5])).reshape(3, 3)
+            ref[:3, 3] = ls[4]
+            assert np.array_equal(world.link_pose(link), ref)
+    finally:
+        res.close()
+
+
+def _idle_run(skip: bool) -> list:
+    """An arm holding still for 2 s, its setpoint sent every step (skip=False) or only when it
+    changes (skip=True, as SimWorld.set_joint_targets does): joint states after each tick."""
+    clock = SimClock()
+    res = CellResources(clock, {"tick_hz": 50, "seed": 4, "world": {"physics_hz": 250, "scene": None}}, 4)
+    try:
+        arm = create_device("arm", "sim.arm", {}, res)
+        world = res.get("sim_world")
+        if not skip:
+            world.add_controller(lambda w, dt: setattr(w, "_sent_targets", None))  # forget: resend
+        q = np.asarray(world.home) + np.array([0.2, -0.1, 0.1, 0.0, 0.2, 0.3])
+        job = arm.move_joints(q, speed=1.0, accel=3.0)
+        out = []
+        for _ in range(150):   # the move (~1 s), then still: the same setpoint every step
+            clock.wait_tick(0.02)
+            out.append(p.getJointStates(world.arm_body, world.arm_joints, physicsClientId=world.client))
+        assert job.poll().value == "succeeded"
+        return out
+    finally:
+        res.close()
+
+
+def test_unchanged_servo_setpoint_not_resent_gives_the_same_motion():
+    assert _idle_run(skip=True) == _idle_run(skip=False)
+
+
+def test_arm_heartbeat_leaves_the_encoder_noise_stream_as_state_does():
+    def arm_with_noise():
+        clock = SimClock()
+        cfg = {"tick_hz": 50, "seed": 6,
+               "world": {"physics_hz": 250, "scene": None, "noise": {"joint_encoder_sigma": 1e-4}}}
+        res = CellResources(clock, cfg, 6)
+        return res, create_device("arm", "sim.arm", {}, res)
+
+    res_a, a = arm_with_noise()
+    res_b, b = arm_with_noise()
+    try:
+        for _ in range(3):
+            a.state()
+            b.heartbeat()
+        assert a.state() == b.state()
+    finally:
+        res_a.close()
+        res_b.close()
+
+
+def test_safety_supervisor_reads_the_arm_through_its_heartbeat():
+    from drivers.safety import SafetySupervisor
+
+    class Arm:
+        kind = "arm"
+
+        def __init__(self):
+            self.beats = self.states = 0
+
+        def heartbeat(self):
+            self.beats += 1
+
+        def state(self):
+            self.states += 1
+
+        def stop(self):
+            pass
+
+    class Dead(Arm):
+        def heartbeat(self):
+            from drivers.errors import DeviceTimeout
+            raise DeviceTimeout("no answer", device="arm")
+
+    sup = SafetySupervisor({})
+    arm = Arm()
+    sup.wrap("arm", arm)
+    sup.pre_tick()
+    assert (arm.beats, arm.states) == (1, 0)
+    sup2 = SafetySupervisor({})
+    sup2.wrap("arm", Dead())
+    sup2.pre_tick()
+    assert any(t["what"] == "device_lost" for t in sup2.trips)

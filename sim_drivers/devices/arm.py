@@ -23,6 +23,7 @@ Control structure (like a robot controller's servo loop, at the physics rate):
 """
 from __future__ import annotations
 
+import bisect
 import math
 from typing import Any, Callable, Sequence
 
@@ -37,6 +38,7 @@ from drivers.interfaces import Arm, DeviceOptions
 from drivers.job import FailedJob, Job
 from drivers.types import ArmState, ContactResult, JointTrajectory, Pose, Wrench
 
+from ..robots import solve
 from ..world import SimWorld, _section, world_from_resources
 from .ft import wrist_sensor
 
@@ -71,6 +73,11 @@ def pose_from_matrix(T: np.ndarray) -> Pose:
             q = _quat_of_orthogonal(np.ascontiguousarray(R, dtype=float))
             return Pose(tuple(T[:3, 3]), tuple(np.asarray(q)))
     return Pose.from_matrix(T)
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    """float(np.clip(x, lo, hi)) for floats with lo <= hi (NaN aside)."""
+    return lo if x < lo else hi if x > hi else x
 
 
 def _pose_matrix(pose: Pose | np.ndarray) -> np.ndarray:
@@ -221,7 +228,7 @@ class CartesianMixin:
         J, tcp = arm.kin.jacobian(arm.q_cmd)
         arm.R_cmd = tcp[:3, :3]
         e = arm.kin.pose_error(tcp, T)
-        total = J.T @ np.linalg.solve(J @ J.T + _DAMP6, e)
+        total = J.T @ solve(J @ J.T + _DAMP6, e)
         scale = 1.0
         lim = arm.vmax * dt
         over = float(np.max(np.abs(total) / lim))
@@ -325,6 +332,7 @@ class ForcePathMotion(Motion, CartesianMixin):
         o = arm.options
         self.T = arm.kin.fk(arm.q_cmd)
         self.z0 = self.T[:3, 3].copy()
+        self._z0 = float(self.z0[2])
         self.axis = self.T[:3, 2].copy()  # tool axis (pressing direction)
         start = self.T[:3, 3][:2]
         pts = np.vstack([start, waypoints]) if np.linalg.norm(waypoints[0] - start) > 1e-6 else waypoints
@@ -332,6 +340,7 @@ class ForcePathMotion(Motion, CartesianMixin):
         seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
         self.cum = np.concatenate([[0.0], np.cumsum(seg)])
         self.length = float(self.cum[-1])
+        self._cum_l, self._pts_l = self.cum.tolist(), self.pts.tolist()
         self.speed, self.fd, self.time_limit, self.max_depth = speed, normal_force, time_limit, max_depth
         self.bias = arm.last_force_bias if arm.last_force_bias is not None else arm.sensor.latest.copy()
         self.kp, self.ki = o.force_kp, o.force_ki
@@ -346,13 +355,17 @@ class ForcePathMotion(Motion, CartesianMixin):
         self.forces: list[float] = []
         self.in_contact = 0
 
-    def xy_at(self, s: float) -> np.ndarray:
+    def xy_at(self, s: float) -> tuple[float, float]:
+        """Point at path length s (plain floats: the same operations as the numpy form, per
+        component; bisect_right is searchsorted(side="right") on the sorted lengths)."""
         s = min(max(s, 0.0), self.length)
-        i = int(np.searchsorted(self.cum, s, side="right") - 1)
-        i = min(i, len(self.pts) - 2)
-        seg = self.cum[i + 1] - self.cum[i]
-        u = 0.0 if seg <= 0 else (s - self.cum[i]) / seg
-        return self.pts[i] + u * (self.pts[i + 1] - self.pts[i])
+        cum, pts = self._cum_l, self._pts_l
+        i = bisect.bisect_right(cum, s) - 1
+        i = min(i, len(pts) - 2)
+        seg = cum[i + 1] - cum[i]
+        u = 0.0 if seg <= 0 else (s - cum[i]) / seg
+        (x0, y0), (x1, y1) = pts[i], pts[i + 1]
+        return x0 + u * (x1 - x0), y0 + u * (y1 - y0)
 
     def pressing_force(self) -> float:
         f_world = self.arm.R_cmd @ (self.arm.sensor.latest - self.bias)[:3]
@@ -366,12 +379,13 @@ class ForcePathMotion(Motion, CartesianMixin):
         f = self.f
         self.forces.append(raw)
         e = self.fd - f
-        self.integral = float(np.clip(self.integral + e * dt, -o.force_integral_limit, o.force_integral_limit))
-        vz = float(np.clip(self.kp * e + self.ki * self.integral, -o.force_max_speed, o.force_max_speed))
+        # _clip on Python floats: what float(np.clip(x, lo, hi)) gives, without numpy's call cost
+        self.integral = _clip(self.integral + e * dt, -o.force_integral_limit, o.force_integral_limit)
+        vz = _clip(self.kp * e + self.ki * self.integral, -o.force_max_speed, o.force_max_speed)
         # virtual mass: the axis velocity changes at a bounded rate, so the tool's own inertial
         # load on the sensor (m * a) cannot feed back into the loop within one step
         dv = o.force_max_accel * dt
-        self.vz = float(np.clip(vz, self.vz - dv, self.vz + dv))
+        self.vz = _clip(vz, self.vz - dv, self.vz + dv)
         self.depth += self.vz * dt
         if f > o.contact_fraction * self.fd:
             self.in_contact += 1
@@ -389,7 +403,7 @@ class ForcePathMotion(Motion, CartesianMixin):
         self.s = min(self.length, self.s + self.v * dt)
         T = self.T.copy()
         xy = self.xy_at(self.s)
-        T[:3, 3] = np.array([xy[0], xy[1], self.z0[2]]) + self.depth * self.axis
+        T[:3, 3] = np.array([xy[0], xy[1], self._z0]) + self.depth * self.axis
         T[2, 3] = self.z0[2] + self.depth * self.axis[2]
         self.track(T, dt)
         if self.s >= self.length or self.t >= self.time_limit:
@@ -603,6 +617,14 @@ class SimArm(Arm):
         return ArmState(tcp_pose=pose_from_matrix(tcp), joint_positions=tuple(q),
                         joint_velocities=tuple(qd), tcp_speed=float(np.linalg.norm(J[:3] @ qd)),
                         protective_stop=self.protective_stop, stamp=self.world.time)
+
+    def heartbeat(self) -> None:
+        """The joint read of `state()` (with its encoder-noise draw, so the arm's noise stream
+        is the one `state()` would leave), without the TCP pose, Jacobian and ArmState: the
+        safety supervisor calls this every tick only to see that the arm answers."""
+        self.world.joint_state()
+        if self.encoder_sigma > 0:
+            self.rng.standard_normal(6)
 
     def move_joints(self, q: Sequence[float], speed: float, accel: float) -> Job:
         q1 = np.asarray([] if q is None else q, dtype=float)

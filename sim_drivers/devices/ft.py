@@ -53,6 +53,7 @@ class WristSensor:
         self.sigma = np.array([n.ft_force_sigma] * 3 + [n.ft_torque_sigma] * 3)
         self.walk = np.array([n.ft_bias_walk_force] * 3 + [n.ft_bias_walk_torque] * 3)
         self.alpha = 1.0 - math.exp(-2 * math.pi * n.ft_filter_hz * world.dt_phys)
+        self._walk_l, self._sigma_l = self.walk.tolist(), self.sigma.tolist()
         self._bias = np.zeros(6)
         self._filtered: np.ndarray | None = None
         self._latest = np.zeros(6)  # noisy sample, untared
@@ -82,35 +83,54 @@ class WristSensor:
             self._flush()
 
     def _flush(self) -> None:
+        """Turn the pending steps into samples. Plain floats, component by component: each
+        value goes through the same IEEE operations in the same order as the numpy form of one
+        step at a time (bias_i = bias_{i-1} + (walk sqrt(dt)) n_i, f_i = f + alpha (x_i - f),
+        sample = (f_i + bias_i) + sigma n'_i (+ offset)), so the samples are bit-identical
+        (tests/test_sim_devices.py); the arm's force loops read the sensor every control cycle,
+        so a flush mostly covers one or two steps and numpy's per-call cost on 6-vectors was
+        most of it."""
         with self._lock:
             pending = self._pending
             if not pending:
                 return
             self._pending = []
             k = len(pending)
-            draws = self.rng.standard_normal((k, 12))  # = k x (walk 6, noise 6), same stream
-            # drift: bias_i = bias_{i-1} + walk sqrt(dt) n_i, summed in the same order as per step
-            steps = np.empty((k + 1, 6))
-            steps[0] = self._bias
-            for i, (_, dt, _, _, _) in enumerate(pending):
-                steps[i + 1] = self.walk * math.sqrt(dt) * draws[i, :6]
-            biases = np.cumsum(steps, axis=0)[1:]
-            noise = self.sigma * draws[:, 6:]
-            f = self._filtered
-            alpha = self.alpha
-            for i, (t, _, raw, offset, dropout) in enumerate(pending):
-                x = -np.asarray(raw, dtype=float)
-                f = x if f is None else f + alpha * (x - f)
-                noisy = f + biases[i] + noise[i]
+            draws = self.rng.standard_normal((k, 12)).tolist()  # = k x (walk 6, noise 6), same stream
+            walk, sigma, alpha = self._walk_l, self._sigma_l, self.alpha
+            b0, b1, b2, b3, b4, b5 = self._bias.tolist()
+            f = None if self._filtered is None else self._filtered.tolist()
+            buf = self._buffer
+            latest = None
+            sqrt_dt, last_dt = 0.0, None
+            for (t, dt, raw, offset, dropout), d in zip(pending, draws):
+                if dt != last_dt:
+                    sqrt_dt, last_dt = math.sqrt(dt), dt
+                b0 += walk[0] * sqrt_dt * d[0]
+                b1 += walk[1] * sqrt_dt * d[1]
+                b2 += walk[2] * sqrt_dt * d[2]
+                b3 += walk[3] * sqrt_dt * d[3]
+                b4 += walk[4] * sqrt_dt * d[4]
+                b5 += walk[5] * sqrt_dt * d[5]
+                x = [-v for v in raw]
+                if f is None:
+                    f = x
+                else:
+                    f = [fj + alpha * (xj - fj) for fj, xj in zip(f, x)]
+                noisy = [f[0] + b0 + sigma[0] * d[6], f[1] + b1 + sigma[1] * d[7],
+                         f[2] + b2 + sigma[2] * d[8], f[3] + b3 + sigma[3] * d[9],
+                         f[4] + b4 + sigma[4] * d[10], f[5] + b5 + sigma[5] * d[11]]
                 if offset is not None:
-                    noisy = noisy + np.asarray(offset, dtype=float)
+                    noisy = [a + float(o) for a, o in zip(noisy, offset)]
                 if dropout:
                     continue
-                self._latest = noisy
+                latest = np.array(noisy)
+                buf.append((t, latest))
                 self._latest_stamp = t
-                self._buffer.append((t, noisy))
-            self._filtered = f
-            self._bias = biases[-1].copy()
+            if latest is not None:
+                self._latest = latest
+            self._filtered = np.array(f, dtype=float)
+            self._bias = np.array((b0, b1, b2, b3, b4, b5))
 
     # what readers see: always up to the last physics step
     @property

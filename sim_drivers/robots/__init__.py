@@ -157,6 +157,25 @@ def _axis_rotation(axis: np.ndarray, q: float) -> np.ndarray:
                      [z * x * C - y * s, z * y * C + x * s, c + z * z * C]])
 
 
+try:  # numpy's own gufunc behind np.linalg.solve for a vector right-hand side (private)
+    from numpy.linalg._umath_linalg import solve1 as _np_solve1
+except ImportError:  # pragma: no cover - another numpy: the public path
+    _np_solve1 = None
+
+
+def solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`np.linalg.solve(A, b)` for a square float64 A and a vector b, the same LAPACK call
+    (numpy's `solve1` gufunc, which np.linalg.solve calls) without the wrapper's checks and
+    error-state context (~6 us of ~8 us on a 6x6; the IK and the arm's control cycle solve one
+    each step). A result that is not finite (a singular A) goes the public way, which raises
+    LinAlgError as before. tests/test_sim_speed.py checks bit equality."""
+    if _np_solve1 is not None and A.dtype == np.float64 and b.dtype == np.float64 and b.ndim == 1:
+        x = _np_solve1(A, b, signature="dd->d")
+        if np.isfinite(x).all():
+            return x
+    return np.linalg.solve(A, b)
+
+
 def rotvec(R: np.ndarray) -> np.ndarray:
     """Rotation vector (axis * angle) of a 3x3 rotation matrix (log map), robust near 0 and pi."""
     c = max(-1.0, min(1.0, (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) / 2.0))
@@ -169,6 +188,9 @@ def rotvec(R: np.ndarray) -> np.ndarray:
 
         return Rotation.from_matrix(R).as_rotvec()
     return w * (angle / (2.0 * math.sin(angle)))
+
+
+_EYE6 = np.eye(6)
 
 
 class Kinematics:
@@ -302,7 +324,7 @@ class Kinematics:
                 if stall > 15:  # stuck on a joint limit or out of reach: try another start
                     return None
             JJt = J @ J.T
-            dq = J.T @ np.linalg.solve(JJt + lam * np.eye(6), e)
+            dq = J.T @ solve(JJt + lam * _EYE6, e)
             step = float(np.max(np.abs(dq)))
             if step > 0.5:  # keep steps small so the solver stays on one branch
                 dq *= 0.5 / step
@@ -326,4 +348,4 @@ def fk(model: str, q: Sequence[float], tool: np.ndarray | None = None,
 from .urdf import urdf_path  # noqa: E402  (after the specs it reads)
 
 __all__ = ["ChainSpec", "JointSpec", "MODELS", "chain", "Kinematics", "ik", "fk", "urdf_path",
-           "transform", "rpy_matrix"]
+           "transform", "rpy_matrix", "solve"]
