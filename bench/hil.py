@@ -60,13 +60,16 @@ HEADER = """\
 """
 
 DEVICES = {
+    # rt_priority: the real adapters' opt-in SCHED_FIFO for their stream threads (drivers/rt.py;
+    # the Denso slave-mode stream, the Net F/T receiver), as on a real cell's robot PC
     "arm": {"driver": "hil.denso",
             "options": {"timeout_s": 1.0, "slave_cycle_s": 0.008, "max_contact_force": 150,
-                        "force_sensor": "ft", "force_frame": "tool"}},
+                        "force_sensor": "ft", "force_frame": "tool", "rt_priority": 10}},
     "vacuum": {"driver": "hil.vacuum", "options": {"timeout_s": 1.0}},
     # RDT at the 250 Hz the sim sensor samples at (500 Hz cost 0.15 CPU-s per s more, idle)
     "ft": {"driver": "hil.ft",
-           "options": {"rate_hz": 250, "stale_after_s": 0.5, "restart_after_s": 0.6}},
+           "options": {"rate_hz": 250, "stale_after_s": 0.5, "restart_after_s": 0.6,
+                       "rt_priority": 10}},
     "camera": {"driver": "hil.camera",
                "options": {"backing_options": {"position": [0.22, 0.08, 1.35],
                                                "look_at": [0.22, 0.08, 0.0]}}},

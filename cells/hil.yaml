@@ -223,6 +223,7 @@ devices:
       max_contact_force: 150
       force_sensor: ft
       force_frame: tool
+      rt_priority: 10
   vacuum:
     driver: hil.vacuum
     options:
@@ -233,6 +234,7 @@ devices:
       rate_hz: 250
       stale_after_s: 0.5
       restart_after_s: 0.6
+      rt_priority: 10
   camera:
     driver: hil.camera
     options:

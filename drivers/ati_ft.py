@@ -46,6 +46,7 @@ from pydantic import Field
 
 from .errors import DeviceFault, DeviceTimeout, Disconnected, DriverError, ProtocolError
 from .interfaces import DeviceOptions, ForceTorque
+from .rt import set_thread_rt_priority
 from .types import Wrench
 
 RDT_HEADER = 0x1234
@@ -111,6 +112,11 @@ class _StreamingFT(ForceTorque):
         self.samples = _SampleBuffer(opts.buffer_s, opts.rate_hz)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self.rt_error: str | None = None  # why the stream thread is not in SCHED_FIFO (if asked)
+
+    def _rt(self) -> None:
+        """In the stream thread: SCHED_FIFO at opts.rt_priority (opt-in; drivers/rt.py)."""
+        self.rt_error = set_thread_rt_priority(getattr(self.opts, "rt_priority", None))
 
     def _now(self) -> float:
         return self.clock.now() if self.clock is not None else time.monotonic()
@@ -170,6 +176,9 @@ class NetFTOptions(DeviceOptions):
     restart_after_s: float = Field(0.2, gt=0, description="re-request the stream when silent")
     timeout_s: float = Field(1.0, gt=0, le=10, description="connect: first sample / calinfo")
     fault_status_mask: int = Field(0x00020000, ge=0, le=0xFFFFFFFF)
+    # SCHED_FIFO priority (drivers/rt.py) of the stream thread, as ur_rtde's rt_priority; None:
+    # the default scheduler. Refused by the OS (no CAP_SYS_NICE): `rt_error` says why
+    rt_priority: int | None = Field(None, ge=1, le=99)
 
 
 class NetFTSensor(_StreamingFT):
@@ -266,6 +275,7 @@ class NetFTSensor(_StreamingFT):
 
     # --- receive -----------------------------------------------------------------------------
     def _rx_loop(self) -> None:
+        self._rt()
         o = self.opts
         while not self._stop.is_set():
             try:
@@ -342,6 +352,9 @@ class AtiCanOptions(DeviceOptions):
     stale_after_s: float = Field(0.05, gt=0, le=5)
     fault_status_mask: int = Field(0xFFFF, ge=0, le=0xFFFF)
     connect_timeout_s: float = Field(0.5, gt=0, le=10)
+    # SCHED_FIFO priority (drivers/rt.py) of the stream thread, as ur_rtde's rt_priority; None:
+    # the default scheduler. Refused by the OS (no CAP_SYS_NICE): `rt_error` says why
+    rt_priority: int | None = Field(None, ge=1, le=99)
 
 
 class AtiCanSensor(_StreamingFT):
@@ -486,6 +499,7 @@ class AtiCanSensor(_StreamingFT):
         return status & 0xFFFF, np.array([sg0, sg1, sg2, sg3, sg4, sg5], dtype=float)
 
     def _poll_loop(self) -> None:
+        self._rt()
         period = 1.0 / self.opts.rate_hz
         nxt = time.monotonic()
         while not self._stop.is_set():

@@ -427,3 +427,28 @@ def test_hil_netft_over_the_pybullet_wrist_sensor():
             emu.stop()
     finally:
         res.close()
+
+
+def test_rt_priority_puts_the_rdt_receiver_in_sched_fifo_or_says_why():
+    """Opt-in real-time priority of the Net F/T receive thread (drivers/rt.py), as the UR and
+    Denso adapters have: SCHED_FIFO where the OS allows it, else the reason in rt_error."""
+    import os
+
+    from drivers.ati_ft import NetFTOptions, NetFTSensor
+    from sim_drivers.emulators.ati_ft_emulator import NetFTEmulator, SimpleFTBackend
+
+    emu = NetFTEmulator(SimpleFTBackend(load=(0, 0, -10, 0, 0, 0)), rate_hz=500.0).start()
+    s = NetFTSensor("ft", NetFTOptions(host="127.0.0.1", port=emu.port, rt_priority=5))
+    try:
+        s.connect()
+        time.sleep(0.05)
+        if s.rt_error is None:
+            assert os.sched_getscheduler(s._thread.native_id) == os.SCHED_FIFO
+        else:
+            assert "SCHED_FIFO refused" in s.rt_error
+        assert abs(s.wrench().force[2] + 10) < 0.5
+    finally:
+        s.close()
+        emu.stop()
+    plain = NetFTOptions()
+    assert plain.rt_priority is None  # opt-in

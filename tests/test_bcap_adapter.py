@@ -272,3 +272,71 @@ def test_protective_stop_is_typed_latched_and_cleared():
         assert job.state is JobState.SUCCEEDED, job.error
     finally:
         r.close()
+
+
+@pytest.mark.parametrize("fmt", [4, None])
+def test_state_during_a_stream_comes_from_the_slvmove_replies(fmt):
+    """slvRecvFormat 4 (P + J): each slvMove reply carries the pose and the joints, and state()
+    answers from the newest one while the stream runs -- no CurPos/CurJnt on the link between
+    two set-points. Without the format (None) state() reads over b-CAP as before."""
+    r = Rig(slave_recv_format=fmt)
+    try:
+        calls = []
+        real = r.emu._execute
+        r.emu._execute = lambda cid, cmd, param: (calls.append(cmd.lower()),
+                                                  real(cid, cmd, param))[1]
+        q0 = np.array(r.denso.state().joint_positions)
+        traj = JointTrajectory(np.array([0.0, 0.4]), np.vstack([q0, q0 + 0.1]))
+        job = r.denso.execute_trajectory(traj)
+        time.sleep(0.1)
+        seen = []
+        while job.poll() is JobState.RUNNING and r.denso._streaming.is_set():
+            n = len(calls)
+            s = r.denso.state()
+            if r.denso._streaming.is_set():
+                seen.append((s, np.array(r.arm.q), calls[n:], float(r.arm.qd[0])))
+            time.sleep(0.02)
+        run(job)
+        assert job.state is JobState.SUCCEEDED, job.error
+        assert len(seen) >= 5
+        if fmt is None:
+            assert any("curjnt" in c for _, _, c, _ in seen)
+            assert r.denso.slave_state_reads == 0
+            return
+        assert "slvrecvformat" in calls and r.emu.slave_recv_format == 4
+        assert r.denso.slave_state_reads >= len(seen)
+        for s, q_true, c, _ in seen:
+            assert "curpos" not in c and "curjnt" not in c, c
+            # a cycle or two behind the arm at most (< 0.5 rad/s * 20 ms)
+            assert np.max(np.abs(np.array(s.joint_positions) - q_true)) < 0.01
+        # velocities (differenced replies) agree with the motion between the first and the last
+        a, b = seen[0][0], seen[-1][0]
+        mean_v = (b.joint_positions[0] - a.joint_positions[0]) / (b.stamp - a.stamp)
+        reported = np.mean([s.joint_velocities[0] for s, *_ in seen])
+        assert mean_v > 0.1 and abs(reported - mean_v) < 0.3 * mean_v, (reported, mean_v)
+        # after the stream: over b-CAP again, where the arm really stopped
+        n = r.denso.bcap_state_reads
+        s = r.denso.state()
+        assert r.denso.bcap_state_reads == n + 1
+        assert np.allclose(s.joint_positions, q0 + 0.1, atol=1e-3)
+    finally:
+        r.close()
+
+
+def test_rt_priority_puts_the_stream_thread_in_sched_fifo_or_says_why():
+    import os
+    r = Rig(rt_priority=5)
+    try:
+        q0 = np.array(r.denso.state().joint_positions)
+        traj = JointTrajectory(np.array([0.0, 0.2]), np.vstack([q0, q0 + 0.02]))
+        job = r.denso.execute_trajectory(traj)
+        tid = job._thread.native_id
+        policy = os.sched_getscheduler(tid) if job._thread.is_alive() else None
+        run(job)
+        assert job.state is JobState.SUCCEEDED, job.error
+        if r.denso.stream_rt_error is None:
+            assert policy in (os.SCHED_FIFO, None)
+        else:
+            assert "SCHED_FIFO refused" in r.denso.stream_rt_error
+    finally:
+        r.close()

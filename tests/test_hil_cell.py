@@ -83,21 +83,40 @@ class _Pace:
 
     def skip_if_starved(self, ok: bool, arm) -> None:
         """A HIL run needs the device side and the adapters' streams scheduled in real time: the
-        Denso arm streams set-points every 8 ms of world time. On a machine too loaded to give
-        it that -- the world far below real time, the executive not scheduled between ticks for
-        0.5 s, or a set-point of a stream late at the arm (`arm.sim_arm.late_cycles`: control
-        cycles that found the sim arm's buffer empty, sim_servo.py; the arm extrapolates, then
-        holds and jerks on, exactly as a real arm would, and a streamed descent is sensitive to
-        it: docs/drivers_devices.md, HIL limits) -- a failed run says nothing about the adapters:
-        skip, saying so. A failure in a run that got real time stands."""
+        Denso arm streams set-points every 8 ms of world time. A failed run is skipped, saying
+        why, only when the machine demonstrably starved it:
+        - the world far below real time (the device side not scheduled), or the executive not
+          scheduled between two ticks for 0.5 s;
+        - the stream thread measured itself starved (`stream_stats["starved_cycles"]`: a
+          set-point took more than one slave cycle of wall time to compute while the thread got
+          under a quarter of that in CPU: runnable, not running);
+        - the sim arm held for want of a set-point (`underrun_cycles`: none for more than
+          PREFILL + EXTRAPOLATE cycles, sim_servo.py) while the adapter itself kept the link
+          free (no b-CAP call of another thread between two set-points, no wait for the link
+          longer than one slave cycle): the stream was not scheduled, the adapter did not block
+          it.
+        Set-points late at the arm without these signs are no longer a reason: since state()
+        answers from the slvMove replies the adapter puts nothing between two set-points, and a
+        failure with them stands (before, each tick's CurPos + CurJnt did: 3-12 late cycles per
+        run, docs/drivers_devices.md). A failure in a run that got real time stands."""
         if ok:
             return
         late, held = arm.sim_arm.late_cycles, arm.sim_arm.underrun_cycles
-        if self.rtf() < self.MIN_RTF or self.max_between > self.MAX_BETWEEN_S or late > 0:
-            pytest.skip(f"machine too loaded for real-time HIL: world at {self.rtf():.2f} x "
-                        f"real time, longest pause between ticks {self.max_between:.2f} s, "
-                        f"{late} stream cycles without a fresh set-point ({held} held) "
-                        f"(load {os.getloadavg()[0]:.1f})")
+        st = arm.stream_stats
+        own = bool(st["calls_between_setpoints"]) or \
+            st["max_lock_wait_s"] > arm.opt.slave_cycle_s
+        reasons = []
+        if self.rtf() < self.MIN_RTF:
+            reasons.append(f"world at {self.rtf():.2f} x real time")
+        if self.max_between > self.MAX_BETWEEN_S:
+            reasons.append(f"longest pause between ticks {self.max_between:.2f} s")
+        if st["starved_cycles"]:
+            reasons.append(f"stream thread starved in {st['starved_cycles']} cycles")
+        if held and not own:
+            reasons.append(f"arm held {held} cycles for want of a set-point")
+        if reasons:
+            pytest.skip(f"machine too loaded for real-time HIL: {', '.join(reasons)} "
+                        f"({late} late set-points; load {os.getloadavg()[0]:.1f})")
 
 
 def test_hil_cell_has_the_world_and_stations_of_the_sim_cell() -> None:
@@ -258,6 +277,15 @@ def test_every_device_on_its_real_adapter_then_localize_and_pick(tmp_path: Path)
     assert not left, f"threads of the run still alive: {left}"
     if "device_check" in seen:
         raise seen["device_check"]
+    arm = seen["arm"]
+    print(f"HIL segment: exit {r.exit_code} ({str(r.exit_reason)[:300]}), world {pace.rtf():.2f} x real time, longest pause "
+          f"between ticks {pace.max_between:.2f} s, stream cycles late at the arm "
+          f"{arm.sim_arm.late_cycles} ({arm.sim_arm.underrun_cycles} held), arm state reads "
+          f"from slvMove replies {arm.slave_state_reads} / over b-CAP {arm.bcap_state_reads}, "
+          f"streams {arm.stream_stats}, "
+          f"load {os.getloadavg()[0]:.1f}")
+    if r.exit_code != 0:
+        print("HIL segment failure detail:", str(_events(journal, "failure_detail"))[:1500])
     pace.skip_if_starved(r.exit_code == 0, seen["arm"])
     assert r.exit_code == 0, (r.exit_reason, _events(journal, "fault"), _events(journal, "safety"),
                               _events(journal, "failure_detail"))

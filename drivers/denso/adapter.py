@@ -13,6 +13,14 @@ Design:
   read until the final reply (in a worker thread, so `poll()` still never blocks).
 - Trajectories stream through slave mode (slvChangeMode 0x202 = mode 2 J-type, slvMove every
   8 ms, slvChangeMode 0), per `05_00_slvMove.py` and denso_robot_ros.
+- During a stream `state()` makes no b-CAP call: each slvMove reply carries the current position
+  (slvRecvFormat `slave_recv_format`, default 4 = P + J: the pose and the joints, so both the
+  TCP pose and the joint values come with every cycle), and state() answers from the newest one,
+  velocities by differencing successive replies. The tick's CurPos + CurJnt had queued on the
+  link between two set-points and made them late at the arm (HIL Localize + Pick). The reply
+  layout of format 4 (a VARIANT array [P, J]) is UNVERIFIED against DENSO's manual (the ROS
+  driver's receive-format constants only); `slave_recv_format: null` keeps the mode's own reply
+  (P or J) and the b-CAP reads.
 - Guarded moves and force paths also stream in slave mode (P-type), stepping the set-point each
   cycle and closing the force loop on an attached `ForceTorque` device (`attach_force_sensor`, or
   `force_sensor: <device name>` looked up in `resources.get("devices")`): the RC8 has no force
@@ -25,6 +33,7 @@ Design:
 """
 from __future__ import annotations
 
+import collections
 import math
 import threading
 import time
@@ -37,6 +46,7 @@ from drivers.errors import (DeviceFault, DeviceTimeout, Disconnected, DriverErro
                             InvalidCommand, ProtectiveStop, SafetyLimit)
 from drivers.interfaces import Arm, DeviceOptions, ForceTorque
 from drivers.job import FailedJob, Job
+from drivers.rt import FairRLock, set_other_thread_rt_priority
 from drivers.types import ArmState, ContactResult, JointTrajectory, Pose
 
 from . import bcap
@@ -66,6 +76,14 @@ class DensoOptions(DeviceOptions):
     j2p_cmd: str = "J2P"
     slave_mode: int = 0x202
     slave_cycle_s: float = Field(0.008, gt=0)
+    # slvRecvFormat before a stream: 4 = P + J in every slvMove reply (state() answers from it);
+    # None: not sent, the reply is the mode's pose type and state() reads CurPos/CurJnt
+    slave_recv_format: int | None = Field(4, ge=0)
+    slave_state_max_age_s: float = Field(0.1, gt=0)  # an older slvMove reply: read over b-CAP
+    # SCHED_FIFO priority (drivers/rt.py) of the slave-mode stream thread, as ur_rtde's
+    # rt_priority; None: the default scheduler. Refused by the OS (no CAP_SYS_NICE): the thread
+    # stays as it was and `stream_rt_error` says why
+    rt_priority: int | None = Field(None, ge=1, le=99)
     joint_lower_deg: list[float] = Field([-170, -120, 19, -270, -120, -360], min_length=6,
                                          max_length=6)  # placeholders for VS060,
     joint_upper_deg: list[float] = Field([170, 120, 160, 270, 120, 360], min_length=6,
@@ -100,6 +118,7 @@ def _rpy_pose(xyz: Sequence[float], rpy_deg: Sequence[float]) -> Pose:
 
 class DensoArm(Arm):
     Options = DensoOptions
+    VELOCITY_WINDOW_S = 0.04  # state() in a stream: velocities over this much of the replies
 
     def __init__(self, name: str, options: DensoOptions | None = None, resources=None):
         super().__init__(name)
@@ -109,7 +128,10 @@ class DensoArm(Arm):
         self.client: bcap.BCAPClient | None = None
         self._h_ctrl = None
         self._h_robot = None
-        self._io = threading.RLock()   # one b-CAP request at a time, across threads
+        # one b-CAP request at a time, across threads; with a SCHED_FIFO stream thread, handed
+        # over in arrival order (an RLock let the stream re-take it before a waiting tick:
+        # drivers/rt.py FairRLock)
+        self._io = FairRLock() if self.opt.rt_priority else threading.RLock()
         self._job: Job | None = None
         self._streaming = threading.Event()
         self._force: ForceTorque | None = None
@@ -117,6 +139,19 @@ class DensoArm(Arm):
         self._last_pos = np.zeros(3)
         self._last_stamp = 0.0
         self._pstop = False  # latched when the controller answers with a protective-stop code
+        # the newest slvMove reply of a stream (format P + J): (monotonic time, pose, q), and the
+        # one before (for velocities); state() answers from it while a stream runs
+        self._slave_state: tuple[float, Pose, np.ndarray] | None = None
+        self._slave_hist: collections.deque = collections.deque(maxlen=16)
+        self._first_reply = threading.Event()
+        # every stream's timing, summed up (the HIL tests and bench/hil.py report it; see
+        # _SlaveStreamJob): streams, cycles, starved cycles, longest gaps and waits
+        self.stream_stats = {"streams": 0, "cycles": 0, "starved_cycles": 0,
+                             "max_send_gap_s": 0.0, "max_lock_wait_s": 0.0,
+                             "max_outside_s": 0.0, "calls_between_setpoints": {}}
+        self.slave_state_reads = 0   # state() answered from a slvMove reply
+        self.bcap_state_reads = 0    # state() over CurPos + CurJnt
+        self.stream_rt_error: str | None = None
 
     # --- lifecycle -------------------------------------------------------------------------
     def _handle(self, h):
@@ -157,6 +192,10 @@ class DensoArm(Arm):
         return self.client  # type: ignore[return-value]
 
     def _exec(self, command: str, param=None, timeout: float | None = None):
+        if self._streaming.is_set() and threading.current_thread().name != "denso-slave":
+            # a call of another thread that queues between two set-points of the stream
+            c = self.stream_stats["calls_between_setpoints"]
+            c[command] = c.get(command, 0) + 1
         with self._io:
             try:
                 return self._ensure().robot_execute(self._h_robot, command, param, timeout)
@@ -189,7 +228,57 @@ class DensoArm(Arm):
         self.connected = False
 
     # --- state and kinematics ----------------------------------------------------------------
+    def _slave_reply(self, reply) -> None:
+        """Keep the position a slvMove reply carries (format P + J; see slave_recv_format)."""
+        if not self._uses_replies:
+            return
+        if not (isinstance(reply, list) and len(reply) >= 2 and isinstance(reply[0], list)
+                and isinstance(reply[1], list) and len(reply[0]) >= 6 and len(reply[1]) >= 6):
+            raise bcap.ProtocolError(f"slvMove reply is not [P, J] (slvRecvFormat "
+                                     f"{self.opt.slave_recv_format}): {reply!r:.80}",
+                                     device=self.name)
+        pose = self.base @ p_to_pose(reply[0], self.opt.euler)
+        self._slave_state = (time.monotonic(), pose, deg_to_joints(reply[1]))
+        self._slave_hist.append(self._slave_state)
+        self._first_reply.set()
+
+    @property
+    def _uses_replies(self) -> bool:
+        f = self.opt.slave_recv_format
+        return f is not None and (f & 0xF) == 4
+
+    def _state_from_stream(self) -> ArmState | None:
+        if not self._streaming.is_set() or not self._uses_replies:
+            return None
+        if self._slave_state is None and threading.current_thread().name != "denso-slave":
+            # the stream is starting: its first reply is a cycle away, CurPos + CurJnt now
+            # would queue in front of its first set-points
+            self._first_reply.wait(self.opt.slave_state_max_age_s)
+        cur = self._slave_state
+        if cur is None or time.monotonic() - cur[0] > self.opt.slave_state_max_age_s:
+            return None
+        t, pose, q = cur
+        # velocities over about VELOCITY_WINDOW_S of replies: one cycle's difference is as
+        # noisy as the reply times are (and the controller's cycle and ours are not in phase)
+        prev = next((h for h in self._slave_hist if t - h[0] >= self.VELOCITY_WINDOW_S), None)
+        if prev is None and len(self._slave_hist) > 1:
+            prev = self._slave_hist[0]
+        if prev is not None and 0 < t - prev[0] < 1.0:
+            dt = t - prev[0]
+            qd = (q - prev[2]) / dt
+            v = float(np.linalg.norm(np.subtract(pose.position, prev[1].position))) / dt
+        else:
+            qd, v = np.zeros(6), 0.0
+        self.slave_state_reads += 1
+        return ArmState(pose, tuple(q), tuple(qd), v, self._pstop, t)
+
     def state(self) -> ArmState:
+        """The arm's state: from the newest slvMove reply while a stream runs (no b-CAP call, so
+        the tick does not hold the link between two set-points), else CurPos + CurJnt."""
+        st = self._state_from_stream()
+        if st is not None:
+            return st
+        self.bcap_state_reads += 1
         p = self._exec("CurPos")
         j = self._exec("CurJnt")
         if not isinstance(p, list) or len(p) < 6 or not isinstance(j, list) or len(j) < 6:
@@ -433,6 +522,9 @@ class DensoArm(Arm):
         job = _SlaveStreamJob(self, description, setpoints, joint_mode, finish)
         self._job = job
         job.start()
+        if self.opt.rt_priority:
+            self.stream_rt_error = set_other_thread_rt_priority(job._thread,
+                                                                self.opt.rt_priority)
         return job
 
     def stop(self) -> None:
@@ -526,39 +618,94 @@ class _SlaveStreamJob(Job):
         self._cancel = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True, name="denso-slave")
         self.cycles = 0
+        # the stream's own timing: wall time between two slvMove sends (mode 2: the
+        # controller's pacing plus our set-point computation plus any wait for the link), the
+        # longest wait for the link, and the longest set-point computation (the generator:
+        # force loop, IK-free pose arithmetic)
+        self.max_send_gap_s = 0.0
+        self.max_lock_wait_s = 0.0
+        self.max_compute_s = 0.0
+        # cycles whose set-point computation (the generator: force loop, pose arithmetic) took
+        # longer than one slave cycle of wall time while this thread used less than a quarter of
+        # that in CPU: it was runnable but not running (no core, or no GIL)
+        self.starved_cycles = 0
 
     def start(self) -> None:
         self._thread.start()
+
+    def _move(self, values) -> None:
+        a = self.arm
+        t0 = time.monotonic()
+        with a._io:
+            wait = time.monotonic() - t0
+            self.max_lock_wait_s = max(self.max_lock_wait_s, wait)
+            a.stream_stats["max_lock_wait_s"] = max(a.stream_stats["max_lock_wait_s"], wait)
+            try:
+                reply = a._ensure().robot_execute(a._h_robot, "slvMove", list(values))
+            except DeviceFault as e:
+                raise a._typed(e) from None
+        a._slave_reply(reply)
 
     def _run(self) -> None:
         a = self.arm
         mode = a.opt.slave_mode
         mode = (mode & ~0xF) | (2 if self.joint_mode else 1)
         try:
+            if a.opt.slave_recv_format is not None:
+                a._exec("slvRecvFormat", int(a.opt.slave_recv_format))
+            a._slave_state = None
+            a._slave_hist.clear()
+            a._first_reply.clear()
+            if a._uses_replies:
+                a._streaming.set()  # from here the tick's state() waits for the first reply
             a._exec("slvChangeMode", mode)
+            a._streaming.set()
             try:
                 nxt = time.monotonic()
-                for values, _ in self.setpoints:
+                last_send = None
+                cycle = a.opt.slave_cycle_s
+                st = a.stream_stats
+                st["streams"] += 1
+                t_c, cpu_c = time.monotonic(), time.thread_time()
+                for values, _ in self.setpoints:  # the set-point is computed here
                     if self._cancel.is_set():
                         break
-                    a._exec("slvMove", list(values))
+                    now, cpu_now = time.monotonic(), time.thread_time()
+                    outside = now - t_c  # computing it, plus any wait for a core or the GIL
+                    self.max_compute_s = max(self.max_compute_s, outside)
+                    st["max_outside_s"] = max(st["max_outside_s"], outside)
+                    if outside > cycle and (cpu_now - cpu_c) < 0.25 * outside:
+                        self.starved_cycles += 1
+                        st["starved_cycles"] += 1
+                    if last_send is not None:
+                        gap = now - last_send
+                        self.max_send_gap_s = max(self.max_send_gap_s, gap)
+                        st["max_send_gap_s"] = max(st["max_send_gap_s"], gap)
+                    last_send = now
+                    self._move(values)
+                    st["cycles"] += 1
                     self.cycles += 1
-                    nxt += a.opt.slave_cycle_s  # mode 2 paces itself; this covers modes 0/1
+                    nxt += cycle  # mode 2 paces itself; this covers modes 0/1
                     delay = nxt - time.monotonic()
                     if delay > 0:
                         time.sleep(delay)
+                    t_c, cpu_c = time.monotonic(), time.thread_time()
             except DriverError as e:
+                a._streaming.clear()
                 try:
                     a._exec("slvChangeMode", 0)
                 except DriverError:
                     pass  # the first error is the one to report
                 raise e
+            a._streaming.clear()
             a._exec("slvChangeMode", 0)
             if not self._cancel.is_set():
                 self._settle()
                 self.succeed(self.finish() if self.finish else a.state())
         except DriverError as e:
             self.fail(e)
+        finally:
+            a._streaming.clear()
 
     def _settle(self) -> None:
         """Wait (bounded by settle_timeout_s) until the joints stop moving: the controller may

@@ -79,6 +79,7 @@ class BCAPEmulator:
         self.taken_by: int | None = None
         self.ext_speed = [10.0, 10.0, 10.0]
         self.slave_mode = 0
+        self.slave_recv_format = 0  # slvRecvFormat (0: the mode's pose type)
         self._slave_next = 0.0
         self._job = None
         self.requests = 0
@@ -274,7 +275,15 @@ class BCAPEmulator:
             with self.lock:
                 pose = self.arm.forward_kinematics(q)
             return pose_to_p(self.base.inverse() @ pose, self.euler) + [-1.0]
-        if c in ("slvsendformat", "slvrecvformat"):
+        if c == "slvsendformat":
+            return None
+        if c == "slvrecvformat":
+            # 0 (the mode's pose type), 1 P, 2 J, 4 P + J; flag 0x10 adds a timestamp (ms of
+            # the world's time). T (3, 5) and the I/O / current flags are not emulated
+            fmt = int(param[0] if isinstance(param, list) else (param or 0))
+            if (fmt & 0xF) not in (0, 1, 2, 4) or fmt & ~0x1F:
+                raise _Failure(bcap.E_INVALIDARG)
+            self.slave_recv_format = fmt
             return None
         if c == "slvchangemode":
             mode = int(param[0] if isinstance(param, list) else (param or 0))
@@ -341,7 +350,28 @@ class BCAPEmulator:
                 delay = self._slave_next - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-        return self._current_j()[:6] if kind == 2 else self._current_p()
+        return self._slave_reply(kind)
+
+    def _slave_reply(self, kind: int) -> Any:
+        """What slvMove returns: the current position in slvRecvFormat's layout (P: 7 values,
+        J: 8, P + J: [P, J]; with the 0x10 flag a timestamp in ms after them); format 0 is the
+        mode's own pose type. The layouts of 4 and 0x10 are our reading of the ROS driver's
+        receive-format constants, UNVERIFIED against DENSO's manual."""
+        fmt = self.slave_recv_format
+        base = fmt & 0xF or (2 if kind == 2 else 1)
+        st = self._state()
+        p = pose_to_p(self.base.inverse() @ st.tcp_pose, self.euler) + [-1.0]
+        j = joints_to_deg(st.joint_positions) + [0.0, 0.0]
+        if base == 4:
+            out: list = [p, j]
+        elif base == 2:
+            out = j[:6] if not fmt else j
+        else:
+            out = p
+        if fmt & 0x10:
+            stamp = int(round(1000.0 * float(getattr(st, "stamp", 0.0) or 0.0)))
+            out = (out if base == 4 else [out]) + [stamp]
+        return out
 
     def _start_move(self, cid: int, args: list):
         self._require_arm(cid)

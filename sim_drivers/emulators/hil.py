@@ -56,9 +56,7 @@ from drivers.denso.adapter import DensoArm, DensoOptions
 from drivers.errors import DriverError
 from drivers.depth_replay import ReplayDepthCamera, ReplayOptions
 from drivers.modbus_vacuum import ModbusVacuum, ModbusVacuumOptions
-from drivers.job import Job
 from drivers.registry import CellResources
-from drivers.rt import FairRLock, set_other_thread_rt_priority
 from drivers.types import Pose, Wrench
 
 from drivers.ur.adapter import URArm, UROptions
@@ -100,6 +98,7 @@ STREAM_RT_PRIORITY = 10
 
 
 def _stream_rt_field() -> Any:
+    """The real adapter's own `rt_priority` (its stream thread), on by default in HIL."""
     return Field(STREAM_RT_PRIORITY, ge=1, le=99,
                  description="SCHED_FIFO priority of this adapter's stream thread (None: normal)")
 
@@ -186,7 +185,7 @@ class HilDensoOptions(DensoOptions):
     backing_options: dict = {}
     rate_hz: float | None = None
     device_rt_priority: int | None = _rt_field()
-    stream_rt_priority: int | None = _stream_rt_field()
+    rt_priority: int | None = _stream_rt_field()
 
 
 class _RemoteWrist:
@@ -204,10 +203,6 @@ class HilDensoArm(_HilArm, DensoArm):
 
     def __init__(self, name: str, options: HilDensoOptions, resources: CellResources):
         DensoArm.__init__(self, name, options, resources)
-        if options.stream_rt_priority:
-            # the b-CAP link in arrival order: a SCHED_FIFO stream thread re-took the adapter's
-            # RLock before the tick's state() read could (drivers/rt.py FairRLock)
-            self._io = FairRLock()
         info = self._hil_setup("denso", name, options, resources,
                                {"base": self.base, "euler": options.euler,
                                 "slave_cycle": options.slave_cycle_s})
@@ -217,14 +212,6 @@ class HilDensoArm(_HilArm, DensoArm):
         self.opt.joint_upper_deg = list(np.degrees(hi))
         if not options.force_sensor and info.get("wrist"):
             self.attach_force_sensor(_RemoteWrist(self.side, name))  # type: ignore[arg-type]
-
-    def _stream(self, description: str, setpoints, joint_mode: bool, finish=None) -> Job:
-        job = super()._stream(description, setpoints, joint_mode, finish)
-        thread = getattr(job, "_thread", None)
-        if thread is not None:
-            self.stream_rt_error = set_other_thread_rt_priority(thread,
-                                                                self.opt.stream_rt_priority)
-        return job
 
     def close(self) -> None:
         DensoArm.close(self)
@@ -278,7 +265,7 @@ class HilNetFTOptions(NetFTOptions):
     emulator_cpf: int = Field(1_000_000, gt=0, description="counts per N the box reports")
     emulator_cpt: int = Field(1_000_000, gt=0, description="counts per N-m the box reports")
     device_rt_priority: int | None = _rt_field()
-    stream_rt_priority: int | None = _stream_rt_field()
+    rt_priority: int | None = _stream_rt_field()
 
 
 class HilNetFT(_HilDevice, NetFTSensor):
@@ -294,12 +281,6 @@ class HilNetFT(_HilDevice, NetFTSensor):
                                {"rate_hz": o.rate_hz, "cpf": o.emulator_cpf, "cpt": o.emulator_cpt})
         self.opts.host = "127.0.0.1"
         self.opts.port, self.opts.calinfo_port = info["port"], info["calinfo_port"]
-
-    def connect(self) -> None:
-        super().connect()
-        if self._thread is not None:  # the RDT receiver
-            self.stream_rt_error = set_other_thread_rt_priority(self._thread,
-                                                                self.opts.stream_rt_priority)
 
     def close(self) -> None:
         super().close()
