@@ -174,6 +174,10 @@ class EstimatePoseParams(SortPackMotion):
                                    doc="a part within this of an earlier target (tried before) "
                                    "is picked after the others")
     count: bool = param(True, doc="count this estimate as one part tried (`index` + 1)")
+    follow: bool = param(False, doc="estimate the part of the previous `estimate` again (a "
+                         "regrasp: the failed grasp may have moved it), not the next one")
+    follow_radius_mm: float = param(30.0, unit="mm", gt=0, le=200,
+                                    doc="with `follow`: how far the part may have moved")
 
 
 def _catalogue(context: Any, path: str):
@@ -200,7 +204,9 @@ class EstimatePartPose(MovesMixin, ProcessBehaviour):
     height template (minimum-area rectangle of the footprint, the template's symmetry resolved by
     the feeding convention `pattern_heading_deg`; perception/sortpack_pose.py) and write the
     chosen part's grasp frame (part pose x the label file's grasp frame) as Grasp's `target`.
-    Parts are taken in order of increasing world y; one near an earlier target goes last.
+    Parts are taken in order of increasing world y; one near an earlier target goes last; with
+    `follow` (the regrasp after a failed identification) the same part is estimated again where
+    the failed grasp left it.
     FAILS with the typed reason when no part is seen (`empty` is then True), the area is hidden,
     or no blob matches a known part. The shape tells where to grasp, not which part it is: the
     tactile imprint still identifies it (and so its box)."""
@@ -209,7 +215,8 @@ class EstimatePartPose(MovesMixin, ProcessBehaviour):
     ports = {"index": Port.inout(int, "parts tried so far (start 0)"),
              "tried": Port.inout(list, "earlier targets' world (x, y)"),
              "target": Port.output(Pose, "the part's estimated grasp frame (world)"),
-             "estimate": Port.output(Any, "perception.sortpack_pose.PartEstimate of that part"),
+             "estimate": Port.inout(Any, "perception.sortpack_pose.PartEstimate of that part "
+                                    "(read with `follow`)"),
              "empty": Port.output(bool, "True when no part is on the pick area")}
     devices = {"camera": DepthCamera, "arm": Arm}
 
@@ -244,11 +251,31 @@ class EstimatePartPose(MovesMixin, ProcessBehaviour):
             near = any(math.hypot(x - tx, y - ty) < r for tx, ty in tried)
             return (near, y)
 
-        best = min(found, key=key)
+        if p.follow:
+            prev = self.read("estimate")
+            if prev is None:
+                raise Failed("follow: no earlier estimate on the blackboard")
+            px, py = prev.pose.position[:2]
+
+            def dist(e):
+                return math.hypot(e.pose.position[0] - px, e.pose.position[1] - py)
+
+            same = [e for e in found if e.part == prev.part and dist(e) < p.follow_radius_mm / 1e3]
+            if not same:
+                raise Failed(f"the {prev.part} estimated at ({px * 1e3:.1f}, {py * 1e3:.1f}) mm "
+                             f"is no longer within {p.follow_radius_mm:.0f} mm of there",
+                             error="part_moved")
+            best = min(same, key=dist)
+            self.emit("part_moved", part=best.part, moved_mm=round(dist(best) * 1e3, 3),
+                      turned_deg=round(math.degrees(math.remainder(best.yaw - prev.yaw,
+                                                                   2 * math.pi)), 3))
+        else:
+            best = min(found, key=key)
         target = Pose.from_matrix(best.pose.as_matrix() @ cat.grasp_frames[best.part])
         self.write("target", target)
         self.write("estimate", best)
-        self.write("tried", tried + [tuple(float(v) for v in best.pose.position[:2])])
+        if not p.follow:
+            self.write("tried", tried + [tuple(float(v) for v in best.pose.position[:2])])
         self._count()
         x, y, _ = best.pose.position
         self.emit("part_estimated", part=best.part, x_mm=round(x * 1e3, 3), y_mm=round(y * 1e3, 3),

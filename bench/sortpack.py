@@ -668,6 +668,22 @@ def estimate_summary(errs: list[dict]) -> dict:
     return out
 
 
+def _arm_to(world, station: dict) -> None:
+    """Put the simulated arm at a station (tool down), as EstimatePartPose's `clear_station`
+    move leaves it before the capture."""
+    import pybullet as pb
+
+    from behaviors.common import tool_down
+
+    yaw = math.radians((station.get("rpy_deg") or (0, 0, 0))[2])
+    q = world.kinematics.ik(tool_down(station["position"], yaw).as_matrix(), world.home)
+    if q is None:
+        raise RuntimeError(f"no IK solution for the station {station}")
+    for jid, qi in zip(world.arm_joints, q):
+        pb.resetJointState(world.arm_body, jid, float(qi), physicsClientId=world.client)
+    world.set_joint_targets(q, np.zeros(len(q)))
+
+
 def bench_camera(seeds: list[int], out: Path | None = None) -> dict:
     """The camera estimate on the scene of cells/sortpack_sim.yaml for each seed: the cell's
     camera (sim.camera with the cell's options, its noise model), EstimatePartPose's defaults and
@@ -684,7 +700,7 @@ def bench_camera(seeds: list[int], out: Path | None = None) -> dict:
     from tactile.augment import read_labels
 
     cell = yaml.safe_load((ROOT / "cells" / "sortpack_sim.yaml").read_text())
-    bp = EstimatePoseParams()
+    bp = EstimatePoseParams(clear_station="camera_clear")     # as the tree
     ep = spp.EstimateParams(min_height=bp.min_height_mm / 1e3, max_height=bp.max_height_mm / 1e3,
                             max_score=bp.max_score)
     st = cell["stations"][bp.area]
@@ -701,6 +717,7 @@ def bench_camera(seeds: list[int], out: Path | None = None) -> dict:
             wc["scene"] = scn
             w = SimWorld(wc, SimClock(), seed=seed, stations=cell["stations"])
             try:
+                _arm_to(w, cell["stations"][bp.clear_station or "camera_clear"])
                 cam = SimDepthCamera.on_world(
                     w, SimDepthCamera.Options(**cell["devices"]["camera"]["options"]))
                 cat = spp.catalogue_from_labels(list(read_labels(str(Path(d) / "labels.json")).values()))
@@ -728,7 +745,7 @@ def bench_camera(seeds: list[int], out: Path | None = None) -> dict:
     cam_o = cell["devices"]["camera"]["options"]
     fig = {"run_started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
            "command": "python bench/sortpack.py --camera --seeds " + " ".join(map(str, seeds)),
-           "seeds": len(seeds), "camera": "sim.camera (Ensenso N35-like, 640 x 512, fx = fy = "
+           "seeds": len(seeds), "arm_at": bp.clear_station, "camera": "sim.camera (Ensenso N35-like, 640 x 512, fx = fy = "
            "754.7 px, stereo depth noise)", "camera_options": cam_o,
            "scene_jitter": [{k: it.get(k) for k in ("part", "jitter_mm", "jitter_deg")}
                             for it in cell["world"]["scene"]["patterned"]["parts"]],

@@ -59,6 +59,10 @@ stations:
   box_stairs:   {position: [-0.45, 0.32, 0.045], rpy_deg: [0, 0, 0]}
   shadow_box:   {position: [-0.45, 0.10, 0.045], rpy_deg: [0, 0, 0]}
   home:         {position: [-0.40, 0.00, 0.30], rpy_deg: [180, 0, 0]}
+  # where the arm waits while the camera captures the pick table (EstimatePartPose's
+  # clear_station): beside the boxes, out of every ray from the camera to the table; at its start
+  # pose the wrist hides a 6 mm strip of the stairs' lowest step from the camera
+  camera_clear: {position: [-0.25, 0.25, 0.30], rpy_deg: [180, 0, 0]}
 
 safety:
   workspace_min: [-0.85, -0.85, -0.02]
@@ -75,8 +79,8 @@ devices:
   # top): the existing sim.camera, so its intrinsics are the Ensenso N35-like 640 x 512 set
   # (fx = fy = 754.7 px, 46.0 x 37.5 deg; 0.93 mm per pixel on the table) and its stereo noise
   # model (0.5 mm depth sigma at 0.7 m), not the thesis's L515 (1024 x 768, ~70 x 55 deg):
-  # sim.camera takes no intrinsics option. The arm at `home` and over the boxes is out of its
-  # view of the pick table.
+  # sim.camera takes no intrinsics option. The tree moves the arm to `camera_clear` before each
+  # capture.
   camera:  {driver: sim.camera, options: {position: [-0.45, -0.15, 0.70], look_at: [-0.45, -0.15, 0.0],
                                           up: [1.0, 0.0, 0.0]}}
   io:      {driver: sim.io}

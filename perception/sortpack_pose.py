@@ -159,7 +159,8 @@ def _score(shape: PartShape, pts: np.ndarray, yaw: float, origin: tuple[float, f
 class EstimateParams:
     min_height: float = 0.004     # m above the table: a part's point
     max_height: float = 0.08      # m above the table: above this something hides the area
-    max_occluding_px: int = 30    # more such pixels: AreaOccluded
+    max_occluding_px: int = 3     # more such pixels: AreaOccluded (the arm's wrist at its start
+                                  # pose hid 6 mm of the stairs with fewer than 30)
     min_blob_px: int = 150        # smaller blobs are noise
     close_px: int = 5             # closing of the part mask before its connected components
     table_band: float = 0.008     # m around the nominal table level searched for the table
@@ -224,8 +225,7 @@ def segment_area(frame: DepthFrame, lo: tuple[float, float, float], hi: tuple[fl
     fg = inxy & (hgt > p.min_height) & (hgt <= p.max_height)
     img = np.zeros(d.shape, np.uint8)
     img[v[fg], u[fg]] = 1
-    # a 5 px closing joins a part's pieces split by a stripe of missing pixels (the renderer
-    # leaves 1-3 px cracks across the stairs' lowest step; real sensors drop stripes too)
+    # a 5 px closing joins a part's pieces split by a thin stripe of missing pixels
     closed = cv2.morphologyEx(img, cv2.MORPH_CLOSE, np.ones((p.close_px, p.close_px), np.uint8))
     n, labels = cv2.connectedComponents(closed, connectivity=8)
     lab = labels[v, u]

@@ -6,8 +6,9 @@
 # One part per cycle; the run stops once `parts` parts have been tried or the camera sees the
 # pick area empty. The camera sees where a part lies and its shape (where to grasp it so that the
 # gel meets its pattern: the label file's grasp frame), not which part it is: the tactile imprint
-# says that, and so which box. A grasp whose imprint is not identified is retried once (regrasp,
-# at the same estimate); a part that cannot be inserted is lifted out and its cycle fails, the
+# says that, and so which box. A grasp whose imprint is not identified is retried once (regrasp:
+# the arm goes out of the view and the camera estimates that part again, where the failed grasp
+# left it); a part that cannot be inserted is lifted out and its cycle fails, the
 # next cycle goes on with the next part. (SelectPick, the known pick stations of the cell, is
 # still registered for trees without a camera.)
 tree: sort_pack
@@ -31,6 +32,7 @@ blackboard:
   /pick_target: null
   /tried: []
   /area_empty: false
+  /regrasp: false
 root:
   selector:
     name: cycle
@@ -48,12 +50,14 @@ root:
       - sequence:
           name: pack_one
           children:
-            # the depth camera's estimate: the next part's grasp frame (base below the pattern,
-            # x = the pattern face's inward normal; cells/sortpack_sim.yaml `pick_table`)
-            - EstimatePartPose: {name: estimate, labels: "${labels}",
+            # the depth camera's estimate, the arm out of its view: the next part's grasp frame
+            # (base below the pattern, x = the pattern face's inward normal;
+            # cells/sortpack_sim.yaml `pick_table`, `camera_clear`)
+            - EstimatePartPose: {name: estimate, labels: "${labels}", clear_station: camera_clear,
                                  pattern_heading_deg: "${pattern_heading_deg}",
                                  ports: {index: /picked, tried: /tried, target: /pick_target,
                                          empty: /area_empty}}
+            - SetBlackboard: {name: first_grasp_next, key: /regrasp, value: false}
             - retry:
                 name: grasp_and_identify
                 attempts: 2
@@ -61,6 +65,22 @@ root:
                   sequence:
                     name: grasp_identify_refine
                     children:
+                      # a regrasp estimates the part again first: the failed grasp may have
+                      # turned or pushed it (the arm lifts and goes out of the camera's view)
+                      - selector:
+                          name: where_now
+                          children:
+                            - CheckBlackboard: {name: first_grasp, key: /regrasp, op: "false"}
+                            - sequence:
+                                name: re_estimate
+                                children:
+                                  - Release: {name: open_and_lift, retreat: 0.05}
+                                  - EstimatePartPose: {name: estimate_again, labels: "${labels}",
+                                                       pattern_heading_deg: "${pattern_heading_deg}",
+                                                       count: false, follow: true, clear_station: camera_clear,
+                                                       ports: {tried: /tried, target: /pick_target,
+                                                               empty: /area_empty}}
+                      - SetBlackboard: {name: regrasp_next, key: /regrasp, value: true}
                       - Release: {name: open_for_reference, retreat: 0.0}
                       - TactileReference: {name: tactile_reference}
                       - Grasp: {name: grasp, part_height: "${part_height}",
