@@ -237,7 +237,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--decaking", action="store_true",
                     help="time the decaking job of `cell demo` instead of the scripted sequence")
     ap.add_argument("--parts", type=int, default=3, help="--decaking: insoles in the pile")
+    ap.add_argument("--against", metavar="COMMIT", default=None,
+                    help="--decaking: run the job in this tree and in a git worktree of COMMIT at "
+                    "the same time (one process each), compare their journals and CPU")
     args = ap.parse_args(argv)
+    if args.decaking and args.against:
+        return decaking_against(args, argv)
     if args.decaking:
         return decaking_job(args, argv)
     factors, cpu_factors, sims = [], [], []
@@ -370,6 +375,98 @@ def decaking_job(args: argparse.Namespace, argv: list[str] | None) -> int:
     RESULTS.write_text(json.dumps(data, indent=2) + "\n")
     print(f"wrote {RESULTS.relative_to(ROOT)}")
     return 0
+
+
+# one seeded decaking job in a fresh process (cwd = the tree to run): its journal without the
+# measured compute times (as tests/test_decaking.py compares two runs) and its CPU
+_AB_RUN = r"""
+import json, os, sqlite3, sys, time
+from pathlib import Path
+sys.path.insert(0, os.getcwd())
+from cell.demo import TREE, derived_cell
+from cell.runner import run_tree
+out, parts = Path(sys.argv[1]), int(sys.argv[2])
+out.mkdir(parents=True, exist_ok=True)
+cell = derived_cell(parts, out)
+c0 = time.process_time()
+run_tree(TREE, cell, params={"brush_time_s": 20.0, "operator_timeout_s": 10.0},
+         journal_path=out / "j.sqlite", params_from_cli=False, max_sim_s=120.0 * parts + 60.0)
+cpu = time.process_time() - c0
+db = sqlite3.connect(out / "j.sqlite")
+status = list(db.execute("SELECT tick, sim_t, path, old, new FROM node_status ORDER BY rowid"))
+events = [(t, k, n, {a: b for a, b in json.loads(d).items() if a not in ("compute_s", "plan_ms")})
+          for t, k, n, d in db.execute("SELECT sim_t, kind, node, data FROM events ORDER BY rowid")]
+sim = db.execute("SELECT max(sim_t) FROM events").fetchone()[0]
+states = {}
+for t, k, n, d in events:
+    if k == "part_state":
+        states[d["part"]] = d["state"]
+(out / "journal.json").write_text(json.dumps({"status": status, "events": events}))
+print(json.dumps({"cpu_s": cpu, "sim_s": sim, "states": states}))
+"""
+
+
+def decaking_against(args: argparse.Namespace, argv: list[str] | None) -> int:
+    """Before/after check of a speed change: the decaking job (seed of cells/sim.yaml, the
+    same parameters as --decaking) in this tree and in a git worktree of `--against`, started
+    together so that both see the same load, then their journals (node status and events,
+    compute times left out) compared. The figures go to simcell.json under `ab_*`; exit 1 when
+    the journals differ."""
+    import shutil
+    import subprocess
+    import tempfile
+
+    base = tempfile.mkdtemp(prefix="simcell_ab_")
+    tree = Path(base) / "tree"
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), args.against],
+                   check=True, capture_output=True)
+    try:
+        if (ROOT / "data").exists() and not (tree / "data").exists():
+            (tree / "data").symlink_to(ROOT / "data")   # git-ignored models and caches
+        outs = {"base": Path(base) / "out_base", "this": Path(base) / "out_this"}
+        procs = {k: subprocess.Popen([sys.executable, "-c", _AB_RUN, str(outs[k]), str(args.parts)],
+                                     cwd=str(tree if k == "base" else ROOT), stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, text=True)
+                 for k in ("base", "this")}
+        load0 = os.getloadavg()
+        res = {}
+        for k, pr in procs.items():
+            so, se = pr.communicate()
+            if pr.returncode != 0:
+                print(f"{k} run failed:\n{se[-3000:]}", file=sys.stderr)
+                return 2
+            res[k] = json.loads(so.strip().splitlines()[-1])
+        load1 = os.getloadavg()
+        same = (outs["base"] / "journal.json").read_bytes() == (outs["this"] / "journal.json").read_bytes()
+    finally:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)],
+                       capture_output=True)
+        shutil.rmtree(base, ignore_errors=True)
+    b, t = res["base"], res["this"]
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                          text=True).stdout.strip()
+    dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True).stdout.strip() != ""
+    print(f"{args.against} (base): {b['sim_s']:.1f} s simulated, {b['cpu_s']:.1f} s CPU "
+          f"({b['sim_s'] / b['cpu_s']:.2f}x per CPU s), parts {b['states']}")
+    print(f"this tree ({head}{'+changes' if dirty else ''}): {t['sim_s']:.1f} s simulated, "
+          f"{t['cpu_s']:.1f} s CPU ({t['sim_s'] / t['cpu_s']:.2f}x per CPU s), parts {t['states']}")
+    print(f"journals {'IDENTICAL' if same else 'DIFFER'}; CPU {100 * (t['cpu_s'] / b['cpu_s'] - 1):+.1f} %; "
+          f"load average {load0[0]:.1f} -> {load1[0]:.1f}")
+    data = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    data.update({
+        "ab_base": args.against, "ab_this": head + ("+changes" if dirty else ""),
+        "ab_journals_identical": same,
+        "ab_cpu_s": {"base": round(b["cpu_s"], 2), "this": round(t["cpu_s"], 2)},
+        "ab_realtime_factor_cpu": {"base": round(b["sim_s"] / b["cpu_s"], 3),
+                                   "this": round(t["sim_s"] / t["cpu_s"], 3)},
+        "ab_sim_s": round(t["sim_s"], 2),
+        "ab_load": f"load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the end",
+        "ab_command": "nice -n 10 .venv/bin/python bench/simcell.py " + " ".join(argv or sys.argv[1:]),
+    })
+    RESULTS.write_text(json.dumps(data, indent=2) + "\n")
+    print(f"wrote {RESULTS.relative_to(ROOT)}")
+    return 0 if same else 1
 
 
 if __name__ == "__main__":

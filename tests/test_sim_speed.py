@@ -290,3 +290,26 @@ def test_safety_supervisor_reads_the_arm_through_its_heartbeat():
     sup2.wrap("arm", Dead())
     sup2.pre_tick()
     assert any(t["what"] == "device_lost" for t in sup2.trips)
+
+
+def test_rotvec_in_floats_equals_the_numpy_form():
+    from scipy.spatial.transform import Rotation
+
+    from sim_drivers.robots import rotvec
+
+    def reference(R):
+        c = max(-1.0, min(1.0, (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) / 2.0))
+        w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+        angle = math.acos(c)
+        if angle < 1e-6:
+            return 0.5 * w
+        if angle > math.pi - 1e-4:
+            return Rotation.from_matrix(R).as_rotvec()
+        return w * (angle / (2.0 * math.sin(angle)))
+
+    rng = np.random.default_rng(8)
+    for scale in (1e-8, 1e-3, 0.5, 3.0, math.pi - 1e-5):
+        for _ in range(200):
+            v = rng.standard_normal(3)
+            R = Rotation.from_rotvec(scale * v / np.linalg.norm(v)).as_matrix()
+            assert np.array_equal(rotvec(R), reference(R))

@@ -307,7 +307,7 @@ class FaultInjector:
             t = inj.type.name
             if t == "device_disconnect" and method not in ("close",):
                 raise Disconnected(f"connection lost (fault injected: {inj.id})", device=name)
-            if t == "device_hang" and method not in ("close", "stop", "state", "read", "wrench"):
+            if t == "device_hang" and method not in ("close", "stop", "state", "heartbeat", "read", "wrench"):
                 if inj.active:
                     return HungJob(f"{name}.{method} (hung)", device=name)
             if t == "vacuum_relay_stuck_off" and method == "set_vacuum" and _arg(args, kwargs, "on"):

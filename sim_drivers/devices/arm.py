@@ -231,12 +231,12 @@ class CartesianMixin:
         total = J.T @ solve(J @ J.T + _DAMP6, e)
         scale = 1.0
         lim = arm.vmax * dt
-        over = float(np.max(np.abs(total) / lim))
+        over = float((np.abs(total) / lim).max())
         if over > 1.0:
             scale = 1.0 / over
             total *= scale
         q_new = arm.q_cmd + total
-        if np.any(q_new < arm.lower) or np.any(q_new > arm.upper):
+        if (q_new < arm.lower).any() or (q_new > arm.upper).any():
             raise InvalidCommand("Cartesian motion runs into a joint limit")
         arm.qd_cmd = total / dt
         arm.q_cmd = q_new

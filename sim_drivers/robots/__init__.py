@@ -178,8 +178,9 @@ def solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def rotvec(R: np.ndarray) -> np.ndarray:
     """Rotation vector (axis * angle) of a 3x3 rotation matrix (log map), robust near 0 and pi."""
-    c = max(-1.0, min(1.0, (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) / 2.0))
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()  # floats: the same arithmetic
+    c = max(-1.0, min(1.0, (r00 + r11 + r22 - 1.0) / 2.0))
+    w = np.array([r21 - r12, r02 - r20, r10 - r01])
     angle = math.acos(c)
     if angle < 1e-6:
         return 0.5 * w
@@ -214,6 +215,9 @@ class Kinematics:
         self._oR_used = [None if np.array_equal(R, np.eye(3)) else R for R in self._oR]
         self._axis_col = [next((k for k in range(3) if np.array_equal(a, np.eye(3)[k])), None)
                           for a in self._axes]
+        # which branch of _axis_rotation each joint takes (2: z, 1: y, 0: the general formula)
+        kinds = [2 if a[2] == 1.0 else 1 if a[1] == 1.0 else 0 for a in self._axes]
+        self._joint_data = list(zip(self._oR_used, self._ot, self._axes, self._axis_col, kinds))
 
     def frames(self, q: Sequence[float]) -> tuple[list[np.ndarray], np.ndarray]:
         """Joint frames (after each joint's origin, before its rotation) and the TCP, in world."""
@@ -242,20 +246,33 @@ class Kinematics:
         return P, Z, T
 
     def _chain_compute(self, q: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """3x3 products only: this runs several times per control cycle."""
-        R = self._R0.copy()
-        t = self._t0.copy()
-        P = np.empty((len(self._axes), 3))
-        Z = np.empty((len(self._axes), 3))
-        for i, (Ro, to, axis, col, qi) in enumerate(zip(self._oR_used, self._ot, self._axes,
-                                                        self._axis_col, q)):
+        """3x3 products only: this runs several times per control cycle. The joint rotation is
+        built as `_axis_rotation` builds it (the same cos/sin and matrix entries, z and y axes
+        written out) and every product is the same numpy call on the same operands, so the
+        numbers are those of the plain chain (tests/test_sim_speed.py); the base rotation and
+        position are not copied (nothing here writes into them)."""
+        R = self._R0
+        t = self._t0
+        n = len(self._joint_data)
+        P = np.empty((n, 3))
+        Z = np.empty((n, 3))
+        cos, sin, array = math.cos, math.sin, np.array
+        for i, (Ro, to, axis, col, kind) in enumerate(self._joint_data):
             t = t + R @ to
             if Ro is not None:  # an identity origin rotation is skipped (R @ I is R, exactly)
                 R = R @ Ro
             P[i] = t
             # a unit frame axis picks a column of R (the product with 0s and a 1 is that column)
             Z[i] = R[:, col] if col is not None else R @ axis
-            R = R @ _axis_rotation(axis, float(qi))
+            qi = float(q[i])
+            if kind == 2:
+                c, s = cos(qi), sin(qi)
+                R = R @ array(((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0)))
+            elif kind == 1:
+                c, s = cos(qi), sin(qi)
+                R = R @ array(((c, 0.0, s), (0.0, 1.0, 0.0), (-s, 0.0, c)))
+            else:
+                R = R @ _axis_rotation(axis, qi)
         T = np.empty((4, 4))
         T[3] = (0.0, 0.0, 0.0, 1.0)
         T[:3, :3] = R @ self._eR
