@@ -107,7 +107,7 @@ def test_symmetric_and_asymmetric_yaws(catalogue):
 def test_a_stripe_of_missing_pixels_across_the_stairs_is_bridged(catalogue):
     frame = synthetic_frame([("stairs", -0.46, -0.06, 0.2)])
     d = frame.depth.copy()
-    # 10 mm of the lowest step lost (NaN), as the renderer's crack does on seed 0
+    # 10 mm of the lowest step lost (NaN): the arm hid such a strip before it waited aside
     pts = frame.points_world()
     bad = np.zeros(d.shape, bool)
     v, u = np.nonzero(np.isfinite(d))
@@ -238,3 +238,24 @@ def test_estimate_against_the_truth_of_seeded_scenes(tmp_path, seed):
                 assert abs(math.degrees(dyaw)) < 1.0, e.part
     finally:
         w.close()
+
+
+def test_a_regrasp_follows_the_same_part_where_the_failed_grasp_left_it(tmp_path):
+    bb = py_trees.blackboard.Blackboard
+    n = _behaviour(tmp_path, synthetic_frame([("cube", -0.45, -0.25, 0.2), ("stairs", -0.46, -0.06, 0.5)]))
+    assert _tick(n) == Status.SUCCESS and bb.get("/estimate").part == "cube"
+    # the failed grasp pushed the cube 6 mm and turned it 4 deg: the regrasp goes there, it does
+    # not count as another part tried, and does not move on to the stairs
+    moved = synthetic_frame([("cube", -0.444, -0.25, 0.2 + math.radians(4)), ("stairs", -0.46, -0.06, 0.5)])
+    params = sp.EstimatePartPose.Params(labels=n.params.labels, count=False, follow=True)
+    n.context.devices["camera"].frame = moved
+    n2 = sp.EstimatePartPose("EstimatePartPose", params, n.context)
+    assert _tick(n2) == Status.SUCCESS
+    t = bb.get("/target")
+    assert t.position[:2] == pytest.approx((-0.444, -0.25), abs=0.0012)
+    assert sp._yaw(t) == pytest.approx(0.2 + math.radians(4), abs=math.radians(1.0))
+    assert bb.get("/index") == 1 and len(bb.get("/tried")) == 1
+    # gone (fell off, or taken): a clear failure, not the next part
+    n.context.devices["camera"].frame = synthetic_frame([("stairs", -0.46, -0.06, 0.5)])
+    n3 = sp.EstimatePartPose("EstimatePartPose", params, n.context)
+    assert _tick(n3) == Status.FAILURE and "no longer within 30 mm" in n3.failure_reason

@@ -85,8 +85,10 @@ def test_sortpack_scene_spawns_patterned_parts_and_writes_labels(tmp_path):
     cell = yaml.safe_load(open("cells/sortpack_sim.yaml"))
     world_cfg = dict(cell["world"])
     scene = dict(world_cfg["scene"])
+    # without the cell's seeded jitter each grasp frame is exactly at its station
+    parts = [dict(it, jitter_mm=0.0, jitter_deg=0.0) for it in scene["patterned"]["parts"]]
     scene["patterned"] = dict(scene["patterned"], labels_file=str(tmp_path / "labels.json"),
-                              library_size=900)
+                              library_size=900, parts=parts)
     world_cfg["scene"] = scene
     w = SimWorld(world_cfg, SimClock(), seed=0, stations=cell["stations"])
     try:
@@ -112,3 +114,37 @@ def test_sortpack_scene_spawns_patterned_parts_and_writes_labels(tmp_path):
         assert d == pytest.approx(0.0007, abs=5e-5)
     finally:
         w.close()
+
+
+def test_the_cell_scene_moves_the_parts_by_the_seed_within_their_jitter(tmp_path):
+    """cells/sortpack_sim.yaml: each grasp frame within jitter_mm (X, Y) and jitter_deg (yaw) of
+    its station, different for another seed (the camera has to find them)."""
+    import yaml
+
+    from cell.clock import SimClock
+    from sim_drivers.world import SimWorld
+
+    cell = yaml.safe_load(open("cells/sortpack_sim.yaml"))
+    items = {it["part"]: it for it in cell["world"]["scene"]["patterned"]["parts"]}
+    frames = {}
+    for seed in (0, 1):
+        world_cfg = dict(cell["world"])
+        scene = dict(world_cfg["scene"])
+        scene["patterned"] = dict(scene["patterned"], labels_file=str(tmp_path / f"l{seed}.json"),
+                                  library_size=900)
+        world_cfg["scene"] = scene
+        w = SimWorld(world_cfg, SimClock(), seed=seed, stations=cell["stations"])
+        try:
+            for e in w.scene.labels:
+                it = items[e["part"]]
+                st = cell["stations"][it["at"]]
+                t = w.scene.parts[e["part_id"]].pose().as_matrix() @ np.asarray(e["grasp_frame"])
+                d = t[:2, 3] - np.asarray(st["position"][:2])
+                assert np.all(np.abs(d) <= it["jitter_mm"] / 1e3 + 1e-9), e["part"]
+                dyaw = math.degrees(math.atan2(t[1, 0], t[0, 0])) - st["rpy_deg"][2]
+                assert abs((dyaw + 180) % 360 - 180) <= it["jitter_deg"] + 1e-6, e["part"]
+                frames[(seed, e["part"])] = t[:2, 3]
+        finally:
+            w.close()
+    for name in items:
+        assert np.linalg.norm(frames[(0, name)] - frames[(1, name)]) > 1e-4, name
