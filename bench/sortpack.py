@@ -530,8 +530,9 @@ def main(argv: list[str] | None = None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.exists():       # the full-cell figures (--cell) are another run's: keep them
         prev = json.loads(out.read_text())
-        if "full_cell" in prev:
-            res["full_cell"] = prev["full_cell"]
+        for k, v in prev.items():       # and so are the camera estimate's (--camera)
+            if k == "full_cell" or k.startswith("camera_estimate"):
+                res[k] = v
     out.write_text(json.dumps(res, indent=1))
     print(f"-> {out}")
     return 0

@@ -15,7 +15,7 @@ from cell.clock import SimClock
 from cell.context import RunContext
 from drivers.interfaces import DepthCamera
 from drivers.job import CompletedJob
-from drivers.types import DepthFrame, Pose
+from drivers.types import DepthFrame
 from perception import sortpack_pose as spp
 from sim_drivers.devices.camera import ensenso_n35_intrinsics, look_at_pose
 from tactile.augment import write_labels
