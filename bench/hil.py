@@ -171,6 +171,13 @@ def run(parts: int, brush_time_s: float, out: Path) -> dict:
         "bcap_requests": getattr(getattr(arm, "emulator", None), "requests", None),
         # control cycles the sim arm held in a stream for want of a set-point (sim_servo.py)
         "servo_underrun_cycles": getattr(getattr(arm, "sim_arm", None), "underrun_cycles", None),
+        # ... and those that found its buffer empty (it extrapolated): set-points late at the arm
+        "servo_late_cycles": getattr(getattr(arm, "sim_arm", None), "late_cycles", None),
+        # DensoArm: the streams' own timing (starved cycles, longest link wait, b-CAP calls of
+        # other threads between two set-points) and where state() got its answer
+        "arm_stream_stats": getattr(arm, "stream_stats", None),
+        "arm_state_reads_from_slvmove": getattr(arm, "slave_state_reads", None),
+        "arm_state_reads_over_bcap": getattr(arm, "bcap_state_reads", None),
     }
     protocol["protocol_errors"] = (protocol["comm_errors_seen_by_tree"]
                                    + (ft.get("malformed") or 0)

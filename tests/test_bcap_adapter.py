@@ -286,9 +286,12 @@ def test_state_during_a_stream_comes_from_the_slvmove_replies(fmt):
         r.emu._execute = lambda cid, cmd, param: (calls.append(cmd.lower()),
                                                   real(cid, cmd, param))[1]
         q0 = np.array(r.denso.state().joint_positions)
-        traj = JointTrajectory(np.array([0.0, 0.4]), np.vstack([q0, q0 + 0.1]))
+        traj = JointTrajectory(np.array([0.0, 0.5]), np.vstack([q0, q0 + 0.1]))
         job = r.denso.execute_trajectory(traj)
         time.sleep(0.1)
+        t_end = time.monotonic() + 0.1
+        while time.monotonic() < t_end:  # reads racing the stream's appends: no error
+            r.denso.state()
         seen = []
         while job.poll() is JobState.RUNNING and r.denso._streaming.is_set():
             n = len(calls)

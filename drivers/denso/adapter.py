@@ -260,9 +260,12 @@ class DensoArm(Arm):
         t, pose, q = cur
         # velocities over about VELOCITY_WINDOW_S of replies: one cycle's difference is as
         # noisy as the reply times are (and the controller's cycle and ours are not in phase)
-        prev = next((h for h in self._slave_hist if t - h[0] >= self.VELOCITY_WINDOW_S), None)
-        if prev is None and len(self._slave_hist) > 1:
-            prev = self._slave_hist[0]
+        # a copy made in one C call: the stream thread appends meanwhile (iterating the deque
+        # itself raised "deque mutated during iteration" in a HIL run)
+        hist = tuple(self._slave_hist)
+        prev = next((h for h in reversed(hist) if t - h[0] >= self.VELOCITY_WINDOW_S), None)
+        if prev is None and len(hist) > 1:
+            prev = hist[0]
         if prev is not None and 0 < t - prev[0] < 1.0:
             dt = t - prev[0]
             qd = (q - prev[2]) / dt
