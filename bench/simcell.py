@@ -23,6 +23,14 @@ realtime_factor = simulated s / wall s of the job, realtime_factor_cpu = simulat
 of this process (less sensitive to the other agents sharing the 2 cores), with the load average
 before and after and where the CPU went (pybullet's stepSimulation, camera renders, the rest).
 Writes bench/results/simcell.json (keeps keys other benchmarks wrote, e.g. flip_success_rate).
+
+     .venv/bin/python bench/simcell.py --decaking --parts 3 --against COMMIT
+
+runs the same job in this tree and in a git worktree of COMMIT at the same time (one process
+each, so both see the same load), compares their journals (node status and events without the
+measured compute times) and their CPU: the before/after check for a speed change that must not
+change the simulation (ab_* keys; exit 1 when the journals differ). `--split` adds the CPU of
+every world controller/monitor and of the tree tick (realtime_factor_split_s).
 """
 from __future__ import annotations
 
@@ -237,6 +245,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--decaking", action="store_true",
                     help="time the decaking job of `cell demo` instead of the scripted sequence")
     ap.add_argument("--parts", type=int, default=3, help="--decaking: insoles in the pile")
+    ap.add_argument("--split", action="store_true",
+                    help="--decaking: also time every world controller/monitor and the tree tick "
+                    "(adds ~2 %% CPU of timer calls: the headline factor is from a run without it)")
     ap.add_argument("--against", metavar="COMMIT", default=None,
                     help="--decaking: run the job in this tree and in a git worktree of COMMIT at "
                     "the same time (one process each), compare their journals and CPU")
@@ -337,6 +348,39 @@ def decaking_job(args: argparse.Namespace, argv: list[str] | None) -> int:
         finally:
             cpu_box[0] = time.process_time() - c
 
+    detail: dict[str, list] = {}    # --split: name -> [CPU s, calls]
+    undo = []
+    if getattr(args, "split", False):
+        import drivers.safety
+        import sim_drivers.world
+
+        def timed(name, fn):
+            acc = detail.setdefault(name, [0.0, 0])
+
+            def w(*a, **k):
+                c = time.process_time()
+                try:
+                    return fn(*a, **k)
+                finally:
+                    acc[0] += time.process_time() - c
+                    acc[1] += 1
+            return w
+
+        def hook(cls, attr, prefix):
+            orig = getattr(cls, attr)
+            setattr(cls, attr, lambda self, fn: orig(self, timed(
+                prefix + getattr(fn, "__qualname__", repr(fn)), fn)))
+            undo.append((cls, attr, orig))
+
+        hook(sim_drivers.world.SimWorld, "add_controller", "world controller: ")
+        hook(sim_drivers.world.SimWorld, "add_monitor", "world monitor: ")
+        for cls, attr, name in ((cell.runner.Run, "tick", "executive tick (tree, behaviours, "
+                                 "perception, safety)"),
+                                (drivers.safety.SafetySupervisor, "pre_tick", "  of which safety pre_tick"),
+                                (drivers.safety.SafetySupervisor, "post_tick", "  of which safety post_tick")):
+            orig = getattr(cls, attr)
+            setattr(cls, attr, timed(name, orig))
+            undo.append((cls, attr, orig))
     load0 = os.getloadavg()
     p.stepSimulation, p.getCameraImage, cell.runner.run_tree = step, render, run_tree
     try:
@@ -344,6 +388,8 @@ def decaking_job(args: argparse.Namespace, argv: list[str] | None) -> int:
                        rerun=False, quiet=True)
     finally:
         p.stepSimulation, p.getCameraImage, cell.runner.run_tree = step0, render0, run_tree0
+        for cls, attr, orig in undo:
+            setattr(cls, attr, orig)
     cpu = cpu_box[0]
     load1 = os.getloadavg()
     sim, wall = float(rep["sim_time_s"]), float(rep["wall_time_s"])
@@ -355,7 +401,22 @@ def decaking_job(args: argparse.Namespace, argv: list[str] | None) -> int:
     print(f"  CPU: physics {split['physics']:.1f} s ({split['physics_steps']} steps, "
           f"{1e3 * split['physics'] / max(split['physics_steps'], 1):.3f} ms/step), camera "
           f"{split['render']:.1f} s ({split['renders']} renders), the rest {other:.1f} s")
+    if detail:
+        print("  CPU by part (--split; the camera monitor includes the renders, the tick includes "
+              "Localize's perception):")
+        for name, (c, n) in sorted(detail.items(), key=lambda kv: -kv[1][0]):
+            print(f"    {c:6.2f} s  {n:6d} calls  {1e6 * c / max(n, 1):7.1f} us/call  {name}")
     data = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    if detail:   # a --split run records its split only: its factor carries the timers' cost
+        data["realtime_factor_split_s"] = {
+            name: {"cpu_s": round(c, 2), "calls": n} for name, (c, n) in detail.items()}
+        data["realtime_factor_split_source"] = (
+            f"--split run: {sim:.1f} s simulated, {cpu:.1f} s CPU ({rtf_cpu:.2f}x per CPU s with the "
+            f"timers), physics {split['physics']:.1f} s, camera {split['render']:.1f} s, "
+            f"load {load0[0]:.1f} -> {load1[0]:.1f}")
+        RESULTS.write_text(json.dumps(data, indent=2) + "\n")
+        print(f"wrote the split to {RESULTS.relative_to(ROOT)} (headline factor left as it was)")
+        return 0
     cmd = "nice -n 15 .venv/bin/python bench/simcell.py " + " ".join(argv or sys.argv[1:])
     data.update({
         "realtime_factor": round(rtf, 3),
