@@ -128,8 +128,9 @@ class SelectPickParams(BehaviorParams):
 class SelectPick(ProcessBehaviour):
     """The next part to pick: the station `stations[index]` becomes the `target` of Grasp and
     `index` counts on, whatever then happens to that part (a part that cannot be packed is not
-    tried forever). FAILS once every station has been used. This cell has no camera: the stations
-    are the parts' estimated poses, and Grasp's perturbation is the estimate's error."""
+    tried forever). FAILS once every station has been used. For a cell without a camera (the
+    parts put at known stations; trees/sort_pack.yaml uses EstimatePartPose): the stations are
+    the parts' estimated poses, and Grasp's perturbation is the estimate's error."""
 
     Params = SelectPickParams
     ports = {"index": Port.inout(int, "parts selected so far (start 0)"),
