@@ -186,6 +186,12 @@ def main(argv: list[str] | None = None) -> int:
         load = os.getloadavg()[0]
     except OSError:
         load = None
+    if not args.skip_arms and figures.get("rtde_rate_hz") is not None:
+        # the rtde_* / bcap_* figures above come from this run, not from bench/drivers_arm.py
+        figures["arm_bench_command"] = ("python -m bench.drivers (bench_arms: bench_rtde 10 s on "
+                                        "the default scheduler and at SCHED_FIFO "
+                                        f"{args.rt_priority}, bench_bcap 1000 calls, "
+                                        "bench_wakeup 10 s)")
     meta = {"drivers_devices_machine": {"cpus": os.cpu_count(), "load_avg_1min": load,
                                         "python": platform.python_version(),
                                         "stream_window_s": args.seconds,

@@ -12,12 +12,26 @@ root); without it the thread stays as it was and the reason is returned, never r
 Kept opt-in (adapter option / emulator argument): a SCHED_FIFO thread that spins would take a
 core from everyone else on a shared machine (Linux caps real-time tasks at 95 % of the CPU by
 default, sched_rt_runtime_us).
+
+A real-time thread of a Python process still needs the GIL: with CPython's default 5 ms switch
+interval a stream thread woken on time waits up to 5 ms behind a busy thread of its process (the
+executive computing a plan). So a successful switch to SCHED_FIFO also lowers the interpreter's
+switch interval to RT_SWITCH_INTERVAL_S (0.5 ms, as the HIL device side and the bench emulator
+processes use), process-wide, never raising it.
 """
 from __future__ import annotations
 
 import os
 import collections
+import sys
 import threading
+
+RT_SWITCH_INTERVAL_S = 0.0005
+
+
+def _fast_gil_handover() -> None:
+    if sys.getswitchinterval() > RT_SWITCH_INTERVAL_S:
+        sys.setswitchinterval(RT_SWITCH_INTERVAL_S)
 
 
 def set_thread_rt_priority(priority: int | None) -> str | None:
@@ -32,6 +46,7 @@ def set_thread_rt_priority(priority: int | None) -> str | None:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(max(int(priority), lo), hi)))
     except (OSError, PermissionError) as e:
         return f"SCHED_FIFO refused: {e}"
+    _fast_gil_handover()
     return None
 
 
@@ -52,6 +67,7 @@ def set_other_thread_rt_priority(thread: "threading.Thread", priority: int | Non
         os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(min(max(int(priority), lo), hi)))
     except (OSError, PermissionError) as e:
         return f"SCHED_FIFO refused: {e}"
+    _fast_gil_handover()
     return None
 
 

@@ -289,6 +289,11 @@ def test_rt_priority_is_set_on_the_calling_thread_or_says_why_not():
     assert out["err"] is None or isinstance(out["err"], str)  # never raises
     if out["err"] is None:
         assert out["policy"] == os.SCHED_FIFO
+        # and the GIL is handed over every 0.5 ms at most, so that thread gets it promptly
+        import sys
+
+        from drivers.rt import RT_SWITCH_INTERVAL_S
+        assert sys.getswitchinterval() <= RT_SWITCH_INTERVAL_S + 1e-9
     assert os.sched_getscheduler(0) != os.SCHED_FIFO  # only that thread, not this one
 
 
