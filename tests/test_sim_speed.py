@@ -313,3 +313,67 @@ def test_rotvec_in_floats_equals_the_numpy_form():
             v = rng.standard_normal(3)
             R = Rotation.from_rotvec(scale * v / np.linalg.norm(v)).as_matrix()
             assert np.array_equal(rotvec(R), reference(R))
+
+
+def _sensor_model_reference(cam, z, grey):
+    """The camera noise model as written before (stacked HxWx3 arrays, np.cross, norms)."""
+    o, k, rng = cam.options, cam._k, cam._rng
+    h, w = z.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    x = (u - k.cx) * z / k.fx
+    y = (v - k.cy) * z / k.fy
+    pts = np.stack([x, y, z], axis=2)
+    du = np.zeros_like(pts)
+    dv = np.zeros_like(pts)
+    du[:, 1:-1] = pts[:, 2:] - pts[:, :-2]
+    dv[1:-1, :] = pts[2:, :] - pts[:-2, :]
+    n = np.cross(du, dv)
+    nn = np.linalg.norm(n, axis=2)
+    ray = pts / np.maximum(np.linalg.norm(pts, axis=2, keepdims=True), 1e-9)
+    cos_inc = np.abs(np.sum(n * ray, axis=2)) / np.maximum(nn, 1e-12)
+    grazing = cos_inc < math.sin(math.radians(o.grazing_limit_deg))
+    zp = np.nan_to_num(z, nan=o.far)
+    jump = np.zeros_like(z, bool)
+    dz_u = np.abs(np.diff(zp, axis=1)) > o.edge_jump
+    dz_v = np.abs(np.diff(zp, axis=0)) > o.edge_jump
+    jump[:, 1:] |= dz_u
+    jump[:, :-1] |= dz_u
+    jump[1:, :] |= dz_v
+    jump[:-1, :] |= dz_v
+    missing = (grazing & (nn > 0)) | jump | (rng.random(z.shape) < o.dropout)
+    missing |= (z < o.min_range) | (z > o.max_range)
+    sigma = z ** 2 * o.disparity_sigma_px / (k.fx * o.baseline)
+    zn = z + rng.normal(size=z.shape).astype(np.float32) * np.nan_to_num(sigma)
+    zn = np.where(missing | ~np.isfinite(z), np.nan, zn)
+    g = grey + rng.normal(scale=o.grey_sigma, size=grey.shape) if o.grey_sigma > 0 else grey
+    return zn.astype(np.float32), g
+
+
+def test_camera_noise_model_is_bit_identical_to_the_stacked_form():
+    from sim_drivers.devices.camera import SimDepthCamera
+
+    clock, world = _world(seed=5)
+    try:
+        _box(world, 0.0, [0.42, 0.07, 0.02], [0.4, 0.3, 0.02])                    # a floor
+        _box(world, 0.0, [0.35, 0.0, 0.08], [0.05, 0.04, 0.04])                   # steps, edges
+        _box(world, 0.0, [0.5, 0.15, 0.1], [0.03, 0.06, 0.08])
+        tilted = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.06, 0.06, 0.01],
+                                        physicsClientId=world.client)
+        p.createMultiBody(0.0, tilted, basePosition=[0.3, 0.2, 0.1],
+                          baseOrientation=p.getQuaternionFromEuler([1.2, 0.3, 0.0]),
+                          physicsClientId=world.client)                           # grazing faces
+        cam = SimDepthCamera.on_world(world, SimDepthCamera.Options(noise=False))
+        clean = cam.render()
+        z = clean.depth.astype(np.float32)
+        grey = clean.image.astype(np.float32)
+        assert np.isnan(z).sum() < z.size and np.isfinite(z).sum() > 1000
+        for seed in (1, 2):
+            cam._rng = np.random.default_rng(seed)
+            got = cam._sensor_model(z, grey)
+            cam._rng = np.random.default_rng(seed)
+            ref = _sensor_model_reference(cam, z, grey)
+            assert np.array_equal(got[0], ref[0], equal_nan=True)
+            assert np.array_equal(got[1], ref[1])
+            assert np.isnan(got[0]).sum() > np.isnan(z).sum()     # the model did drop pixels
+    finally:
+        world.close()

@@ -210,19 +210,28 @@ class SimDepthCamera(DepthCamera):
     def _sensor_model(self, z: np.ndarray, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         o, k, rng = self.options, self._k, self._rng
         h, w = z.shape
-        # surface normals from the clean depth: deproject and take neighbour differences
-        v, u = np.mgrid[0:h, 0:w].astype(np.float32)
-        x = (u - k.cx) * z / k.fx
-        y = (v - k.cy) * z / k.fy
-        pts = np.stack([x, y, z], axis=2)
-        du = np.zeros_like(pts)
-        dv = np.zeros_like(pts)
-        du[:, 1:-1] = pts[:, 2:] - pts[:, :-2]
-        dv[1:-1, :] = pts[2:, :] - pts[:-2, :]
-        n = np.cross(du, dv)
-        nn = np.linalg.norm(n, axis=2)
-        ray = pts / np.maximum(np.linalg.norm(pts, axis=2, keepdims=True), 1e-9)
-        cos_inc = np.abs(np.sum(n * ray, axis=2)) / np.maximum(nn, 1e-12)
+        # surface normals from the clean depth: deproject and take neighbour differences.
+        # Component by component on the HxW planes (the pixel offsets u - cx, v - cy are fixed
+        # and kept): the same float32 operations as the stacked HxWx3 form with np.cross and
+        # np.linalg.norm (whose 3-term sums run in the same order), about a third less work;
+        # tests/test_sim_speed.py checks the frames bit for bit.
+        ur, vr = self._pixel_offsets(h, w)
+        x = ur * z / k.fx
+        y = vr * z / k.fy
+        d = []
+        for c in (x, y, z):
+            du = np.zeros_like(c)
+            dv = np.zeros_like(c)
+            du[:, 1:-1] = c[:, 2:] - c[:, :-2]
+            dv[1:-1, :] = c[2:, :] - c[:-2, :]
+            d.append((du, dv))
+        (dux, dvx), (duy, dvy), (duz, dvz) = d
+        n0 = duy * dvz - duz * dvy
+        n1 = duz * dvx - dux * dvz
+        n2 = dux * dvy - duy * dvx
+        nn = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+        den = np.maximum(np.sqrt(x * x + y * y + z * z), 1e-9)
+        cos_inc = np.abs(n0 * (x / den) + n1 * (y / den) + n2 * (z / den)) / np.maximum(nn, 1e-12)
         grazing = cos_inc < math.sin(math.radians(o.grazing_limit_deg))
         # depth discontinuities: the far side of a step loses a strip ~ shadow of the baseline
         zp = np.nan_to_num(z, nan=o.far)
@@ -240,6 +249,16 @@ class SimDepthCamera(DepthCamera):
         zn = np.where(missing | ~np.isfinite(z), np.nan, zn)
         g = grey + rng.normal(scale=o.grey_sigma, size=grey.shape) if o.grey_sigma > 0 else grey
         return zn.astype(np.float32), g
+
+    def _pixel_offsets(self, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+        """(u - cx, v - cy) per pixel, float32, as `np.mgrid` gives them (kept per frame size)."""
+        key = (h, w)
+        cached = getattr(self, "_offsets", None)
+        if cached is None or cached[0] != key:
+            k = self._k
+            v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+            cached = self._offsets = (key, u - k.cx, v - k.cy)
+        return cached[1], cached[2]
 
     # --- simulator-only ground truth ---
     def ground_truth(self, frame: DepthFrame) -> dict:
