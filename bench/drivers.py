@@ -205,6 +205,10 @@ def main(argv: list[str] | None = None) -> int:
             old = {}
     old.update(figures)
     old.update(meta)
+    if figures.get("rtde_rate_hz") is not None:  # the arm figures are this run's: so is the load
+        old.setdefault("machine", {}).update(
+            {"cpus": os.cpu_count(), "python": platform.python_version(),
+             "load_avg_at_arm_bench": [round(x, 2) for x in os.getloadavg()]})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(old, indent=2, sort_keys=True) + "\n")
     print(f"wrote {args.out}")

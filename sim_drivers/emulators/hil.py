@@ -149,6 +149,7 @@ class HilUROptions(UROptions):
     rate_hz: float | None = None
     emulator_spin_s: float = 0.0
     device_rt_priority: int | None = _rt_field()
+    rt_priority: int | None = _stream_rt_field()  # the RTDE reader, as the other hil streams
 
 
 class HilURArm(_HilArm, URArm):
