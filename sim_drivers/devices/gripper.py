@@ -54,6 +54,9 @@ LOST_LOAD = 0.2  # fraction of the grip force below which a held part has gone
 RELEASE_TIME = 0.015  # s without the squeeze before a stuck part is let go
 STICK_SPEED = 0.02  # m/s: a part sliding slower than this relative to the pads sticks again
 PAD_HALF_WIDTH = 0.01  # m: half the 20 mm pad, the lever of the friction moment about the closing axis
+SUPPORT_GAP = 0.5e-3  # m: a body this close beneath a part when it sticks is what it rests on
+SUPPORT_KEEP = 1e-3  # m: ... and stays its support until the part is further than this from it
+SUPPORT_COS = 0.5  # a support is beneath: the normal from it to the part within 60 deg of up
 
 
 def _twist(r: np.ndarray, axis: np.ndarray) -> float:
@@ -109,8 +112,8 @@ class SimGripper(Gripper):
         self.trim = [0.0, 0.0]
         self.width_f: float | None = None  # smoothed opening (m) for the stall test  # integral correction of each finger's servo target (m)
         self.held: int | None = None  # body held by static friction (world.attached)
-        self.support: set[int] = set()
-        self.s_min = 0.0  # bodies the held part rested on when it was gripped
+        self.support: set[int] = set()  # bodies the held part rested on when it stuck (_supports)
+        self.s_min = 0.0
         self.hold_constraint: int | None = None
         self.slip_for = 0.0
         self.open_for = 0.0
@@ -313,14 +316,33 @@ class SimGripper(Gripper):
               and self._sliding_speed(squeezed[0]) < STICK_SPEED):
             self._attach(squeezed[0])
 
+    def _supports(self, body: int) -> set[int]:
+        """The bodies `body` rests on as it sticks: beneath it (the normal from the other body to
+        it within 60 deg of up) and touching it or within `SUPPORT_GAP`. Not only the bodies with
+        a contact point at that step: a part on the table is often a fraction of a millimetre
+        above it at the step it sticks (0.03-0.15 mm on the sort-and-pack cell's stairs), and the
+        step after it touches the table again."""
+        w = self.world
+        up = np.array([0.0, 0.0, 1.0])    # the world's gravity is along -z (SimWorld)
+        out = set()
+        for i in range(p.getNumBodies(physicsClientId=w.client)):
+            b = p.getBodyUniqueId(i, physicsClientId=w.client)
+            if b in (body, w.arm_body):
+                continue
+            pts = p.getClosestPoints(body, b, SUPPORT_GAP, physicsClientId=w.client)
+            if any(float(np.dot(c[7], up)) > SUPPORT_COS for c in pts):
+                out.add(b)
+        return out
+
     def _after_step(self, world: SimWorld, dt: float) -> None:
         # a part pressed into something (a jam on a box rim) is left to the constraint, so that
         # the contact force reaches the arm's F/T sensor instead of the part tunnelling; the
-        # support it was grasped on does not count until it has left it
+        # support it rested on when it stuck counts until the part is `SUPPORT_KEEP` from it
         if self.held is None:
             return
-        touching = {c[2] for c in p.getContactPoints(bodyA=self.held, physicsClientId=world.client)}
-        self.support &= touching
+        if self.support:
+            self.support = {b for b in self.support
+                            if p.getClosestPoints(self.held, b, SUPPORT_KEEP, physicsClientId=world.client)}
         if not any(c[2] != world.arm_body and c[2] not in self.support and c[8] < 0.0
                    for c in p.getContactPoints(bodyA=self.held, physicsClientId=world.client)):
             self._snap()
@@ -364,8 +386,7 @@ class SimGripper(Gripper):
         p.changeConstraint(self.hold_constraint, maxForce=max(2.0 * self.friction_capacity(body), 1.0),
                            physicsClientId=w.client)
         self.held, self.slip_for, self.grasp_load = body, 0.0, 0.0
-        self.support = {c[2] for c in p.getContactPoints(bodyA=body, physicsClientId=w.client)
-                        if c[2] != w.arm_body}
+        self.support = self._supports(body)
         w.attached[body] = self.hold_constraint
         # while the part sticks, the constraint is the pads' friction: the contacts only push
         for j in self.fingers:
