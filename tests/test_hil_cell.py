@@ -282,10 +282,11 @@ def test_every_device_on_its_real_adapter_then_localize_and_pick(tmp_path: Path)
           f"between ticks {pace.max_between:.2f} s, stream cycles late at the arm "
           f"{arm.sim_arm.late_cycles} ({arm.sim_arm.underrun_cycles} held), arm state reads "
           f"from slvMove replies {arm.slave_state_reads} / over b-CAP {arm.bcap_state_reads}, "
-          f"streams {arm.stream_stats}, "
+          f"streams {arm.stream_stats}, guarded moves {list(arm.guarded_log)}, "
           f"load {os.getloadavg()[0]:.1f}")
     if r.exit_code != 0:
-        print("HIL segment failure detail:", str(_events(journal, "failure_detail"))[:1500])
+        print("HIL segment failure detail:", str(_events(journal, "failure_detail"))[:1500],
+              "guarded moves:", list(arm.guarded_log))
     pace.skip_if_starved(r.exit_code == 0, seen["arm"])
     assert r.exit_code == 0, (r.exit_reason, _events(journal, "fault"), _events(journal, "safety"),
                               _events(journal, "failure_detail"))

@@ -149,6 +149,7 @@ class DensoArm(Arm):
         self.stream_stats = {"streams": 0, "cycles": 0, "starved_cycles": 0,
                              "max_send_gap_s": 0.0, "max_lock_wait_s": 0.0,
                              "max_outside_s": 0.0, "calls_between_setpoints": {}}
+        self.guarded_log: collections.deque = collections.deque(maxlen=20)
         self.slave_state_reads = 0   # state() answered from a slvMove reply
         self.bcap_state_reads = 0    # state() over CurPos + CurJnt
         self.stream_rt_error: str | None = None
@@ -416,6 +417,7 @@ class DensoArm(Arm):
                     raise ProtectiveStop(f"contact force {f_along:.0f} N above the limit")
                 if f_along >= force_threshold:
                     result["contact"] = (True, w, s)
+                    result["f"] = f_along
                     return
                 # ramp up to speed: a step in velocity shakes the tool, and the wrist sensor
                 # reads the shake as a contact
@@ -426,9 +428,15 @@ class DensoArm(Arm):
             result["contact"] = (False, ft.wrench(), s)
 
         def finish() -> ContactResult:
-            contact, w, _ = result.get("contact", (False, ft.wrench(), 0.0))
+            contact, w, s_cmd = result.get("contact", (False, ft.wrench(), 0.0))
             pose = self.state().tcp_pose
             travelled = float(np.dot(np.subtract(pose.position, start.position), d))
+            # what each guarded move ended with (diagnosis of early contacts in the HIL tests)
+            self.guarded_log.append({"contact": contact, "commanded_m": round(s_cmd, 4),
+                                     "travelled_m": round(travelled, 4),
+                                     "max_distance_m": max_distance,
+                                     "force_n": round(result.get("f", 0.0), 2),
+                                     "threshold_n": force_threshold})
             return ContactResult(contact, pose, w, travelled)
 
         return self._stream("guarded_move", setpoints(), joint_mode=False, finish=finish)
