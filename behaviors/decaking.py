@@ -74,6 +74,9 @@ class LocalizeParamsModel(BehaviorParams):
                                    doc="modelled perception compute time (simulation only)")
     cup_radius: float = param(0.025, unit="m", gt=0, le=0.1, doc="suction cup radius")
     min_area_factor: float = param(2.0, ge=1.0, le=50, doc="exposed area must exceed this many cups")
+    centre_preference: float = param(0.1, ge=0, le=1,
+                                     doc="pick point: m of surface non-flatness traded per m closer to "
+                                         "the part's centroid (less peel moment on the cup while brushing)")
     avoid_radius: float = param(0.04, unit="m", ge=0, le=0.3,
                                 doc="skip candidates this close to a pick point that just failed")
     max_spot_failures: int = param(3, ge=1, le=20,
@@ -168,7 +171,8 @@ class Localize(ProcessBehaviour):
             instances = self._network_instances(seg, frame, grey, region, roi)
         else:
             instances = seg.segment(grey, depth)
-        lp = LocalizeParams(cup_radius_m=p.cup_radius, min_area_factor=p.min_area_factor)
+        lp = LocalizeParams(cup_radius_m=p.cup_radius, min_area_factor=p.min_area_factor,
+                            centre_preference=p.centre_preference)
         self._dropped: list[dict] = []   # instances too thinly seen to be candidates (journaled)
         candidates = localize_parts(frame, [i.mask for i in instances], [i.label for i in instances],
                                     [i.score for i in instances], bin_region=region,
@@ -262,6 +266,8 @@ class Pick(MovesMixin, ProcessBehaviour):
              "held": Port.output(str, "tag of the part now in the cup"),
              "held_offset": Port.output(list, "the part's seen centroid relative to the cup, tool "
                                               "frame (m)"),
+             "held_level": Port.output(list, "the held part's plane normal (up out of its top face) in "
+                                             "the tool frame: Brush turns the tool so it points up"),
              "failed_picks": Port.inout(list, "pick points that failed (Localize avoids them)")}
     devices = {"arm": Arm, "vacuum": Vacuum, "ft": ForceTorque}
 
@@ -335,6 +341,12 @@ class Pick(MovesMixin, ProcessBehaviour):
         seen = pick_pose.as_matrix()[:3, :3].T @ (np.asarray(target.centroid, float)
                                                   - np.asarray(target.pick_point, float))
         self.write("held_offset", [float(seen[0]), float(seen[1]), 0.0])
+        # how the part lies relative to the cup: the cup came in along the pick patch's normal,
+        # which is not the part's (a curved insole, or one leaning in the pile); kept in the tool
+        # frame of the seal so Brush can present the part's face level to the bristles
+        sealed_at = arm.state().tcp_pose.as_matrix()[:3, :3]
+        level = sealed_at.T @ np.asarray(target.part_normal, float)
+        self.write("held_level", (level / np.linalg.norm(level)).tolist())
         self.emit("part_state", part=tag, state="in_cup", place="cup")
         baseline = ft.wrench().force_norm()
 
@@ -377,6 +389,18 @@ class BrushParams(MotionParams):
     contact_force: float = param(3.0, unit="N", gt=0.5, le=60, doc="force that means 'on the brush'")
     approach_speed: float = param(0.15, unit="m/s", gt=0, le=0.3, doc="descent speed onto the brush")
     area_margin: float = param(0.01, unit="m", ge=0, le=0.1, doc="keep the path this far inside")
+    level_part: bool = param(True, doc="turn the tool so the held part's face (Pick's `held_level`) is "
+                                       "level on the bristles, not the tool axis vertical")
+    max_level_deg: float = param(12.0, unit="deg", ge=0, le=30,
+                                 doc="largest tool tilt from vertical used to level the part")
+    max_peel_moment: float = param(0.18, unit="N m", ge=0, le=5,
+                                   doc="cap on the brushing force's moment about the cup, from the F/T "
+                                       "at first contact (force x its lever arm): a part held off its "
+                                       "centre is brushed with less force instead of peeling off the cup "
+                                       "(the 50 mm bellows cup at 20 kPa holds ~0.29 N m with nothing "
+                                       "else on it; 0: no cap)")
+    min_brush_force: float = param(2.0, unit="N", gt=0, le=50,
+                                   doc="the peel cap never sets the brushing force below this")
     min_force_share: float = param(0.75, ge=0, le=1,
                                    doc="mean brushing force below this share of the set force means "
                                        "the part is no longer between cup and bristles (0: no check)")
@@ -393,7 +417,10 @@ class Brush(MovesMixin, ProcessBehaviour):
     ports = {"held": Port.inout(str, "tag of the part in the cup (cleared if it is lost)"),
              "lost": Port.output(bool, "True when the part was lost from the cup while brushing"),
              "lost_part": Port.output(str, "tag of the part lost while brushing (the recovery re-picks "
-                                           "it under the same tag)")}
+                                           "it under the same tag)"),
+             "held_level": Port.input(list, "the held part's plane normal in the tool frame (from "
+                                            "Pick); without it the tool points straight down",
+                                      required=False)}
     devices = {"arm": Arm, "vacuum": Vacuum, "ft": ForceTorque}
 
     def process(self):
@@ -406,6 +433,8 @@ class Brush(MovesMixin, ProcessBehaviour):
         top = area.lo[2]  # the station's position is the bristle tips; its size the space above
         yaw = arm.state().tcp_pose.rpy()[2]
         start = tool_down((centre[0], centre[1], top + p.hover), yaw)
+        if p.level_part:
+            start = levelled(start, self.read("held_level"), np.radians(p.max_level_deg))
 
         def watch_seal():
             if not vac.state().seal_ok:
@@ -428,6 +457,13 @@ class Brush(MovesMixin, ProcessBehaviour):
         if not contact.contact:
             raise Failed("no contact with the brush within the descent limit")
         self.emit("part_state", part=tag, state="on_brush", place=p.station, side=p.side)
+        force = p.normal_force
+        if p.max_peel_moment > 0:
+            lever = contact_lever_arm(ft.samples_since(self.now - 0.05) or [contact.wrench])
+            if lever is not None and lever * p.normal_force > p.max_peel_moment:
+                force = max(p.min_brush_force, p.max_peel_moment / lever)
+                self.emit("brush_force_limited", part=tag, side=p.side, lever_arm_mm=round(lever * 1000, 1),
+                          force_n=round(force, 2), set_force_n=p.normal_force)
         began = self.now
         here = tuple(contact.tcp_pose.position[:2])
         lo, hi = area.lo[:2], area.hi[:2]
@@ -445,11 +481,11 @@ class Brush(MovesMixin, ProcessBehaviour):
             if remaining <= 0.05:
                 break
             path = clip_to_area(path, lo, hi, p.area_margin)
-            s = yield from self.wait(arm.force_path(path, p.normal_force, p.brush_speed,
+            s = yield from self.wait(arm.force_path(path, force, p.brush_speed,
                                                     min(t, remaining)), watch=watch_seal)
             stats.append(s)
-            force = (s or {}).get("mean_force_n") if isinstance(s, dict) else None
-            if force is not None and force < p.min_force_share * p.normal_force:
+            mean = (s or {}).get("mean_force_n") if isinstance(s, dict) else None
+            if mean is not None and mean < p.min_force_share * force:
                 # the force loop could not reach the set force: the cup is pressing the bristles
                 # without the part (it slid off the cup and the seal reading did not tell).
                 # Vacuum off and look for it on the brush: if it was still in the cup after all,
@@ -459,13 +495,53 @@ class Brush(MovesMixin, ProcessBehaviour):
                 self.write("lost_part", tag)
                 self.write("held", None)
                 self.emit("part_state", part=tag, state="lost", place=p.station)
-                raise Failed(f"brushing force {force:.1f} N stayed below {p.min_force_share:.0%} of the "
-                             f"set {p.normal_force:.1f} N: the part has slipped off the cup", part=tag)
+                raise Failed(f"brushing force {mean:.1f} N stayed below {p.min_force_share:.0%} of the "
+                             f"set {force:.1f} N: the part has slipped off the cup", part=tag)
         self.emit("brushed", part=tag, side=p.side, duration_s=round(self.now - began, 3),
                   segments=stats)
         # off the bristles with a guarded straight lift, seal watched (the next move plans from there)
         yield from self.guarded_lift(arm, np.array([0.0, 0.0, 1.0]), watch=watch_seal)
         return Status.SUCCESS
+
+
+def contact_lever_arm(samples: list, min_force: float = 1.0) -> float | None:
+    """Lever arm (m) of a contact force about the tool axis from F/T samples (tool frame, tared
+    before the contact): |M_xy| / |F_z| of their mean. A force along the axis at lateral distance
+    d has the moment F d about any point of the axis (sensor or cup alike). None below
+    `min_force` (nothing to divide by)."""
+    if not samples:
+        return None
+    w = np.mean([s.as_array() for s in samples], axis=0)
+    if abs(w[2]) < min_force:
+        return None
+    return float(np.hypot(w[3], w[4]) / abs(w[2]))
+
+
+def levelled(pose: Pose, level_in_tool: list | None, max_tilt: float) -> Pose:
+    """`pose` turned (about its own position) so that the held part's plane normal, given in the
+    tool frame, points straight up: the part's face meets the bristles level instead of with one
+    end first (a part held 5 deg off square and 40 mm off its centre puts the whole brushing force
+    at its low end, 0.1 m from the cup: a peel moment several times the cup's holding). The tilt
+    is capped at `max_tilt` (the rest stays); None or a degenerate vector leaves the pose."""
+    if level_in_tool is None:
+        return pose
+    v = np.asarray(level_in_tool, float)
+    if v.shape != (3,) or not np.isfinite(v).all() or np.linalg.norm(v) < 1e-6:
+        return pose
+    T = pose.as_matrix()
+    now = T[:3, :3] @ (v / np.linalg.norm(v))  # where the part's normal points with this pose
+    up = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(now, up)
+    s, c = float(np.linalg.norm(axis)), float(np.clip(now @ up, -1.0, 1.0))
+    angle = float(np.arctan2(s, c))
+    if s < 1e-9 or angle < 1e-4:
+        return pose
+    angle = min(angle, max_tilt)
+    k = axis / s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    R = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K  # Rodrigues
+    T[:3, :3] = R @ T[:3, :3]
+    return Pose.from_matrix(T)
 
 
 # --- DropInFlipper ------------------------------------------------------------------------------

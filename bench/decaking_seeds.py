@@ -56,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     for i, seed in enumerate(args.seeds):
         rep = run_demo(args.parts, args.brush_time, seed, ROOT / "runs" / f"bench_seeds_{seed}",
                        rerun=False, quiet=True)
-        finals = collections.Counter(p["state"] for p in rep["per_part"] if p.get("part"))
+        # every part tag's final state (a part dropped and found again under a new tag once)
+        finals = collections.Counter(rep["final_states"])
         # parts the job never picked are still in the origin bin
         finals["in_bin"] += max(0, args.parts - sum(finals.values()))
         states.update(finals)

@@ -13,6 +13,7 @@ import math
 import sqlite3
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -80,6 +81,17 @@ def decaking_report(journal: Path, run_id: int, powder: dict[str, dict], wall_s:
     for _, k, d in events:
         if k == "part_state":
             final_state[d["part"]] = d["state"]
+    # a part dropped back into the pile is found again under a new tag (the cell cannot tell it is
+    # the same insole; the simulator's truth can): the earlier tag is not a separate part
+    first_seen = {}
+    for t, k, d in events:
+        if k == "part_truth":
+            first_seen.setdefault(d["part"], t)
+    found_again: dict[str, str] = {}
+    for tag, sim_part in truth.items():
+        later = [o for o, sp in truth.items() if sp == sim_part and first_seen[o] > first_seen[tag]]
+        if later:
+            found_again[tag] = min(later, key=lambda o: first_seen[o])
     per_part = []
     for c in cycles:
         t0, t1 = c["start_sim"], c["end_sim"]
@@ -90,7 +102,13 @@ def decaking_report(journal: Path, run_id: int, powder: dict[str, dict], wall_s:
             s = step_of(a["path"])
             if s is not None:
                 steps[s] += a["end"] - a["start"]
-        tags = sorted({d["part"] for t, k, d in events if k == "part_state" and t0 - 1e-9 <= t <= t1 + 1e-9})
+        last_event: dict[str, float] = {}
+        for t, k, d in events:
+            if k == "part_state" and t0 - 1e-9 <= t <= t1 + 1e-9:
+                last_event[d["part"]] = t
+        # the cycle's part is the one it last moved (a part dropped while lifting and the next
+        # one picked in the same cycle: the row is the second, the first is listed under it)
+        tags = sorted(last_event, key=lambda g: last_event[g], reverse=True)
         retries = sum(1 for t, k, d in events if k == "failure" and t0 - 1e-9 <= t <= t1 + 1e-9
                       and any(x in d.get("reason", "") for x in ("seal", "pick", "lost", "contact")))
         tag = tags[0] if tags else None
@@ -99,7 +117,9 @@ def decaking_report(journal: Path, run_id: int, powder: dict[str, dict], wall_s:
                          "state": final_state.get(tag) if tag else None,
                          "cycle_time_s": t1 - t0, "steps_s": steps, "retries": retries,
                          "mass_before_g": pw.get("mass_before_g"), "mass_after_g": pw.get("mass_after_g"),
-                         "powder_removed_pct": pw.get("powder_removed_pct")})
+                         "powder_removed_pct": pw.get("powder_removed_pct"),
+                         "other_parts": [{"part": g, "state": final_state.get(g),
+                                          "found_again_as": found_again.get(g)} for g in tags[1:]]})
     done = [p for p in per_part if p["state"] == "stowed"]
     cyc = [p["cycle_time_s"] for p in done]
     brush = [p["steps_s"]["brush_1"] + p["steps_s"]["brush_2"] for p in done]
@@ -108,6 +128,9 @@ def decaking_report(journal: Path, run_id: int, powder: dict[str, dict], wall_s:
     return {
         "parts": len(powder) if powder else len(per_part),
         "parts_stowed": sum(1 for s in final_state.values() if s == "stowed"),
+        # every tag's final state, except tags of parts found again later under another tag
+        "final_states": dict(Counter(s for g, s in final_state.items() if g not in found_again)),
+        "found_again": found_again,
         "parts_rejected": sum(1 for s in final_state.values() if s == "rejected"),
         "cycles": len(cycles),
         "cycle_time_mean_s": _stats(cyc)["mean"], "cycle_time_sd_s": _stats(cyc)["sd"],
@@ -132,10 +155,14 @@ def format_decaking(rep: dict) -> str:
              "  part      outcome  cycle s  " + "  ".join(f"{s:>10}" for s, _, _ in STEPS)
              + "  before g  after g  removed %  retries"]
     for p in rep["per_part"]:
-        lines.append(f"  {str(p['part']):9} {str(p['state'] or p['outcome']):8} {f(p['cycle_time_s']):>7}  "
+        lines.append(f"  {str(p['part'] or '(none)'):9} {str(p['state'] or p['outcome']):8} {f(p['cycle_time_s']):>7}  "
                      + "  ".join(f"{f(p['steps_s'][s]):>10}" for s, _, _ in STEPS)
                      + f"  {f(p['mass_before_g']):>8}  {f(p['mass_after_g']):>7}  "
                      f"{f(p['powder_removed_pct']):>9}  {p['retries']:>7}")
+    for p in rep["per_part"]:
+        for o in p.get("other_parts") or []:
+            again = f", found again as {o['found_again_as']}" if o.get("found_again_as") else ""
+            lines.append(f"  {o['part']} (in the cycle of {p['part']}): {o['state']}{again}")
     lines += [
         f"  cycle time per stowed part: {f(rep['cycle_time_mean_s'])} +- {f(rep['cycle_time_sd_s'])} s "
         f"(thesis robot 50.1 +- 2.1 s, human 41.2 +- 1.9 s; goal <= 45 s)",

@@ -43,7 +43,13 @@ class LocalizeParams:
     max_height_above_floor_m: float = 0.12
     min_area_factor: float = 2.0  # exposed area must exceed this many cup areas
     min_cup_coverage: float = 0.97  # share of the cup disc the visible part must cover
-    centre_preference: float = 0.01  # m of non-flatness traded per m away from the centroid
+    # m of non-flatness traded per m away from the centroid. The brushing force acts at the part's
+    # centroid: 6 N at d costs 6 d / (r / 2) = 0.48 N of equivalent cup load per mm (r = 25 mm),
+    # while 1 mm more non-flatness costs ~4 N of holding force (the lip leaks more; seal quality
+    # 1 - 0.4 * dev / 3 mm of ~31 N): ~9 mm of distance per mm of flatness. At 0.01 the flattest
+    # patch won anywhere within 75 mm, and the parts that peeled off the cup on the brush had
+    # been picked 40-80 mm from their centroid (bench/decaking.py with the suction load traced)
+    centre_preference: float = 0.1
     # the pick point stays this far from the region's side walls (bin, exit tray): the 50 mm
     # bellows cup plus 10 mm, so its straight descent clears the wall (a part lying against the
     # tray wall was picked 9 mm from it: the planner refused the approach, the part stayed)
@@ -70,6 +76,9 @@ class PartCandidate:
     pickable: bool
     reasons: list[str] = field(default_factory=list)  # why it is not pickable
     major_axis: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0]))  # long axis, world
+    # the whole visible part's best-fit plane normal (world, up): how the part lies, as opposed
+    # to `normal`, the pick patch's own slope (Pick keeps it in the tool frame, Brush levels by it)
+    part_normal: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
 
     @property
     def pick_pose(self) -> Pose:
@@ -88,6 +97,7 @@ class PartCandidate:
     def to_dict(self) -> dict:
         return {"index": self.index, "centroid": self.centroid.round(4).tolist(),
                 "normal": self.normal.round(3).tolist(), "pick_point": self.pick_point.round(4).tolist(),
+                "part_normal": np.asarray(self.part_normal).round(3).tolist(),
                 "exposed_area_cm2": round(self.exposed_area_m2 * 1e4, 1), "n_points": self.n_points,
                 "label": self.label, "score": round(self.score, 3), "pickable": self.pickable,
                 "reasons": self.reasons}
@@ -167,8 +177,10 @@ def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str]
         if step is not None and step < params.min_step_m:
             reasons.append(f"level with its surroundings ({step * 1000:+.1f} mm, a part stands "
                            f">= {params.min_step_m * 1000:.1f} mm above them): no part there")
+        whole = _plane_normal(pts)
+        whole = whole if whole[2] > 0 else -whole
         out.append(PartCandidate(i, centroid, n, pick, area, len(pts), labels[i], float(scores[i]),
-                                 not reasons, reasons, major_axis=axis))
+                                 not reasons, reasons, major_axis=axis, part_normal=whole))
     out.sort(key=lambda c: (not c.pickable, -c.exposed_area_m2))
     return out
 
