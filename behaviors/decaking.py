@@ -457,14 +457,10 @@ class Brush(MovesMixin, ProcessBehaviour):
         if not contact.contact:
             raise Failed("no contact with the brush within the descent limit")
         self.emit("part_state", part=tag, state="on_brush", place=p.station, side=p.side)
+        began = self.now
         force = p.normal_force
         if p.max_peel_moment > 0:
-            lever = contact_lever_arm(ft.samples_since(self.now - 0.05) or [contact.wrench])
-            if lever is not None and lever * p.normal_force > p.max_peel_moment:
-                force = max(p.min_brush_force, p.max_peel_moment / lever)
-                self.emit("brush_force_limited", part=tag, side=p.side, lever_arm_mm=round(lever * 1000, 1),
-                          force_n=round(force, 2), set_force_n=p.normal_force)
-        began = self.now
+            force = yield from self._peel_limited_force(arm, ft, contact, tag, watch_seal)
         here = tuple(contact.tcp_pose.position[:2])
         lo, hi = area.lo[:2], area.hi[:2]
         segments = []
@@ -498,10 +494,36 @@ class Brush(MovesMixin, ProcessBehaviour):
                 raise Failed(f"brushing force {mean:.1f} N stayed below {p.min_force_share:.0%} of the "
                              f"set {force:.1f} N: the part has slipped off the cup", part=tag)
         self.emit("brushed", part=tag, side=p.side, duration_s=round(self.now - began, 3),
-                  segments=stats)
+                  force_n=round(force, 2), segments=stats)
         # off the bristles with a guarded straight lift, seal watched (the next move plans from there)
         yield from self.guarded_lift(arm, np.array([0.0, 0.0, 1.0]), watch=watch_seal)
+        self.emit("part_state", part=tag, state="in_cup", place="cup")
         return Status.SUCCESS
+
+    def _peel_limited_force(self, arm: Arm, ft: ForceTorque, contact: ContactResult, tag, watch):
+        """The brushing force, capped so that its moment about the cup stays below `max_peel_moment`.
+        The lever arm comes from the F/T (|M_xy| / |F_z|). At first contact (~3 N) it is the
+        point that touched first, often a curved end far from the cup: so the cup presses at the
+        force that lever allows for a short dwell (a 1 mm creep at 2.5 mm/s: the force loop
+        settles, more of the face meets the bristles) and the lever measured there sets the
+        force for the rest of the side. Journaled as `brush_force_limited` when it cuts."""
+        p = self.params
+        lever0 = contact_lever_arm(ft.samples_since(self.now - 0.05) or [contact.wrench])
+        if lever0 is None or lever0 * p.normal_force <= p.max_peel_moment:
+            return p.normal_force
+        probe = max(p.min_brush_force, p.max_peel_moment / lever0)
+        here = np.asarray(contact.tcp_pose.position[:2], float)
+        dwell = 0.4
+        yield from self.wait(arm.force_path(np.array([here + [0.001, 0.0]]), probe, 0.0025, dwell),
+                             watch=watch)
+        lever = contact_lever_arm(ft.samples_since(self.now - dwell / 2))
+        lever = lever0 if lever is None else lever
+        force = float(np.clip(p.max_peel_moment / max(lever, 1e-6), p.min_brush_force, p.normal_force))
+        if force < p.normal_force:
+            self.emit("brush_force_limited", part=tag, side=p.side, first_lever_mm=round(lever0 * 1000, 1),
+                      lever_arm_mm=round(lever * 1000, 1), force_n=round(force, 2),
+                      set_force_n=p.normal_force)
+        return force
 
 
 def contact_lever_arm(samples: list, min_force: float = 1.0) -> float | None:
