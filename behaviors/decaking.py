@@ -393,12 +393,14 @@ class BrushParams(MotionParams):
                                        "level on the bristles, not the tool axis vertical")
     max_level_deg: float = param(12.0, unit="deg", ge=0, le=30,
                                  doc="largest tool tilt from vertical used to level the part")
-    max_peel_moment: float = param(0.18, unit="N m", ge=0, le=5,
-                                   doc="cap on the brushing force's moment about the cup, from the F/T "
-                                       "at first contact (force x its lever arm): a part held off its "
-                                       "centre is brushed with less force instead of peeling off the cup "
-                                       "(the 50 mm bellows cup at 20 kPa holds ~0.29 N m with nothing "
-                                       "else on it; 0: no cap)")
+    max_peel_moment: float = param(0.0, unit="N m", ge=0, le=5,
+                                   doc="cap on the brushing force's moment about the cup (force x its "
+                                       "lever arm, from the F/T after a short dwell): a part held off "
+                                       "its centre is brushed with less force instead of peeling off "
+                                       "the cup (the 50 mm bellows cup at 20 kPa holds ~0.29 N m with "
+                                       "nothing else on it; 0.18 leaves room for the bristles' "
+                                       "friction). 0: no cap (the default: measured, the cap took side 2 "
+                                       "of most insoles down to 2 N and did not save more parts)")
     min_brush_force: float = param(2.0, unit="N", gt=0, le=50,
                                    doc="the peel cap never sets the brushing force below this")
     min_force_share: float = param(0.75, ge=0, le=1,
