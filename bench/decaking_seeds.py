@@ -3,7 +3,9 @@ different pile), figures to bench/results/decaking_seeds.json.
 
 One seed's 10-part run says little about the cell: a pile that the segmenter merges, a part that
 slides badly in the flipper, a pick on a seam -- each seed meets different ones. This runs
-`--parts` insoles on every seed of `--seeds` (one process after another, each its own journal)
+`--parts` insoles on every seed of `--seeds` (each seed in a fresh process, one after another, each
+its own journal: OMPL's random generator can be seeded only once per process, so a second run in
+the same process would plan differently from the same seed run alone)
 and reports parts by final state, the stowed share, the cycle time of the stowed parts and the
 failures by reason (from the journals' failure_detail events).
 
@@ -42,6 +44,18 @@ def failure_reasons(journal: str, run_id: int) -> list[str]:
     return out
 
 
+def _one_seed(parts: int, brush_time: float, seed: int) -> dict:
+    return run_demo(parts, brush_time, seed, ROOT / "runs" / f"bench_seeds_{seed}", rerun=False, quiet=True)
+
+
+def _in_fresh_process(parts: int, brush_time: float, seed: int) -> dict:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as ex:
+        return ex.submit(_one_seed, parts, brush_time, seed).result()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
@@ -54,8 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     cycles, per_seed = [], []
     t0 = time.monotonic()
     for i, seed in enumerate(args.seeds):
-        rep = run_demo(args.parts, args.brush_time, seed, ROOT / "runs" / f"bench_seeds_{seed}",
-                       rerun=False, quiet=True)
+        rep = _in_fresh_process(args.parts, args.brush_time, seed)
         # every part tag's final state (a part dropped and found again under a new tag once)
         finals = collections.Counter(rep["final_states"])
         # parts the job never picked are still in the origin bin
