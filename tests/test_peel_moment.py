@@ -38,10 +38,10 @@ def test_levelled_caps_the_tilt_and_ignores_missing_input():
     assert np.allclose(levelled(pose, [0, 0, -1], 0.2).as_matrix(), pose.as_matrix())
 
 
-def _plate_with_curved_middle():
+def _plate_with_curved_middle(k: float):
     """A 250 x 90 mm plate along x: curved (z = k x^2) within 40 mm of its centre, planar beyond
-    (tangent continuation). The centre patch is ~1 mm off flat, patches 75 mm out are flat."""
-    k, L = 3.2, 0.04
+    (tangent continuation): the centre patch is off flat by ~k r^2 / 2, patches 75 mm out are flat."""
+    L = 0.04
     x, y = np.meshgrid(np.arange(-0.125, 0.125, 0.002), np.arange(-0.045, 0.045, 0.002))
     x, y = x.ravel(), y.ravel()
     ax = np.abs(x)
@@ -49,15 +49,19 @@ def _plate_with_curved_middle():
     return np.column_stack([x, y, z])
 
 
-def test_pick_patch_prefers_the_centroid_over_a_flatter_far_patch():
-    pts = _plate_with_curved_middle()
+def _pick(k: float):
+    pts = _plate_with_curved_middle(k)
     centroid = np.array([0.0, 0.0, float(pts[:, 2].mean())])
-    params = LocalizeParams(cup_radius_m=0.025)
-    pick, flat = _best_patch(pts, centroid, params, axis=np.array([1.0, 0.0, 0.0]))
-    assert np.hypot(*pick[:2]) < 0.02, pick
-    assert flat < params.flatness_tol_m  # still a patch the cup can seal on
-    # with the old, weak preference the flattest patch won far out on the plate (a peel moment of
-    # the brushing force times 75 mm on the cup)
-    weak = LocalizeParams(cup_radius_m=0.025, centre_preference=0.01)
-    far, _ = _best_patch(pts, centroid, weak, axis=np.array([1.0, 0.0, 0.0]))
-    assert np.hypot(*far[:2]) > 0.05, far
+    return _best_patch(pts, centroid, LocalizeParams(cup_radius_m=0.025), axis=np.array([1.0, 0.0, 0.0]))
+
+
+def test_a_patch_that_seals_well_near_the_centroid_beats_a_flatter_far_one():
+    pick, flat = _pick(2.0)  # centre patch ~0.6 mm off flat: seals well
+    assert flat <= LocalizeParams().good_flatness_m
+    assert np.hypot(*pick[:2]) < 0.015, pick
+
+
+def test_seal_first_when_the_centre_is_too_curved():
+    pick, flat = _pick(4.0)  # centre ~1.9 mm off flat: pickable (< 2.2 mm) but a poorer seal
+    assert np.hypot(*pick[:2]) > 0.04, pick  # a flat patch further out instead
+    assert flat <= LocalizeParams().good_flatness_m
