@@ -63,5 +63,5 @@ def test_a_patch_that_seals_well_near_the_centroid_beats_a_flatter_far_one():
 
 def test_seal_first_when_the_centre_is_too_curved():
     pick, flat = _pick(4.0)  # centre ~1.9 mm off flat: pickable (< 2.2 mm) but a poorer seal
-    assert np.hypot(*pick[:2]) > 0.04, pick  # a flat patch further out instead
+    assert np.hypot(*pick[:2]) > 0.02, pick  # the nearest patch that seals well instead
     assert flat <= LocalizeParams().good_flatness_m
