@@ -8,8 +8,8 @@ how often the suction overload rule let go for an instant (the cup re-seals at o
 bristles press the part into it: `drops`), the brushing force used, and the powder removed. A
 pile's outcomes are chaotic (bench/decaking_seeds.py); this isolates the peel mechanism.
 
-    python bench/brush_peel.py                          # offsets 0 30 60 90 mm, seeds 1 2
-    python bench/brush_peel.py --offsets 0 60 --variants plain levelled capped
+    python bench/brush_peel.py            # offsets -90 -60 60 90 mm, tilts 0 and 3 deg, seeds 1 2
+    python bench/brush_peel.py --offsets 0 60 --variants plain levelled --pick-tilts 0
 
 Variants: plain (tool straight down, no force cap), levelled (Brush turns the tool so the part's
 plane is level: `level_part`), capped (levelled + `max_peel_moment` 0.18 N m).
@@ -205,41 +205,48 @@ def _events(db: Path) -> list[tuple[str, dict]]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--offsets", type=float, nargs="+", default=[0, 30, 60, 90])
+    # an insole seals only on its heel and forefoot: within ~30 mm of its centre the arch and heel
+    # cup curve too much for the 50 mm cup
+    ap.add_argument("--offsets", type=float, nargs="+", default=[-90, -60, 60, 90])
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--brush-time", type=float, default=20.0)
-    ap.add_argument("--pick-tilt", type=float, default=0.0,
+    ap.add_argument("--pick-tilts", type=float, nargs="+", default=[0.0, 3.0],
                     help="deg: the cup approaches this far off the surface normal (part held tilted)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "brush_peel.json"))
     args = ap.parse_args(argv)
     runs = ROOT / "runs" / "brush_peel"
     rows, t0 = [], time.monotonic()
-    total = len(args.offsets) * len(args.variants) * len(args.seeds)
-    for off in args.offsets:
-        for var in args.variants:
-            for seed in args.seeds:
-                r = _in_fresh_process(off, var, seed, args.brush_time, runs, args.pick_tilt)
-                rows.append(r)
-                print(f"[{len(rows)}/{total}] offset {off:+.0f} mm {var:9} seed {seed}: "
-                      f"{'held' if r['held_at_end'] else 'LOST'}, {r['drops']} overload releases, "
-                      f"force {r['force_n'] or 'set'} N, removed {r['powder_removed_pct']} %, "
-                      f"tilt {r['part_tilt_deg']} deg ({time.monotonic() - t0:.0f} s)", flush=True)
-    summary = {}
-    for var in args.variants:
+    total = len(args.offsets) * len(args.variants) * len(args.seeds) * len(args.pick_tilts)
+    for tilt in args.pick_tilts:
         for off in args.offsets:
-            sel = [r for r in rows if r["variant"] == var and r["offset_mm"] == off]
-            rem = [r["powder_removed_pct"] for r in sel if r["powder_removed_pct"] is not None]
-            summary[f"{var} {off:+.0f} mm"] = {
-                "held": sum(r["held_at_end"] for r in sel), "trials": len(sel),
-                "overload_releases_mean": round(statistics.mean(r["drops"] or 0 for r in sel), 1),
-                "powder_removed_mean_pct": round(statistics.mean(rem), 1) if rem else None}
-    print("\nvariant / pick offset from the COM: held at the end of brushing, overload releases, removed")
+            for var in args.variants:
+                for seed in args.seeds:
+                    r = _in_fresh_process(off, var, seed, args.brush_time, runs, tilt)
+                    rows.append(r)
+                    print(f"[{len(rows)}/{total}] tilt {tilt:g} deg, offset {off:+.0f} mm {var:9} seed {seed}: "
+                          f"{'held' if r['held_at_end'] else 'NOT HELD'}"
+                          f"{' (no seal at the pick)' if r['drops'] is None else ''}, "
+                          f"{r['drops']} overload releases, force {r['force_n'] or 'set'} N, "
+                          f"removed {r['powder_removed_pct']} % ({time.monotonic() - t0:.0f} s)", flush=True)
+    summary = {}
+    for tilt in args.pick_tilts:
+        for var in args.variants:
+            for off in args.offsets:
+                sel = [r for r in rows if r["variant"] == var and r["offset_mm"] == off and r["tilt_deg"] == tilt]
+                picked = [r for r in sel if r["drops"] is not None]  # the cup sealed at the pick
+                rem = [r["powder_removed_pct"] for r in picked if r["powder_removed_pct"] is not None]
+                summary[f"tilt {tilt:g} deg, {var} {off:+.0f} mm"] = {
+                    "trials": len(sel), "picked": len(picked), "held": sum(r["held_at_end"] for r in picked),
+                    "overload_releases_mean": round(statistics.mean(r["drops"] for r in picked), 1) if picked else None,
+                    "powder_removed_mean_pct": round(statistics.mean(rem), 1) if rem else None}
+    print("\npick tilt, variant, pick offset from the COM: picked (sealed), held to the end of brushing, "
+          "overload releases, powder removed")
     for k, v in summary.items():
-        print(f"  {k:18} {v['held']}/{v['trials']} held, {v['overload_releases_mean']} releases, "
-              f"{v['powder_removed_mean_pct']} % removed")
+        print(f"  {k:32} {v['picked']}/{v['trials']} picked, {v['held']} held, "
+              f"{v['overload_releases_mean']} releases, {v['powder_removed_mean_pct']} % removed")
     out = {"command": "python bench/brush_peel.py " + " ".join(argv or sys.argv[1:]),
-           "brush_time_s": args.brush_time, "pick_tilt_deg": args.pick_tilt, "summary": summary, "trials": rows,
+           "brush_time_s": args.brush_time, "pick_tilts_deg": args.pick_tilts, "summary": summary, "trials": rows,
            "wall_s": round(time.monotonic() - t0, 1)}
     Path(args.out).write_text(json.dumps(out, indent=2))
     print(f"wrote {args.out}")
