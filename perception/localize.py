@@ -43,7 +43,16 @@ class LocalizeParams:
     max_height_above_floor_m: float = 0.12
     min_area_factor: float = 2.0  # exposed area must exceed this many cup areas
     min_cup_coverage: float = 0.97  # share of the cup disc the visible part must cover
-    centre_preference: float = 0.01  # m of non-flatness traded per m away from the centroid
+    # The pick patch: a patch whose non-flatness is at most `good_flatness_m` seals well (the
+    # 50 mm bellows lip conforms over ~3 mm; seal quality 1 - 0.4 * dev / 3 mm), and among those
+    # the one nearest the centroid wins: the brushing force acts near the part's centre, so every
+    # mm between cup and centre is peel moment on the cup (6 N x 60 mm = 0.36 N m, more than the
+    # cup holds with nothing else on it). Without such a patch, the flattest wins, with
+    # `centre_preference` m of non-flatness traded per m away from the centroid. (An insole cannot
+    # be sealed within ~30 mm of its centre at all -- arch and heel cup, bench/brush_peel.py --
+    # so this chooses between the flat heel and forefoot and positions within them.)
+    good_flatness_m: float = 0.0012
+    centre_preference: float = 0.01
     # the pick point stays this far from the region's side walls (bin, exit tray): the 50 mm
     # bellows cup plus 10 mm, so its straight descent clears the wall (a part lying against the
     # tray wall was picked 9 mm from it: the planner refused the approach, the part stayed)
@@ -70,6 +79,9 @@ class PartCandidate:
     pickable: bool
     reasons: list[str] = field(default_factory=list)  # why it is not pickable
     major_axis: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0]))  # long axis, world
+    # the whole visible part's best-fit plane normal (world, up): how the part lies, as opposed
+    # to `normal`, the pick patch's own slope (Pick keeps it in the tool frame, Brush levels by it)
+    part_normal: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
 
     @property
     def pick_pose(self) -> Pose:
@@ -88,6 +100,7 @@ class PartCandidate:
     def to_dict(self) -> dict:
         return {"index": self.index, "centroid": self.centroid.round(4).tolist(),
                 "normal": self.normal.round(3).tolist(), "pick_point": self.pick_point.round(4).tolist(),
+                "part_normal": np.asarray(self.part_normal).round(3).tolist(),
                 "exposed_area_cm2": round(self.exposed_area_m2 * 1e4, 1), "n_points": self.n_points,
                 "label": self.label, "score": round(self.score, 3), "pickable": self.pickable,
                 "reasons": self.reasons}
@@ -167,8 +180,10 @@ def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str]
         if step is not None and step < params.min_step_m:
             reasons.append(f"level with its surroundings ({step * 1000:+.1f} mm, a part stands "
                            f">= {params.min_step_m * 1000:.1f} mm above them): no part there")
+        whole = _plane_normal(pts)
+        whole = whole if whole[2] > 0 else -whole
         out.append(PartCandidate(i, centroid, n, pick, area, len(pts), labels[i], float(scores[i]),
-                                 not reasons, reasons, major_axis=axis))
+                                 not reasons, reasons, major_axis=axis, part_normal=whole))
     out.sort(key=lambda c: (not c.pickable, -c.exposed_area_m2))
     return out
 
@@ -287,8 +302,9 @@ def _best_patch(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
     Candidates run along the part's long axis (an insole is flat and wide at the forefoot, narrow at
     the arch) and a little across it; a candidate counts only if the points inside the cup's disc
     cover it (point count against the count the camera's pixel footprint predicts) and reach all 8
-    sectors of its rim. Among those, the flattest wins, with a small preference for staying near the
-    centroid (less peeling moment on the cup while brushing). With `keep_in`, only candidates
+    sectors of its rim. Among those that seal well (non-flatness <= `good_flatness_m`) the one nearest
+    the centroid wins (less peel moment on the cup while brushing); failing that, the flattest, with
+    a small preference for the centroid. With `keep_in`, only candidates
     at least `wall_clearance_m` inside its side walls."""
     r = params.cup_radius_m
     if keep_in is not None:
@@ -316,7 +332,10 @@ def _best_patch(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
             if len(np.unique(np.floor((ang + np.pi) / (np.pi / 4)).astype(int) % 8)) < 8:
                 continue
             flat = _non_flatness(pts[dist < 1.1 * r], c, r)
-            score = flat + params.centre_preference * np.hypot(along, across)
+            off = float(np.hypot(along, across))
+            # good seals compete on distance from the centroid (score < 1), the rest on flatness
+            score = (off if flat <= params.good_flatness_m
+                     else 1.0 + flat + params.centre_preference * off)
             if score < best_score:
                 best_score, best_flat = score, flat
                 best = np.array([c[0], c[1], float(np.median(pts[inside, 2]))])
