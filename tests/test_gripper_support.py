@@ -56,3 +56,31 @@ def test_grasped_part_back_on_the_table_does_not_drift_towards_a_pad():
         assert abs(_in_tool(world, cube)[1] - y0) < 1e-4
     finally:
         res.close()
+
+
+def test_seating_undoes_a_14_degree_turn_about_the_closing_axis():
+    """A squeeze has no moment about the closing axis, so the seating undoes the solver's turn
+    about it since first touch: the sort-and-pack stairs was pitched 14 deg on the table (one end
+    4 mm into it) and its imprint missed the pattern. White box: the cube's pose at first touch
+    is set 14 deg about the closing axis from its pose when it sticks."""
+    from scipy.spatial.transform import Rotation
+
+    clock, res, arm, world, devs = make_cell(
+        world={"arm": {"model": "ur5e", "tool": {"type": "gripper"}}}, devices=("gripper",))
+    try:
+        g = devs["gripper"]
+        run(clock, g.move_to(0.045, 0.15, 60))
+        tcp = arm.state().tcp_pose.position
+        half = 0.0151
+        body(world, p.GEOM_BOX, 0, [tcp[0], tcp[1], tcp[2] - half - 0.0101], halfExtents=[0.1, 0.1, 0.01])
+        cube = body(world, p.GEOM_BOX, 0.028, [tcp[0], tcp[1], tcp[2]], halfExtents=[half] * 3)
+        ticks(clock, 5)
+        r_now = g._orientation_in_palm(cube)
+        turn = Rotation.from_rotvec(np.radians(14.0) * np.array([0.0, 1.0, 0.0])).as_matrix()
+        g.first_touch[cube] = turn @ r_now       # closing axis = palm y
+        job = run(clock, g.move_to(0.0, 0.05, 60))
+        assert job.result.object_detected and cube in world.attached
+        err = Rotation.from_matrix(g._orientation_in_palm(cube) @ (turn @ r_now).T).magnitude()
+        assert np.degrees(err) < 0.5
+    finally:
+        res.close()

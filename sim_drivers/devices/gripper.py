@@ -20,7 +20,9 @@ constraint that breaks when the load in the pads' plane exceeds 2 mu F (stick-sl
 part is centred between the pads (equal pads, equal forces: equal penetration), because pybullet's
 soft contacts alone neither hold a 28 g part at 60 N nor centre it (docs/sortpack.md). A held part
 is in `world.attached` (ground truth: scene.locate says 'held', contact forces with the tool do
-not count as collisions).
+not count as collisions). The stuck part is put back at its pose in the hand after each physics
+step (`_snap`) unless it is pressed into something other than its support: the bodies beneath it
+within 0.5 mm when it stuck, kept while it stays within 1 mm of them (`_supports`).
 
 Speed and force are clamped into the device's range, as the real gripper maps them onto 0-255; a
 width outside the stroke is an InvalidCommand. An object is detected (Hand-E gOBJ 1/2) when the
@@ -57,6 +59,10 @@ PAD_HALF_WIDTH = 0.01  # m: half the 20 mm pad, the lever of the friction moment
 SUPPORT_GAP = 0.5e-3  # m: a body this close beneath a part when it sticks is what it rests on
 SUPPORT_KEEP = 1e-3  # m: ... and stays its support until the part is further than this from it
 SUPPORT_COS = 0.5  # a support is beneath: the normal from it to the part within 60 deg of up
+# the solver's turn of a squeezed part about the closing axis since first touch that the seating
+# undoes: up to 14 deg measured (the sort-and-pack stairs pitched on the table, one end 4 mm
+# into it, the gel's view then missing the pattern); a bigger turn is left as it is
+TWIST_UNDO_MAX = math.radians(20.0)
 
 
 def _twist(r: np.ndarray, axis: np.ndarray) -> float:
@@ -483,7 +489,7 @@ class SimGripper(Gripper):
             r_d = (t_palm.T @ rot) @ r0.T                # rotation since first touch, palm frame
             n_p = t_palm.T @ n
             twist = _twist(r_d, n_p)
-            if abs(twist) < math.radians(10.0):
+            if abs(twist) < TWIST_UNDO_MAX:
                 from scipy.spatial.transform import Rotation
 
                 r = Rotation.from_rotvec(-twist * n).as_matrix()
