@@ -201,11 +201,19 @@ blackboard:
   /failed_picks: []
   /bin_empty: false
 root:
-  sequence:
-    name: segment
-    children:
-      - Localize: {name: localize, region: origin_bin, ports: {empty: /bin_empty, avoid: /failed_picks}}
-      - Pick: {name: pick}
+  # a pick that finds no seal is tried once more elsewhere, as the decaking tree does (it happens
+  # in the plain simulated cell too: 1-2 picks in 18); the run still has to end with the part in
+  # the cup
+  retry:
+    name: pick_attempts
+    attempts: 2
+    child:
+      sequence:
+        name: segment
+        children:
+          - Park: {name: clear_view, station: park}
+          - Localize: {name: localize, region: origin_bin, ports: {empty: /bin_empty, avoid: /failed_picks}}
+          - Pick: {name: pick}
 """
 
 
