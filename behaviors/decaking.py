@@ -74,10 +74,6 @@ class LocalizeParamsModel(BehaviorParams):
                                    doc="modelled perception compute time (simulation only)")
     cup_radius: float = param(0.025, unit="m", gt=0, le=0.1, doc="suction cup radius")
     min_area_factor: float = param(2.0, ge=1.0, le=50, doc="exposed area must exceed this many cups")
-    good_flatness: float = param(0.0012, unit="m", ge=0, le=0.005,
-                                 doc="pick point: patches this flat (deviation from a plane over the cup) "
-                                     "compete on nearness to the part's centroid (less peel moment on "
-                                     "the cup while brushing); without one the flattest patch wins")
     avoid_radius: float = param(0.04, unit="m", ge=0, le=0.3,
                                 doc="skip candidates this close to a pick point that just failed")
     max_spot_failures: int = param(3, ge=1, le=20,
@@ -172,8 +168,7 @@ class Localize(ProcessBehaviour):
             instances = self._network_instances(seg, frame, grey, region, roi)
         else:
             instances = seg.segment(grey, depth)
-        lp = LocalizeParams(cup_radius_m=p.cup_radius, min_area_factor=p.min_area_factor,
-                            good_flatness_m=p.good_flatness)
+        lp = LocalizeParams(cup_radius_m=p.cup_radius, min_area_factor=p.min_area_factor)
         self._dropped: list[dict] = []   # instances too thinly seen to be candidates (journaled)
         candidates = localize_parts(frame, [i.mask for i in instances], [i.label for i in instances],
                                     [i.score for i in instances], bin_region=region,

@@ -43,15 +43,11 @@ class LocalizeParams:
     max_height_above_floor_m: float = 0.12
     min_area_factor: float = 2.0  # exposed area must exceed this many cup areas
     min_cup_coverage: float = 0.97  # share of the cup disc the visible part must cover
-    # The pick patch: a patch whose non-flatness is at most `good_flatness_m` seals well (the
-    # 50 mm bellows lip conforms over ~3 mm; seal quality 1 - 0.4 * dev / 3 mm), and among those
-    # the one nearest the centroid wins: the brushing force acts near the part's centre, so every
-    # mm between cup and centre is peel moment on the cup (6 N x 60 mm = 0.36 N m, more than the
-    # cup holds with nothing else on it). Without such a patch, the flattest wins, with
-    # `centre_preference` m of non-flatness traded per m away from the centroid. (An insole cannot
-    # be sealed within ~30 mm of its centre at all -- arch and heel cup, bench/brush_peel.py --
-    # so this chooses between the flat heel and forefoot and positions within them.)
-    good_flatness_m: float = 0.0012
+    # m of non-flatness traded per m away from the centroid: the flattest patch wins. A stronger
+    # preference for the centroid (session 4: 0.1, then "good seals compete on distance") put the
+    # cup on the seen centroid, and DropInFlipper then had no offset to tell the heavier end by
+    # (the seen centroid of a part half hidden in the pile is not its centre of mass): 2 of 15
+    # parts fell out of the flipper (bench/decaking_seeds.py), none in the same bench at cdd1937
     centre_preference: float = 0.01
     # the pick point stays this far from the region's side walls (bin, exit tray): the 50 mm
     # bellows cup plus 10 mm, so its straight descent clears the wall (a part lying against the
@@ -302,9 +298,8 @@ def _best_patch(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
     Candidates run along the part's long axis (an insole is flat and wide at the forefoot, narrow at
     the arch) and a little across it; a candidate counts only if the points inside the cup's disc
     cover it (point count against the count the camera's pixel footprint predicts) and reach all 8
-    sectors of its rim. Among those that seal well (non-flatness <= `good_flatness_m`) the one nearest
-    the centroid wins (less peel moment on the cup while brushing); failing that, the flattest, with
-    a small preference for the centroid. With `keep_in`, only candidates
+    sectors of its rim. Among those, the flattest wins, with a small preference for staying near the
+    centroid. With `keep_in`, only candidates
     at least `wall_clearance_m` inside its side walls."""
     r = params.cup_radius_m
     if keep_in is not None:
@@ -332,10 +327,7 @@ def _best_patch(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
             if len(np.unique(np.floor((ang + np.pi) / (np.pi / 4)).astype(int) % 8)) < 8:
                 continue
             flat = _non_flatness(pts[dist < 1.1 * r], c, r)
-            off = float(np.hypot(along, across))
-            # good seals compete on distance from the centroid (score < 1), the rest on flatness
-            score = (off if flat <= params.good_flatness_m
-                     else 1.0 + flat + params.centre_preference * off)
+            score = flat + params.centre_preference * np.hypot(along, across)
             if score < best_score:
                 best_score, best_flat = score, flat
                 best = np.array([c[0], c[1], float(np.median(pts[inside, 2]))])

@@ -1,10 +1,9 @@
-"""What keeps a held part on the cup while brushing: picks near the part's centroid, and the part's
-face presented level to the bristles (the brushing force then acts near the cup, not at one end)."""
+"""Brush presents the held part's face level to the bristles (the brushing force then spreads over
+the face instead of acting at its low end, far from the cup); bench/brush_peel.py measures it."""
 import numpy as np
 
 from behaviors.common import tool_down
 from behaviors.decaking import levelled
-from perception.localize import LocalizeParams, _best_patch
 
 
 def _rot(axis, angle):
@@ -36,32 +35,3 @@ def test_levelled_caps_the_tilt_and_ignores_missing_input():
     assert np.allclose(levelled(pose, [0, 0, 0], 0.2).as_matrix(), pose.as_matrix())
     # already level: unchanged
     assert np.allclose(levelled(pose, [0, 0, -1], 0.2).as_matrix(), pose.as_matrix())
-
-
-def _plate_with_curved_middle(k: float):
-    """A 250 x 90 mm plate along x: curved (z = k x^2) within 40 mm of its centre, planar beyond
-    (tangent continuation): the centre patch is off flat by ~k r^2 / 2, patches 75 mm out are flat."""
-    L = 0.04
-    x, y = np.meshgrid(np.arange(-0.125, 0.125, 0.002), np.arange(-0.045, 0.045, 0.002))
-    x, y = x.ravel(), y.ravel()
-    ax = np.abs(x)
-    z = np.where(ax < L, k * x * x, k * L * L + 2 * k * L * (ax - L))
-    return np.column_stack([x, y, z])
-
-
-def _pick(k: float):
-    pts = _plate_with_curved_middle(k)
-    centroid = np.array([0.0, 0.0, float(pts[:, 2].mean())])
-    return _best_patch(pts, centroid, LocalizeParams(cup_radius_m=0.025), axis=np.array([1.0, 0.0, 0.0]))
-
-
-def test_a_patch_that_seals_well_near_the_centroid_beats_a_flatter_far_one():
-    pick, flat = _pick(2.0)  # centre patch ~0.6 mm off flat: seals well
-    assert flat <= LocalizeParams().good_flatness_m
-    assert np.hypot(*pick[:2]) < 0.015, pick
-
-
-def test_seal_first_when_the_centre_is_too_curved():
-    pick, flat = _pick(4.0)  # centre ~1.9 mm off flat: pickable (< 2.2 mm) but a poorer seal
-    assert np.hypot(*pick[:2]) > 0.02, pick  # the nearest patch that seals well instead
-    assert flat <= LocalizeParams().good_flatness_m
