@@ -299,7 +299,7 @@ def _best_patch(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
     the arch) and a little across it; a candidate counts only if the points inside the cup's disc
     cover it (point count against the count the camera's pixel footprint predicts) and reach all 8
     sectors of its rim. Among those, the flattest wins, with a small preference for staying near the
-    centroid. With `keep_in`, only candidates
+    centroid (less peeling moment on the cup while brushing). With `keep_in`, only candidates
     at least `wall_clearance_m` inside its side walls."""
     r = params.cup_radius_m
     if keep_in is not None:
