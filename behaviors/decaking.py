@@ -247,6 +247,11 @@ class PickParams(MotionParams):
     new_part: bool = param(True, doc="picking a new part from the bin (assigns a new part tag)")
     max_tilt_deg: float = param(15.0, unit="deg", ge=0, le=45,
                                 doc="steepest approach from vertical (steeper patches: this far)")
+    part_mass: float = param(0.047, unit="kg", ge=0, le=20,
+                             doc="expected mass of a part (caked insole, Table 3.1: 48.6 g): with it "
+                                 "the F/T torque of the lifted part gives its centre of mass (0: off)")
+    weigh_time: float = param(0.15, unit="s", ge=0, le=2,
+                              doc="hold still after the lift to read the part's torque on the F/T")
 
 
 @behavior("Pick")
@@ -264,6 +269,9 @@ class Pick(MovesMixin, ProcessBehaviour):
                                               "frame (m)"),
              "held_level": Port.output(list, "the held part's plane normal (up out of its top face) in "
                                              "the tool frame: Brush turns the tool so it points up"),
+             "held_com": Port.output(list, "the held part's centre of mass relative to the cup, tool "
+                                           "frame (m), from the F/T torque after the lift; None when "
+                                           "the reading is implausible (the part still rests on something)"),
              "failed_picks": Port.inout(list, "pick points that failed (Localize avoids them)")}
     devices = {"arm": Arm, "vacuum": Vacuum, "ft": ForceTorque}
 
@@ -359,6 +367,14 @@ class Pick(MovesMixin, ProcessBehaviour):
 
         yield from self.guarded_lift(arm, n, watch=watch_lift)
         self._touching = None
+        self.write("held_com", None)
+        if p.part_mass > 0 and p.weigh_time > 0:
+            yield from self.sleep(p.weigh_time)
+            watch_lift()
+            com = com_from_torque(ft.samples_since(self.now - p.weigh_time * 0.8), p.part_mass)
+            self.write("held_com", None if com is None else [float(com[0]), float(com[1]), 0.0])
+            if com is not None:
+                self.emit("part_weighed", part=tag, com_offset_mm=np.round(com * 1000, 1).tolist())
         # no separate climb to transit height: the next move starts with its own straight,
         # collision-checked lift (one planned trajectory instead of two moves)
         return Status.SUCCESS
@@ -524,6 +540,26 @@ class Brush(MovesMixin, ProcessBehaviour):
         return force
 
 
+def com_from_torque(samples: list, mass: float, max_offset: float = 0.2,
+                    max_side_force: float = 1.0) -> np.ndarray | None:
+    """Centre of mass (x, y in the tool frame, m) of a part hanging from the tool, from F/T samples
+    tared with the cup empty in the same orientation: its weight m g along the tool axis at (x, y)
+    puts tau_x = y m g, tau_y = -x m g on the sensor. The expected mass is used, not the axial
+    reading (in the simulated cell the bellows carries part of a held insole's weight past the
+    wrist joint, so F_z reads 8-27 g of its ~47 g, while the torque matches its weight at its true
+    centre of mass, measured against the simulator's truth). None when the reading says the part
+    is not hanging freely: a side force above `max_side_force` N or an offset beyond `max_offset`
+    (something still touches it)."""
+    if not samples or mass <= 0:
+        return None
+    w = np.mean([s.as_array() for s in samples], axis=0)
+    if np.hypot(w[0], w[1]) > max_side_force:
+        return None
+    weight = mass * 9.81
+    com = np.array([-w[4] / weight, w[3] / weight])
+    return None if np.linalg.norm(com) > max_offset else com
+
+
 def contact_lever_arm(samples: list, min_force: float = 1.0) -> float | None:
     """Lever arm (m) of a contact force about the tool axis from F/T samples (tool frame, tared
     before the contact): |M_xy| / |F_z| of their mean. A force along the axis at lateral distance
@@ -587,6 +623,9 @@ class DropInFlipper(MovesMixin, ProcessBehaviour):
     ports = {"held": Port.inout(str, "tag of the part in the cup (cleared once released)"),
              "held_offset": Port.input(list, "the part's centroid relative to the cup, tool frame "
                                              "(from Pick)", required=False),
+             "held_com": Port.input(list, "the part's centre of mass relative to the cup, tool frame, "
+                                          "from the F/T (Pick); preferred to the seen centroid",
+                                    required=False),
              "in_flipper": Port.output(str, "tag of the part now in the flipping station")}
     devices = {"arm": Arm, "vacuum": Vacuum}
 
@@ -598,7 +637,10 @@ class DropInFlipper(MovesMixin, ProcessBehaviour):
         # the part's long axis (the tool's X since Pick) along the chute, toe or heel first,
         # whichever needs the smaller wrist turn
         chute = drop.rpy()[2]
-        offset = self.read("held_offset")
+        # where the part's weight is: the F/T's centre of mass if Pick could weigh it, else the seen
+        # centroid (of a part half hidden in the pile that is not its centre of mass: picked at
+        # its seen centroid, a part went down the chute light end first and fell out)
+        offset = self.read("held_com") or self.read("held_offset")
         if offset is not None and abs(float(offset[0])) > 0.005:
             # the heavier end down the chute (tool X at the chute's yaw points down-slope), and
             # the part's centroid, not the cup, over the drop point: a part held by its up-slope

@@ -35,3 +35,19 @@ def test_levelled_caps_the_tilt_and_ignores_missing_input():
     assert np.allclose(levelled(pose, [0, 0, 0], 0.2).as_matrix(), pose.as_matrix())
     # already level: unchanged
     assert np.allclose(levelled(pose, [0, 0, -1], 0.2).as_matrix(), pose.as_matrix())
+
+
+def test_centre_of_mass_from_the_wrist_torque():
+    from behaviors.decaking import com_from_torque
+    from drivers.types import Wrench
+
+    m, g = 0.047, 9.81
+    x, y = -0.06, 0.012  # the part's centre of mass in the tool frame (tool z down, load +z)
+    # tau = r x F with F = (0, 0, m g): tau_x = y m g, tau_y = -x m g; F_z reads low in the sim
+    samples = [Wrench((0.01, -0.02, -0.2), (y * m * g + 1e-4 * k, -x * m * g, 0.0)) for k in (-1, 1)]
+    com = com_from_torque(samples, m)
+    assert np.allclose(com, [x, y], atol=1e-3)
+    # something still touches the part: a side force, or an offset no part of this size has
+    assert com_from_torque([Wrench((1.5, 0.0, 0.4), (0.01, 0.02, 0.0))], m) is None
+    assert com_from_torque([Wrench((0.0, 0.0, 0.4), (0.0, 0.2, 0.0))], m) is None
+    assert com_from_torque([], m) is None
