@@ -411,7 +411,10 @@ def main(argv: list[str] | None = None) -> int:
         keep = ("identification_trials", "identification_rate", "identification_loss_mean",
                 "identification_margin_min", "identify_time_s_mean", "identification_30_random")
         res.update({k: prev[k] for k in keep})
-        res["identification_from"] = prev.get("run_started", "an earlier run") + " (same code)"
+        # the run that measured them: an --insertion-only run keeps its source's label (its own
+        # run_started is only when the insertion trials were re-run)
+        res["identification_from"] = (prev.get("identification_from")
+                                      or prev.get("run_started", "an earlier run") + " (same code)")
         rng = np.random.default_rng(args.seed + 1)     # fresh draws for the new trials
     ids = (np.arange(0) if args.insertion_only else np.arange(len(lib)) if not args.quick
            else rng.choice(len(lib), 60, replace=False))
