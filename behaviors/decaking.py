@@ -649,7 +649,17 @@ class DropInFlipper(MovesMixin, ProcessBehaviour):
             offset = np.clip(np.asarray(offset, float), -p.max_centring, p.max_centring)
             c, s_ = np.cos(yaw), np.sin(yaw)
             shift = np.array([c * offset[0] + s_ * offset[1], s_ * offset[0] - c * offset[1], 0.0])  # tool X, Y
-            target = tool_down(tuple(np.asarray(drop.position, float) - shift), yaw)
+            # the entrance is near the edge of the arm's reach: when the centred drop is out of
+            # reach, centre less (the heavier end down-slope matters more than the centring)
+            seed = arm.state().joint_positions
+            for share in (1.0, 0.5, 0.0):
+                target = tool_down(tuple(np.asarray(drop.position, float) - share * shift), yaw)
+                if all(arm.inverse_kinematics(t, seed=seed) is not None
+                       for t in (target, target.translated(0, 0, p.approach_height))):
+                    break
+            if share < 1.0:
+                self.emit("drop_centring_reduced", part=tag, share=share,
+                          wanted_shift_mm=np.round(shift * 1000, 1).tolist())
         else:
             current = arm.state().tcp_pose.rpy()[2]
             yaw = min((chute, chute + np.pi), key=lambda a: abs(np.angle(np.exp(1j * (a - current)))))
