@@ -611,7 +611,10 @@ class DropParams(MotionParams):
     approach_height: float = param(0.06, unit="m", ge=0, le=0.3,
                                    doc="come over the entrance this far above the release point")
     max_centring: float = param(0.04, unit="m", ge=0, le=0.15,
-                                doc="largest shift of the release point that centres the part on it")
+                                doc="largest shift of the release point along the chute that centres "
+                                    "the part on it")
+    max_lateral_centring: float = param(0.01, unit="m", ge=0, le=0.05,
+                                        doc="largest shift across the chute (its walls guide the part)")
 
 
 @behavior("DropInFlipper")
@@ -646,7 +649,12 @@ class DropInFlipper(MovesMixin, ProcessBehaviour):
             # the part's centroid, not the cup, over the drop point: a part held by its up-slope
             # end with the cup at the drop point hangs over the chute's top edge and falls out
             yaw = chute if float(offset[0]) > 0 else chute + np.pi
-            offset = np.clip(np.asarray(offset, float), -p.max_centring, p.max_centring)
+            # along the chute up to max_centring; across it hardly at all (the chute's side walls
+            # guide the part, and a cup shifted 40 mm sideways ended 7 mm from the wall, where no
+            # move could start: the F/T centre of mass has lateral offsets the seen centroid had not)
+            offset = np.asarray(offset, float)
+            offset = np.array([np.clip(offset[0], -p.max_centring, p.max_centring),
+                               np.clip(offset[1], -p.max_lateral_centring, p.max_lateral_centring), 0.0])
             c, s_ = np.cos(yaw), np.sin(yaw)
             shift = np.array([c * offset[0] + s_ * offset[1], s_ * offset[0] - c * offset[1], 0.0])  # tool X, Y
             # the entrance is near the edge of the arm's reach: when the centred drop is out of
