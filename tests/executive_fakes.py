@@ -238,3 +238,12 @@ class Boom(CellBehaviour):
 
     def on_tick(self) -> Status:
         raise RuntimeError("bug in a behaviour")
+
+
+def tick_until_done(node: Any, limit: int = 200) -> Status:
+    """Tick one behaviour on its own until it leaves RUNNING; its final status."""
+    for _ in range(limit):
+        node.tick_once()
+        if node.status != Status.RUNNING:
+            return node.status
+    raise AssertionError("behaviour did not finish")

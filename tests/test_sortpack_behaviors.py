@@ -16,6 +16,7 @@ from drivers.job import CompletedJob
 from drivers.types import ArmState, ContactResult, GripperState, Pose, TactileFrame, Wrench
 from tactile import gelsight_sim as gs
 from tactile.patterns import PatternParams, generate
+from executive_fakes import tick_until_done as tick
 
 CUBE = 0.0302
 LIB = generate(PatternParams(size=80), seed=5)
@@ -142,12 +143,6 @@ class FakeTactile(TactileSensor):
         return CompletedJob("cap", TactileFrame(img, h, gs.MM_PER_PIXEL))
 
 
-def tick(node, limit=200):
-    for _ in range(limit):
-        node.tick_once()
-        if node.status != Status.RUNNING:
-            return node.status
-    raise AssertionError("behaviour did not finish")
 
 
 def make(w):

@@ -19,6 +19,7 @@ from drivers.types import DepthFrame
 from perception import sortpack_pose as spp
 from sim_drivers.devices.camera import ensenso_n35_intrinsics, look_at_pose
 from tactile.augment import write_labels
+from executive_fakes import tick_until_done as _tick
 
 CAM = (-0.45, -0.15, 0.70)
 LO, HI = (-0.52, -0.32, 0.0), (-0.38, 0.04, 0.08)
@@ -172,12 +173,6 @@ def _behaviour(tmp_path, frame):
     return n
 
 
-def _tick(n, limit=50):
-    for _ in range(limit):
-        n.tick_once()
-        if n.status != Status.RUNNING:
-            return n.status
-    raise AssertionError("behaviour did not finish")
 
 
 def test_behaviour_writes_the_grasp_frame_of_the_next_part_and_fails_on_an_empty_area(tmp_path):
