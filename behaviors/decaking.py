@@ -418,6 +418,15 @@ class BrushParams(MotionParams):
     min_force_share: float = param(0.75, ge=0, le=1,
                                    doc="mean brushing force below this share of the set force means "
                                        "the part is no longer between cup and bristles (0: no check)")
+    part_mass: float = param(0.047, unit="kg", ge=0, le=20,
+                             doc="expected mass of the held part: with it the F/T torque after the lift "
+                                 "says whether the part has moved in the cup (0: no check)")
+    reweigh_time: float = param(0.1, unit="s", ge=0, le=2,
+                                doc="hold still after the lift to weigh the part again (the F/T was "
+                                    "tared with it in the cup before the descent)")
+    max_shift: float = param(0.025, unit="m", gt=0, le=0.2,
+                             doc="a centre of mass moved further than this while brushing means the "
+                                 "part has shifted in the cup (more than the flipper drop can centre)")
 
 
 @behavior("Brush")
@@ -511,8 +520,45 @@ class Brush(MovesMixin, ProcessBehaviour):
                   force_n=round(force, 2), segments=stats)
         # off the bristles with a guarded straight lift, seal watched (the next move plans from there)
         yield from self.guarded_lift(arm, np.array([0.0, 0.0, 1.0]), watch=watch_seal)
+        if p.part_mass > 0 and p.reweigh_time > 0:
+            yield from self._reweigh(arm, vac, ft, tag, watch_seal)
         self.emit("part_state", part=tag, state="in_cup", place="cup")
         return Status.SUCCESS
+
+    def _reweigh(self, arm: Arm, vac: Vacuum, ft: ForceTorque, tag, watch):
+        """Weigh the part again after the lift. The F/T was tared with the part hanging in the cup
+        before the descent, in the same tool orientation, so the torque now is the change: a part
+        that slid across the cup while brushing (still sealed: the bellows seals on it again) has
+        moved its centre of mass by the slide (brushing alone removes a few grams of powder: <= 10 mm
+        of apparent shift, measured). A shift above `max_shift` is more than the flipper drop can
+        centre, so the part is put back on the bristles and released there, journaled (a `fault`:
+        part shifted in the cup), and the tree's lost-part branch picks it again."""
+        p = self.params
+        yield from self.sleep(p.reweigh_time)
+        watch()
+        shift = com_from_torque(ft.samples_since(self.now - p.reweigh_time * 0.8), p.part_mass)
+        if shift is None:
+            return
+        moved = float(np.linalg.norm(shift))
+        self.emit("part_reweighed", part=tag, side=p.side, shift_mm=np.round(shift * 1000, 1).tolist())
+        if moved <= p.max_shift:
+            return
+        self.emit("fault", device="vacuum", error_kind="part_shifted", part=tag,
+                  message=f"part {tag} shifted {moved * 1000:.0f} mm in the cup while brushing "
+                          f"(F/T centre of mass): put back on the brush to be picked again")
+        # over the bristles with the part's centre of mass where it was (the slide moved it off
+        # the cup's footprint: put down where the cup is, it would hang over the brush's edge)
+        pose = arm.state().tcp_pose
+        back = pose.as_matrix()[:3, :2] @ np.asarray(shift, float)
+        yield from self.wait(arm.move_linear(pose.translated(-back[0], -back[1], 0.0),
+                                             p.near_speed, 0.5), watch=watch)
+        yield from self.wait(arm.guarded_move((0, 0, -1), p.approach_speed, 0.08, p.contact_force))
+        vac.set_vacuum(False)
+        self.write("lost", True)
+        self.write("lost_part", tag)
+        self.write("held", None)
+        self.emit("part_state", part=tag, state="lost", place=p.station)
+        raise Failed(f"part shifted {moved * 1000:.0f} mm in the cup: released on the brush", part=tag)
 
     def _peel_limited_force(self, arm: Arm, ft: ForceTorque, contact: ContactResult, tag, watch):
         """The brushing force, capped so that its moment about the cup stays below `max_peel_moment`.

@@ -35,7 +35,7 @@ MOVES: dict[str, set[str]] = {
 # where a final or flagged state must be in the simulator (scene.locate names)
 TRUTH_PLACES = {"stowed": {"destination_bin"}, "rejected": {"reject_bin"}, "in_cup": {"held"},
                 "on_brush": {"held", "brush"},
-                "in_flipper": {"flipper", "flipper_exit", "flipper:entrance"}}
+                "in_flipper": {"flipper", "flipper_exit", "flipper:entrance", "flipper:chute"}}
 
 
 class PartAccounting:
@@ -162,7 +162,8 @@ class PartAccounting:
     @staticmethod
     def _in_station_part(scene: Any, pid: str) -> str | None:
         """`scene.locate` knows each station's main area only; a part resting in another named
-        region of a station (the flipper's chute entrance) is still inside that station."""
+        region of a station (the flipper's entrance, or anywhere in its chute) is still inside that
+        station."""
         import pybullet as p
         pos = p.getBasePositionAndOrientation(scene.parts[pid].body, physicsClientId=scene.client)[0]
         for name, info in scene.stations.items():

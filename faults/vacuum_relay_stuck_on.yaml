@@ -1,6 +1,6 @@
 scenario: vacuum_relay_stuck_on
-doc: "the vacuum relay does not open on the second set_vacuum call (the first release)"
+doc: "the vacuum relay sticks closed as the part is carried to the flipper, so the release there does not happen"
 faults:
   - type: vacuum_relay_stuck_on
-    when: {on_call: vacuum.set_vacuum, nth: 2}
-    duration_s: 3.0
+    when: {on_start: flip}
+    duration_s: 5.0

@@ -299,9 +299,14 @@ def flipping_station(client: int, pose: Pose, prm: FlipperParams = FlipperParams
     tray_hi = (low_end[0], hw, tray_z + 0.05)
     entry_lo = (top[0], -hw, lip[1])
     entry_hi = (lip[0], hw, top[1] + 0.1)
+    # the whole station between its side walls: a part sliding or falling through it is in the
+    # flipper (part accounting at the end of a run), not somewhere unknown
+    chute_lo = (min(stop_x, top[0], lip[0]), -hw, tray_z)
+    chute_hi = (max(wall_x, top[0], lip[0]), hw, top[1] + 0.1)
     return StationInfo(name, "flipper", pose, [body, tray],
                        regions={"area": _region(pose, tray_lo, tray_hi),
-                                "entrance": _region(pose, entry_lo, entry_hi)},
+                                "entrance": _region(pose, entry_lo, entry_hi),
+                                "chute": _region(pose, chute_lo, chute_hi)},
                        poses={"drop": drop_pose,
                               "exit": Pose(tuple(_world(pose, ((tray_lo[0] + tray_hi[0]) / 2, 0.0, tray_z))),
                                            pose.quaternion)},

@@ -85,7 +85,7 @@ FAULT_TYPES: dict[str, FaultType] = {t.name: t for t in [
               r"watchdog", None),
     FaultType("part_slip", "world", "vacuum",
               "the held part slips out of the cup (sideways, off the cup's footprint) while brushing",
-              r"lost from the cup|part_state (lost|dropped)|dropped while lifting|slipped off the cup", 0.0,
+              r"lost from the cup|part_state (lost|dropped)|dropped while lifting|slipped off the cup|shifted \d+ mm in the cup", 0.0,
               {"offset_m": (0.08, "how far the part is pushed across the cup's y axis (m, across the "
                                   "part's long axis): off the cup, or it seals on it again")}),
     FaultType("flipper_jam", "world", None,
