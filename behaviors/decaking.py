@@ -297,6 +297,10 @@ class Pick(MovesMixin, ProcessBehaviour):
         if target is None:
             raise Failed("no target part on the blackboard")
         arm, vac, ft = self.device("arm"), self.device("vacuum"), self.device("ft")
+        if vac.state().seal_ok:
+            # the cup holds something already (a release that did not happen: stuck relay); a
+            # second part cannot be picked, and the first must not be carried into the bin
+            raise Failed("the cup is already sealed on something: it must be emptied before a pick")
         n = np.asarray(target.normal, float) / np.linalg.norm(target.normal)
         tilt = float(np.arccos(np.clip(n[2], -1.0, 1.0)))
         if tilt > np.radians(p.max_tilt_deg):

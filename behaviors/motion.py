@@ -24,6 +24,7 @@ from py_trees.common import Status
 from cell.behavior import BehaviorParams, Port, behavior, param
 from drivers.interfaces import Arm, Vacuum
 from drivers.types import Pose
+from planning.errors import StartInCollision
 
 from .common import Failed, ProcessBehaviour, station_pose, tool_down
 
@@ -123,14 +124,26 @@ class MovesMixin:
             retreat = 0.0
         descent = float(min(0.06, max(0.0, lift - final.position[2])))
         held = self._held_tag()
-        fut = svc.submit(state.joint_positions, final.as_matrix(), held=held, approach=descent,
-                         retreat=retreat, goal_is_pose=True)
-        # on a simulated clock, wait for the plan without letting simulated time run on: how long
-        # planning takes in wall time must not change the run (a seed repeats exactly); the plan
-        # time is journaled with the move. On hardware the tree keeps ticking meanwhile.
-        while not self.context.clock.simulated and not fut.done():
-            yield
-        move = fut.result()  # typed PlanningError -> FAILURE with the reason
+        for attempt in (0, 1):
+            fut = svc.submit(state.joint_positions, final.as_matrix(), held=held, approach=descent,
+                             retreat=retreat, goal_is_pose=True)
+            # on a simulated clock, wait for the plan without letting simulated time run on: how
+            # long planning takes in wall time must not change the run (a seed repeats exactly);
+            # the plan time is journaled with the move. On hardware the tree keeps ticking meanwhile.
+            while not self.context.clock.simulated and not fut.done():
+                yield
+            try:
+                move = fut.result()  # typed PlanningError -> FAILURE with the reason
+                break
+            except StartInCollision as e:
+                # within the margin but not touching (a held part still in the flipper's mouth
+                # after a failed release, high above the transit height, so no retreat line):
+                # leave straight up under the force guard, once, and plan from there
+                if attempt or e.distance <= 0 or held is None:
+                    raise
+                self.emit("start_too_close", what=e.what, clearance_mm=round(e.distance * 1000, 1))
+                yield from self.guarded_lift(arm, np.array([0.0, 0.0, 1.0]), watch=watch)
+                state = arm.state()
         self.emit("planned", target=np.round(final.position, 3).tolist(), method=move.method,
                   plan_ms=round(move.plan_time_s * 1e3, 1), duration_s=round(move.timed.duration, 3))
         yield from self.wait(arm.execute_trajectory(move.trajectory), watch=watch)

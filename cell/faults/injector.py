@@ -190,10 +190,6 @@ class FaultInjector:
         self._apply_world(inj, False)
         self._apply_emulator(inj, False)
         self._emit("fault_cleared", fault=inj.id, type=inj.type.name, reason=why)
-        if inj.type.name == "vacuum_relay_stuck_on" and inj.uses == 0 and inj.detected_at is None:
-            # the relay was stuck while the cell released nothing it held: no effect to detect
-            self._emit("fault_not_applied", fault=inj.id, type=inj.type.name,
-                       reason="no release of a held part while the relay was stuck")
 
     def pre_tick(self, run: Any) -> None:
         now = run.clock.now()
@@ -320,9 +316,14 @@ class FaultInjector:
                 # counts as applied only when a part is in the cup: a release swallowed with
                 # nothing sealed (after a failed pick) changes nothing the cell could see
                 try:
-                    inj.uses += bool(proxy._inner.state().seal_ok)
+                    held = bool(proxy._inner.state().seal_ok)
                 except Exception:  # noqa: BLE001 -- an unreadable device: assume it mattered
+                    held = True
+                if held:
                     inj.uses += 1
+                    if inj.uses == 1:
+                        self._emit("fault_applied", fault=inj.id, type=t,
+                                   what="release of a held part swallowed")
                 return None
             if t == "arm_protective_stop":
                 if method == "reset_protective_stop":

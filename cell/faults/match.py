@@ -13,7 +13,9 @@ Outcome of one injected fault:
 - `stopped`: the run ended by a stop (StopRun for the operator, safe stop) without recovering;
 - `unrecovered`: none of these before the run ended;
 - `not_applied`: the injector could not apply it (`fault_not_applied`, e.g. no free patch of the
-  image for a phantom part): not counted as injected.
+  image for a phantom part), or a fault that only acts through something the cell does (a stuck-on
+  relay acts on a release of a held part) was never journaled `fault_applied`: not counted as
+  injected.
 
 `symptoms` lists the texts of every event the detector looks at (failure, fault, lost / dropped
 part, safety, localized rejections): on fault-free runs they measure how specific each fault
@@ -24,6 +26,11 @@ from __future__ import annotations
 import json
 import sqlite3
 from typing import Any
+
+
+# fault types with no effect until the cell does something they act on: the injector journals
+# `fault_applied` when that happens (cell.faults.injector)
+NEEDS_APPLIED = {"vacuum_relay_stuck_on"}
 
 
 def _rows(db: sqlite3.Connection, sql: str, args: tuple) -> list:
@@ -47,6 +54,8 @@ def analyse_run(journal: str, run_id: int) -> dict[str, Any]:
                              "trigger": d.get("trigger"), "part": d.get("part")}
                 for k, t, n, d in events if k == "fault_injected"}
     not_applied = {d["fault"] for k, t, n, d in events if k == "fault_not_applied"}
+    applied = {d["fault"] for k, t, n, d in events if k == "fault_applied"}
+    not_applied |= {f for f, i in injected.items() if i["type"] in NEEDS_APPLIED and f not in applied}
     for k, t, n, d in events:
         if k == "fault_detected" and d["fault"] in injected:
             injected[d["fault"]].update(detected_at=t, by=n or d.get("by"), latency_s=d.get("latency_s"),
