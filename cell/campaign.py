@@ -118,7 +118,10 @@ def run_jobs(jobs: list[dict], n_jobs: int = 2, ray_address: str | None = None,
     import multiprocessing as mp
     ctx = mp.get_context("spawn")
     results = []
-    with ctx.Pool(n_jobs, maxtasksperchild=4) as pool:
+    # one fresh process per run: OMPL's sampler can be seeded only before its first use in a
+    # process, so a reused worker planned differently from the same seed run alone (`cell campaign
+    # --runs 1 --seed S` must reproduce run S of a campaign); a start costs ~1 s against ~20 s a run
+    with ctx.Pool(n_jobs, maxtasksperchild=1) as pool:
         for r in pool.imap_unordered(run_job, jobs):
             results.append(r)
             if progress:

@@ -5,6 +5,7 @@ import json
 import sqlite3
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cell.demo import TREE, derived_cell, run_demo
@@ -124,6 +125,52 @@ def test_part_lost_while_brushing_is_found_and_picked_again(tmp_path: Path) -> N
     reasons = [e["reason"] for e in _events(j, "failure")]
     assert any("lost from the cup during brushing" in r for r in reasons)
     assert "repick" in _leaf_runs(j)
+
+
+class _SlipDuringBrush:
+    """Tick hook: 0.5 s into the first brushing contact the part slides 80 mm across the cup (the
+    fault campaign's part_slip): the bellows seals on it again, so the seal reading stays good."""
+
+    def __init__(self):
+        self.started = self.fired = None
+
+    def __call__(self, run) -> None:
+        from cell.faults.injector import _slip_vector
+
+        vac = run.context.devices["vacuum"]
+        world = getattr(getattr(vac, "_inner", vac), "world")
+        arm = run.context.devices["arm"]
+        motion = getattr(getattr(arm, "_inner", arm), "motion", None)
+        now = run.clock.now()
+        if type(motion).__name__ == "ForcePathMotion" and self.started is None:
+            self.started = now
+        if self.started is not None and self.fired is None and now - self.started > 0.5:
+            self.fired = now
+            world.faults["part_slip"] = _slip_vector(world, 0.08)
+
+
+@pytest.mark.slow
+def test_part_shifted_in_the_cup_is_weighed_and_put_back_on_the_brush(tmp_path: Path) -> None:
+    """A part that slid across the cup while brushing, still sealed, is found by weighing it
+    again after the lift (its centre of mass moved) and released on the brush where its centre
+    of mass was, not carried to the flipper off centre (it fell beside the flipper)."""
+    cell = derived_cell(1, tmp_path)
+    hook = _SlipDuringBrush()
+    run_tree(TREE, cell, cycles=1, params={"brush_time_s": 2.0}, journal_path=tmp_path / "j.sqlite",
+             tick_hooks=[hook], params_from_cli=False, max_sim_s=60)
+    assert hook.fired is not None
+    j = tmp_path / "j.sqlite"
+    shifted = [e for e in _events(j, "fault") if e.get("error_kind") == "part_shifted"]
+    assert len(shifted) == 1, _events(j, "fault")
+    weighed = [e for e in _events(j, "part_reweighed") if e["t"] == shifted[0]["t"]]
+    assert 50 < np.hypot(*weighed[0]["shift_mm"]) < 110, weighed
+    lost = [e for e in _events(j, "part_state") if e["state"] == "lost"]
+    assert lost and lost[0]["place"] == "brush" and lost[0]["t"] >= shifted[0]["t"]
+    assert "in_flipper" not in [e["state"] for e in _events(j, "part_state") if e["t"] < lost[0]["t"]]
+    assert "find_lost_part" in {p.rsplit("/", 1)[-1] for (p,) in sqlite3.connect(j).execute(
+        "SELECT DISTINCT path FROM node_status")}
+    truth = _events(j, "accounting")[-1]["truth"]
+    assert not [k for k, v in truth.items() if v in ("table", "floor", "elsewhere")], truth
 
 
 _RUN_ONE = """

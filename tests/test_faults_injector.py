@@ -102,6 +102,22 @@ def test_nth_call_trigger_counts_calls():
     assert kinds(ctx, "fault_injected") and vac.calls == [True, False]
 
 
+def test_relay_stuck_on_is_applied_only_by_the_release_of_a_held_part():
+    """A stuck-on relay that swallows a release with nothing sealed (after a failed pick) changes
+    nothing the cell could see: no `fault_applied`, so the campaign counts it as not applied."""
+    vac = FakeVacuum()
+    inj, ctx, dev, run, _ = harness(scenario(
+        {"type": "vacuum_relay_stuck_on", "when": {"on_call": "vacuum.set_vacuum"}, "duration_s": 5.0}),
+        {"vacuum": vac})
+    dev["vacuum"].set_vacuum(False)          # fires; the cup holds nothing
+    assert kinds(ctx, "fault_injected") and not kinds(ctx, "fault_applied")
+    vac.on = True                            # a part sealed (the "on" command passes a stuck-on relay)
+    dev["vacuum"].set_vacuum(False)          # this release is swallowed with a part in the cup
+    assert vac.on and [d["fault"] for d in kinds(ctx, "fault_applied")] == ["t#0"]
+    dev["vacuum"].set_vacuum(False)
+    assert len(kinds(ctx, "fault_applied")) == 1
+
+
 def test_probability_is_seeded():
     def fired_calls(seed):
         vac = FakeVacuum()

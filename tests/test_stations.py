@@ -157,3 +157,22 @@ def test_same_seed_same_powder_and_sortpack_layout_on_the_table():
         assert {"box_cube", "box_cylinder", "box_stairs"} <= set(sc.stations)
     finally:
         w.close()
+
+
+def test_flipper_chute_region_spans_the_station():
+    """A part sliding through the flipper at a run's end is in the flipper (accounting), not lost:
+    the `chute` region covers the entrance, the drop between the chutes and the tray."""
+    c = p.connect(p.DIRECT)
+    try:
+        info = st.flipping_station(c, Pose.from_xyz_rpy(-0.3, 0.36, 0.0, 0, 0, math.radians(180)))
+        chute, entrance, tray = (info.regions[k] for k in ("chute", "entrance", "area"))
+        for reg in (entrance, tray):
+            assert chute.contains(tuple((np.asarray(reg.lo) + reg.hi) / 2))
+        lo, hi = np.asarray(chute.lo), np.asarray(chute.hi)
+        boxes = np.array([p.getAABB(b, physicsClientId=c) for b in info.bodies])  # chutes, tray
+        lo_b, hi_b = boxes[:, 0].min(axis=0), boxes[:, 1].max(axis=0)
+        # inside the station's own bounding box (not a catch-all volume)
+        assert np.all(lo >= lo_b - 0.02) and np.all(hi[:2] <= hi_b[:2] + 0.02)
+        assert not chute.contains((lo[0] - 0.05, (lo[1] + hi[1]) / 2, 0.1))
+    finally:
+        p.disconnect(c)
