@@ -86,13 +86,34 @@ def flip_trial(seed: int, prm: st.FlipperParams | None = None, part: str = "inso
         zaxis = np.array(p.getMatrixFromQuaternion(q)).reshape(3, 3)[:, 2]
         in_tray = info.regions["area"].contains(pos, margin=0.01)
         flipped = bool(zaxis[2] < -0.8)
-        return {"seed": seed, "success": bool(in_tray and flipped), "in_tray": bool(in_tray),
+        through = through_wall(cid, body, info)
+        return {"seed": seed, "success": bool(in_tray and flipped and not through["through_wall"]),
+                "in_tray": bool(in_tray), **through,
                 "release_pitch_deg": math.degrees(pitch), "heel_first": bool(abs(yaw) > math.pi / 2),
                 "mass_kg": mass_kg,
                 "flipped": flipped, "z_axis_z": float(zaxis[2]), "rest_time_s": rest_t,
                 "final_position": [float(v) for v in pos]}
     finally:
         p.disconnect(cid)
+
+
+def through_wall(cid: int, body: int, info: st.StationInfo, depth_m: float = 0.003,
+                 outside_m: float = 0.01) -> dict:
+    """Whether the resting part went into or through the station's walls (a fast part tunnels
+    through a thin box in one physics step): deepest penetration of any station body, and how far
+    the part's bounding box reaches past the inner faces of the side walls (station frame y)."""
+    deepest = 0.0
+    for sb in info.bodies:
+        for c in p.getClosestPoints(body, sb, 0.0, physicsClientId=cid):
+            deepest = min(deepest, c[8])
+    lo, hi = p.getAABB(body, physicsClientId=cid)
+    T = info.pose.inverse().as_matrix()
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    ys = (corners @ T[:3, :3].T + T[:3, 3])[:, 1]
+    hw = info.params["width_m"] / 2
+    past = float(max(0.0, ys.max() - hw, -hw - ys.min()))
+    return {"through_wall": bool(deepest < -depth_m or past > outside_m),
+            "penetration_mm": round(-deepest * 1000, 1), "past_wall_mm": round(past * 1000, 1)}
 
 
 def _rate(rs: list[dict]) -> float | None:
@@ -112,6 +133,7 @@ def run(trials: int, seed: int, prm: st.FlipperParams | None = None) -> dict:
         "flip_seed": seed,
         "flip_in_tray_rate": sum(r["in_tray"] for r in res) / trials,
         "flip_flipped_rate": sum(r["flipped"] for r in res) / trials,
+        "flip_through_wall_rate": sum(r["through_wall"] for r in res) / trials,
         "flip_time_to_rest_mean_s": float(np.mean(rest)) if rest else None,
         "flip_params": {k: getattr(prm, k) for k in prm.__dataclass_fields__},
         "flip_wall_s": wall,

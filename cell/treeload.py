@@ -33,6 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .behavior import BehaviorParams, BehaviorSpec
 from .diagnostics import Problems, Src, ValidationFailed, closest
+from . import registry as _registry
 from .registry import load_behaviors
 from .yamlsrc import LList, LMap, load_file, locate, plain, type_name
 
@@ -447,7 +448,8 @@ class _Loader:
         if raw_type in self.registry:
             return self.leaf(raw_type, body, tsrc, parent_path, names, name_override, sibling_names)
         self.problems.add(tsrc, f"unknown node type or behaviour {raw_type!r}"
-                          f"{closest(raw_type, list(CONTROL_TYPES) + list(self.registry))}", parent_path)
+                          f"{closest(raw_type, list(CONTROL_TYPES) + list(self.registry))}"
+                          f"{_import_failures()}", parent_path)
         return None
 
     def _name(self, body: LMap, default: str, parent_path: str, names: dict[str, Src],
@@ -758,3 +760,13 @@ def load_tree_or_raise(path: str | Path, params: dict[str, Any] | None = None, *
     if spec.problems:
         raise ValidationFailed(spec.problems)
     return spec
+
+
+def _import_failures() -> str:
+    """A behaviour module that failed to import registers nothing: say so next to an unknown
+    type, or a typo in the module reads as a typo in the tree."""
+    errs = _registry.load_errors
+    if not errs:
+        return ""
+    return " (behaviour modules that failed to import: " + "; ".join(
+        f"{m}: {e}" for m, e in list(errs.items())[:3]) + ")"

@@ -235,7 +235,7 @@ def test_world_section_validated_by_simulator_model(tmp_path):
     assert re.search(r"cell.yaml:5:16: error: world arm.model", probs.format())
 
 
-def test_entry_point_modules_loaded_and_broken_ones_reported(monkeypatch):
+def test_entry_point_modules_loaded_and_broken_ones_reported(monkeypatch, tmp_path):
     import cell.registry as reg
     from cell.behavior import REGISTRY
 
@@ -252,6 +252,11 @@ def test_entry_point_modules_loaded_and_broken_ones_reported(monkeypatch):
     assert "ModuleNotFoundError" in reg.load_errors["no_such_behaviour_pkg"]
     from cell.palette import format_palette, palette
     assert "no_such_behaviour_pkg failed to import" in format_palette(palette())
+    # an unknown type in a tree says which modules failed to import (the type may live there)
+    spec = load_tree(fk.tree_file(tmp_path, "root: {BrushPart: {}}\n"))
+    msg = str(spec.problems)
+    assert "unknown node type or behaviour 'BrushPart'" in msg
+    assert "failed to import: no_such_behaviour_pkg: ModuleNotFoundError" in msg
 
 
 def test_two_includes_of_one_file_get_distinct_paths(tmp_path):
