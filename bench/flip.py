@@ -97,23 +97,15 @@ def flip_trial(seed: int, prm: st.FlipperParams | None = None, part: str = "inso
         p.disconnect(cid)
 
 
-def through_wall(cid: int, body: int, info: st.StationInfo, depth_m: float = 0.003,
-                 outside_m: float = 0.01) -> dict:
-    """Whether the resting part went into or through the station's walls (a fast part tunnels
-    through a thin box in one physics step): deepest penetration of any station body, and how far
-    the part's bounding box reaches past the inner faces of the side walls (station frame y)."""
+def through_wall(cid: int, body: int, info: st.StationInfo, depth_m: float = 0.003) -> dict:
+    """Whether the resting part is stuck in the station's walls or plates (a fast part can tunnel
+    into a thin box in one physics step): the deepest penetration of any station body. A part
+    that went right through a side wall ends outside the tray (`in_tray` is False then)."""
     deepest = 0.0
     for sb in info.bodies:
         for c in p.getClosestPoints(body, sb, 0.0, physicsClientId=cid):
             deepest = min(deepest, c[8])
-    lo, hi = p.getAABB(body, physicsClientId=cid)
-    T = info.pose.inverse().as_matrix()
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    ys = (corners @ T[:3, :3].T + T[:3, 3])[:, 1]
-    hw = info.params["width_m"] / 2
-    past = float(max(0.0, ys.max() - hw, -hw - ys.min()))
-    return {"through_wall": bool(deepest < -depth_m or past > outside_m),
-            "penetration_mm": round(-deepest * 1000, 1), "past_wall_mm": round(past * 1000, 1)}
+    return {"through_wall": bool(deepest < -depth_m), "penetration_mm": round(-deepest * 1000, 1)}
 
 
 def _rate(rs: list[dict]) -> float | None:

@@ -310,7 +310,7 @@ def flipping_station(client: int, pose: Pose, prm: FlipperParams = FlipperParams
                        poses={"drop": drop_pose,
                               "exit": Pose(tuple(_world(pose, ((tray_lo[0] + tray_hi[0]) / 2, 0.0, tray_z))),
                                            pose.quaternion)},
-                       params={"width_m": prm.width, "upper_angle_deg": prm.upper_angle_deg, "tray_z": float(_world(pose, (0, 0, tray_z))[2]),
+                       params={"upper_angle_deg": prm.upper_angle_deg, "tray_z": float(_world(pose, (0, 0, tray_z))[2]),
                                "chute_direction_rad": float(pose.rpy()[2])})
 
 
