@@ -291,6 +291,47 @@ class Pick(MovesMixin, ProcessBehaviour):
         self.write("failed_picks", [])
         return result
 
+    def _clear_descent(self, arm: Arm, target: PartCandidate, n: np.ndarray):
+        """The approach direction for the guarded descent. The planner checks the move to the
+        point above the part, not the descent itself; with the cup tilted towards a bin wall the
+        tool's upper links can meet the wall's top before the cup seals (a part that gives way, a
+        cup that leaks: seen as a 950 N protective stop). So the line down to where the cup's lip
+        presses is checked against the stations first, and the approach turned towards vertical
+        (half way, then straight down: the bellows takes up to ~20 deg of surface slope) until it
+        is clear; if none is, the pick point fails here, before anything moves."""
+        p = self.params
+        svc = self._planner() if hasattr(self, "_planner") else None
+        if svc is None:
+            return target, n
+        q = arm.state().joint_positions
+        reasons = []
+        for share in (0.0, 0.5, 1.0):
+            nk = _tilt_towards_vertical(n, share) if share else n
+            tk = dataclasses.replace(target, normal=nk) if share else target
+            pose = tk.pick_pose.as_matrix()
+            start, end, deep = pose.copy(), pose.copy(), pose.copy()
+            start[:3, 3] = np.asarray(target.pick_point) + nk * p.approach_height
+            # the line (cup included) stops 5 mm short: a cup landing tilted on a thin part on the
+            # floor comes within the line margin of the floor, and its lip conforms there
+            end[:3, 3] = np.asarray(target.pick_point) + nk * 0.005
+            # the cup's lip lands on the pick point; the bellows then compresses at contact
+            # (~2.5 mm) and by the press: the links above the cup go that much further down
+            deep[:3, 3] = np.asarray(target.pick_point) - nk * (p.press_depth + 0.003)
+            fut = svc.line_clear(q, start, end, T_deep=deep, what="descent to the pick point")
+            while not self.context.clock.simulated and not fut.done():
+                yield   # on hardware the tree keeps ticking while the planner checks
+            why = fut.result()
+            if why is None:
+                if share:
+                    self.emit("approach_turned", part=self.read("part_tag"), towards_vertical=share,
+                              tilt_deg=round(float(np.degrees(np.arccos(np.clip(nk[2], -1, 1)))), 1),
+                              why=reasons[0][:200])
+                return tk, nk
+            reasons.append(why)
+            if nk[2] > 1.0 - 1e-9:
+                break
+        raise Failed(f"no clear descent to the pick point: {reasons[0]}")
+
     def _pick(self):
         p = self.params
         target: PartCandidate | None = self.read("target")
@@ -312,6 +353,7 @@ class Pick(MovesMixin, ProcessBehaviour):
             a = np.radians(p.max_tilt_deg)
             n = np.array([0.0, 0.0, np.cos(a)]) + side * np.sin(a)
             target = dataclasses.replace(target, normal=n)
+        target, n = yield from self._clear_descent(arm, target, n)
         pick_pose = target.pick_pose
         above = Pose(tuple(np.asarray(target.pick_point) + n * p.approach_height), pick_pose.quaternion)
         yield from self.transit_to(arm, above)
@@ -588,6 +630,12 @@ class Brush(MovesMixin, ProcessBehaviour):
                       lever_arm_mm=round(lever * 1000, 1), force_n=round(force, 2),
                       set_force_n=p.normal_force)
         return force
+
+
+def _tilt_towards_vertical(n: np.ndarray, share: float) -> np.ndarray:
+    """`n` turned `share` of the way to straight up."""
+    v = (1.0 - share) * n + share * np.array([0.0, 0.0, 1.0])
+    return v / np.linalg.norm(v)
 
 
 def com_from_torque(samples: list, mass: float, max_offset: float = 0.2,

@@ -75,6 +75,45 @@ class PlannerService:
             return 1 if q1 is None or self.model.check(q1) is not None else 0
         return self._pool.submit(run)
 
+    def line_clear(self, q_seed, T_from: np.ndarray, T_to: np.ndarray, *, held: str | None = None,
+                   T_deep: np.ndarray | None = None, what: str = "descent") -> "Future[str | None]":
+        """Whether a straight TCP line from T_from to T_to (the arm at T_from by IK near `q_seed`)
+        keeps the planner's line margin to the stations, and (with `T_deep`) whether the arm is
+        still clear, its cup aside, at T_deep further along (where the cup's lip stays on the
+        surface and the bellows compresses: the links above it go on down). None when clear,
+        else the reason. A guarded descent is not planned, but the tool's upper links can meet a
+        bin wall on it."""
+        q0 = np.asarray(q_seed, float).copy()
+        a, b = np.asarray(T_from, float).copy(), np.asarray(T_to, float).copy()
+        deep = None if T_deep is None else np.asarray(T_deep, float).copy()
+
+        def run() -> str | None:
+            from .errors import PlanningError
+            self._set_held(held)
+            model = self.model
+            try:
+                q = self.planner.ik(a, q0, what=f"the {what} start")
+                line = self.planner.cartesian_line(q, b, what=what)
+                if deep is None:
+                    return None
+                qd = self.planner.kin.ik(deep, seed=line[-1], restarts=0)
+                if qd is None:
+                    return f"the {what}: no joint solution at the bottom of the bellows stroke"
+                saved = model.allowed
+                model.allowed = saved | {frozenset(("cup", o)) for o in set(model.obstacles.values())}
+                try:
+                    with model.reduced_margin(min(self.planner.cfg.line_margin_m, model.margin)):
+                        hit = model.check(qd)
+                finally:
+                    model.allowed = saved
+                if hit is not None:
+                    return (f"the {what}: {hit} ({hit.distance * 1000:+.1f} mm) with the bellows "
+                            f"compressed at {np.round(deep[:3, 3], 3).tolist()}")
+            except PlanningError as e:
+                return str(e)
+            return None
+        return self._pool.submit(run)
+
     def prefetch(self, key: str, q_start, goal: np.ndarray, **kw: Any) -> None:
         """Plan a later move now (from where the current one will end)."""
         self._prefetched[key] = (np.asarray(q_start, float).copy(), self.submit(q_start, goal, **kw))
