@@ -347,18 +347,31 @@ def write_png(s: dict, path: Path) -> None:
         return
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 0.45 * len(names) + 2.2),
                                   gridspec_kw={"width_ratios": [3, 1.4]})
-    y = range(len(names))
-    inj = [s["by_type"][n]["injected"] for n in names]
-    det = [s["by_type"][n]["detected"] for n in names]
-    rec = [s["by_type"][n]["recovered"] for n in names]
-    ax.barh([v + 0.27 for v in y], inj, height=0.27, label="injected", color="#999999")
-    ax.barh(list(y), det, height=0.27, label="detected", color="#3173b5")
-    ax.barh([v - 0.27 for v in y], rec, height=0.27, label="recovered", color="#2a9d52")
-    ax.set_yticks(list(y), names)
+    y = list(range(len(names)))
+    # one bar per type: what became of each injected fault (an outcome per fault, they add up)
+    outcomes = (("recovered", "recovered by the tree", "#2a9d52"),
+                ("operator", "after an operator resume", "#8fd19e"),
+                ("rejected", "part rejected", "#e9c46a"),
+                ("stopped", "run stopped (safe stop)", "#f4a261"),
+                ("unrecovered", "detected, not recovered in the run", "#b0b0b0"),
+                ("undetected", "undetected", "#d62828"))
+    left = [0.0] * len(names)
+    for key, label, colour in outcomes:
+        vals = [float(s["by_type"][n].get(key, 0) or 0) for n in names]
+        if not any(vals):
+            continue
+        ax.barh(y, vals, left=left, height=0.6, label=label, color=colour, edgecolor="white")
+        left = [a + b for a, b in zip(left, vals)]
+    for i, n in enumerate(names):
+        b = s["by_type"][n]
+        ax.text(left[i] + 0.2, i, f"{b['detected']}/{b['injected']} detected", va="center", fontsize=8)
+    ax.set_yticks(y, names)
     ax.invert_yaxis()
-    ax.set_xlabel("faults")
-    ax.legend(loc="lower right")
-    ax.set_title(f"{s['faults_injected']} faults, {s['fault_types']} types; parts lost {s['parts_lost']}")
+    ax.set_xlabel("faults injected, by what became of them")
+    ax.set_xlim(0, max(left) * 1.3 + 1)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set_title(f"{s['faults_injected']} faults, {s['fault_types']} types: {s['faults_detected']} detected; "
+                 f"parts lost {s['parts_lost']} of {s['parts_total']}")
     ttd = [s["by_type"][n]["mean_time_to_detect_s"] or 0.0 for n in names]
     ax2.barh(list(y), ttd, color="#c77d2e")
     ax2.set_yticks(list(y), [""] * len(names))
