@@ -470,9 +470,12 @@ class BrushParams(MotionParams):
     reweigh_time: float = param(0.1, unit="s", ge=0, le=2,
                                 doc="hold still after the lift to weigh the part again (the F/T was "
                                     "tared with it in the cup before the descent)")
-    max_shift: float = param(0.025, unit="m", gt=0, le=0.2,
+    max_shift: float = param(0.055, unit="m", gt=0, le=0.2,
                              doc="a centre of mass moved further than this while brushing means the "
-                                 "part has shifted in the cup (more than the flipper drop can centre)")
+                                 "part has shifted in the cup. Measured without a shift after 20 s "
+                                 "of brushing: 4-33 mm, mean 18 mm over 22 sides (the F/T's torque "
+                                 "drift since the tare and the powder brushed off), so 55 mm; a part "
+                                 "that slid off the cup's footprint and sealed again moves ~80 mm")
 
 
 @behavior("Brush")
@@ -575,10 +578,12 @@ class Brush(MovesMixin, ProcessBehaviour):
         """Weigh the part again after the lift. The F/T was tared with the part hanging in the cup
         before the descent, in the same tool orientation, so the torque now is the change: a part
         that slid across the cup while brushing (still sealed: the bellows seals on it again) has
-        moved its centre of mass by the slide (brushing alone removes a few grams of powder: <= 10 mm
-        of apparent shift, measured). A shift above `max_shift` is more than the flipper drop can
-        centre, so the part is put back on the bristles and released there, journaled (a `fault`:
-        part shifted in the cup), and the tree's lost-part branch picks it again."""
+        moved its centre of mass by the slide. Without one the reading still moves: the sensor's
+        torque drifts during the 20 s of brushing and a few grams of powder come off (4-33 mm of
+        apparent shift measured over 22 sides), hence `max_shift` 55 mm. A larger shift is more
+        than the flipper drop can centre, so the part is put back on the bristles and released
+        there, journaled (a `fault`: part shifted in the cup), and the tree's lost-part branch
+        picks it again."""
         p = self.params
         yield from self.sleep(p.reweigh_time)
         watch()
