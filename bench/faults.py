@@ -87,6 +87,9 @@ def main() -> int:
     ap.add_argument("--operator", choices=("resume", "abort", "none"), default="resume",
                     help="scripted answer to the tree's operator pauses")
     ap.add_argument("--operator-delay-s", type=float, default=3.0)
+    ap.add_argument("--twins", action="store_true",
+                    help="one fault-free run per round with the faulted runs' settings (same world): "
+                         "a detection whose twin shows the same symptom is not counted as attributed")
     args = ap.parse_args()
     scenarios = args.scenarios or sorted(str(p.relative_to(ROOT)) for p in (ROOT / "faults").glob("campaign_*.yaml"))
     work = Path(args.work)
@@ -108,7 +111,8 @@ def main() -> int:
     t0 = time.monotonic()
     out = Path(args.out)
     for r in range(args.rounds):
-        jobs = make_jobs(scenarios, tree, cell, 1, args.seed + r, work / f"round_{r}", **common)
+        jobs = make_jobs(scenarios, tree, cell, 1, args.seed + r, work / f"round_{r}",
+                         twins=args.twins, **common)
         if r == 0 and args.baseline:
             jobs = make_jobs([], tree, cell, 1, args.seed, work / "round_0", baseline=args.baseline,
                              **{**common, "max_sim_s": args.baseline_max_sim_s or args.max_sim_s}) + jobs

@@ -73,12 +73,19 @@ def seeded_cell(job: dict) -> str:
 
 
 def make_jobs(scenarios: list[str], tree: str, cell: str, runs: int, seed: int, out: Path,
-              baseline: int = 0, **common: Any) -> list[dict]:
+              baseline: int = 0, twins: bool = False, **common: Any) -> list[dict]:
+    """The campaign's runs: `baseline` fault-free runs (seeds S..), each scenario `runs` times
+    (seeds S..S+runs-1), and with `twins` one fault-free run per seed with the faulted runs'
+    settings: the same world, so a symptom the twin also journals is no evidence of the fault."""
     jobs = []
     k = 0
     for i in range(baseline):
         jobs.append({"label": "baseline", "scenarios": [], "tree": tree, "cell": cell,
                      "seed": seed + i, "journal": str(out / "journals" / f"baseline_{i}.db"), **common})
+    if twins and scenarios:
+        for i in range(runs):
+            jobs.append({"label": "twin", "scenarios": [], "tree": tree, "cell": cell, "seed": seed + i,
+                         "journal": str(out / "journals" / f"twin_{i}.db"), **common})
     for sc in scenarios:
         name = Path(sc).stem
         for i in range(runs):
@@ -149,11 +156,21 @@ def summarize(results: list[dict]) -> dict:
     baseline_runs = 0
     milestone_t: dict[str, list[float]] = defaultdict(list)
     milestone_runs: Counter = Counter()
+    twins = {r["job"].get("seed"): r.get("symptoms") or [] for r in results
+             if "error" not in r and r["job"].get("label") == "twin"}
     for r in results:
         if "error" in r:
             errors.append({"label": r["job"].get("label"), "seed": r["job"].get("seed"), "error": r["error"]})
             continue
+        if r["job"].get("label") == "twin":
+            # a fault-free twin: evidence for the signatures' specificity, not a campaign run
+            baseline_symptoms.extend(r.get("symptoms") or [])
+            baseline_runs += 1
+            parts_total += r.get("parts_total") or 0
+            parts_lost += r.get("parts_lost") or 0
+            continue
         base = r["job"].get("label") == "baseline"
+        twin = twins.get(r["job"].get("seed"))
         for c in r["cycles"]:
             (cyc_base if base else cyc_fault).append(c["duration_s"])
             if c["outcome"] == "SUCCESS":
@@ -180,6 +197,11 @@ def summarize(results: list[dict]) -> dict:
                 continue
             c["injected"] += 1
             c["detected"] += "detected_at" in f
+            if "detected_at" in f and twin is not None:
+                # the fault-free twin (same world) journals a symptom of this type between the
+                # injection and 2 s after the detection: the detection may be that, not the fault
+                c["twinned"] += 1
+                c["also_in_twin"] += _twin_matches(f, twin)
             c[f["outcome"]] += 1
             if f["outcome"] in ("recovered", "operator") and f.get("recovered_at") is not None:
                 recover_s[f["type"]].append(float(f["recovered_at"]) - float(f["detected_at"]))
@@ -207,6 +229,7 @@ def summarize(results: list[dict]) -> dict:
                        "rejected": c["rejected"], "stopped": c["stopped"],
                        "unrecovered": c["unrecovered"], "undetected": c["undetected"],
                        "not_applied": c["not_applied"],
+                       "detected_with_twin": c["twinned"], "detected_also_in_twin": c["also_in_twin"],
                        "mean_time_to_detect_s": (sum(lat) / len(lat)) if lat else None,
                        "mean_time_to_recover_s": (sum(rs) / len(rs)) if rs else None,
                        "hit_cycle_s": (sum(cyc_hit[name]) / len(cyc_hit[name])) if cyc_hit.get(name) else None,
@@ -217,6 +240,8 @@ def summarize(results: list[dict]) -> dict:
                                        for n, k in evidence[name].most_common()]}
     injected = sum(t["injected"] for t in types.values())
     detected = sum(t["detected"] for t in types.values())
+    twinned = sum(t["detected_with_twin"] for t in types.values())
+    also = sum(t["detected_also_in_twin"] for t in types.values())
     recovered = sum(t["recovered"] for t in types.values())
     by_operator = sum(t["operator"] for t in types.values())
     all_lat = [v for vs in latencies.values() for v in vs]
@@ -238,6 +263,9 @@ def summarize(results: list[dict]) -> dict:
         "faults_injected": injected, "fault_types": len(types), "faults_detected": detected,
         "faults_recovered": recovered, "faults_recovered_by_operator": by_operator,
         "detection_rate": detected / injected if injected else None,
+        # detections whose fault-free twin run shows no matching symptom around that time
+        "faults_detected_with_twin": twinned,
+        "faults_detected_attributed": (twinned - also) if twinned else None,
         "recovery_rate": recovered / injected if injected else None,
         "recovery_rate_with_operator": (recovered + by_operator) / injected if injected else None,
         "mean_time_to_detect_s": mean(all_lat),
@@ -255,6 +283,21 @@ def summarize(results: list[dict]) -> dict:
         "coverage": coverage, "by_type": types,
         "signature_false_alarms": signature_false_alarms(baseline_symptoms, baseline_runs),
     }
+
+
+def _twin_matches(fault: dict, twin_symptoms: list, after_s: float = 2.0) -> bool:
+    """Whether the fault-free twin journals a symptom matching the fault's signature between the
+    injection and `after_s` after the detection."""
+    import re
+
+    from cell.faults.catalog import FAULT_TYPES
+
+    ft = FAULT_TYPES.get(fault["type"])
+    if ft is None:
+        return False
+    lo, hi = float(fault["t"]) - 1e-6, float(fault["detected_at"]) + after_s
+    return any(lo <= float(t) <= hi and re.search(ft.signature, text, re.IGNORECASE)
+               for t, _node, text in twin_symptoms)
 
 
 def signature_false_alarms(symptoms: list, runs: int) -> dict:
@@ -320,6 +363,13 @@ def format_report(s: dict) -> str:
     for name, t in s["by_type"].items():
         for d in t.get("detected_by", [])[:3]:
             lines.append(f"    {name:28s} {d['node']:40s} {d['count']:3d}  {d['example'][:90]!r}")
+    if s.get("faults_detected_with_twin"):
+        also = {k: t["detected_also_in_twin"] for k, t in s["by_type"].items() if t.get("detected_also_in_twin")}
+        lines += ["", f"  attribution: {s['faults_detected_attributed']} of {s['faults_detected_with_twin']} "
+                      f"detections have no matching symptom in their fault-free twin (same world, no "
+                      f"fault) between the injection and 2 s after the detection"
+                      + ("; the twin shows one for " + ", ".join(f"{k} ({v})" for k, v in also.items())
+                         if also else "")]
     fa = s.get("signature_false_alarms") or {}
     if fa.get("baseline_runs"):
         noisy = {k: v for k, v in fa["by_type"].items() if v["matches"]}
@@ -399,6 +449,9 @@ def add_subcommand(subparsers: Any) -> None:
     p.add_argument("--max-sim-s", type=float, default=60.0, help="clock limit per run (s)")
     p.add_argument("-p", dest="params", action="append", metavar="NAME=VALUE", help="tree parameter")
     p.add_argument("--out", default="out/campaign", help="report folder")
+    p.add_argument("--twins", action="store_true",
+                   help="one fault-free run per seed with the same settings (the same world): a "
+                        "detection whose twin journals a matching symptom is not counted as attributed")
     p.add_argument("--same-world", action="store_true",
                    help="keep the cell config's world seed for every run (default: seed = run seed)")
     p.add_argument("--operator", choices=("resume", "abort", "none"), default="abort",
@@ -451,7 +504,7 @@ def cmd_campaign(args: Any) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = make_jobs(args.faults, args.tree, args.cell, args.runs, args.seed, out,
-                     baseline=args.baseline, params=params, cycles=args.cycles,
+                     baseline=args.baseline, twins=args.twins, params=params, cycles=args.cycles,
                      max_sim_s=args.max_sim_s, vary_world=not args.same_world,
                      operator=None if args.operator == "none" else args.operator,
                      operator_delay_s=args.operator_delay_s)

@@ -105,3 +105,40 @@ def test_ray_local_instance(files, tmp_path):
     assert line, out[-2000:]
     got = json.loads(line[0][len("RESULT"):])
     assert got == {"faults_injected": 2, "faults_detected": 2, "runs": 2}
+
+
+def _result(label, seed, faults=(), symptoms=()):
+    return {"job": {"label": label, "seed": seed}, "cycles": [], "faults": list(faults),
+            "symptoms": list(symptoms), "milestones": {}, "parts_total": 3, "parts_lost": 0}
+
+
+def test_fault_free_twin_separates_attributed_detections():
+    """A detection counts as attributed only when the fault-free twin (same seed, same world)
+    journals no symptom of that type between the injection and 2 s after the detection."""
+    slip = {"fault": "s#0", "type": "part_slip", "t": 5.0, "detected_at": 5.4, "latency_s": 0.4,
+            "outcome": "recovered", "by": "brush", "evidence": "part_state lost"}
+    seal = {"fault": "v#0", "type": "vacuum_seal_loss", "t": 3.0, "detected_at": 3.5, "latency_s": 0.5,
+            "outcome": "recovered", "by": "pick", "evidence": "failure no vacuum seal on the part"}
+    results = [
+        _result("part_slip", 7, [slip]),
+        _result("seal", 8, [seal]),
+        # twin of seed 7: the same part is lost on the brush without a fault, 1 s after the
+        # detection -> not attributed; twin of seed 8: a lost part only 9 s later -> attributed
+        _result("twin", 7, symptoms=[[6.4, "brush", "part_state lost"]]),
+        _result("twin", 8, symptoms=[[12.5, "brush", "failure part lost from the cup on the way"]]),
+    ]
+    s = summarize(results)
+    assert s["faults_detected"] == 2 and s["faults_detected_with_twin"] == 2
+    assert s["faults_detected_attributed"] == 1
+    assert s["by_type"]["part_slip"]["detected_also_in_twin"] == 1
+    assert s["by_type"]["vacuum_seal_loss"]["detected_also_in_twin"] == 0
+    assert s["signature_false_alarms"]["baseline_runs"] == 2   # twins are fault-free evidence
+    assert "1 of 2 detections have no matching symptom" in format_report(s)
+    # twins are not campaign runs: no faults, no cycle statistics of their own
+    assert s["faults_injected"] == 2
+
+
+def test_twins_are_made_per_seed():
+    jobs = make_jobs(["a.yaml"], "t.yaml", "c.yaml", 3, 10, Path("/tmp/x"), twins=True)
+    twins = [j for j in jobs if j["label"] == "twin"]
+    assert [j["seed"] for j in twins] == [10, 11, 12] and all(not j["scenarios"] for j in twins)
