@@ -70,6 +70,11 @@ class LocalizeParamsModel(BehaviorParams):
     wait_for_part: float = param(0.0, unit="s", ge=0, le=30,
                                  doc="keep capturing until a pickable part appears (0: one capture)")
     retry_period: float = param(0.5, unit="s", gt=0, le=5, doc="time between captures when waiting")
+    depth_median_px: Literal[0, 3, 5] = param(0, doc="median filter (pixels, 0: none) on the depth "
+                                                      "before segmentation and the part's points: a part "
+                                                      "lying on the bristles stands only a few mm above "
+                                                      "them, within the depth noise (raw: 3 of 6 parts "
+                                                      "released on the brush pickable, 3x3: 6 of 6)")
     processing_time: float = param(0.35, unit="s", ge=0, le=5,
                                    doc="modelled perception compute time (simulation only)")
     cup_radius: float = param(0.025, unit="m", gt=0, le=0.1, doc="suction cup radius")
@@ -135,6 +140,8 @@ class Localize(ProcessBehaviour):
         while True:
             frame: DepthFrame = yield from self.wait(self.device("camera").capture())
             started = time.perf_counter()
+            if p.depth_median_px:
+                frame = _median_depth(frame, p.depth_median_px)
             candidates, n_instances = self.analyse(frame, region)
             compute = time.perf_counter() - started
             if self.context.clock.simulated and p.processing_time > 0:
@@ -207,6 +214,15 @@ class Localize(ProcessBehaviour):
                 continue
             out.append(Instance.from_mask(clipped, inst.score, inst.label))
         return out
+
+
+def _median_depth(frame: DepthFrame, k: int) -> DepthFrame:
+    """The frame with its depth median-filtered (k x k); pixels without depth stay without."""
+    d = frame.depth.astype(np.float32)
+    missing = ~np.isfinite(d)
+    out = cv2.medianBlur(np.where(missing, 0.0, d).astype(np.float32), k)
+    out[missing | (out <= 0)] = np.nan
+    return dataclasses.replace(frame, depth=out)
 
 
 def roi_mask(frame: DepthFrame, region: Region, margin: float = 0.0) -> np.ndarray:

@@ -36,7 +36,8 @@ root:
                 - Park: {name: clear_view_of_brush, station: park, transit_speed: "${transit_speed}",
                          joint_speed: "${joint_speed}"}
                 - Localize: {name: find_lost_part, region: brush, segmenter: "${segmenter}", settle_time: 0.5,
-                             wait_for_part: 2.0, ports: {target: /lost_target, empty: /brush_empty}}
+                             wait_for_part: 2.0, depth_median_px: 3,
+                             ports: {target: /lost_target, empty: /brush_empty}}
                 - Pick: {name: repick, new_part: false, transit_speed: "${transit_speed}",
                          joint_speed: "${joint_speed}", ports: {target: /lost_target, part_tag: /lost_part}}
                 - Fail: {name: brush_again, reason: "part re-picked from the brush: brushing this side again"}
