@@ -71,7 +71,7 @@ class LocalizeParamsModel(BehaviorParams):
                                  doc="keep capturing until a pickable part appears (0: one capture)")
     retry_period: float = param(0.5, unit="s", gt=0, le=5, doc="time between captures when waiting")
     depth_median_px: Literal[0, 3, 5] = param(0, doc="median filter (pixels, 0: none) on the depth "
-                                                      "before segmentation and the part's points: a part "
+                                                      "the segmenter sees (not the part's points): a part "
                                                       "lying on the bristles stands only a few mm above "
                                                       "them, within the depth noise (raw: 3 of 6 parts "
                                                       "released on the brush pickable, 3x3: 6 of 6)")
@@ -140,8 +140,6 @@ class Localize(ProcessBehaviour):
         while True:
             frame: DepthFrame = yield from self.wait(self.device("camera").capture())
             started = time.perf_counter()
-            if p.depth_median_px:
-                frame = _median_depth(frame, p.depth_median_px)
             candidates, n_instances = self.analyse(frame, region)
             compute = time.perf_counter() - started
             if self.context.clock.simulated and p.processing_time > 0:
@@ -168,7 +166,10 @@ class Localize(ProcessBehaviour):
     def analyse(self, frame: DepthFrame, region: Region) -> tuple[list[PartCandidate], int]:
         p = self.params
         roi = roi_mask(frame, region, margin=0.01)
-        depth = np.where(roi, frame.depth, np.nan).astype(np.float32)
+        # the segmenter may see a smoothed depth; the part's points (pick point, normals) come
+        # from the frame as captured (smoothed, a re-picked part on the brush did not seal)
+        seen = _median_depth(frame.depth, p.depth_median_px) if p.depth_median_px else frame.depth
+        depth = np.where(roi, seen, np.nan).astype(np.float32)
         grey = frame.image if frame.image.ndim == 2 else cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
         seg = self._segmenter()
         if p.segmenter == "maskrcnn":
@@ -216,13 +217,13 @@ class Localize(ProcessBehaviour):
         return out
 
 
-def _median_depth(frame: DepthFrame, k: int) -> DepthFrame:
-    """The frame with its depth median-filtered (k x k); pixels without depth stay without."""
-    d = frame.depth.astype(np.float32)
+def _median_depth(depth: np.ndarray, k: int) -> np.ndarray:
+    """The depth median-filtered (k x k); pixels without depth stay without."""
+    d = depth.astype(np.float32)
     missing = ~np.isfinite(d)
     out = cv2.medianBlur(np.where(missing, 0.0, d).astype(np.float32), k)
     out[missing | (out <= 0)] = np.nan
-    return dataclasses.replace(frame, depth=out)
+    return out
 
 
 def roi_mask(frame: DepthFrame, region: Region, margin: float = 0.0) -> np.ndarray:
