@@ -87,26 +87,46 @@ def test_halt_during_brush_stops_the_arm(tmp_path: Path) -> None:
     assert probe.record["tcp_speed"] < 0.05, probe.record
 
 
-class _DropDuringBrush:
-    """Tick hook: 1 s into the first brushing contact, the seal leaks for 0.3 s (the part falls)."""
+class _WhileBrushing:
+    """Tick hook: `after` s into the first brushing contact (the arm on a force path, not in
+    transit), `fire(world)` once; `clear(world)` `hold` s later when given."""
+
+    after, hold = 1.0, None
 
     def __init__(self):
         self.started = self.fired = None
 
+    def fire(self, world) -> None:
+        raise NotImplementedError
+
+    def clear(self, world) -> None:
+        pass
+
     def __call__(self, run) -> None:
-        world = run.context.devices["vacuum"]
-        world = getattr(getattr(world, "_inner", world), "world")
+        vac = run.context.devices["vacuum"]
+        world = getattr(getattr(vac, "_inner", vac), "world")
         arm = run.context.devices["arm"]
         motion = getattr(getattr(arm, "_inner", arm), "motion", None)
-        brushing = type(motion).__name__ == "ForcePathMotion"  # on the bristles, not in transit
         now = run.clock.now()
-        if brushing and self.started is None:
+        if type(motion).__name__ == "ForcePathMotion" and self.started is None:
             self.started = now
-        if self.started is not None and self.fired is None and now - self.started > 1.0:
+        if self.started is not None and self.fired is None and now - self.started > self.after:
             self.fired = now
-            world.faults["seal_loss"] = True
-        if self.fired is not None and now - self.fired > 0.3:
-            world.faults.pop("seal_loss", None)
+            self.fire(world)
+        if self.hold is not None and self.fired is not None and now - self.fired > self.hold:
+            self.clear(world)
+
+
+class _DropDuringBrush(_WhileBrushing):
+    """1 s into the first brushing contact, the seal leaks for 0.3 s (the part falls)."""
+
+    after, hold = 1.0, 0.3
+
+    def fire(self, world) -> None:
+        world.faults["seal_loss"] = True
+
+    def clear(self, world) -> None:
+        world.faults.pop("seal_loss", None)
 
 
 @pytest.mark.slow
@@ -127,26 +147,16 @@ def test_part_lost_while_brushing_is_found_and_picked_again(tmp_path: Path) -> N
     assert "repick" in _leaf_runs(j)
 
 
-class _SlipDuringBrush:
-    """Tick hook: 0.5 s into the first brushing contact the part slides 80 mm across the cup (the
-    fault campaign's part_slip): the bellows seals on it again, so the seal reading stays good."""
+class _SlipDuringBrush(_WhileBrushing):
+    """0.5 s into the first brushing contact the part slides 80 mm across the cup (the fault
+    campaign's part_slip): the bellows seals on it again, so the seal reading stays good."""
 
-    def __init__(self):
-        self.started = self.fired = None
+    after = 0.5
 
-    def __call__(self, run) -> None:
+    def fire(self, world) -> None:
         from cell.faults.injector import _slip_vector
 
-        vac = run.context.devices["vacuum"]
-        world = getattr(getattr(vac, "_inner", vac), "world")
-        arm = run.context.devices["arm"]
-        motion = getattr(getattr(arm, "_inner", arm), "motion", None)
-        now = run.clock.now()
-        if type(motion).__name__ == "ForcePathMotion" and self.started is None:
-            self.started = now
-        if self.started is not None and self.fired is None and now - self.started > 0.5:
-            self.fired = now
-            world.faults["part_slip"] = _slip_vector(world, 0.08)
+        world.faults["part_slip"] = _slip_vector(world, 0.08)
 
 
 @pytest.mark.slow
