@@ -88,7 +88,9 @@ def test_netft_calinfo_units_are_converted_to_si():
 def test_netft_bias_is_device_side(netft):
     emu, s, _ = netft
     s.tare()
-    assert emu.bias.any()
+    # the bias command is one UDP datagram with no reply (RDT 0x0042): the emulator's thread
+    # applies it when it reads it, which on a loaded machine can be after tare() returned
+    assert _eventually(lambda: emu.bias.any() or 1 / 0)
     w = _eventually(lambda: s.wrench() if abs(s.wrench().force[2]) < 0.2 else 1 / 0)
     assert abs(w.force[2]) < 0.2
 

@@ -81,3 +81,44 @@ def test_avoid_list_retries_the_last_part_instead_of_giving_up():
     assert apply_avoid([c], [[0.30, 0.0, 0.02]], 0.04, 3) == [c] and c.pickable   # no other: retry
     d = cand(0.30)
     assert apply_avoid([d], [[0.30, 0.0, 0.02]] * 3, 0.04, 3) == []        # failed 3 times: leave it
+
+
+def _tray_frame(part_x=(-0.15, 0.10), part_y=(0.314, 0.406), top_z=0.03, tray_z=0.02):
+    """A depth frame looking straight down at the exit tray with a flat 250 x 92 mm part on it."""
+    from drivers.types import CameraIntrinsics, DepthFrame, Pose
+    k = CameraIntrinsics(width=1280, height=960, fx=1000.0, fy=1000.0, cx=640.0, cy=480.0)
+    cam = Pose((0.0, 0.36, 1.3), (1, 0, 0, 0))       # 180 deg about x: looking down
+    v, u = np.mgrid[0:960, 0:1280]
+    # camera x = world x, camera y = -(world y - 0.36); depth = 1.3 - z
+    zt = 1.3 - tray_z
+    X, Y = (u - k.cx) * zt / k.fx, 0.36 - (v - k.cy) * zt / k.fy
+    on = (X > part_x[0]) & (X < part_x[1]) & (Y > part_y[0]) & (Y < part_y[1])
+    depth = np.where(on, 1.3 - top_z, zt).astype(np.float32)
+    rng = np.random.default_rng(1)
+    depth += rng.normal(0, 0.0003, depth.shape).astype(np.float32)
+    frame = DepthFrame(image=np.full((960, 1280), 128, np.uint8), depth=depth, intrinsics=k,
+                       camera_pose=cam, stamp=0.0)
+    return frame, on
+
+
+def test_part_seen_whole_on_the_tray_is_picked_in_its_open_end():
+    """The exit tray seen whole (view region), picked in its open end (pick region): the centroid
+    is the part's (half of it under the upper chute), the cup stays where it can go."""
+    from perception.localize import LocalizeParams, localize_parts
+    tray = Region(np.array([-0.166, 0.295, 0.02]), np.array([0.134, 0.425, 0.07]))
+    exit_ = Region(np.array([-0.010, 0.295, 0.02]), np.array([0.134, 0.425, 0.07]))
+    frame, mask = _tray_frame()
+    prm = LocalizeParams(cup_radius_m=0.025, min_area_factor=2.0)   # as the Localize behaviour
+    (seen,) = localize_parts(frame, [mask], bin_region=tray, floor_z=0.02, params=prm, pick_region=exit_)
+    assert seen.pickable, seen.reasons
+    assert abs(seen.centroid[0] - (-0.025)) < 0.005            # the whole part's centroid
+    assert seen.pick_point[0] >= exit_.lo[0] + prm.wall_clearance_m - 1e-9
+    # only the exit region seen: the part's own centroid is outside it (the old relocalize saw
+    # only the clipped mask, whose centroid lies 60-75 mm from the part's)
+    (clipped,) = localize_parts(frame, [mask], bin_region=exit_, floor_z=0.02, params=prm)
+    assert not clipped.pickable and "outside the bin walls" in clipped.reasons
+    # further under the chute: the cup still finds a patch in the open end, further along the part
+    frame, mask = _tray_frame(part_x=(-0.19, 0.06))
+    (deep,) = localize_parts(frame, [mask], bin_region=tray, floor_z=0.02, params=prm, pick_region=exit_)
+    assert deep.pickable, deep.reasons
+    assert exit_.lo[0] + prm.wall_clearance_m - 1e-9 <= deep.pick_point[0] <= 0.06 - prm.cup_radius_m + 1e-3
