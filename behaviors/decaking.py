@@ -56,10 +56,7 @@ class Park(MovesMixin, ProcessBehaviour):
 # --- Localize -----------------------------------------------------------------------------------
 
 class LocalizeParamsModel(BehaviorParams):
-    region: str = param("origin_bin", doc="station whose volume to look into (and pick in)")
-    view_region: str = param("", doc="station seen instead of `region` (segmentation, centroid, "
-                                     "checks); pick points stay in `region`: the exit tray seen "
-                                     "whole, half of it under the upper chute, picked in its open half")
+    region: str = param("origin_bin", doc="station whose volume to look into")
     segmenter: Literal["classical", "maskrcnn"] = param("classical", doc="instance segmenter")
     network_pad: float = param(0.05, unit="m", ge=0, le=0.3,
                                doc="maskrcnn: the network sees the region grown by this much (a part "
@@ -137,15 +134,13 @@ class Localize(ProcessBehaviour):
     def process(self):
         p = self.params
         region = station_region(self.context, p.region)
-        view = station_region(self.context, p.view_region) if p.view_region else None
         if p.settle_time:
             yield from self.sleep(p.settle_time)
         deadline = self.now + p.wait_for_part
         while True:
             frame: DepthFrame = yield from self.wait(self.device("camera").capture())
             started = time.perf_counter()
-            candidates, n_instances = self.analyse(frame, view or region,
-                                                   pick_region=region if view is not None else None)
+            candidates, n_instances = self.analyse(frame, region)
             compute = time.perf_counter() - started
             if self.context.clock.simulated and p.processing_time > 0:
                 yield from self.sleep(p.processing_time)
@@ -168,8 +163,7 @@ class Localize(ProcessBehaviour):
         reasons = sorted({r for c in candidates for r in c.reasons})
         raise Failed(f"no pickable part in {p.region} ({n_instances} seen: {'; '.join(reasons)})")
 
-    def analyse(self, frame: DepthFrame, region: Region, pick_region: Region | None = None
-                ) -> tuple[list[PartCandidate], int]:
+    def analyse(self, frame: DepthFrame, region: Region) -> tuple[list[PartCandidate], int]:
         p = self.params
         roi = roi_mask(frame, region, margin=0.01)
         # the segmenter may see a smoothed depth; the part's points (pick point, normals) come
@@ -186,8 +180,7 @@ class Localize(ProcessBehaviour):
         self._dropped: list[dict] = []   # instances too thinly seen to be candidates (journaled)
         candidates = localize_parts(frame, [i.mask for i in instances], [i.label for i in instances],
                                     [i.score for i in instances], bin_region=region,
-                                    floor_z=region.lo[2], params=lp, dropped=self._dropped,
-                                    pick_region=pick_region)
+                                    floor_z=region.lo[2], params=lp, dropped=self._dropped)
         rec = self.context.recorder
         if getattr(rec, "enabled", False):
             rec.log_image(f"camera/{p.region}/grey", grey)

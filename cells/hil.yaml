@@ -154,15 +154,6 @@ stations:
     - 0.144
     - 0.13
     - 0.05
-  flipper_tray:
-    position:
-    - -0.016
-    - 0.36
-    - 0.02
-    size:
-    - 0.3
-    - 0.13
-    - 0.05
   flipper_wait:
     position:
     - 0.062

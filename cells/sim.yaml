@@ -57,9 +57,6 @@ stations:
   brush:            {position: [0.42, 0.16, 0.06], size: [0.30, 0.20, 0.05]}   # tips at z 0.06
   flipper_entrance: {position: [-0.0953, 0.36, 0.51], rpy_deg: [180, 0, 180]}   # 30 mm above the station's drop point: clears the chute walls
   flipper_exit:     {position: [0.062, 0.36, 0.02], size: [0.144, 0.13, 0.05]}   # the open end of the tray (not under the upper chute)
-  # the whole exit tray: what the camera sees of a flipped part (half of a 250 mm insole can lie
-  # under the upper chute, where the cup cannot go: it picks in flipper_exit)
-  flipper_tray:     {position: [-0.016, 0.36, 0.02], size: [0.30, 0.13, 0.05]}
   # where the arm waits while a part slides through the flipper: high and on the robot's side of the
   # exit tray, reached by moving away from the chute (the planner does not know the sliding part),
   # and placed so that neither the cup nor the arm hides the tray from the camera

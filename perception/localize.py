@@ -123,15 +123,12 @@ def pixel_area_m2(frame: DepthFrame, mask: np.ndarray) -> float:
 def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str] | None = None,
                    scores: list[float] | None = None, bin_region: Region | None = None,
                    floor_z: float | None = None, params: LocalizeParams | None = None,
-                   dropped: list[dict] | None = None,
-                   pick_region: Region | None = None) -> list[PartCandidate]:
+                   dropped: list[dict] | None = None) -> list[PartCandidate]:
     """Candidates for every mask, pickable ones first, each group by exposed area (largest first).
 
     An instance with too few valid depth points to say anything is not a candidate; when `dropped`
     is a list, one `{"index", "label", "score", "reasons"}` record per such instance is appended
-    to it (so the caller can journal it instead of losing it silently). `bin_region` is the volume
-    seen (walls and height checks); pick points stay inside `pick_region` when it is given (a part
-    seen whole on the exit tray, picked in the tray's open half)."""
+    to it (so the caller can journal it instead of losing it silently)."""
     params = params or LocalizeParams()
     labels = labels or ["part"] * len(masks)
     scores = scores or [1.0] * len(masks)
@@ -158,10 +155,7 @@ def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str]
         cam = np.asarray(frame.camera_pose.position)
         rng_m = float(np.median(np.linalg.norm(pts - cam, axis=1)))
         px_area = (rng_m / frame.intrinsics.fx) * (rng_m / frame.intrinsics.fy)
-        # the cup stays inside `pick_region` (default: the region seen) by the wall clearance
-        pick, flat_rms = _best_patch(pts, centroid, params, axis, px_area,
-                                     keep_in=pick_region if pick_region is not None else bin_region,
-                                     far=pick_region is not None)
+        pick, flat_rms = _best_patch(pts, centroid, params, axis, px_area, keep_in=bin_region)
         patch = np.linalg.norm(pts[:, :2] - pick[:2], axis=1) < params.cup_radius_m
         if patch.sum() >= 10:
             pn = _plane_normal(pts[patch])
@@ -298,7 +292,7 @@ def _non_flatness(pts: np.ndarray, centre_xy: np.ndarray, r: float) -> float:
 
 def _best_patch(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
                 axis: np.ndarray | None = None, pixel_area: float | None = None,
-                keep_in: Region | None = None, far: bool = False) -> tuple[np.ndarray, float]:
+                keep_in: Region | None = None) -> tuple[np.ndarray, float]:
     """The cup position near the centroid whose footprint lies fully on the part and is flattest.
 
     Candidates run along the part's long axis (an insole is flat and wide at the forefoot, narrow at
@@ -316,15 +310,7 @@ def _best_patch(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
     a = a / max(np.linalg.norm(a), 1e-9)
     b = np.array([-a[1], a[0]])
     best, best_score, best_flat = centroid, np.inf, np.inf
-    # near the centroid first; with `far` (a pick region smaller than the region seen) the part
-    # may lie mostly outside `keep_in` (an insole half under the flipper's upper chute): then
-    # further along the part, up to 6 cup radii
-    reach = [np.linspace(-3 * r, 3 * r, 13)]
-    if keep_in is not None and far:
-        reach.append(np.r_[np.linspace(-6 * r, -3.5 * r, 6), np.linspace(3.5 * r, 6 * r, 6)])
-    for along in (v for ring in reach for v in ring):
-        if best_score < np.inf and abs(along) > 3 * r + 1e-12:
-            break   # a patch near the centroid was found: the far ring is only a fallback
+    for along in np.linspace(-3 * r, 3 * r, 13):
         for across in (-0.4 * r, 0.0, 0.4 * r):
             c = centroid[:2] + along * a + across * b
             if keep_in is not None and (np.any(c < inner_lo) or np.any(c > inner_hi)):

@@ -77,9 +77,7 @@ root:
                             - delay:
                                 seconds: 0.4
                                 child: {MoveTo: {name: near_exit, station: flipper_wait}}
-                            # the whole tray is seen (centroid, checks), the cup picks in its open end
-                            - Localize: {name: relocalize, region: flipper_exit, view_region: flipper_tray,
-                                         segmenter: "${segmenter}",
+                            - Localize: {name: relocalize, region: flipper_exit, segmenter: "${segmenter}",
                                          settle_time: 0.3, wait_for_part: 4.0, retry_period: 0.2,
                                          ports: {target: /flipped_target, empty: /flipper_empty}}
                       - Pick: {name: pick_2, new_part: false, transit_speed: "${transit_speed}",
@@ -146,8 +144,7 @@ root:
                                 children:
                                   - Park: {name: clear_view_of_tray, station: park,
                                            transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
-                                  - Localize: {name: look_in_tray, region: flipper_exit, view_region: flipper_tray,
-                                               segmenter: "${segmenter}",
+                                  - Localize: {name: look_in_tray, region: flipper_exit, segmenter: "${segmenter}",
                                                ports: {target: /tray_target, empty: /tray_empty}}
                                   - Pick: {name: pick_from_tray, new_part: false, transit_speed: "${transit_speed}",
                                            joint_speed: "${joint_speed}",
