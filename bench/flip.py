@@ -28,13 +28,16 @@ if str(ROOT) not in sys.path:
 
 from drivers.types import Pose  # noqa: E402
 from sim_drivers import stations as st  # noqa: E402
+from sim_drivers.rest import RestCfg, RestDetector  # noqa: E402
 from sim_drivers.scene import part_body  # noqa: E402
 
 
 def flip_trial(seed: int, prm: st.FlipperParams | None = None, part: str = "insole",
                mass_kg: float | None = 0.048, perturb: bool = True, max_s: float = 6.0,
-               physics_hz: float = 240.0) -> dict:
-    """One drop into a fresh flipper in a private DIRECT client. Returns the outcome."""
+               physics_hz: float = 240.0, rest: bool = True) -> dict:
+    """One drop into a fresh flipper in a private DIRECT client. Returns the outcome.
+    `rest`: with the decaking cell's rest detector (sim_drivers/rest.py) watching the part, as
+    in the cell (a part sliding down the chutes must never be put to sleep)."""
     import workpieces
 
     prm = prm or st.FlipperParams()
@@ -75,8 +78,12 @@ def flip_trial(seed: int, prm: st.FlipperParams | None = None, part: str = "inso
                                 physicsClientId=cid)
         n = int(max_s * physics_hz)
         rest_t = None
+        detector = (RestDetector(cid, RestCfg(), physics_hz, lambda: [body], dict) if rest
+                    else None)
         for i in range(n):
             p.stepSimulation(physicsClientId=cid)
+            if detector is not None:
+                detector(None, 1 / physics_hz)
             if i % 24 == 23 and i > physics_hz * 0.5:
                 lv, av = p.getBaseVelocity(body, physicsClientId=cid)
                 if np.linalg.norm(lv) < 0.005 and np.linalg.norm(av) < 0.05:

@@ -33,6 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from drivers.types import Pose
 from sim_drivers import powder as pw
 from sim_drivers import stations as st
+from sim_drivers.rest import RestCfg, RestDetector
 
 
 class _Strict(BaseModel):
@@ -162,6 +163,9 @@ class SceneConfig(_Strict):
     powder: PowderCfg = PowderCfg()
     spawn: SpawnCfg = SpawnCfg()
     caked: bool = True                     # parts come out of the powder bed caked
+    # parts that stayed put for a second go to sleep (sim_drivers/rest.py: bullet's own test
+    # never fires for stacked insoles); not used by the sort-and-pack layout (its parts stay awake)
+    rest: RestCfg = RestCfg()
     # sort and pack: parts with tactile patterns at cell stations (instead of `parts`)
     patterned: PatternsCfg | None = None
     # pybullet's collision margin of the parts' and shadow boxes' convex pieces (mm). Its default
@@ -347,6 +351,7 @@ class Scene:
         self._sub = 0
         self._mass_synced: dict[str, float] = {}
         self.labels: list[dict] = []             # sort and pack: the label entries written
+        self.rest: RestDetector | None = None     # sends resting parts to sleep (decaking)
 
     # --- queries ---
     def part_by_body(self, body: int) -> ScenePart | None:
@@ -566,6 +571,11 @@ def build_scene(world: Any, scene_cfg: dict) -> Scene:
         world.stations.update(scene.stations_config())
     if "flipper" in scene.stations and hasattr(world, "faults"):
         world.add_controller(scene._jam_step)
+    if cfg.rest.enabled and cfg.layout == "decaking" and hasattr(world, "add_monitor"):
+        bodies = [pt.body for pt in scene.parts.values()]
+        scene.rest = RestDetector(world.client, cfg.rest, 1.0 / world.dt_phys,
+                                  lambda: bodies, lambda: getattr(world, "attached", {}))
+        world.add_monitor(scene.rest)
     return scene
 
 

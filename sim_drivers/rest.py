@@ -1,0 +1,89 @@
+"""Put parts that have come to rest to sleep by how far they moved, not by their velocity.
+
+Why: Bullet lets a multibody sleep only after its velocity (the sum of squared linear and angular
+velocity components) has stayed under its sleep threshold for 2 s without a break. Two insoles
+lying on each other in the origin bin never get there: the contact solver makes them jitter
+(velocity spikes up to ~0.02 in that sum, 0.1-0.4 mm of drift in 20 s), each spike restarts the
+2 s, and a pile that the cup disturbed stays awake for the whole 20 s brushing side that follows.
+Awake, two stacked insoles (16 convex pieces each) cost ~1 ms of every 0.3 ms physics step
+(measured on the 3-part decaking job, docs/simcell.md "Simulation speed").
+
+A `RestDetector` looks at every free part a few times a second: a part whose position stayed
+within `max_move_mm` and whose orientation within `max_turn_deg` of where it is now for the last
+`window_s` is asked to sleep. The defaults (6 mm and 3 deg in 1 s) are above the creep of a woken
+pile (three stacked insoles turned together by 2.5 deg/s and slid 5 mm/s on the bin floor, a
+solver artefact: nothing pushes them) and far below any real motion here: a part on the chutes
+accelerates, one reaching the tray stops within 0.1 s. Bullet decides the rest: a part in the same simulation island as a
+moving body (touching it, or with overlapping bounding boxes: the arm, a held part, a part still
+sliding) is kept awake, and any contact with an active body wakes it again, as at the start of a
+run when the cup touches the settled pile. A part that slides, falls or tips moves more than
+`max_move_mm` in a second and is never touched by this.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import Any
+
+import pybullet as p
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class RestCfg(BaseModel):
+    """`world: scene: rest:` in the cell config."""
+
+    model_config = ConfigDict(extra="forbid")
+    enabled: bool = True
+    window_s: float = Field(1.0, gt=0, le=10, description="how long a part must have stayed put")
+    max_move_mm: float = Field(6.0, gt=0, le=20)
+    max_turn_deg: float = Field(3.0, gt=0, le=20)
+    check_hz: float = Field(10.0, gt=0, le=250, description="how often the parts are looked at")
+
+
+def _turn_deg(q0: tuple, q1: tuple) -> float:
+    """Angle (deg) of the rotation between two unit quaternions."""
+    dot = abs(sum(a * b for a, b in zip(q0, q1)))
+    return math.degrees(2.0 * math.acos(min(1.0, dot)))
+
+
+class RestDetector:
+    """A world monitor (runs after physics steps) that sends resting parts to sleep.
+
+    `bodies()` returns the body ids to watch (the scene's parts); `held()` the ones the tool
+    holds (never put to sleep: they move with the arm)."""
+
+    def __init__(self, client: int, cfg: RestCfg, physics_hz: float, bodies, held) -> None:
+        self.client, self.cfg = client, cfg
+        self.every = max(1, int(round(physics_hz / cfg.check_hz)))
+        self.samples = max(2, int(round(cfg.window_s * cfg.check_hz)) + 1)
+        self._bodies, self._held = bodies, held
+        self._sub = 0
+        self._history: dict[int, deque] = {}
+        self.slept = 0          # how many times a part was sent to sleep (for benches and tests)
+
+    def __call__(self, world: Any, dt: float) -> None:
+        self._sub += 1
+        if self._sub % self.every:
+            return
+        cid, held = self.client, self._held()
+        max_move = self.cfg.max_move_mm / 1e3
+        for body in self._bodies():
+            if body in held:
+                self._history.pop(body, None)
+                continue
+            lin, ang = p.getBaseVelocity(body, physicsClientId=cid)
+            if not any(lin) and not any(ang):
+                # asleep (bullet zeroes a sleeping body's velocity) or exactly still
+                self._history.pop(body, None)
+                continue
+            pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=cid)
+            hist = self._history.setdefault(body, deque(maxlen=self.samples))
+            hist.append((pos, orn))
+            if len(hist) < self.samples:
+                continue
+            if all(math.dist(pos, p0) <= max_move and _turn_deg(orn, q0) <= self.cfg.max_turn_deg
+                   for p0, q0 in hist):
+                p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_SLEEP,
+                                 physicsClientId=cid)
+                self.slept += 1
+                hist.clear()

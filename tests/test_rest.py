@@ -1,0 +1,103 @@
+"""The rest detector (sim_drivers/rest.py): parts that stay put go to sleep, moving parts never do,
+contact wakes them again; the scene config validates its section."""
+from __future__ import annotations
+
+import numpy as np
+import pybullet as p
+import pytest
+from pydantic import ValidationError
+
+from sim_drivers.rest import RestCfg, RestDetector
+from sim_drivers.scene import SceneConfig, build_scene
+from test_stations_fakeworld import FakeWorld
+
+ONLY_BIN = {"brush": None, "flipper": None, "destination_bin": None, "reject_bin": None,
+            "table": None}
+
+
+def _awake(client: int, body: int) -> bool:
+    lin, ang = p.getBaseVelocity(body, physicsClientId=client)
+    return any(lin) or any(ang)
+
+
+def _disturbed_pile(rest: dict) -> tuple[FakeWorld, list[int], list]:
+    """Three insoles settled in the origin bin, then woken as the cup wakes them."""
+    w = FakeWorld(seed=3)
+    sc = build_scene(w, {"parts": {"insole": 3}, "stations": ONLY_BIN, "rest": rest})
+    bodies = [pt.body for pt in sc.parts.values()]
+    before = [p.getBasePositionAndOrientation(b, physicsClientId=w.client)[0] for b in bodies]
+    for pt in sc.parts.values():
+        pt.wake()
+    return w, bodies, before
+
+
+def test_a_disturbed_pile_goes_back_to_sleep_where_it_lay():
+    w, bodies, before = _disturbed_pile({})
+    try:
+        w.run(0.5)
+        assert any(_awake(w.client, b) for b in bodies)
+        w.run(4.0)
+        assert not any(_awake(w.client, b) for b in bodies)
+        after = [p.getBasePositionAndOrientation(b, physicsClientId=w.client)[0] for b in bodies]
+        assert np.max(np.linalg.norm(np.subtract(after, before), axis=1)) < 0.01
+    finally:
+        w.close()
+
+
+def test_the_detector_is_what_puts_the_pile_to_sleep():
+    """Without it, bullet's own velocity test keeps a jittering pile awake (why it exists)."""
+    w, bodies, _ = _disturbed_pile({"enabled": False})
+    try:
+        w.run(4.5)
+        assert any(_awake(w.client, b) for b in bodies)
+    finally:
+        w.close()
+
+
+def test_a_slowly_moving_part_is_never_put_to_sleep_and_sleeps_once_it_stops():
+    w = FakeWorld(seed=0)
+    try:
+        box = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.03, 0.03, 0.01],
+                                     physicsClientId=w.client)
+        body = p.createMultiBody(0.05, box, basePosition=[0, 0, 0.5], physicsClientId=w.client)
+        # bullet's own velocity test off (a tiny threshold): only the detector can put it to sleep
+        p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING,
+                         sleepThreshold=1e-12, physicsClientId=w.client)
+        det = RestDetector(w.client, RestCfg(), 1 / w.dt_phys, lambda: [body], dict)
+        w.add_monitor(det)
+        cons = p.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
+                                  [0, 0, 0.5], physicsClientId=w.client)
+        speed = 0.008                      # 8 mm/s: 8 mm per window of 1 s (the limit is 6)
+        for i in range(int(3.0 / w.dt_phys)):
+            p.changeConstraint(cons, [speed * i * w.dt_phys, 0, 0.5], maxForce=50,
+                               physicsClientId=w.client)
+            w.substep()
+        assert det.slept == 0 and _awake(w.client, body)
+        w.run(1.6)                        # held still by the constraint: at rest
+        assert det.slept >= 1 and not _awake(w.client, body)
+    finally:
+        w.close()
+
+
+def test_a_held_part_is_never_put_to_sleep():
+    w = FakeWorld(seed=0)
+    try:
+        box = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.03, 0.03, 0.01],
+                                     physicsClientId=w.client)
+        body = p.createMultiBody(0.05, box, basePosition=[0, 0, 0.5], physicsClientId=w.client)
+        p.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], [0, 0, 0.5],
+                           physicsClientId=w.client)
+        det = RestDetector(w.client, RestCfg(), 1 / w.dt_phys, lambda: [body], lambda: {body: 1})
+        w.add_monitor(det)
+        w.run(3.0)
+        assert det.slept == 0
+    finally:
+        w.close()
+
+
+def test_rest_section_is_validated():
+    assert SceneConfig.model_validate({"rest": {"window_s": 0.5}}).rest.window_s == 0.5
+    with pytest.raises(ValidationError, match="max_move"):
+        SceneConfig.model_validate({"rest": {"max_move": 1.0}})
+    with pytest.raises(ValidationError, match="window_s"):
+        SceneConfig.model_validate({"rest": {"window_s": 0}})
