@@ -50,30 +50,48 @@ class RestDetector:
     """A world monitor (runs after physics steps) that sends resting parts to sleep.
 
     `bodies()` returns the body ids to watch (the scene's parts); `held()` the ones the tool
-    holds (never put to sleep: they move with the arm)."""
+    holds (never put to sleep: they move with the arm).
+
+    A part counts as resting when, for every pose in the last `window_s`, it is now no further
+    from it than `floor + rate * age` (rate = max_move_mm / window_s, floor 0.5 mm; the same for
+    the angle): creep and contact jitter pass, a part that has just started to tip or slide does
+    not (it moved more in the last tenth of a second than that rate allows). All resting parts
+    are sent to sleep in the same step: a pile is one simulation island, and bullet sleeps an
+    island only when all of its members want to."""
+
+    FLOOR_MM, FLOOR_DEG = 0.5, 0.5
 
     def __init__(self, client: int, cfg: RestCfg, physics_hz: float, bodies, held) -> None:
         self.client, self.cfg = client, cfg
         self.every = max(1, int(round(physics_hz / cfg.check_hz)))
-        self.samples = max(2, int(round(cfg.window_s * cfg.check_hz)) + 1)
+        self.dt_check = self.every / physics_hz
+        self.samples = max(2, int(round(cfg.window_s / self.dt_check)) + 1)
         self._bodies, self._held = bodies, held
         self._sub = 0
         self._history: dict[int, deque] = {}
         self.slept = 0          # how many times a part was sent to sleep (for benches and tests)
+
+    def _resting(self, hist: deque) -> bool:
+        pos, orn = hist[-1]
+        n = len(hist)
+        move_rate = self.cfg.max_move_mm / 1e3 / self.cfg.window_s
+        turn_rate = self.cfg.max_turn_deg / self.cfg.window_s
+        for k, (p0, q0) in enumerate(hist):
+            age = (n - 1 - k) * self.dt_check
+            if math.dist(pos, p0) > self.FLOOR_MM / 1e3 + move_rate * age:
+                return False
+            if _turn_deg(orn, q0) > self.FLOOR_DEG + turn_rate * age:
+                return False
+        return True
 
     def __call__(self, world: Any, dt: float) -> None:
         self._sub += 1
         if self._sub % self.every:
             return
         cid, held = self.client, self._held()
-        max_move = self.cfg.max_move_mm / 1e3
+        resting = []
         for body in self._bodies():
             if body in held:
-                self._history.pop(body, None)
-                continue
-            lin, ang = p.getBaseVelocity(body, physicsClientId=cid)
-            if not any(lin) and not any(ang):
-                # asleep (bullet zeroes a sleeping body's velocity) or exactly still
                 self._history.pop(body, None)
                 continue
             pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=cid)
@@ -81,9 +99,10 @@ class RestDetector:
             hist.append((pos, orn))
             if len(hist) < self.samples:
                 continue
-            if all(math.dist(pos, p0) <= max_move and _turn_deg(orn, q0) <= self.cfg.max_turn_deg
-                   for p0, q0 in hist):
-                p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_SLEEP,
-                                 physicsClientId=cid)
-                self.slept += 1
-                hist.clear()
+            lin, ang = p.getBaseVelocity(body, physicsClientId=cid)
+            if (any(lin) or any(ang)) and self._resting(hist):
+                resting.append(body)   # awake (bullet zeroes a sleeping body's velocity)
+        for body in resting:
+            p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_SLEEP,
+                             physicsClientId=cid)
+        self.slept += len(resting)

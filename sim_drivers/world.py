@@ -81,6 +81,9 @@ class SimWorld:
         p.setPhysicsEngineParameter(fixedTimeStep=self.dt_phys, numSubSteps=0,
                                     numSolverIterations=config.solver_iterations,
                                     deterministicOverlappingPairs=1, physicsClientId=cid)
+        if config.contact_breaking_threshold_m is not None:
+            p.setPhysicsEngineParameter(contactBreakingThreshold=config.contact_breaking_threshold_m,
+                                        physicsClientId=cid)
         floor = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid)
         self.bodies["floor"] = p.createMultiBody(0, floor, basePosition=(0, 0, config.floor_z),
                                                  physicsClientId=cid)

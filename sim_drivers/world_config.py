@@ -98,6 +98,10 @@ class WorldConfig(_Strict):
     physics_hz: float = Field(240.0, ge=60, le=2000)
     gravity: float = -9.81
     solver_iterations: int = Field(50, ge=5, le=500)
+    # how far apart two bodies' bounding boxes may be and still count as touching for contact
+    # caching and sleeping (pybullet's default 0.02 m each, so 40 mm between two bodies); None
+    # keeps pybullet's
+    contact_breaking_threshold_m: float | None = Field(None, gt=0, le=0.1)
     floor_z: float = -0.75  # shop floor below the table top (world z = 0 is the table top)
     arm: ArmConfig = ArmConfig()
     limits: LimitsConfig = LimitsConfig()
