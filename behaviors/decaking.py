@@ -516,7 +516,10 @@ class Brush(MovesMixin, ProcessBehaviour):
         p = self.params
         arm, vac, ft = self.device("arm"), self.device("vacuum"), self.device("ft")
         tag = self.read("held")
-        self.write("lost", False)
+        if vac.state().seal_ok:
+            # an empty cup keeps the flag: a part lost on the brush that was not picked again
+            # still lies there (the tree asks the operator before another part is brushed)
+            self.write("lost", False)
         area = station_region(self.context, p.station)
         centre = ((area.lo[0] + area.hi[0]) / 2, (area.lo[1] + area.hi[1]) / 2)
         top = area.lo[2]  # the station's position is the bristle tips; its size the space above

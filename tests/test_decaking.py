@@ -147,6 +147,34 @@ def test_part_lost_while_brushing_is_found_and_picked_again(tmp_path: Path) -> N
     assert "repick" in _leaf_runs(j)
 
 
+class _DropAndNoSealAfter(_DropDuringBrush):
+    """The part falls onto the bristles 1 s into the first brushing contact and the cup seals on
+    nothing after that (the leak stays): the re-picks from the brush fail."""
+
+    hold = None
+
+
+@pytest.mark.slow
+def test_part_left_on_the_brush_is_not_brushed_over_the_operator_is_asked(tmp_path: Path) -> None:
+    cell = derived_cell(2, tmp_path)
+    hook = _DropAndNoSealAfter()
+    res = run_tree(TREE, cell, params={"brush_time_s": 3.0, "operator_timeout_s": 2.0},
+                   journal_path=tmp_path / "j.sqlite", tick_hooks=[hook], params_from_cli=False,
+                   max_sim_s=150)
+    assert hook.fired is not None
+    j = tmp_path / "j.sqlite"
+    lost = [e for e in _events(j, "part_state") if e["state"] == "lost"]
+    assert lost and lost[0]["place"] == "brush", lost
+    assert "repick" in {p.rsplit("/", 1)[-1] for (p,) in sqlite3.connect(j).execute(
+        "SELECT DISTINCT path FROM node_status")}        # it tried to pick the part off the brush
+    asked = [e for e in _events(j, "operator_request") if "off the brush" in e["message"]]
+    assert len(asked) == 1, _events(j, "operator_request")
+    # nobody answered: the run ended there instead of bringing the next part to the brush
+    assert "operator" in str(res.exit_reason).lower(), res.exit_reason
+    on_brush = [e for e in _events(j, "part_state") if e["state"] == "on_brush" and e["t"] > lost[0]["t"]]
+    assert not on_brush, on_brush
+
+
 class _SlipDuringBrush(_WhileBrushing):
     """0.5 s into the first brushing contact the part slides 80 mm across the cup (the fault
     campaign's part_slip): the bellows seals on it again, so the seal reading stays good."""

@@ -117,6 +117,17 @@ root:
                       - CheckBlackboard: {name: nothing_held, key: /held, op: "==", value: null}
                       - Place: {name: reject, station: reject_bin, final_state: rejected,
                                 transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
+            # a part that came off the cup on the brush and could not be picked again still lies
+            # there: the next part must not be brushed on top of it
+            - force_success:
+                child:
+                  sequence:
+                    name: part_left_on_brush
+                    children:
+                      - CheckBlackboard: {name: left_on_brush, key: /lost, op: "true"}
+                      - OperatorPause: {name: ask_to_clear_brush, timeout_s: "${operator_timeout_s}",
+                                        message: "a part came off the cup while brushing and could not be picked again: take it off the brush (or find it if it is not there), then resume"}
+                      - SetBlackboard: {name: brush_cleared, key: /lost, value: false}
             - selector:
                 name: stop_or_count
                 children:
