@@ -5,19 +5,18 @@ velocity components) has stayed under its sleep threshold for 2 s without a brea
 lying on each other in the origin bin never get there: the contact solver makes them jitter
 (velocity spikes up to ~0.02 in that sum, 0.1-0.4 mm of drift in 20 s), each spike restarts the
 2 s, and a pile that the cup disturbed stays awake for the whole 20 s brushing side that follows.
-Awake, two stacked insoles (16 convex pieces each) cost ~1 ms of every 0.3 ms physics step
+Awake, two stacked insoles (16 convex pieces each) made the physics step 1.3 ms instead of 0.3 ms
 (measured on the 3-part decaking job, docs/simcell.md "Simulation speed").
 
-A `RestDetector` looks at every free part a few times a second: a part whose position stayed
-within `max_move_mm` and whose orientation within `max_turn_deg` of where it is now for the last
-`window_s` is asked to sleep. The defaults (6 mm and 3 deg in 1 s) are above the creep of a woken
-pile (three stacked insoles turned together by 2.5 deg/s and slid 5 mm/s on the bin floor, a
-solver artefact: nothing pushes them) and far below any real motion here: a part on the chutes
-accelerates, one reaching the tray stops within 0.1 s. Bullet decides the rest: a part in the same simulation island as a
-moving body (touching it, or with overlapping bounding boxes: the arm, a held part, a part still
-sliding) is kept awake, and any contact with an active body wakes it again, as at the start of a
-run when the cup touches the settled pile. A part that slides, falls or tips moves more than
-`max_move_mm` in a second and is never touched by this.
+A `RestDetector` looks at every free part ten times a second and asks the ones that rest to
+sleep (the test is in its docstring: the part is now within 0.5 mm + 6 mm/s x age, and 0.5 deg +
+3 deg/s x age, of every pose of the last second). The rates are above the creep of a woken pile
+(three stacked insoles turned together by 2.5 deg/s and slid 5 mm/s on the bin floor, a solver
+artefact: nothing pushes them) and far below any real motion here: a part on the chutes
+accelerates, one reaching the tray stops within 0.1 s. Bullet decides the rest: a part in the
+same simulation island as a moving body (touching it, or with overlapping bounding boxes: the
+arm, a held part, a part still sliding) is kept awake, and any contact with an active body wakes
+it again, as at the start of a run when the cup touches the settled pile.
 """
 from __future__ import annotations
 

@@ -101,3 +101,43 @@ def test_rest_section_is_validated():
         SceneConfig.model_validate({"rest": {"max_move": 1.0}})
     with pytest.raises(ValidationError, match="window_s"):
         SceneConfig.model_validate({"rest": {"window_s": 0}})
+
+
+@pytest.mark.parametrize("threshold, stays_asleep", [(None, False), (0.005, True)])
+def test_contact_breaking_threshold_decides_how_near_a_moving_body_wakes_a_sleeping_one(
+        threshold, stays_asleep):
+    """world: contact_breaking_threshold_m reaches pybullet: bounding boxes grow by it, so with
+    pybullet's 0.02 m a box moving 30 mm away wakes a sleeping one (one island), with 5 mm not."""
+    from cell.clock import SimClock
+    from sim_drivers.world import SimWorld
+
+    cfg = {"physics_hz": 250, "scene": None}
+    if threshold is not None:
+        cfg["contact_breaking_threshold_m"] = threshold
+    w = SimWorld(cfg, SimClock(), seed=0)
+    cid = w.client
+    try:
+        box = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.05, 0.05, 0.01], physicsClientId=cid)
+        # 1 m away from the arm, on a floor of its own
+        ground = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid),
+                                   basePosition=[1, 1, 1.0], physicsClientId=cid)
+        w.sleep_static_bodies()
+        a = p.createMultiBody(0.05, box, basePosition=[1, 1, 1.01], physicsClientId=cid)
+        p.changeDynamics(a, -1, activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING, physicsClientId=cid)
+        b = p.createMultiBody(0.05, box, basePosition=[1.13, 1, 1.05], physicsClientId=cid)
+        cons = p.createConstraint(b, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], [1.13, 1, 1.05],
+                                  physicsClientId=cid)
+        for _ in range(125):
+            w.substep()
+        p.changeDynamics(a, -1, activationState=p.ACTIVATION_STATE_SLEEP, physicsClientId=cid)
+        w.substep()                  # the island goes to sleep in the next step (or not)
+        woke = False
+        for i in range(400):
+            p.changeConstraint(cons, [1.13 + 0.02 * np.sin(i * 0.02), 1, 1.05], maxForce=50,
+                               physicsClientId=cid)
+            w.substep()
+            woke = woke or _awake(cid, a)
+        assert woke is not stays_asleep
+        assert ground >= 0
+    finally:
+        w.close()
