@@ -54,19 +54,25 @@ def test_the_detector_is_what_puts_the_pile_to_sleep():
         w.close()
 
 
+def _box_on_a_constraint(w: FakeWorld, held) -> tuple[int, int, RestDetector]:
+    """A 50 g box hanging at z 0.5 on a world constraint, watched by a detector (`held()`: what
+    the tool holds). Bullet's own velocity test is off (a tiny threshold): only the detector can
+    put it to sleep."""
+    box = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.03, 0.03, 0.01], physicsClientId=w.client)
+    body = p.createMultiBody(0.05, box, basePosition=[0, 0, 0.5], physicsClientId=w.client)
+    p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING,
+                     sleepThreshold=1e-12, physicsClientId=w.client)
+    det = RestDetector(w.client, RestCfg(), 1 / w.dt_phys, lambda: [body], held)
+    w.add_monitor(det)
+    cons = p.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], [0, 0, 0.5],
+                              physicsClientId=w.client)
+    return body, cons, det
+
+
 def test_a_slowly_moving_part_is_never_put_to_sleep_and_sleeps_once_it_stops():
     w = FakeWorld(seed=0)
     try:
-        box = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.03, 0.03, 0.01],
-                                     physicsClientId=w.client)
-        body = p.createMultiBody(0.05, box, basePosition=[0, 0, 0.5], physicsClientId=w.client)
-        # bullet's own velocity test off (a tiny threshold): only the detector can put it to sleep
-        p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING,
-                         sleepThreshold=1e-12, physicsClientId=w.client)
-        det = RestDetector(w.client, RestCfg(), 1 / w.dt_phys, lambda: [body], dict)
-        w.add_monitor(det)
-        cons = p.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
-                                  [0, 0, 0.5], physicsClientId=w.client)
+        body, cons, det = _box_on_a_constraint(w, dict)
         speed = 0.008                      # 8 mm/s: 8 mm per window of 1 s (the limit is 6)
         for i in range(int(3.0 / w.dt_phys)):
             p.changeConstraint(cons, [speed * i * w.dt_phys, 0, 0.5], maxForce=50,
@@ -82,13 +88,7 @@ def test_a_slowly_moving_part_is_never_put_to_sleep_and_sleeps_once_it_stops():
 def test_a_held_part_is_never_put_to_sleep():
     w = FakeWorld(seed=0)
     try:
-        box = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.03, 0.03, 0.01],
-                                     physicsClientId=w.client)
-        body = p.createMultiBody(0.05, box, basePosition=[0, 0, 0.5], physicsClientId=w.client)
-        p.createConstraint(body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], [0, 0, 0.5],
-                           physicsClientId=w.client)
-        det = RestDetector(w.client, RestCfg(), 1 / w.dt_phys, lambda: [body], lambda: {body: 1})
-        w.add_monitor(det)
+        body, _, det = _box_on_a_constraint(w, lambda: {body: 1})
         w.run(3.0)
         assert det.slept == 0
     finally:
