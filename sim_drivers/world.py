@@ -44,6 +44,9 @@ def tool_geometry(tool: SuctionTool | GripperTool) -> SuctionToolGeometry | Grip
                                finger_friction=tool.finger_friction)
 
 
+# pybullet's default contact-breaking threshold (m): how far two bodies' bounding boxes grow
+PYBULLET_CONTACT_BREAKING_THRESHOLD_M = 0.02
+
 class SimWorld:
     """pybullet world with one arm (+ tool) and whatever the scene adds."""
 
@@ -81,9 +84,14 @@ class SimWorld:
         p.setPhysicsEngineParameter(fixedTimeStep=self.dt_phys, numSubSteps=0,
                                     numSolverIterations=config.solver_iterations,
                                     deterministicOverlappingPairs=1, physicsClientId=cid)
-        if config.contact_breaking_threshold_m is not None:
-            p.setPhysicsEngineParameter(contactBreakingThreshold=config.contact_breaking_threshold_m,
-                                        physicsClientId=cid)
+        # Bullet keeps the contact-breaking threshold in a process-wide global, not per client:
+        # every world sets its own (pybullet's default unless configured) and close() puts the
+        # default back, so one world's setting never leaks into the next (tests, planning clients)
+        self._breaking_threshold = (config.contact_breaking_threshold_m
+                                    if config.contact_breaking_threshold_m is not None
+                                    else PYBULLET_CONTACT_BREAKING_THRESHOLD_M)
+        p.setPhysicsEngineParameter(contactBreakingThreshold=self._breaking_threshold,
+                                    physicsClientId=cid)
         floor = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid)
         self.bodies["floor"] = p.createMultiBody(0, floor, basePosition=(0, 0, config.floor_z),
                                                  physicsClientId=cid)
@@ -314,6 +322,10 @@ class SimWorld:
         if not self._closed:
             self._closed = True
             try:
+                if self._breaking_threshold != PYBULLET_CONTACT_BREAKING_THRESHOLD_M:
+                    p.setPhysicsEngineParameter(
+                        contactBreakingThreshold=PYBULLET_CONTACT_BREAKING_THRESHOLD_M,
+                        physicsClientId=self.client)
                 p.disconnect(self.client)
             except p.error:
                 pass

@@ -103,6 +103,33 @@ def test_rest_section_is_validated():
         SceneConfig.model_validate({"rest": {"window_s": 0}})
 
 
+def _woken_by_a_neighbour(cid: int, substep) -> bool:
+    """A sleeping box on its own floor 1 m from the arm, a box on a constraint swinging 20-40 mm
+    beside it: whether the sleeping one wakes (their bounding boxes join one island)."""
+    box = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.05, 0.05, 0.01], physicsClientId=cid)
+    ground = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid),
+                               basePosition=[1, 1, 1.0], physicsClientId=cid)
+    for state in (p.ACTIVATION_STATE_ENABLE_SLEEPING, p.ACTIVATION_STATE_DISABLE_WAKEUP,
+                  p.ACTIVATION_STATE_SLEEP):
+        p.changeDynamics(ground, -1, activationState=state, physicsClientId=cid)
+    a = p.createMultiBody(0.05, box, basePosition=[1, 1, 1.01], physicsClientId=cid)
+    p.changeDynamics(a, -1, activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING, physicsClientId=cid)
+    b = p.createMultiBody(0.05, box, basePosition=[1.13, 1, 1.05], physicsClientId=cid)
+    cons = p.createConstraint(b, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], [1.13, 1, 1.05],
+                              physicsClientId=cid)
+    for _ in range(125):
+        substep()
+    p.changeDynamics(a, -1, activationState=p.ACTIVATION_STATE_SLEEP, physicsClientId=cid)
+    substep()                        # the island goes to sleep in the next step (or not)
+    woke = False
+    for i in range(400):
+        p.changeConstraint(cons, [1.13 + 0.02 * np.sin(i * 0.02), 1, 1.05], maxForce=50,
+                           physicsClientId=cid)
+        substep()
+        woke = woke or _awake(cid, a)
+    return woke
+
+
 @pytest.mark.parametrize("threshold, stays_asleep", [(None, False), (0.005, True)])
 def test_contact_breaking_threshold_decides_how_near_a_moving_body_wakes_a_sleeping_one(
         threshold, stays_asleep):
@@ -115,29 +142,22 @@ def test_contact_breaking_threshold_decides_how_near_a_moving_body_wakes_a_sleep
     if threshold is not None:
         cfg["contact_breaking_threshold_m"] = threshold
     w = SimWorld(cfg, SimClock(), seed=0)
-    cid = w.client
     try:
-        box = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.05, 0.05, 0.01], physicsClientId=cid)
-        # 1 m away from the arm, on a floor of its own
-        ground = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid),
-                                   basePosition=[1, 1, 1.0], physicsClientId=cid)
-        w.sleep_static_bodies()
-        a = p.createMultiBody(0.05, box, basePosition=[1, 1, 1.01], physicsClientId=cid)
-        p.changeDynamics(a, -1, activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING, physicsClientId=cid)
-        b = p.createMultiBody(0.05, box, basePosition=[1.13, 1, 1.05], physicsClientId=cid)
-        cons = p.createConstraint(b, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], [1.13, 1, 1.05],
-                                  physicsClientId=cid)
-        for _ in range(125):
-            w.substep()
-        p.changeDynamics(a, -1, activationState=p.ACTIVATION_STATE_SLEEP, physicsClientId=cid)
-        w.substep()                  # the island goes to sleep in the next step (or not)
-        woke = False
-        for i in range(400):
-            p.changeConstraint(cons, [1.13 + 0.02 * np.sin(i * 0.02), 1, 1.05], maxForce=50,
-                               physicsClientId=cid)
-            w.substep()
-            woke = woke or _awake(cid, a)
-        assert woke is not stays_asleep
-        assert ground >= 0
+        assert _woken_by_a_neighbour(w.client, w.substep) is not stays_asleep
+    finally:
+        w.close()
+
+
+def test_a_closed_world_puts_the_process_wide_threshold_back():
+    """Bullet keeps the threshold in a global: a world that changed it restores pybullet's
+    default on close, or every later client in the process (tests, planning) would inherit it."""
+    from cell.clock import SimClock
+    from sim_drivers.world import SimWorld
+
+    SimWorld({"physics_hz": 250, "scene": None, "contact_breaking_threshold_m": 0.005},
+             SimClock(), seed=0).close()
+    w = FakeWorld(seed=0, physics_hz=250)
+    try:
+        assert _woken_by_a_neighbour(w.client, w.substep)
     finally:
         w.close()
