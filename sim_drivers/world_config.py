@@ -100,7 +100,7 @@ class WorldConfig(_Strict):
     solver_iterations: int = Field(50, ge=5, le=500)
     # how far apart two bodies' bounding boxes may be and still count as touching for contact
     # caching and sleeping (pybullet's default 0.02 m each, so 40 mm between two bodies); None
-    # keeps pybullet's
+    # keeps pybullet's. Process-wide in Bullet: SimWorld sets it per world, restores it on close
     contact_breaking_threshold_m: float | None = Field(None, gt=0, le=0.1)
     floor_z: float = -0.75  # shop floor below the table top (world z = 0 is the table top)
     arm: ArmConfig = ArmConfig()
