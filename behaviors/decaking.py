@@ -516,7 +516,9 @@ class Brush(MovesMixin, ProcessBehaviour):
         p = self.params
         arm, vac, ft = self.device("arm"), self.device("vacuum"), self.device("ft")
         tag = self.read("held")
-        if vac.state().seal_ok:
+        # one reading for both uses below (a sensor read draws from the simulated sensor's noise)
+        sealed = vac.state().seal_ok
+        if sealed:
             # an empty cup keeps the flag: a part lost on the brush that was not picked again
             # still lies there (the tree asks the operator before another part is brushed)
             self.write("lost", False)
@@ -538,7 +540,7 @@ class Brush(MovesMixin, ProcessBehaviour):
                 self.emit("part_state", part=tag, state="lost", place=p.station)
                 raise Failed("part lost from the cup during brushing", part=tag)
 
-        if not vac.state().seal_ok:
+        if not sealed:
             raise Failed("nothing in the cup to brush")
         yield from self.transit_to(arm, start)
         watch_seal()
