@@ -18,10 +18,6 @@ Per physics step (a world controller):
    moment); the equivalent axial load F_n + F_t / mu + M / (r / 2) is compared to the holding
    force F = level * area * efficiency. A load above F for `overload_time_s` breaks the seal:
    the constraint is removed and the part falls by physics.
-   While the constraint holds the part, the cup link and the part do not collide: the
-   constraint is the hold, and the cup-to-part contact points it would otherwise carry are
-   redundant with it (they were 4-9 of the held insole's contacts and ~40 % of a physics step's
-   cost while brushing). Released, they collide again.
 
 Ground truth (which body is held) is on the world (`world.attached`, `SuctionCup.held`), never
 in the device interface. Faults read from world.faults: `seal_loss` (True: the cup leaks),
@@ -248,7 +244,6 @@ class SuctionCup:
         self.held = body
         self.overload_for = 0.0
         w.attached[body] = self.constraint
-        p.setCollisionFilterPair(w.arm_body, body, w.cup_link, -1, 0, physicsClientId=w.client)
 
     def release(self) -> None:
         w = self.world
@@ -256,8 +251,6 @@ class SuctionCup:
             p.removeConstraint(self.constraint, physicsClientId=w.client)
         if self.held is not None:
             w.attached.pop(self.held, None)
-            p.setCollisionFilterPair(w.arm_body, self.held, w.cup_link, -1, 1,
-                                     physicsClientId=w.client)
         self.constraint, self.held, self.overload_for = None, None, 0.0
 
     def load(self) -> float:

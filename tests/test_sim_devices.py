@@ -82,19 +82,10 @@ def test_suction_seals_holds_and_lifts_a_flat_box(suction):
     ticks(clock, 10)
     assert part_z(world, box) > 0.12  # came up with the cup
     assert vac.state().seal_ok
-    # held: the constraint is the hold, the cup and the part it holds do not collide
-    def cup_contacts():
-        return p.getContactPoints(world.arm_body, box, world.cup_link, -1,
-                                  physicsClientId=world.client)
-    assert cup_contacts() == ()
     vac.set_vacuum(False)
     ticks(clock, 25)
     assert part_z(world, box) < 0.02  # released, fell back on the table
     assert vac.state().vacuum_level < 2.0 and not vac.state().seal_ok
-    # released: they collide again (the cup pressed on the part touches it)
-    press_on(clock, arm, 0.35, 0.05)
-    ticks(clock, 2)
-    assert len(cup_contacts()) > 0
 
 
 @pytest.mark.parametrize("case", ["tilted", "curved", "small"])
