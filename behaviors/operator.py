@@ -19,7 +19,12 @@ class OperatorPause(CellBehaviour):
     takes), print it, and stay RUNNING (commanding nothing) until the operator answers with
     `cell operator RUN_ID resume|abort [--note ...]` (cell/operator.py). resume -> SUCCESS; abort
     -> FAILURE and, with `stop_on_abort`, the run ends ('operator aborted: NOTE'). Halted while
-    waiting (e-stop, safe stop, Ctrl-C), the request is journaled as withdrawn."""
+    waiting (e-stop, safe stop, Ctrl-C), the request is journaled as withdrawn.
+
+    `clear_station` asks the operator to take what lies on that station, and the part on the
+    `part` port wherever it is, to the reject bin: the request says so, and a resume journals that
+    part as rejected (place `reject_bin`, by the operator). The scripted operator of simulated runs
+    does it with the simulator's hands (sim_drivers/operator_hands.py) before it resumes."""
 
     class Params(BehaviorParams):
         message: str = param(..., min_length=1, doc="what the operator must check or do")
@@ -27,8 +32,13 @@ class OperatorPause(CellBehaviour):
                                            doc="answer `on_timeout` after this long (none: wait)")
         on_timeout: Literal["resume", "abort"] = param("abort", doc="the answer when nobody answers")
         stop_on_abort: bool = param(True, doc="an abort ends the run (else only this node fails)")
+        clear_station: Optional[str] = param(
+            None, doc="station the operator is asked to clear: its parts, and the part on the "
+                      "`part` port, go to the reject bin (resume journals that part as rejected)")
 
-    ports = {"note": Port.output(str, "the operator's note with the answer")}
+    ports = {"note": Port.output(str, "the operator's note with the answer"),
+             "part": Port.input(str, "tag of the part the request is about (with clear_station)",
+                                required=False)}
 
     def on_start(self) -> None:
         import itertools
@@ -39,9 +49,16 @@ class OperatorPause(CellBehaviour):
         self.inbox = inbox_for(self.context)
         self.t0 = self.now
         self.answered = False
-        self.emit("operator_request", request=self.request, message=self.params.message,
+        self.part = self.read("part", None) if self.params.clear_station else None
+        message = self.params.message
+        if self.part:
+            message += f" [{self.part}]"
+        self.message = message
+        extra = {"clear_station": self.params.clear_station, "part": self.part} \
+            if self.params.clear_station else {}
+        self.emit("operator_request", request=self.request, message=message,
                   answers=["resume", "abort"], timeout_s=self.params.timeout_s,
-                  answerable=self.inbox is not None)
+                  answerable=self.inbox is not None, **extra)
         if self.inbox is None:
             how = "nobody can answer: this run has no journal"
         elif hasattr(self.inbox, "describe"):
@@ -49,7 +66,7 @@ class OperatorPause(CellBehaviour):
         else:
             how = (f"answer: cell operator {getattr(self.context, 'run_id', 'RUN_ID')} resume|abort "
                    f"--journal {getattr(self.context, 'journal_path', '')}")
-        print(f"OPERATOR [{self.request}]: {self.params.message} ({how})", flush=True)
+        print(f"OPERATOR [{self.request}]: {self.message} ({how})", flush=True)
 
     def on_tick(self) -> Status:
         answer = self.inbox.answer(self.request) if self.inbox is not None else None
@@ -65,6 +82,10 @@ class OperatorPause(CellBehaviour):
                   user=answer.get("user", ""), waited_s=round(self.now - self.t0, 3))
         self.write("note", note)
         if answer["action"] == "resume":
+            if self.part and answer.get("user") != "timeout":
+                # what the operator was asked to do with it (a timeout's resume did nothing)
+                self.emit("part_state", part=self.part, state="rejected", place="reject_bin",
+                          by="operator")
             return Status.SUCCESS
         if self.params.stop_on_abort:
             self.context.request_stop(f"operator aborted: {note}" if note else "operator aborted")

@@ -145,6 +145,9 @@ def decaking_report(journal: Path, run_id: int, powder: dict[str, dict], wall_s:
         "realtime_factor": sim_s / wall_s if wall_s > 0 else None,
         "exit_reason": run.get("exit_reason"), "run_id": run_id, "journal": str(journal),
         "motion_limits": motion, "per_part": per_part,
+        "operator": [{"t": round(t, 1), "request": d.get("request"), "action": d.get("action"),
+                      "user": d.get("user"), "note": d.get("note"), "waited_s": d.get("waited_s")}
+                     for t, k, d in events if k == "operator_response"],
     }
 
 
@@ -171,6 +174,8 @@ def format_decaking(rep: dict) -> str:
         f"  mass before {f(rep['mass_before_mean_g'])} g, after {f(rep['mass_after_mean_g'])} g "
         f"(thesis 48.6 -> 37.6 g)",
         f"  failures handled {rep['failures']}, driver faults {rep['faults']}",
+        *(f"  operator at {o['t']:.1f} s: {o['request']} -> {o['action']} after {o['waited_s']} s"
+          f" ({o['user']}{': ' + o['note'] if o.get('note') else ''})" for o in rep.get("operator") or []),
         f"  simulated {f(rep['sim_time_s'])} s in {f(rep['wall_time_s'])} s wall: real-time factor "
         f"{f(rep['realtime_factor'], 2)}",
         "  motion limits: " + ", ".join(f"{k} {v}" for k, v in rep["motion_limits"].items()),
@@ -192,22 +197,36 @@ def motion_limits() -> dict:
 
 def run_demo(parts: int = 3, brush_time_s: float = 20.0, seed: int | None = None,
              out_dir: Path = ROOT / "runs" / "demo", rerun: bool = True, quiet: bool = False,
-             max_sim_s: float | None = None) -> dict:
+             max_sim_s: float | None = None, operator: str | None = "resume",
+             operator_delay_s: float = 30.0) -> dict:
+    """Run the decaking tree on the simulated cell with `parts` insoles and report it.
+
+    `operator`: a scripted operator (cell.operator.AutoOperator) answers the cell's requests
+    `operator_delay_s` after each (it walks over), "resume" with the simulator's hands (a part
+    left on the brush goes to the reject bin) or "abort"; None: nobody answers, a request ends
+    the run after 10 s."""
     from cell.runner import run_tree
 
     out_dir = Path(out_dir)
     cell = derived_cell(parts, out_dir)
     journal = out_dir / "journal.sqlite"
     captured: dict[str, Any] = {}
+    auto = None
+    if operator is not None:
+        from cell.operator import AutoOperator
+        auto = AutoOperator(operator, operator_delay_s, note="demo operator")
 
     def on_run(run: Any) -> None:
         captured["run"] = run
+        if auto is not None:
+            auto.on_run(run)
 
     say = None if quiet else (lambda m: print(m, flush=True))
     t0 = time.monotonic()
+    # without a scripted operator nobody answers a pause: it ends the run after 10 s
+    timeout = 10.0 if auto is None else operator_delay_s + 10.0
     result = run_tree(TREE, cell, seed=seed, params={"brush_time_s": brush_time_s,
-                                                     # nobody answers an operator pause in the demo
-                                                     "operator_timeout_s": 10.0},
+                                                     "operator_timeout_s": timeout},
                       journal_path=journal, rerun_path=(out_dir / "decaking.rrd") if rerun else None,
                       on_run=on_run, log=say, params_from_cli=False,
                       max_sim_s=max_sim_s or 120.0 * parts + 60.0)
@@ -243,6 +262,12 @@ def add_subcommand(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--out", default=str(ROOT / "runs" / "demo"), help="folder for journal, PNG, RRD")
     p.add_argument("--no-rerun", action="store_true", help="do not write the Rerun recording")
+    p.add_argument("--operator", choices=("resume", "abort", "none"), default="resume",
+                   help="who answers the cell's operator requests: a scripted operator that resumes "
+                        "(default; it takes a part left on the brush to the reject bin) or aborts, "
+                        "or nobody (a request ends the run after 10 s)")
+    p.add_argument("--operator-delay", type=float, default=30.0,
+                   help="simulated seconds the scripted operator takes to answer (default 30)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_demo)
 
@@ -252,7 +277,8 @@ def cmd_demo(args: Any) -> int:
         print("cell demo: --parts must be between 1 and 20", file=sys.stderr)
         return 2
     rep = run_demo(args.parts, args.brush_time, args.seed, Path(args.out), rerun=not args.no_rerun,
-                   quiet=args.quiet)
+                   quiet=args.quiet, operator=None if args.operator == "none" else args.operator,
+                   operator_delay_s=args.operator_delay)
     print(format_decaking(rep))
     print(f"  timeline: {rep['timeline_png']}   recording: {rep['rerun_rrd']}   "
           f"journal: {rep['journal']} (cell report {rep['run_id']} --journal {rep['journal']})")

@@ -74,14 +74,21 @@ class JournalInbox:
 
 class AutoOperator:
     """A scripted operator for unattended runs: answers each request `delay_s` after it was made
-    (the run's clock) with `action`. Wire with `on_run=auto.on_run` (it taps the event stream)."""
+    (the run's clock) with `action`. Wire with `on_run=auto.on_run` (it taps the event stream).
 
-    def __init__(self, action: str = "abort", delay_s: float = 5.0, note: str = "scripted operator"):
+    With `hands` (default) and a simulated world, a resume to a request with `clear_station` does
+    first what the request asks (sim_drivers/operator_hands.py: the parts on that station and the
+    request's part go to the reject bin); the note says what was moved."""
+
+    def __init__(self, action: str = "abort", delay_s: float = 5.0, note: str = "scripted operator",
+                 hands: bool = True):
         if action not in ACTIONS:
             raise ValueError(f"operator action must be one of {', '.join(ACTIONS)}, not {action!r}")
-        self.action, self.delay_s, self.note = action, float(delay_s), note
+        self.action, self.delay_s, self.note, self.hands = action, float(delay_s), note, bool(hands)
         self.context: Any = None
         self._due: list[tuple[float, str]] = []
+        self._requests: dict[str, dict] = {}
+        self.moved: list[dict] = []     # what the hands moved, over the run
 
     def describe(self) -> str:
         return f"scripted operator: {self.action} after {self.delay_s:g} s"
@@ -94,15 +101,47 @@ class AutoOperator:
 
     def _tap(self, kind: str, data: dict) -> None:
         if kind == "operator_request":
-            self._due.append((float(data.get("t", 0.0)) + self.delay_s, str(data.get("request"))))
+            request = str(data.get("request"))
+            self._due.append((float(data.get("t", 0.0)) + self.delay_s, request))
+            self._requests[request] = dict(data)
 
     def answer(self, request: str) -> dict | None:
         now = self.context.clock.now() if self.context is not None else float("inf")
         for t, r in self._due:
             if r == request and t <= now + 1e-9:
                 self._due.remove((t, r))
-                return {"request": r, "action": self.action, "note": self.note, "user": "auto"}
+                note = self.note
+                if self.action == "resume":
+                    done = self._do(self._requests.pop(r, {}))
+                    note = f"{note}: {done}" if done else note
+                return {"request": r, "action": self.action, "note": note, "user": "auto"}
         return None
+
+    def _do(self, req: dict) -> str:
+        """Carry out a clear_station request in the simulated world; what was done, in words."""
+        station = req.get("clear_station")
+        if not station or not self.hands:
+            return ""
+        acc = getattr(self.context, "accounting", None)
+        world = getattr(acc, "world", None)
+        if world is None:
+            for dev in getattr(self.context, "devices", {}).values():
+                world = getattr(dev, "world", None) or getattr(getattr(dev, "_inner", None), "world", None)
+                if world is not None and getattr(world, "scene", None) is not None:
+                    break
+            else:
+                return ""   # not simulated: nothing this operator can move
+        from sim_drivers.operator_hands import clear_station
+        truth = getattr(acc, "truth", {}) or {}
+        tag = req.get("part")
+        also = [truth[tag]] if tag in truth else []
+        moved = clear_station(world, station, also)
+        self.moved.extend(moved)
+        if not moved:
+            return f"nothing found on the {station}"
+        by_part = {v: k for k, v in truth.items()}
+        return "took " + ", ".join(f"{by_part.get(m['part'], m['part'])} ({m['from']})"
+                                   for m in moved) + f" to the {moved[0]['to']}"
 
     def close(self) -> None:
         pass

@@ -706,7 +706,7 @@ def check_devices(root: NodeSpec, device_kinds: dict[str, str], cell_file: str, 
                              f"{dname!r} is a {kind}", n.path)
 
 
-STATION_PARAMS = ("station", "region", "next_station")  # behaviour params that name a station
+STATION_PARAMS = ("station", "region", "next_station", "clear_station")  # behaviour params that name a station
 
 
 def check_stations(root: NodeSpec, stations: set[str], cell_file: str, problems: Problems) -> None:

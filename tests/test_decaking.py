@@ -175,6 +175,51 @@ def test_part_left_on_the_brush_is_not_brushed_over_the_operator_is_asked(tmp_pa
     assert not on_brush, on_brush
 
 
+class _DropUntilOperatorAsked(_DropDuringBrush):
+    """The part falls onto the bristles 1 s into the first brushing contact and the cup leaks
+    until the cell asks the operator (the re-picks from the brush fail); then it seals again."""
+
+    hold = None
+
+    def __call__(self, run) -> None:
+        super().__call__(run)
+        if self.fired is not None and run.context.event_counts.get("operator_request", 0):
+            vac = run.context.devices["vacuum"]
+            getattr(getattr(vac, "_inner", vac), "world").faults.pop("seal_loss", None)
+
+
+@pytest.mark.slow
+def test_scripted_operator_takes_the_part_off_the_brush_and_the_cell_goes_on(tmp_path: Path) -> None:
+    """An unattended run: the scripted operator answers the brush request with the simulator's
+    hands (the part lying on the bristles goes to the reject bin), the journal says the part was
+    rejected by the operator, the accounting agrees with the simulator, the next part is stowed."""
+    from cell.operator import AutoOperator
+
+    cell = derived_cell(2, tmp_path)
+    hook, auto = _DropUntilOperatorAsked(), AutoOperator("resume", 2.0)
+    res = run_tree(TREE, cell, params={"brush_time_s": 3.0, "operator_timeout_s": 20.0},
+                   journal_path=tmp_path / "j.sqlite", tick_hooks=[hook], on_run=auto.on_run,
+                   params_from_cli=False, max_sim_s=250)
+    assert hook.fired is not None
+    j = tmp_path / "j.sqlite"
+    lost = [e for e in _events(j, "part_state") if e["state"] == "lost"]
+    assert lost and lost[0]["place"] == "brush", lost
+    asked = [e for e in _events(j, "operator_request") if e.get("clear_station") == "brush"]
+    assert len(asked) == 1 and asked[0]["part"] == lost[0]["part"], asked
+    answer = _events(j, "operator_response")[0]
+    assert answer["action"] == "resume" and "took" in answer["note"] and "brush" in answer["note"], answer
+    assert [m["from"] for m in auto.moved] == ["brush"], auto.moved
+    final = {}
+    for e in _events(j, "part_state"):
+        final[e["part"]] = e
+    assert final[lost[0]["part"]]["state"] == "rejected" and final[lost[0]["part"]]["by"] == "operator"
+    assert sorted(e["state"] for e in final.values()) == ["rejected", "stowed"], final
+    assert not _events(j, "accounting_violation")
+    truth = _events(j, "accounting")[-1]["truth"]
+    assert sorted(truth.values()) == ["destination_bin", "reject_bin"], truth
+    assert "empty" in str(res.exit_reason).lower() or res.exit_code == 0, res.exit_reason
+
+
 class _SlipDuringBrush(_WhileBrushing):
     """0.5 s into the first brushing contact the part slides 80 mm across the cup (the fault
     campaign's part_slip): the bellows seals on it again, so the seal reading stays good."""

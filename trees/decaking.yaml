@@ -126,7 +126,8 @@ root:
                     children:
                       - CheckBlackboard: {name: left_on_brush, key: /lost, op: "true"}
                       - OperatorPause: {name: ask_to_clear_brush, timeout_s: "${operator_timeout_s}",
-                                        message: "a part came off the cup while brushing and could not be picked again: take it off the brush (or find it if it is not there), then resume"}
+                                        clear_station: brush, ports: {part: /lost_part},
+                                        message: "a part came off the cup while brushing and could not be picked again: take it off the brush (or find it if it is not there) and put it in the reject bin, then resume"}
                       - SetBlackboard: {name: brush_cleared, key: /lost, value: false}
             - selector:
                 name: stop_or_count
