@@ -221,8 +221,17 @@ def run_demo(parts: int = 3, brush_time_s: float = 20.0, seed: int | None = None
         if auto is not None:
             auto.on_run(run)
 
-    say = None if quiet else (lambda m: print(m, flush=True))
     t0 = time.monotonic()
+
+    def progress(msg: str) -> None:
+        # the runner says "cycle N: ..." at each cycle end: add how far the demo is and how fast
+        run = captured.get("run")
+        if msg.startswith("cycle ") and run is not None:
+            msg += (f"  [{parts} parts in the pile; {run.clock.now():.0f} s simulated in "
+                    f"{time.monotonic() - t0:.0f} s wall]")
+        print(msg, flush=True)
+
+    say = None if quiet else progress
     # without a scripted operator nobody answers a pause: it ends the run after 10 s
     timeout = 10.0 if auto is None else operator_delay_s + 10.0
     result = run_tree(TREE, cell, seed=seed, params={"brush_time_s": brush_time_s,
