@@ -109,8 +109,11 @@ def decaking_report(journal: Path, run_id: int, powder: dict[str, dict], wall_s:
         # the cycle's part is the one it last moved (a part dropped while lifting and the next
         # one picked in the same cycle: the row is the second, the first is listed under it)
         tags = sorted(last_event, key=lambda g: last_event[g], reverse=True)
+        # a retry is a pick, seal, contact, drop or loss failure; not a blackboard check that did not
+        # hold ("condition (/lost is true) does not hold" is the tree asking, not a failure)
         retries = sum(1 for t, k, d in events if k == "failure" and t0 - 1e-9 <= t <= t1 + 1e-9
-                      and any(x in d.get("reason", "") for x in ("seal", "pick", "lost", "contact")))
+                      and not d.get("reason", "").startswith("condition (")
+                      and any(x in d.get("reason", "") for x in ("seal", "pick", "lost", "dropped", "contact")))
         tag = tags[0] if tags else None
         pw = powder.get(truth.get(tag, ""), {}) if tag else {}
         per_part.append({"cycle": c["idx"], "part": tag, "outcome": c["outcome"],

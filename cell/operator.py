@@ -140,6 +140,13 @@ class AutoOperator:
         if not moved:
             return f"nothing found on the {station}"
         by_part = {v: k for k, v in truth.items()}
+        for m in moved:
+            other = by_part.get(m["part"])
+            if other and other != tag:
+                # a part the journal knows, found on the station too: say where it went (the
+                # request's own part is journaled by the OperatorPause that asked)
+                self.context.emit("part_state", node="operator", part=other, state="rejected",
+                                  place=m["to"], by="operator")
         return "took " + ", ".join(f"{by_part.get(m['part'], m['part'])} ({m['from']})"
                                    for m in moved) + f" to the {moved[0]['to']}"
 

@@ -15,6 +15,8 @@ def _journal(path: Path) -> int:
     ev(1.0, "part_truth", part="part-1", sim_part="insole_3")
     ev(1.0, "part_state", part="part-1", state="in_cup", place="cup")
     ev(1.5, "part_state", part="part-1", state="dropped", place="below [0.4, -0.2, 0.05]")
+    ev(1.5, "failure", reason="part dropped while lifting")
+    ev(1.6, "failure", reason="condition (/lost is true) does not hold")   # a check, not a retry
     ev(3.0, "part_truth", part="part-2", sim_part="insole_5")
     ev(3.0, "part_state", part="part-2", state="in_cup", place="cup")
     ev(50.0, "part_state", part="part-2", state="stowed", place="destination_bin")
@@ -42,6 +44,7 @@ def test_rows_follow_the_part_each_cycle_finished_and_refound_parts_count_once(t
     assert rep["found_again"] == {"part-1": "part-3"}
     assert rep["final_states"] == {"stowed": 2}  # part-1 is part-3: not a lost part
     assert rep["parts_stowed"] == 2
+    assert [p["retries"] for p in rep["per_part"]] == [1, 0, 0]
     text = format_decaking(rep)
     assert "part-1 (in the cycle of part-2): dropped, found again as part-3" in text
     assert "(none)" in text
