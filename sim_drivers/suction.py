@@ -18,6 +18,12 @@ Per physics step (a world controller):
    moment); the equivalent axial load F_n + F_t / mu + M / (r / 2) is compared to the holding
    force F = level * area * efficiency. A load above F for `overload_time_s` breaks the seal:
    the constraint is removed and the part falls by physics.
+   A held part's contacts carry no rolling or spinning friction (restored on release). The scene
+   gives parts a little of both (0.0005 / 0.001) so that they settle instead of creeping on a
+   table or in a pile; on a part the cup moves they stand for torques of a few mN m (6 N on the
+   bristles) against the cup's ~0.3 N m peel limit, while their constraint rows on every contact
+   of the held part (bristles, cup) cost ~37 % of the physics of the decaking job (measured:
+   14.9 -> 9.3 s on the 3-part job).
 
 Ground truth (which body is held) is on the world (`world.attached`, `SuctionCup.held`), never
 in the device interface. Faults read from world.faults: `seal_loss` (True: the cup leaks),
@@ -49,6 +55,7 @@ class SuctionCup:
             (self.cfg.switch_latency_s + 0.1) * world.physics_hz)))
         self.held: int | None = None
         self.constraint: int | None = None
+        self._held_friction: tuple[float, float] | None = None   # the held part's own, restored
         self.overload_for = 0.0
         self.last_load = 0.0
         self.sealed = False
@@ -244,6 +251,10 @@ class SuctionCup:
         self.held = body
         self.overload_for = 0.0
         w.attached[body] = self.constraint
+        info = p.getDynamicsInfo(body, -1, physicsClientId=w.client)
+        self._held_friction = (info[6], info[7])      # rolling, spinning
+        p.changeDynamics(body, -1, rollingFriction=0.0, spinningFriction=0.0,
+                         physicsClientId=w.client)
 
     def release(self) -> None:
         w = self.world
@@ -251,6 +262,11 @@ class SuctionCup:
             p.removeConstraint(self.constraint, physicsClientId=w.client)
         if self.held is not None:
             w.attached.pop(self.held, None)
+            if self._held_friction is not None:
+                rolling, spinning = self._held_friction
+                p.changeDynamics(self.held, -1, rollingFriction=rolling, spinningFriction=spinning,
+                                 physicsClientId=w.client)
+        self._held_friction = None
         self.constraint, self.held, self.overload_for = None, None, 0.0
 
     def load(self) -> float:

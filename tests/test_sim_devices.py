@@ -67,6 +67,8 @@ def press_on(clock, arm, x, y, z_above=0.10, threshold=6.0):
 def test_suction_seals_holds_and_lifts_a_flat_box(suction):
     clock, arm, world, vac, ft = suction
     box = body(world, p.GEOM_BOX, 0.05, [0.35, 0.05, 0.005], halfExtents=[0.04, 0.03, 0.005])
+    p.changeDynamics(box, -1, rollingFriction=0.0005, spinningFriction=0.001,
+                     physicsClientId=world.client)       # as the scene's parts have
     ticks(clock, 5)
     assert press_on(clock, arm, 0.35, 0.05).contact
     assert vac.state().vacuum_level < 1.0 and not vac.state().seal_ok
@@ -82,10 +84,15 @@ def test_suction_seals_holds_and_lifts_a_flat_box(suction):
     ticks(clock, 10)
     assert part_z(world, box) > 0.12  # came up with the cup
     assert vac.state().seal_ok
+    # held: no rolling/spinning friction on its contacts; released: its own again
+    def roll_spin():
+        return p.getDynamicsInfo(box, -1, physicsClientId=world.client)[6:8]
+    assert roll_spin() == (0.0, 0.0)
     vac.set_vacuum(False)
     ticks(clock, 25)
     assert part_z(world, box) < 0.02  # released, fell back on the table
     assert vac.state().vacuum_level < 2.0 and not vac.state().seal_ok
+    assert roll_spin() == pytest.approx((0.0005, 0.001))
 
 
 @pytest.mark.parametrize("case", ["tilted", "curved", "small"])
