@@ -26,11 +26,11 @@ MOVES: dict[str, set[str]] = {
     "in_bin": {"in_cup"},
     "in_cup": {"in_cup", "on_brush", "lost", "dropped", "in_flipper", "stowed", "rejected"},
     "on_brush": {"on_brush", "in_cup", "lost", "dropped", "in_flipper", "stowed", "rejected"},
-    # lost or dropped -> rejected: the operator took it to the reject bin (OperatorPause
-    # clear_station), without the cup
+    # lost, dropped or in the flipper -> rejected: the operator took it to the reject bin
+    # (OperatorPause clear_station), without the cup
     "lost": {"in_cup", "lost", "dropped", "rejected"},
     "dropped": {"in_cup", "lost", "dropped", "rejected"},   # fell from the cup (Pick lift): place = below where
-    "in_flipper": {"in_cup", "lost"},
+    "in_flipper": {"in_cup", "lost", "rejected"},   # rejected: the operator took it out
     "stowed": set(),
     "rejected": set(),
 }

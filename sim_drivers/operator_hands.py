@@ -21,14 +21,20 @@ import numpy as np
 import pybullet as p
 
 REJECT_BIN = "reject_bin"
+# a cell-config station that is one place of a larger station: clearing it clears all of it
+# (the flipper's exit tray and entrance are the flipping station: chute, tray, entrance)
+_FLIPPER = ("flipper", "flipper_exit", "flipper:entrance", "flipper:chute")
+STATION_PLACES = {"flipper_exit": _FLIPPER, "flipper_entrance": _FLIPPER, "flipper": _FLIPPER}
 
 
 def parts_on(world: Any, station: str) -> list[str]:
-    """Ids of the simulated parts whose centre of mass is in `station` (scene.locate)."""
+    """Ids of the simulated parts whose centre of mass is in `station` (scene.locate; for a place
+    of the flipping station, anywhere in it)."""
     scene = getattr(world, "scene", None)
     if scene is None or not hasattr(scene, "locate"):
         return []
-    return [pid for pid in scene.parts if scene.locate(pid) == station]
+    places = STATION_PLACES.get(station, (station,))
+    return [pid for pid in scene.parts if scene.locate(pid) in places]
 
 
 def clear_station(world: Any, station: str, also: Iterable[str] = (),

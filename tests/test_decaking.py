@@ -220,6 +220,62 @@ def test_scripted_operator_takes_the_part_off_the_brush_and_the_cell_goes_on(tmp
     assert "empty" in str(res.exit_reason).lower() or res.exit_code == 0, res.exit_reason
 
 
+class _TrayPicksLeak:
+    """From the moment the journal has a part in the flipper until the cell asks the operator, the
+    cup seals on nothing: the part cannot be picked out of the exit tray."""
+
+    def __init__(self):
+        self.fired = None
+        self.cleared = False
+
+    def __call__(self, run) -> None:
+        vac = run.context.devices["vacuum"]
+        world = getattr(getattr(vac, "_inner", vac), "world")
+        acc = getattr(run.context, "accounting", None)
+        if self.fired is None and acc is not None and \
+                any(r.get("state") == "in_flipper" for r in acc.parts.values()):
+            self.fired = run.clock.now()
+            world.faults["seal_loss"] = True
+        if self.fired is not None and not self.cleared and \
+                run.context.event_counts.get("operator_request", 0):
+            world.faults.pop("seal_loss", None)
+            self.cleared = True
+
+
+@pytest.mark.slow
+def test_part_left_in_the_flipper_is_cleared_before_the_next_part_goes_in(tmp_path: Path) -> None:
+    """The tray picks fail: the cell tries once more to take the part to the reject bin, then asks
+    the operator to clear the flipper (the scripted operator's hands take it out) before the next
+    part is dropped in; the next part is stowed and the journal agrees with the simulator."""
+    from cell.operator import AutoOperator
+
+    cell = derived_cell(2, tmp_path)
+    hook, auto = _TrayPicksLeak(), AutoOperator("resume", 2.0)
+    res = run_tree(TREE, cell, params={"brush_time_s": 3.0, "operator_timeout_s": 20.0},
+                   journal_path=tmp_path / "j.sqlite", tick_hooks=[hook], on_run=auto.on_run,
+                   params_from_cli=False, max_sim_s=250)
+    assert hook.fired is not None and hook.cleared
+    j = tmp_path / "j.sqlite"
+    asked = [e for e in _events(j, "operator_request") if e.get("clear_station") == "flipper_exit"]
+    assert len(asked) == 1, _events(j, "operator_request")
+    tag = asked[0]["part"]
+    assert tag and [m["from"] for m in auto.moved] == ["flipper"], auto.moved
+    # it tried once more itself first
+    assert any(str(e["node"]).endswith("/pick_left_part") for e in _events(j, "failure"))
+    final = {}
+    for e in _events(j, "part_state"):
+        final[e["part"]] = e
+    assert final[tag]["state"] == "rejected" and final[tag].get("by") == "operator", final[tag]
+    assert sorted(e["state"] for e in final.values()) == ["rejected", "stowed"], final
+    # the next part went into the flipper only after the first was out of it
+    into = [e["t"] for e in _events(j, "part_state") if e["state"] == "in_flipper" and e["part"] != tag]
+    assert into and into[0] > asked[0]["t"], (into, asked[0]["t"])
+    assert not _events(j, "accounting_violation")
+    truth = _events(j, "accounting")[-1]["truth"]
+    assert sorted(truth.values()) == ["destination_bin", "reject_bin"], truth
+    assert res.exit_code == 0, res.exit_reason
+
+
 class _SlipDuringBrush(_WhileBrushing):
     """0.5 s into the first brushing contact the part slides 80 mm across the cup (the fault
     campaign's part_slip): the bellows seals on it again, so the seal reading stays good."""

@@ -23,6 +23,7 @@ blackboard:
   /held: null
   /failed_cycles: 0
   /failed_picks: []
+  /in_flipper: null
 root:
   selector:
     name: cycle
@@ -83,6 +84,7 @@ root:
                       - Pick: {name: pick_2, new_part: false, transit_speed: "${transit_speed}",
                                joint_speed: "${joint_speed}",
                                ports: {target: /flipped_target, part_tag: /in_flipper}}
+                      - SetBlackboard: {name: out_of_flipper, key: /in_flipper, value: null}
             - parallel:
                 name: brush_2_and_look_ahead
                 success: all
@@ -129,6 +131,33 @@ root:
                                         clear_station: brush, ports: {part: /lost_part},
                                         message: "a part came off the cup while brushing and could not be picked again: take it off the brush (or find it if it is not there) and put it in the reject bin, then resume"}
                       - SetBlackboard: {name: brush_cleared, key: /lost, value: false}
+            # a part that could not be picked out of the flipper's tray still lies there: the next
+            # part must not be dropped onto it. One more pick to the reject bin, else the operator
+            - force_success:
+                child:
+                  sequence:
+                    name: part_left_in_flipper
+                    children:
+                      - CheckBlackboard: {name: left_in_flipper, key: /in_flipper, op: "!=", value: null}
+                      - selector:
+                          name: clear_tray_now
+                          children:
+                            - sequence:
+                                name: reject_left_part
+                                children:
+                                  - Park: {name: clear_view_of_left_part, station: park,
+                                           transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
+                                  - Localize: {name: look_for_left_part, region: flipper_exit, segmenter: "${segmenter}",
+                                               ports: {target: /tray_target, empty: /tray_empty}}
+                                  - Pick: {name: pick_left_part, new_part: false, transit_speed: "${transit_speed}",
+                                           joint_speed: "${joint_speed}",
+                                           ports: {target: /tray_target, part_tag: /in_flipper}}
+                                  - Place: {name: reject_left_part_from_tray, station: reject_bin, final_state: rejected,
+                                            transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
+                            - OperatorPause: {name: ask_to_clear_flipper, timeout_s: "${operator_timeout_s}",
+                                              clear_station: flipper_exit, ports: {part: /in_flipper},
+                                              message: "a part could not be picked out of the flipper's tray: take it out (or find it if it is not there) and put it in the reject bin, then resume"}
+                      - SetBlackboard: {name: flipper_cleared, key: /in_flipper, value: null}
             - selector:
                 name: stop_or_count
                 children:
