@@ -40,22 +40,38 @@ def parts_on(world: Any, station: str) -> list[str]:
 def clear_station(world: Any, station: str, also: Iterable[str] = (),
                   to: str = REJECT_BIN) -> list[dict]:
     """Take every part lying on `station`, and the parts `also` (simulated part ids) wherever they
-    are (not one the tool holds, not one already in `to`), to the bin `to`. Returns one entry per
-    part moved: {part, from, to}. Nothing to move, or no such bin: []."""
+    are, to the bin `to`. A part in `also` that the cup holds (wedged in the flipper's tray when a
+    lift stopped the arm) is taken off the cup first; any other held part stays. Returns one entry
+    per part moved: {part, from, to}. Nothing to move, or no such bin: []."""
     scene = getattr(world, "scene", None)
     if scene is None or to not in getattr(scene, "stations", {}):
         return []
+    also = list(also)
     wanted = list(dict.fromkeys([*parts_on(world, station), *also]))
     moved = []
     for pid in wanted:
         if pid not in scene.parts:
             continue
         where = scene.locate(pid)
-        if where in ("held", to):
+        if where == to:
             continue
+        if where == "held":
+            if pid not in also or not take_off_tool(world, scene.parts[pid].body):
+                continue
+            where = "the cup"
         lay_in_bin(world, pid, to)
         moved.append({"part": pid, "from": where, "to": to})
     return moved
+
+
+def take_off_tool(world: Any, body: int) -> bool:
+    """Pull a part off the suction cup by hand (its constraint goes; the cup, still on, seals on
+    nothing once the part is away). False when the cup does not hold `body`."""
+    cup = getattr(world, "suction_cup", None)
+    if cup is None or cup.held != body:
+        return False
+    cup.release()
+    return True
 
 
 def lay_in_bin(world: Any, pid: str, bin_name: str = REJECT_BIN, clearance: float = 0.01) -> None:

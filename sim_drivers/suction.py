@@ -72,6 +72,7 @@ class SuctionCup:
         self._check_every = max(1, int(round(world.physics_hz / self.cfg.seal_check_hz)))
         self._count = 0
         world.add_controller(self._step)
+        world.suction_cup = self      # the simulated operator's hands take a part off the cup
 
     # --- geometry -----------------------------------------------------------------------------
     def _footprint(self) -> list[tuple[float, float, float]]:

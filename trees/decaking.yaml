@@ -131,6 +131,7 @@ root:
                                         clear_station: brush, ports: {part: /lost_part},
                                         message: "a part came off the cup while brushing and could not be picked again: take it off the brush (or find it if it is not there) and put it in the reject bin, then resume"}
                       - SetBlackboard: {name: brush_cleared, key: /lost, value: false}
+                      - ResetProtectiveStop: {name: unlock_after_brush_cleared}
             # a part that could not be picked out of the flipper's tray still lies there: the next
             # part must not be dropped onto it. One more pick to the reject bin, else the operator
             - force_success:
@@ -154,9 +155,16 @@ root:
                                            ports: {target: /tray_target, part_tag: /in_flipper}}
                                   - Place: {name: reject_left_part_from_tray, station: reject_bin, final_state: rejected,
                                             transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
-                            - OperatorPause: {name: ask_to_clear_flipper, timeout_s: "${operator_timeout_s}",
-                                              clear_station: flipper_exit, ports: {part: /in_flipper},
-                                              message: "a part could not be picked out of the flipper's tray: take it out (or find it if it is not there) and put it in the reject bin, then resume"}
+                            # (a part wedged in the tray may still be on the cup, the arm stopped
+                            # by the contact: the operator takes it off and unlocks the arm)
+                            - sequence:
+                                name: operator_clears_flipper
+                                children:
+                                  - OperatorPause: {name: ask_to_clear_flipper, timeout_s: "${operator_timeout_s}",
+                                                    clear_station: flipper_exit, ports: {part: /in_flipper},
+                                                    message: "a part could not be picked out of the flipper's tray: take it out (off the cup if it is on it; or find it if it is not there) and put it in the reject bin, then resume"}
+                                  - SetBlackboard: {name: cup_emptied, key: /held, value: null}
+                                  - ResetProtectiveStop: {name: unlock_after_flipper_cleared}
                       - SetBlackboard: {name: flipper_cleared, key: /in_flipper, value: null}
             - selector:
                 name: stop_or_count
