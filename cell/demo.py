@@ -294,4 +294,8 @@ def cmd_demo(args: Any) -> int:
     print(format_decaking(rep))
     print(f"  timeline: {rep['timeline_png']}   recording: {rep['rerun_rrd']}   "
           f"journal: {rep['journal']} (cell report {rep['run_id']} --journal {rep['journal']})")
-    return 0 if rep["parts_stowed"] == rep["parts"] else 1
+    # 0: the run ended normally with every part stowed or rejected (a part the cell or its
+    # operator took to the reject bin is an outcome of the job, not a failure of the demo);
+    # 1: a part left somewhere else, or the run ended early
+    done = rep["parts_stowed"] + rep["parts_rejected"]
+    return 0 if rep.get("exit_code") == 0 and done >= rep["parts"] else 1
