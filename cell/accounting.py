@@ -4,7 +4,8 @@ States (behaviors/decaking.py): in_bin (before its first pick), in_cup, on_brush
 place it was lost at), dropped (fell from the cup while lifting), in_flipper, stowed, rejected. The invariant "every part is somewhere known"
 is checked on every event: the event names a part, a known state and a place; the move is one a
 part can make (a part in the flipper or on the floor cannot be stowed without being picked
-again; stowed and rejected are final); the cup holds at most one part. A violation is journaled
+again; stowed and rejected are final; only the operator, `by: operator`, takes a lost, dropped
+or flipper-bound part to the reject bin without the cup); the cup holds at most one part. A violation is journaled
 as `accounting_violation` at once (the run goes on: the journal must say what happened).
 
 At the end of a run (`finish()`) every part is stowed, rejected, or flagged with its last known
@@ -26,14 +27,15 @@ MOVES: dict[str, set[str]] = {
     "in_bin": {"in_cup"},
     "in_cup": {"in_cup", "on_brush", "lost", "dropped", "in_flipper", "stowed", "rejected"},
     "on_brush": {"on_brush", "in_cup", "lost", "dropped", "in_flipper", "stowed", "rejected"},
-    # lost, dropped or in the flipper -> rejected: the operator took it to the reject bin
-    # (OperatorPause clear_station), without the cup
-    "lost": {"in_cup", "lost", "dropped", "rejected"},
-    "dropped": {"in_cup", "lost", "dropped", "rejected"},   # fell from the cup (Pick lift): place = below where
-    "in_flipper": {"in_cup", "lost", "rejected"},   # rejected: the operator took it out
+    "lost": {"in_cup", "lost", "dropped"},
+    "dropped": {"in_cup", "lost", "dropped"},   # fell from the cup (Pick lift): place = below where
+    "in_flipper": {"in_cup", "lost"},
     "stowed": set(),
     "rejected": set(),
 }
+# what the operator may do besides (`by: operator`, OperatorPause clear_station): take a part
+# that the cell lost, dropped or left in the flipper (or still has in the cup) to the reject bin
+OPERATOR_MOVES: dict[str, set[str]] = {s: {"rejected"} for s in ("lost", "dropped", "in_flipper")}
 # where a final or flagged state must be in the simulator (scene.locate names)
 TRUTH_PLACES = {"stowed": {"destination_bin"}, "rejected": {"reject_bin"}, "in_cup": {"held"},
                 "on_brush": {"held", "brush"},
@@ -87,7 +89,10 @@ class PartAccounting:
         if not place:
             problems.append("no place given")
         prev = self.parts.get(tag, {"state": "in_bin", "place": "origin_bin"}) if tag else None
-        if prev is not None and state in STATES and state not in MOVES[prev["state"]]:
+        allowed = MOVES[prev["state"]] if prev is not None else set()
+        if prev is not None and data.get("by") == "operator":
+            allowed = allowed | OPERATOR_MOVES.get(prev["state"], set())
+        if prev is not None and state in STATES and state not in allowed:
             problems.append(f"{tag} cannot go from {prev['state']} ({prev.get('place')}) to {state}")
         if state in HELD:
             others = [p for p, s in self.parts.items() if p != tag and s["state"] in HELD]

@@ -37,6 +37,15 @@ def test_illegal_moves_are_caught_on_the_event():
     ctx.emit("part_state", node="n", part="part-1", state="in_flipper", place="flipper_entrance")
     ctx.emit("part_state", node="n", part="part-1", state="rejected", place="reject_bin")
     assert any("cannot go from in_flipper" in v for v in violations(ctx))
+    # the operator may take a part out of the flipper (or a lost one) to the reject bin
+    n = len(violations(ctx))
+    ctx.emit("part_state", node="n", part="part-6", state="in_cup", place="cup")
+    ctx.emit("part_state", node="n", part="part-6", state="in_flipper", place="flipper_entrance")
+    ctx.emit("part_state", node="n", part="part-6", state="rejected", place="reject_bin", by="operator")
+    ctx.emit("part_state", node="n", part="part-7", state="in_cup", place="cup")
+    ctx.emit("part_state", node="n", part="part-7", state="lost", place="brush")
+    ctx.emit("part_state", node="n", part="part-7", state="rejected", place="reject_bin", by="operator")
+    assert len(violations(ctx)) == n, violations(ctx)[n:]
     ctx.emit("part_state", node="n", part="part-2", state="in_cup", place="cup")
     ctx.emit("part_state", node="n", part="part-3", state="in_cup", place="cup")
     assert any("cup holds part-2 already" in v for v in violations(ctx))

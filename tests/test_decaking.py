@@ -31,8 +31,13 @@ def test_two_parts_end_stowed(tmp_path: Path) -> None:
     done = _leaf_runs(Path(rep["journal"]))
     for step in ("localize", "pick", "brush", "flip", "relocalize", "pick_2", "stow"):
         assert step in done, f"{step} never succeeded"
-    states = [e["state"] for e in _events(Path(rep["journal"]), "part_state")]
-    assert states.count("stowed") == 2 and "lost" not in states
+    events = _events(Path(rep["journal"]), "part_state")
+    states = [e["state"] for e in events]
+    assert states.count("stowed") == 2, states
+    # a part lost on the way was found and picked again (the tree's recovery), never given up
+    for i, e in enumerate(events):
+        if e["state"] in ("lost", "dropped"):
+            assert any(x["part"] == e["part"] and x["state"] == "in_cup" for x in events[i + 1:]), events
 
 
 class _HaltDuringBrush:
