@@ -9,6 +9,8 @@ Part accounting: each behaviour that changes where a part is emits a `part_state
 """
 from __future__ import annotations
 
+import math
+
 import dataclasses
 import itertools
 import time
@@ -487,6 +489,13 @@ class BrushParams(MotionParams):
     reweigh_time: float = param(0.1, unit="s", ge=0, le=2,
                                 doc="hold still after the lift to weigh the part again (the F/T was "
                                     "tared with it in the cup before the descent)")
+    max_held_offset: float = param(0.12, unit="m", ge=0, le=0.5,
+                                   doc="a part held further than this from its centre of mass "
+                                       "(Pick's F/T weighing, `held_com`) is put down on the bristles "
+                                       "with its centre of mass over the brush before brushing, for "
+                                       "the lost-part branch to pick it again nearer its centre (once "
+                                       "per part): 6 N at 0.12 m is 0.7 N m about a cup that peels at "
+                                       "~0.3 N m. 0: never")
     max_shift: float = param(0.055, unit="m", gt=0, le=0.2,
                              doc="a centre of mass moved further than this while brushing means the "
                                  "part has shifted in the cup. Measured without a shift after 20 s "
@@ -509,7 +518,11 @@ class Brush(MovesMixin, ProcessBehaviour):
                                            "it under the same tag)"),
              "held_level": Port.input(list, "the held part's plane normal in the tool frame (from "
                                             "Pick); without it the tool points straight down",
-                                      required=False)}
+                                      required=False),
+             "held_com": Port.input(list, "the held part's centre of mass in the tool frame (from "
+                                          "Pick's weighing)", required=False),
+             "regripped": Port.inout(str, "tag of the last part put down to be picked nearer its "
+                                          "centre of mass (once per part)")}
     devices = {"arm": Arm, "vacuum": Vacuum, "ft": ForceTorque}
 
     def process(self):
@@ -529,6 +542,17 @@ class Brush(MovesMixin, ProcessBehaviour):
         start = tool_down((centre[0], centre[1], top + p.hover), yaw)
         if p.level_part:
             start = levelled(start, self.read("held_level"), np.radians(p.max_level_deg))
+        com = self.read("held_com")
+        offset = 0.0 if com is None else math.hypot(float(com[0]), float(com[1]))
+        regrip = (p.max_held_offset > 0 and tag is not None and offset > p.max_held_offset
+                  and self.read("regripped") != tag)
+        if regrip:
+            # put it down with its centre of mass over the brush (the cup kept over the bristles)
+            off = start.as_matrix()[:3, :2] @ np.asarray(com[:2], float)
+            m = p.area_margin
+            cx = float(np.clip(centre[0] - off[0], area.lo[0] + m, area.hi[0] - m))
+            cy = float(np.clip(centre[1] - off[1], area.lo[1] + m, area.hi[1] - m))
+            start = start.translated(cx - centre[0], cy - centre[1], 0.0)
 
         def watch_seal():
             if not vac.state().seal_ok:
@@ -550,6 +574,8 @@ class Brush(MovesMixin, ProcessBehaviour):
                                        watch=watch_seal)
         if not contact.contact:
             raise Failed("no contact with the brush within the descent limit")
+        if regrip:
+            yield from self._put_down_to_regrip(arm, vac, tag, offset)
         self.emit("part_state", part=tag, state="on_brush", place=p.station, side=p.side)
         began = self.now
         force = p.normal_force
@@ -595,6 +621,26 @@ class Brush(MovesMixin, ProcessBehaviour):
             yield from self._reweigh(arm, vac, ft, tag, watch_seal)
         self.emit("part_state", part=tag, state="in_cup", place="cup")
         return Status.SUCCESS
+
+    def _put_down_to_regrip(self, arm: Arm, vac: Vacuum, tag, offset: float):
+        """Leave the part on the bristles (vacuum off, the cup lifted off it) and fail with it
+        journaled lost on the brush, so that the lost-part branch finds it and picks it at its seen
+        centre: held `offset` m from its centre of mass, the first touch of the bristles would
+        peel it off the cup (a tray pick at the part's visible end: up to 190 mm)."""
+        p = self.params
+        vac.set_vacuum(False)
+        self.write("regripped", tag)
+        self.write("lost", True)
+        self.write("lost_part", tag)
+        self.write("held", None)
+        self.emit("part_regrip", part=tag, offset_mm=round(offset * 1000, 1),
+                  limit_mm=round(p.max_held_offset * 1000, 1))
+        self.emit("part_state", part=tag, state="lost", place=p.station,
+                  reason="put down to be picked nearer its centre of mass")
+        yield from self.sleep(0.3)       # the vacuum falls and the lip lets go
+        yield from self.guarded_lift(arm, np.array([0.0, 0.0, 1.0]))
+        raise Failed(f"part held {offset * 1000:.0f} mm from its centre of mass: put down on the "
+                     f"brush to be picked again nearer it", part=tag)
 
     def _reweigh(self, arm: Arm, vac: Vacuum, ft: ForceTorque, tag, watch):
         """Weigh the part again after the lift. The F/T was tared with the part hanging in the cup

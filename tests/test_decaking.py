@@ -281,6 +281,27 @@ def test_part_left_in_the_flipper_is_cleared_before_the_next_part_goes_in(tmp_pa
     assert res.exit_code == 0, res.exit_reason
 
 
+@pytest.mark.slow
+def test_a_part_held_far_from_its_centre_is_put_down_and_picked_nearer_it(tmp_path: Path) -> None:
+    """Brushing a part held far from its centre of mass would peel it off the cup at the first
+    touch: Brush puts it down on the bristles instead (centre of mass over the brush), the
+    lost-part branch picks it again at its seen centre, and the side is brushed; once per part.
+    The limit is lowered to 40 mm so that an ordinary pick (30-90 mm off centre) exceeds it."""
+    cell = derived_cell(1, tmp_path)
+    run_tree(TREE, cell, cycles=1, params={"brush_time_s": 2.0, "max_held_offset_m": 0.04},
+             journal_path=tmp_path / "j.sqlite", params_from_cli=False, max_sim_s=120)
+    j = tmp_path / "j.sqlite"
+    regrips = _events(j, "part_regrip")
+    weighed = _events(j, "part_weighed")
+    assert len(regrips) == 1, regrips                       # once per part, not after every pick
+    assert regrips[0]["offset_mm"] > 40.0
+    assert abs(np.hypot(*weighed[0]["com_offset_mm"]) - regrips[0]["offset_mm"]) < 1.0, weighed
+    states = [(e["state"], e["t"]) for e in _events(j, "part_state")]
+    after = [s for s, t in states if t >= regrips[0]["t"]]
+    assert after[:2] == ["lost", "in_cup"], after          # put down, picked again
+    assert "repick" in _leaf_runs(j) and states[-1][0] == "stowed", states
+
+
 class _SlipDuringBrush(_WhileBrushing):
     """0.5 s into the first brushing contact the part slides 80 mm across the cup (the fault
     campaign's part_slip): the bellows seals on it again, so the seal reading stays good."""
