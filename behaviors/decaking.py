@@ -489,13 +489,14 @@ class BrushParams(MotionParams):
     reweigh_time: float = param(0.1, unit="s", ge=0, le=2,
                                 doc="hold still after the lift to weigh the part again (the F/T was "
                                     "tared with it in the cup before the descent)")
-    max_held_offset: float = param(0.12, unit="m", ge=0, le=0.5,
+    max_held_offset: float = param(0.0, unit="m", ge=0, le=0.5,
                                    doc="a part held further than this from its centre of mass "
                                        "(Pick's F/T weighing, `held_com`) is put down on the bristles "
                                        "with its centre of mass over the brush before brushing, for "
                                        "the lost-part branch to pick it again nearer its centre (once "
                                        "per part): 6 N at 0.12 m is 0.7 N m about a cup that peels at "
-                                       "~0.3 N m. 0: never")
+                                       "~0.3 N m, yet levelled parts held 130-196 mm off centre were "
+                                       "often brushed without a peel. 0 (default): never")
     max_shift: float = param(0.055, unit="m", gt=0, le=0.2,
                              doc="a centre of mass moved further than this while brushing means the "
                                  "part has shifted in the cup. Measured without a shift after 20 s "

@@ -9,7 +9,7 @@ params:
   transit_speed: {type: float, default: 1.0, doc: "linear TCP speed between stations (m/s)"}
   joint_speed: {type: float, default: 2.0, doc: "joint speed between stations (rad/s)"}
   segmenter: {type: str, default: classical, doc: "classical | maskrcnn"}
-  max_held_offset_m: {type: float, default: 0.12, doc: "put a part held further than this from its centre of mass down on the brush, to be picked again nearer it (m; 0: never)"}
+  max_held_offset_m: {type: float, default: 0.0, doc: "put a part held further than this from its centre of mass down on the brush, to be picked again nearer it (m; 0: never)"}
 root:
   retry:
     name: brush_attempts

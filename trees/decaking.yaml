@@ -17,7 +17,7 @@ params:
   pick_attempts: {type: int, default: 3, doc: "localize+pick attempts per part"}
   max_failed_cycles: {type: int, default: 3, doc: "failed parts in a row before the cell asks the operator"}
   operator_timeout_s: {type: float, default: 300.0, doc: "an unanswered operator pause aborts the run after this long (s)"}
-  max_held_offset_m: {type: float, default: 0.12, doc: "a part held further than this from its centre of mass is put down on the brush and picked again nearer it (m; 0: never)"}
+  max_held_offset_m: {type: float, default: 0.0, doc: "a part held further than this from its centre of mass is put down on the brush and picked again nearer it (m; 0, the default: never; 0.12 measured no better, docs/STATUS.md #4)"}
 blackboard:
   /prelocalized: false
   /bin_empty: false
