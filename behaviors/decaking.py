@@ -558,11 +558,7 @@ class Brush(MovesMixin, ProcessBehaviour):
         def watch_seal():
             if not vac.state().seal_ok:
                 arm.stop()
-                vac.set_vacuum(False)
-                self.write("lost", True)
-                self.write("lost_part", tag)
-                self.write("held", None)
-                self.emit("part_state", part=tag, state="lost", place=p.station)
+                self._left_on_brush(vac, tag)
                 raise Failed("part lost from the cup during brushing", part=tag)
 
         if not sealed:
@@ -607,11 +603,7 @@ class Brush(MovesMixin, ProcessBehaviour):
                 # without the part (it slid off the cup and the seal reading did not tell).
                 # Vacuum off and look for it on the brush: if it was still in the cup after all,
                 # it drops there and is found and picked again
-                vac.set_vacuum(False)
-                self.write("lost", True)
-                self.write("lost_part", tag)
-                self.write("held", None)
-                self.emit("part_state", part=tag, state="lost", place=p.station)
+                self._left_on_brush(vac, tag)
                 raise Failed(f"brushing force {mean:.1f} N stayed below {p.min_force_share:.0%} of the "
                              f"set {force:.1f} N: the part has slipped off the cup", part=tag)
         self.emit("brushed", part=tag, side=p.side, duration_s=round(self.now - began, 3),
@@ -623,21 +615,25 @@ class Brush(MovesMixin, ProcessBehaviour):
         self.emit("part_state", part=tag, state="in_cup", place="cup")
         return Status.SUCCESS
 
+    def _left_on_brush(self, vac: Vacuum, tag, **why) -> None:
+        """Vacuum off; the part lies on the bristles: journaled lost there, and the blackboard says
+        so (`lost`, `lost_part`, nothing `held`) for the tree's lost-part branch to pick it again."""
+        vac.set_vacuum(False)
+        self.write("lost", True)
+        self.write("lost_part", tag)
+        self.write("held", None)
+        self.emit("part_state", part=tag, state="lost", place=self.params.station, **why)
+
     def _put_down_to_regrip(self, arm: Arm, vac: Vacuum, tag, offset: float):
         """Leave the part on the bristles (vacuum off, the cup lifted off it) and fail with it
         journaled lost on the brush, so that the lost-part branch finds it and picks it at its seen
         centre: held `offset` m from its centre of mass, the first touch of the bristles would
         peel it off the cup (a tray pick at the part's visible end: up to 190 mm)."""
         p = self.params
-        vac.set_vacuum(False)
         self.write("regripped", tag)
-        self.write("lost", True)
-        self.write("lost_part", tag)
-        self.write("held", None)
         self.emit("part_regrip", part=tag, offset_mm=round(offset * 1000, 1),
                   limit_mm=round(p.max_held_offset * 1000, 1))
-        self.emit("part_state", part=tag, state="lost", place=p.station,
-                  reason="put down to be picked nearer its centre of mass")
+        self._left_on_brush(vac, tag, reason="put down to be picked nearer its centre of mass")
         yield from self.sleep(0.3)       # the vacuum falls and the lip lets go
         yield from self.guarded_lift(arm, np.array([0.0, 0.0, 1.0]))
         raise Failed(f"part held {offset * 1000:.0f} mm from its centre of mass: put down on the "
@@ -673,11 +669,7 @@ class Brush(MovesMixin, ProcessBehaviour):
         yield from self.wait(arm.move_linear(pose.translated(-back[0], -back[1], 0.0),
                                              p.near_speed, 0.5), watch=watch)
         yield from self.wait(arm.guarded_move((0, 0, -1), p.approach_speed, 0.08, p.contact_force))
-        vac.set_vacuum(False)
-        self.write("lost", True)
-        self.write("lost_part", tag)
-        self.write("held", None)
-        self.emit("part_state", part=tag, state="lost", place=p.station)
+        self._left_on_brush(vac, tag)
         raise Failed(f"part shifted {moved * 1000:.0f} mm in the cup: released on the brush", part=tag)
 
     def _peel_limited_force(self, arm: Arm, ft: ForceTorque, contact: ContactResult, tag, watch):
