@@ -161,6 +161,8 @@ def test_protective_stop_is_typed_and_unlockable():
 def test_watchdog_stops_the_program_when_the_client_goes_silent(rig):
     rig.ur.client.on_data = None  # our input packages stop
     wait_for(lambda: not rig.emu.program_running, limit=1.0)
+    # the package that carries the cleared magic register reaches the client a cycle later
+    wait_for(lambda: rig.ur.client.latest[rig.ur._reg["magic"]] != us.MAGIC, limit=1.0)
     rig.ur.client.on_data = rig.ur._on_data
     job = rig.ur.move_joints(rig.ur.state().joint_positions, 1, 1)
     assert isinstance(job.error, DeviceFault) and "not running" in str(job.error)
