@@ -22,7 +22,7 @@ from py_trees.common import Status
 
 from cell.behavior import BehaviorParams, Port, behavior, param
 from drivers.interfaces import Arm, DepthCamera, ForceTorque, Vacuum
-from drivers.types import ContactResult, DepthFrame, Pose
+from drivers.types import CameraIntrinsics, ContactResult, DepthFrame, PixelBox, Pose
 from perception.localize import LocalizeParams, PartCandidate, Region, localize_parts, rejected_instances
 from planning.brush_paths import clip_to_area, rectangle_path, spiral_path
 from planning.cell_moves import INSOLE_HALF
@@ -77,6 +77,10 @@ class LocalizeParamsModel(BehaviorParams):
                                                       "lying on the bristles stands only a few mm above "
                                                       "them, within the depth noise (raw: 3 of 6 parts "
                                                       "released on the brush pickable, 3x3: 6 of 6)")
+    area_of_interest: bool = param(True, doc="classical: capture and analyse only the region's "
+                                             "pixels (+ a margin): the camera matches less, the cell "
+                                             "computes less; off: the whole frame (maskrcnn always "
+                                             "gets the whole frame: it sees grey around the region)")
     processing_time: float = param(0.35, unit="s", ge=0, le=5,
                                    doc="modelled perception compute time (simulation only)")
     cup_radius: float = param(0.025, unit="m", gt=0, le=0.1, doc="suction cup radius")
@@ -139,8 +143,11 @@ class Localize(ProcessBehaviour):
         if p.settle_time:
             yield from self.sleep(p.settle_time)
         deadline = self.now + p.wait_for_part
+        box = self._area_of_interest(region)
         while True:
-            frame: DepthFrame = yield from self.wait(self.device("camera").capture())
+            camera = self.device("camera")
+            job = camera.capture() if box is None else camera.capture(roi=box)
+            frame: DepthFrame = yield from self.wait(job)
             started = time.perf_counter()
             candidates, n_instances = self.analyse(frame, region)
             compute = time.perf_counter() - started
@@ -165,8 +172,22 @@ class Localize(ProcessBehaviour):
         reasons = sorted({r for c in candidates for r in c.reasons})
         raise Failed(f"no pickable part in {p.region} ({n_instances} seen: {'; '.join(reasons)})")
 
+    def _area_of_interest(self, region: Region) -> PixelBox | None:
+        """The pixels the classical analysis looks at (the region's floor rectangle as seen, grown by
+        AOI_MARGIN_PX for the filters), or None for the whole frame."""
+        if not self.params.area_of_interest or self.params.segmenter != "classical":
+            return None
+        camera = self.device("camera")
+        k = camera.intrinsics
+        mask = region_mask(k, camera.pose, region, margin=0.01)
+        return PixelBox.around(mask, margin=AOI_MARGIN_PX)
+
     def analyse(self, frame: DepthFrame, region: Region) -> tuple[list[PartCandidate], int]:
         p = self.params
+        if frame.roi is not None and p.segmenter == "classical":
+            # the camera matched only its area of interest: the rest of the frame is empty, so
+            # the analysis runs on that box alone (the same pixels, a fraction of the work)
+            frame = frame.cropped(frame.roi)
         roi = roi_mask(frame, region, margin=0.01)
         # the segmenter may see a smoothed depth; the part's points (pick point, normals) come
         # from the frame as captured (smoothed, a re-picked part on the brush did not seal)
@@ -177,7 +198,7 @@ class Localize(ProcessBehaviour):
         if p.segmenter == "maskrcnn":
             instances = self._network_instances(seg, frame, grey, region, roi)
         else:
-            instances = seg.segment(grey, depth)
+            instances = seg.segment(grey, depth, focal_px=frame.intrinsics.fx)
         lp = LocalizeParams(cup_radius_m=p.cup_radius, min_area_factor=p.min_area_factor)
         self._dropped: list[dict] = []   # instances too thinly seen to be candidates (journaled)
         candidates = localize_parts(frame, [i.mask for i in instances], [i.label for i in instances],
@@ -228,20 +249,28 @@ def _median_depth(depth: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
+AOI_MARGIN_PX = 12   # around the region's pixels: > the median (5), dilation (3) and gradient reach
+
+
 def roi_mask(frame: DepthFrame, region: Region, margin: float = 0.0) -> np.ndarray:
     """Pixels whose line of sight passes through the region's box (shrunk by margin in XY)."""
+    return region_mask(frame.intrinsics, frame.camera_pose, region, margin)
+
+
+def region_mask(k: CameraIntrinsics, camera_pose: Pose, region: Region,
+                margin: float = 0.0) -> np.ndarray:
+    """`roi_mask` from a camera's intrinsics and pose (before anything is captured)."""
     lo = np.asarray(region.lo) + [margin, margin, 0]
     hi = np.asarray(region.hi) - [margin, margin, 0]
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
                         for z in (lo[2], hi[2])])
-    cam_inv = frame.camera_pose.inverse().as_matrix()
+    cam_inv = camera_pose.inverse().as_matrix()
     pc = corners @ cam_inv[:3, :3].T + cam_inv[:3, 3]
-    k = frame.intrinsics
     uv = np.stack([k.fx * pc[:, 0] / pc[:, 2] + k.cx, k.fy * pc[:, 1] / pc[:, 2] + k.cy], axis=1)
     # the floor rectangle is what we want; the top rectangle would add the inner walls
     floor_uv = uv[corners[:, 2] == lo[2]]
     hull = cv2.convexHull(np.round(floor_uv).astype(np.int32))
-    mask = np.zeros(frame.depth.shape, np.uint8)
+    mask = np.zeros((k.height, k.width), np.uint8)
     cv2.fillConvexPoly(mask, hull, 1)
     return mask.astype(bool)
 

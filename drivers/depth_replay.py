@@ -225,7 +225,8 @@ class ReplayDepthCamera(DepthCamera):
             raise Disconnected("replay camera not connected", self.name)
         return self.frames[min(self.index, len(self.frames) - 1)]
 
-    def capture(self) -> Job:
+    def capture(self, roi=None) -> Job:
+        # recorded / spooled frames are whole frames: `roi` is not used (frame.roi None)
         if self.opts.mode == "spool":
             if not self.connected:
                 from .job import FailedJob

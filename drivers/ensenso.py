@@ -26,7 +26,7 @@ from pydantic import Field
 from .errors import DeviceFault, Disconnected, DriverError
 from .interfaces import DepthCamera, DeviceOptions
 from .job import Job
-from .types import CameraIntrinsics, DepthFrame, Pose
+from .types import CameraIntrinsics, DepthFrame, PixelBox, Pose
 
 
 class EnsensoOptions(DeviceOptions):
@@ -100,7 +100,19 @@ class EnsensoCamera(DepthCamera):
     def pose(self) -> Pose:
         return self._pose
 
-    def _grab(self) -> DepthFrame:
+    def _set_area_of_interest(self, roi: PixelBox | None) -> None:
+        """Stereo matching only inside `roi` (Parameters/Capture/UseDisparityMapAreaOfInterest,
+        Parameters/DisparityMap/AreaOfInterest LeftTop / RightBottom, the node names the
+        ensenso_camera ROS driver uses; inclusive corners there, UNVERIFIED), or everywhere."""
+        params = self.Item()["Cameras"][self.opts.serial]["Parameters"]
+        params["Capture"]["UseDisparityMapAreaOfInterest"] = roi is not None
+        if roi is not None:
+            aoi = params["DisparityMap"]["AreaOfInterest"]
+            aoi["LeftTop"][0], aoi["LeftTop"][1] = roi.u0, roi.v0
+            aoi["RightBottom"][0], aoi["RightBottom"][1] = roi.u1 - 1, roi.v1 - 1
+
+    def _grab(self, roi: PixelBox | None = None) -> DepthFrame:
+        self._set_area_of_interest(roi)
         for name in ("Capture", "ComputeDisparityMap", "ComputePointMap"):
             self.Command(name).execute()
         images = self.Item()["Cameras"][self.opts.serial]["Images"]
@@ -111,14 +123,14 @@ class EnsensoCamera(DepthCamera):
             img = img[..., 0]
         return DepthFrame(image=img.astype(np.uint8), depth=depth, intrinsics=self.intrinsics,
                           camera_pose=self._pose,
-                          stamp=self.clock.now() if self.clock is not None else 0.0)
+                          stamp=self.clock.now() if self.clock is not None else 0.0, roi=roi)
 
-    def capture(self) -> Job:
+    def capture(self, roi: PixelBox | None = None) -> Job:
         job = Job("ensenso capture", device=self.name)
 
         def run() -> None:
             try:
-                job.succeed(self._grab())
+                job.succeed(self._grab(roi))
             except Exception as e:
                 job.fail(DeviceFault(f"capture failed: {e}", self.name))
 

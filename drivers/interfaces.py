@@ -18,7 +18,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict
 
 from .job import Job
-from .types import (ArmState, CameraIntrinsics, GripperState, JointTrajectory, Pose,
+from .types import (ArmState, CameraIntrinsics, GripperState, JointTrajectory, PixelBox, Pose,
                     VacuumState, Wrench)
 
 
@@ -155,8 +155,12 @@ class DepthCamera(Device):
     kind = "camera"
 
     @abstractmethod
-    def capture(self) -> Job:
-        """Start an exposure; result is a `DepthFrame`."""
+    def capture(self, roi: PixelBox | None = None) -> Job:
+        """Start an exposure; result is a `DepthFrame`.
+
+        `roi`: the pixels the caller will look at. A camera that can match (and read out) only an
+        area of interest does so, which costs it less time, and sets the frame's `roi`; one that
+        cannot returns the whole frame (`roi` None). Either way the arrays keep the full size."""
 
     @property
     @abstractmethod

@@ -94,7 +94,8 @@ class RealSenseCamera(DepthCamera):
     def pose(self) -> Pose:
         return self._pose
 
-    def capture(self) -> Job:
+    def capture(self, roi=None) -> Job:
+        # the D400 computes depth over the whole sensor: `roi` is not used (frame.roi None)
         job = Job("realsense capture", device=self.name)
 
         def run() -> None:

@@ -218,8 +218,8 @@ class SafeForceTorque(_Wrapper):
 class SafeCamera(_Wrapper):
     kind = "camera"
 
-    def capture(self) -> Job:
-        job = self._inner.capture()
+    def capture(self, roi=None) -> Job:
+        job = self._inner.capture() if roi is None else self._inner.capture(roi=roi)
         return self._job(_CheckedFrameJob(job, self._sup, self._name), "capture")
 
 
@@ -236,7 +236,9 @@ class _CheckedFrameJob(Job):
             self.fail(self._inner.error or DeviceFault(f"{self.description} ended {st.value}"))
             return
         frame = self._inner.result
-        problem = frame_problem(frame.depth, self._sup.camera_min_valid, self._sup.camera_max_noise)
+        # a capture of an area of interest is judged on that area (the rest is empty by request)
+        depth = frame.depth if getattr(frame, "roi", None) is None else frame.depth[frame.roi.slices()]
+        problem = frame_problem(depth, self._sup.camera_min_valid, self._sup.camera_max_noise)
         if problem:
             self.fail(DeviceFault(problem, device=self.device))
         else:

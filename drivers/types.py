@@ -157,11 +157,56 @@ class CameraIntrinsics:
 
 
 @dataclass(frozen=True)
+class PixelBox:
+    """A rectangle of image pixels, columns u0..u1-1 and rows v0..v1-1 (half-open), e.g. a
+    camera's area of interest (Ensenso: Parameters/DisparityMap/AreaOfInterest)."""
+
+    u0: int
+    v0: int
+    u1: int
+    v1: int
+
+    def __post_init__(self) -> None:
+        if self.u1 <= self.u0 or self.v1 <= self.v0:
+            raise ValueError(f"empty pixel box {self}")
+
+    @property
+    def width(self) -> int:
+        return self.u1 - self.u0
+
+    @property
+    def height(self) -> int:
+        return self.v1 - self.v0
+
+    def clipped(self, width: int, height: int) -> "PixelBox | None":
+        """This box inside a width x height image; None when they do not overlap."""
+        u0, v0 = max(0, self.u0), max(0, self.v0)
+        u1, v1 = min(width, self.u1), min(height, self.v1)
+        return PixelBox(u0, v0, u1, v1) if u1 > u0 and v1 > v0 else None
+
+    def slices(self) -> tuple[slice, slice]:
+        """(rows, columns) to index an HxW array with."""
+        return slice(self.v0, self.v1), slice(self.u0, self.u1)
+
+    @classmethod
+    def around(cls, mask: np.ndarray, margin: int = 0) -> "PixelBox | None":
+        """The bounding box of a mask's True pixels grown by `margin`, inside the image."""
+        ys, xs = np.nonzero(mask)
+        if len(ys) == 0:
+            return None
+        h, w = mask.shape
+        return cls(int(xs.min()) - margin, int(ys.min()) - margin, int(xs.max()) + 1 + margin,
+                   int(ys.max()) + 1 + margin).clipped(w, h)
+
+
+@dataclass(frozen=True)
 class DepthFrame:
     """One capture of a depth camera.
 
     `image`: HxW uint8 grey or HxWx3 uint8 colour. `depth`: HxW float32 metres along the optical
     axis, NaN where the sensor returned nothing. `camera_pose`: camera frame in the world frame.
+    `roi`: the area of interest the capture was asked for, when the camera honoured it: the
+    arrays keep the full size and intrinsics, with data only inside it.
     """
 
     image: np.ndarray
@@ -169,6 +214,17 @@ class DepthFrame:
     intrinsics: CameraIntrinsics
     camera_pose: Pose
     stamp: float = 0.0
+    roi: PixelBox | None = None   # captured only here (depth NaN, image 0 outside); None: whole
+
+    def cropped(self, box: PixelBox) -> "DepthFrame":
+        """The frame inside `box` only: smaller arrays (views), intrinsics with the principal point
+        shifted, so points and projections come out as in the whole frame."""
+        k = self.intrinsics
+        rows, cols = box.slices()
+        sub = CameraIntrinsics(width=box.width, height=box.height, fx=k.fx, fy=k.fy,
+                               cx=k.cx - box.u0, cy=k.cy - box.v0)
+        return DepthFrame(image=self.image[rows, cols], depth=self.depth[rows, cols],
+                          intrinsics=sub, camera_pose=self.camera_pose, stamp=self.stamp)
 
     def points_world(self, mask: np.ndarray | None = None) -> np.ndarray:
         """Nx3 world points of the valid depth pixels (optionally only inside `mask`)."""

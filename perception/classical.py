@@ -83,7 +83,10 @@ class ClassicalSegmenter:
         return 1.0 / np.maximum(coef[0] * uu + coef[1] * vv + coef[2], 1e-6)
 
     # --- segmentation -----------------------------------------------------------------------------
-    def segment(self, grey: np.ndarray, depth: np.ndarray) -> list[Instance]:
+    def segment(self, grey: np.ndarray, depth: np.ndarray,
+                focal_px: float | None = None) -> list[Instance]:
+        """Instances of the image. `focal_px`: the camera's focal length in pixels, for the
+        crease test's slopes (unknown: ~1.2 x the image width, which a crop would get wrong)."""
         check_inputs(grey, depth)
         p = self.params
         floor = self.fit_floor(depth)
@@ -101,7 +104,7 @@ class ClassicalSegmenter:
         step[1:, :] = np.maximum(step[1:, :], np.abs(np.diff(d, axis=0)))
         edges = step > p.depth_step_m
         if p.normal_step_deg > 0:
-            edges |= self._crease_edges(d, p.normal_step_deg)
+            edges |= self._crease_edges(d, p.normal_step_deg, focal_px)
         if p.use_grey_edges:
             g = cv2.GaussianBlur(grey, (5, 5), 0)
             edges |= cv2.Canny(g, p.canny_low, p.canny_high) > 0
@@ -130,15 +133,17 @@ class ClassicalSegmenter:
         return instances
 
     @staticmethod
-    def _crease_edges(d: np.ndarray, threshold_deg: float) -> np.ndarray:
+    def _crease_edges(d: np.ndarray, threshold_deg: float,
+                      focal_px: float | None = None) -> np.ndarray:
         """Pixels where the surface normal turns sharply: where two touching parts at the same
         height meet at different tilts. Normals from the gradient of the smoothed depth, with the
         pixel footprint (depth / focal length) cancelling out to first order: use relative slope."""
         ds = cv2.GaussianBlur(d, (7, 7), 1.5)
         gx = cv2.Sobel(ds, cv2.CV_32F, 1, 0, ksize=5) / 128.0
         gy = cv2.Sobel(ds, cv2.CV_32F, 0, 1, ksize=5) / 128.0
-        # slope in metres of depth per metre across: pixel pitch ~ depth / f; f ~ 1.2 * width
-        pitch = np.maximum(ds, 1e-3) / (1.2 * d.shape[1])
+        # slope in metres of depth per metre across: pixel pitch = depth / f (f ~ 1.2 * width when
+        # the caller does not know it)
+        pitch = np.maximum(ds, 1e-3) / (focal_px or 1.2 * d.shape[1])
         nx, ny = -gx / pitch, -gy / pitch
         norm = np.sqrt(nx * nx + ny * ny + 1.0)
         n = np.stack([nx / norm, ny / norm, 1.0 / norm], axis=-1)

@@ -144,3 +144,75 @@ def test_camera_is_created_from_the_cell_config_like_any_adapter():
             create_device("camera", "sim.camera", {"exposur_s": 0.02}, res)
     finally:
         res.close()
+
+
+def _until_done(world, job, limit=2.0):
+    t0 = world.time
+    while job.poll() is JobState.RUNNING:
+        assert world.time - t0 < limit
+        world.substep()
+    return world.time - t0
+
+
+def test_area_of_interest_capture_renders_only_the_box_and_matches_the_whole_frame(world):
+    from drivers.types import PixelBox
+
+    for x, y in ((0.1, 0.05), (-0.1, 0.0), (0.05, -0.12)):
+        _sphere(world, (x, y, 0.03))
+    cam = SimDepthCamera.on_world(world, SimDepthCamera.Options(position=(0, 0, 1.2),
+                                                                look_at=(0, 0, 0), noise=False))
+    whole = cam.capture()
+    t_whole = _until_done(world, whole)
+    box = PixelBox(200, 150, 440, 350)
+    part = cam.capture(roi=box)
+    t_part = _until_done(world, part)
+    a, b = whole.result, part.result
+    assert b.roi == box and a.roi is None
+    assert b.depth.shape == a.depth.shape and b.intrinsics == a.intrinsics   # full size, same camera
+    rows, cols = box.slices()
+    outside = np.ones(a.depth.shape, bool)
+    outside[rows, cols] = False
+    assert np.isnan(b.depth[outside]).all() and not b.image[outside].any()
+    both = np.isfinite(a.depth[rows, cols]) & np.isfinite(b.depth[rows, cols])
+    assert both.mean() > 0.9
+    # a sub-window of the same camera: the same surfaces to within rasterisation at edges
+    assert np.max(np.abs(a.depth[rows, cols][both] - b.depth[rows, cols][both])) < 1e-4
+    assert np.mean(np.abs(a.image[rows, cols].astype(int) - b.image[rows, cols]) > 8) < 0.05
+    truth = cam.ground_truth(b)["body_mask"]
+    assert (truth[outside] == -1).all() and (truth[rows, cols] >= 0).any()
+    # matching a quarter of the image takes less of the processing time
+    o = cam.options
+    share = box.width * box.height / (a.depth.size)
+    expect = o.exposure_s + o.processing_s * (o.processing_fixed_share
+                                              + (1 - o.processing_fixed_share) * share)
+    assert t_part == pytest.approx(expect, abs=2 * world.dt_phys) and t_part < t_whole - 0.2
+    # a box off the image is refused, one partly off it is clipped
+    off = cam.capture(roi=PixelBox(700, 600, 800, 700))
+    assert off.poll() is JobState.FAILED and "outside the image" in str(off.error)
+    edge = cam.capture(roi=PixelBox(600, 500, 700, 600))
+    _until_done(world, edge)
+    assert edge.result.roi == PixelBox(600, 500, 640, 512)
+
+
+def test_pixel_box_and_cropped_frame():
+    from drivers.types import DepthFrame, PixelBox, Pose
+
+    with pytest.raises(ValueError, match="empty"):
+        PixelBox(5, 5, 5, 9)
+    mask = np.zeros((40, 60), bool)
+    mask[10:20, 30:45] = True
+    assert PixelBox.around(mask) == PixelBox(30, 10, 45, 20)
+    assert PixelBox.around(mask, margin=20) == PixelBox(10, 0, 60, 40)      # clipped to the image
+    assert PixelBox.around(np.zeros((4, 4), bool)) is None
+    k = ensenso_n35_intrinsics(2)
+    rng = np.random.default_rng(1)
+    depth = (1.2 + 0.1 * rng.random((k.height, k.width))).astype(np.float32)
+    frame = DepthFrame(np.zeros((k.height, k.width), np.uint8), depth, k,
+                       Pose((0.1, 0.2, 1.3), (1.0, 0.0, 0.0, 0.0)))
+    box = PixelBox(100, 80, 260, 200)
+    sub = frame.cropped(box)
+    m = np.zeros(depth.shape, bool)
+    m[100:150, 120:240] = True
+    rows, cols = box.slices()
+    # the same pixels give the same world points through the shifted principal point
+    assert np.allclose(sub.points_world(m[rows, cols]), frame.points_world(m), atol=1e-9)

@@ -534,8 +534,8 @@ class FaultySegmenter:
     def __getattr__(self, attr: str) -> Any:
         return getattr(self._inner, attr)
 
-    def segment(self, grey: np.ndarray, depth: np.ndarray) -> list:
-        instances = self._inner.segment(grey, depth)
+    def segment(self, grey: np.ndarray, depth: np.ndarray, **kw: Any) -> list:
+        instances = self._inner.segment(grey, depth, **kw)
         for inj in self._inj.segment_faults():
             inj.uses += 1
             if inj.type.name == "segmentation_false_negative":

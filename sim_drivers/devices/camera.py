@@ -17,6 +17,13 @@ buffer and the segmentation buffer. Sensor model on top:
 - latency: `capture()` returns a Job; the scene is rendered at the end of the exposure (sim time)
   and the frame is delivered after exposure + processing (stereo matching), 0.04 s + 0.45 s by
   default. Behaviours see only the `DepthFrame`.
+- area of interest (`capture(roi=...)`, as the Ensenso's disparity-map AreaOfInterest): only the
+  box is rendered and matched (outside it depth NaN, grey 0, the frame keeps its size); matching
+  time scales with the matched area: processing_s * (f + (1 - f) * area share), f =
+  `processing_fixed_share` 0.3 for what does not shrink (readout, rectification) -- our
+  assumption, not a measured Ensenso figure. Rendering a sub-window gives the full render's pixels
+  to within TinyRenderer's rasterisation at triangle edges (~2 % of grey pixels differ by a level
+  or two, depth by < 1e-6), at a cost that scales with its area.
 The segmentation buffer stays in the simulator: `ground_truth(frame)` (simulator-only accessor for
 tests and labels) returns the body-id mask and the part ids.
 """
@@ -29,10 +36,10 @@ import numpy as np
 import pybullet as p
 from pydantic import Field
 
-from drivers.errors import DeviceFault
+from drivers.errors import DeviceFault, InvalidCommand
 from drivers.interfaces import DepthCamera, DeviceOptions
 from drivers.job import Job
-from drivers.types import CameraIntrinsics, DepthFrame, Pose
+from drivers.types import CameraIntrinsics, DepthFrame, PixelBox, Pose
 
 SENSOR_W, SENSOR_H = 1280, 1024
 PIXEL_M = 5.3e-6
@@ -100,6 +107,7 @@ class SimDepthCamera(DepthCamera):
         grey_sigma: float = Field(2.0, ge=0)       # grey-level noise (8-bit)
         exposure_s: float = Field(0.04, ge=0)
         processing_s: float = Field(0.45, ge=0)
+        processing_fixed_share: float = Field(0.3, ge=0, le=1)  # of processing_s, whatever the roi
         noise: bool = True
         shadows: bool = False                      # cast shadows: ~2x render time (TinyRenderer)
 
@@ -144,7 +152,7 @@ class SimDepthCamera(DepthCamera):
     def _now(self) -> float:
         return float(getattr(self.world, "time", 0.0))
 
-    def capture(self) -> Job:
+    def capture(self, roi: PixelBox | None = None) -> Job:
         if getattr(self.world, "faults", {}).get(f"{self.name}.disconnected"):
             job = Job(f"{self.name} capture", device=self.name)
             job.fail(DeviceFault("camera does not answer (fault injected)", device=self.name))
@@ -153,10 +161,20 @@ class SimDepthCamera(DepthCamera):
             hook = getattr(self.world, "add_monitor", None) or self.world.add_controller
             hook(self._tick)
             self._hooked = True
+        k, o = self._k, self.options
+        if roi is not None:
+            roi = roi.clipped(k.width, k.height)
+            if roi is None:
+                job = Job(f"{self.name} capture", device=self.name)
+                job.fail(InvalidCommand("area of interest outside the image", device=self.name))
+                return job
+        share = 1.0 if roi is None else roi.width * roi.height / (k.width * k.height)
+        processing = o.processing_s * (o.processing_fixed_share
+                                       + (1.0 - o.processing_fixed_share) * share)
         t0 = self._now()
         job = Job(f"{self.name} capture", device=self.name)
-        self._pending.append((t0 + self.options.exposure_s,
-                              t0 + self.options.exposure_s + self.options.processing_s, job))
+        job._roi = roi
+        self._pending.append((t0 + o.exposure_s, t0 + o.exposure_s + processing, job))
         self._tick(self.world, 0.0)   # zero exposure: render now
         return job
 
@@ -170,7 +188,7 @@ class SimDepthCamera(DepthCamera):
             if job.done:   # cancelled
                 continue
             if not hasattr(job, "_frame") and now >= t_exp:
-                job._frame = self.render(stamp=t_exp)
+                job._frame = self.render(stamp=t_exp, roi=job._roi)
             if hasattr(job, "_frame") and now >= t_done:
                 job.succeed(job._frame)
                 continue
@@ -178,11 +196,17 @@ class SimDepthCamera(DepthCamera):
         self._pending = keep
 
     # --- rendering and sensor model ---
-    def render(self, stamp: float | None = None) -> DepthFrame:
-        """Render one frame now (no latency). Also stores its ground truth."""
+    def render(self, stamp: float | None = None, roi: PixelBox | None = None) -> DepthFrame:
+        """Render one frame now (no latency), only inside `roi` when given (a sub-window of the
+        same camera: principal point shifted). Also stores its ground truth."""
         o, k = self.options, self._k
+        if roi is not None:
+            roi = roi.clipped(k.width, k.height)
+        sub = k if roi is None else CameraIntrinsics(
+            width=roi.width, height=roi.height, fx=k.fx, fy=k.fy, cx=k.cx - roi.u0, cy=k.cy - roi.v0)
+        proj = self._proj if roi is None else gl_matrices(self._pose, sub, o.near, o.far)[1]
         w, h, rgb, depth_buf, seg = p.getCameraImage(
-            k.width, k.height, viewMatrix=self._view, projectionMatrix=self._proj,
+            sub.width, sub.height, viewMatrix=self._view, projectionMatrix=proj,
             renderer=p.ER_TINY_RENDERER, flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
             lightDirection=[0.3, 0.2, 1.0], shadow=int(o.shadows), lightAmbientCoeff=0.45,
             lightDiffuseCoeff=0.6, lightSpecularCoeff=0.05, physicsClientId=self.world.client)
@@ -194,10 +218,18 @@ class SimDepthCamera(DepthCamera):
         z = np.where(background, np.nan, z).astype(np.float32)
         grey = 0.299 * rgb[:, :, 0] + 0.587 * rgb[:, :, 1] + 0.114 * rgb[:, :, 2]
         if o.noise:
-            z, grey = self._sensor_model(z, grey)
+            z, grey = self._sensor_model(z, grey, sub)
         image = np.clip(np.round(grey), 0, 255).astype(np.uint8)
-        frame = DepthFrame(image=image, depth=z.astype(np.float32), intrinsics=k,
-                           camera_pose=self._pose, stamp=self._now() if stamp is None else stamp)
+        z = z.astype(np.float32)
+        if roi is not None:   # the full frame, data only in the area of interest
+            image_full = np.zeros((k.height, k.width), np.uint8)
+            z_full = np.full((k.height, k.width), np.nan, np.float32)
+            body_full = np.full((k.height, k.width), -1, body.dtype)
+            rows, cols = roi.slices()
+            image_full[rows, cols], z_full[rows, cols], body_full[rows, cols] = image, z, body
+            image, z, body = image_full, z_full, body_full
+        frame = DepthFrame(image=image, depth=z, intrinsics=k, camera_pose=self._pose,
+                           stamp=self._now() if stamp is None else stamp, roi=roi)
         scene = getattr(self.world, "scene", None)
         ids = {}
         if scene is not None and hasattr(scene, "parts"):
@@ -207,15 +239,18 @@ class SimDepthCamera(DepthCamera):
             self._truth.pop(next(iter(self._truth)))
         return frame
 
-    def _sensor_model(self, z: np.ndarray, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        o, k, rng = self.options, self._k, self._rng
+    def _sensor_model(self, z: np.ndarray, grey: np.ndarray,
+                      k: CameraIntrinsics | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Noise and missing pixels on a rendered (sub-)frame with intrinsics `k`."""
+        o, rng = self.options, self._rng
+        k = k or self._k
         h, w = z.shape
         # surface normals from the clean depth: deproject and take neighbour differences.
         # Component by component on the HxW planes (the pixel offsets u - cx, v - cy are fixed
         # and kept): the same float32 operations as the stacked HxWx3 form with np.cross and
         # np.linalg.norm (whose 3-term sums run in the same order), about a third less work;
         # tests/test_sim_speed.py checks the frames bit for bit.
-        ur, vr = self._pixel_offsets(h, w)
+        ur, vr = self._pixel_offsets(h, w, k)
         x = ur * z / k.fx
         y = vr * z / k.fy
         d = []
@@ -250,12 +285,11 @@ class SimDepthCamera(DepthCamera):
         g = grey + rng.normal(scale=o.grey_sigma, size=grey.shape) if o.grey_sigma > 0 else grey
         return zn.astype(np.float32), g
 
-    def _pixel_offsets(self, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    def _pixel_offsets(self, h: int, w: int, k: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
         """(u - cx, v - cy) per pixel, float32, as `np.mgrid` gives them (kept per frame size)."""
-        key = (h, w)
+        key = (h, w, k.cx, k.cy)
         cached = getattr(self, "_offsets", None)
         if cached is None or cached[0] != key:
-            k = self._k
             v, u = np.mgrid[0:h, 0:w].astype(np.float32)
             cached = self._offsets = (key, u - k.cx, v - k.cy)
         return cached[1], cached[2]

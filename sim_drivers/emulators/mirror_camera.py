@@ -189,7 +189,8 @@ class MirroredDepthCamera:
                               intrinsics=self.camera.intrinsics, camera_pose=self.camera.pose,
                               stamp=float(stamp))
 
-    def capture(self) -> Job:
+    def capture(self, roi=None) -> Job:
+        # the mirror renders whole frames: `roi` is not used (frame.roi None)
         job = Job("mirrored capture", device=self.camera.name)
         threading.Thread(target=self._expose, args=(job,), daemon=True,
                          name="mirror-camera-exposure").start()
