@@ -27,6 +27,8 @@ from .config import PlanningConfig
 from .errors import GoalInCollision, IKFailed, LimitViolation, NoPathFound, StartInCollision
 from .timing import TimedPath, time_parametrize
 
+WRIST_MARGIN_RAD = math.radians(60.0)   # a multi-turn wrist joint nearer its limit than this is unwound
+
 
 @dataclass
 class PlannedMove:
@@ -376,13 +378,33 @@ class Planner:
             raise IKFailed(f"{what} at {np.round(T[:3, 3], 3).tolist()}")
         return q
 
+    def wrist_unwound(self, q: np.ndarray, margin: float = WRIST_MARGIN_RAD) -> np.ndarray:
+        """`q` with every joint that can turn more than a full turn (a VS060's J6 +-360 deg, J4
+        +-270 deg) taken a turn back when it is within `margin` of a limit and the turn leaves it
+        further from both: IK follows its seed, so goal after goal the wrist creeps round, and a
+        force path or a straight line that starts at a limit cannot move at all (a brushing side
+        failed so, J6 at -360.0 deg, and every Cartesian move after it). The same pose; the
+        planned move turns the wrist back on the way (2 pi at 2 rad/s: ~3 s, rarely)."""
+        q = np.asarray(q, float).copy()
+        for j in range(len(q)):
+            lo, hi = float(self.lower[j]), float(self.upper[j])
+            if hi - lo <= 2 * math.pi + 2 * margin:
+                continue
+            room = min(q[j] - lo, hi - q[j])
+            if room >= margin:
+                continue
+            other = q[j] - 2 * math.pi if q[j] > 0 else q[j] + 2 * math.pi
+            if lo <= other <= hi and min(other - lo, hi - other) > room:
+                q[j] = other
+        return q
+
     def ik_candidates(self, T: np.ndarray, seed: Sequence[float], what: str = "the goal",
                       n_seeds: int = 16) -> list[np.ndarray]:
         """Collision-free IK solutions of T, closest to `seed` first. The seed's own branch is
         tried first; when it collides, other branches (elbow/wrist flips) from further seeds:
         one IK branch often clears a station the other one hits."""
         s = np.asarray(seed, float)
-        first = self.ik(T, s, f"{what} pose")
+        first = self.wrist_unwound(self.ik(T, s, f"{what} pose"))
         hit = self.model.check(first)
         if hit is None:
             return [first]
@@ -400,7 +422,7 @@ class Planner:
             if q is None or any(np.max(np.abs(q - f)) < 1e-3 for f in found):
                 continue
             if self.model.check(q) is None:
-                found.append(q)
+                found.append(self.wrist_unwound(q))
         if not found:
             raise GoalInCollision(str(hit), hit.distance, self.model.margin, where=what)
         return sorted(found, key=lambda q: float(np.max(np.abs(q - s))))

@@ -266,3 +266,25 @@ def test_station_lines_keep_the_line_margin_not_the_free_move_margin(model, empt
     with model.reduced_margin(0.004):                  # the line's end holds the line margin
         model.check(q)                                 # (fresh contacts: see docs/planning.md)
         assert model.check(r.path[-1]) is None
+
+
+def test_a_wrist_near_its_limit_is_unwound_on_the_way_to_the_goal(cell, model, planner, empty_hand):
+    """IK follows its seed: a goal planned from a wrist already near -360 deg stays there, and the
+    force path that starts at it cannot move (seed 4 of the 3-part bench). The planner's goal
+    turns J6 a turn back; the same pose."""
+    lo, hi = planner.lower, planner.upper
+    assert hi[5] - lo[5] > 2 * np.pi    # the VS060's J6 turns +-360 deg
+    q = np.array([0.3, 0.9, 1.4, 0.1, -0.6, np.radians(-350.0)])
+    un = planner.wrist_unwound(q)
+    assert un[5] == pytest.approx(q[5] + 2 * np.pi) and np.allclose(un[:5], q[:5])
+    assert np.allclose(model.kinematics.fk(un), model.kinematics.fk(q), atol=1e-9)
+    mid = np.array([0.3, 0.9, 1.4, 0.1, -0.6, np.radians(-200.0)])
+    assert np.allclose(planner.wrist_unwound(mid), mid)      # far enough from the limit: as it is
+    goal = model.kinematics.fk(q)
+    start = q.copy()
+    start[0] += 0.3
+    move = planner.plan_move(start, goal)
+    end = move.timed.positions[-1]
+    assert np.degrees(min(end[5] - lo[5], hi[5] - end[5])) > 60.0
+    assert np.allclose(model.kinematics.fk(end)[:3, 3], goal[:3, 3], atol=1e-3)
+    _limits_ok(planner, move.timed)
