@@ -72,6 +72,11 @@ class LocalizeParamsModel(BehaviorParams):
     wait_for_part: float = param(0.0, unit="s", ge=0, le=30,
                                  doc="keep capturing until a pickable part appears (0: one capture)")
     retry_period: float = param(0.5, unit="s", gt=0, le=5, doc="time between captures when waiting")
+    still_within: float = param(0.0, unit="m", ge=0, le=0.05,
+                                doc="pick only a part seen at the same place (centroid within this) "
+                                    "in two captures in a row, within wait_for_part: a part still "
+                                    "sliding into the flipper's tray is not picked mid-slide (0: "
+                                    "the first capture that shows a pickable part)")
     depth_median_px: Literal[0, 3, 5] = param(0, doc="median filter (pixels, 0: none) on the depth "
                                                       "the segmenter sees (not the part's points): a part "
                                                       "lying on the bristles stands only a few mm above "
@@ -144,6 +149,7 @@ class Localize(ProcessBehaviour):
             yield from self.sleep(p.settle_time)
         deadline = self.now + p.wait_for_part
         box = self._area_of_interest(region)
+        seen_before = None   # the best pickable part of the previous capture (still_within)
         while True:
             camera = self.device("camera")
             job = camera.capture() if box is None else camera.capture(roi=box)
@@ -161,9 +167,16 @@ class Localize(ProcessBehaviour):
                       compute_s=round(compute, 4),
                       best=pickable[0].to_dict() if pickable else None,
                       rejected=rejected_instances(candidates, self._dropped))
+            if pickable and p.still_within > 0 and self.now + p.retry_period <= deadline and (
+                    seen_before is None or np.linalg.norm(np.asarray(pickable[0].centroid)
+                                                          - seen_before) > p.still_within):
+                seen_before = np.asarray(pickable[0].centroid, float)   # moving, or seen once
+                yield from self.sleep(p.retry_period)
+                continue
             if pickable:
                 self.write("target", pickable[0])
                 return Status.SUCCESS
+            seen_before = None
             if self.now + p.retry_period > deadline:
                 break
             yield from self.sleep(p.retry_period)

@@ -83,6 +83,7 @@ root:
                                 child: {MoveTo: {name: near_exit, station: flipper_wait}}
                             - Localize: {name: relocalize, region: flipper_exit, segmenter: "${segmenter}",
                                          settle_time: 0.3, wait_for_part: 4.0, retry_period: 0.2,
+                                         still_within: 0.005,
                                          ports: {target: /flipped_target, empty: /flipper_empty}}
                       - Pick: {name: pick_2, new_part: false, transit_speed: "${transit_speed}",
                                joint_speed: "${joint_speed}",
