@@ -42,4 +42,7 @@ root:
                              ports: {target: /lost_target, empty: /brush_empty}}
                 - Pick: {name: repick, new_part: false, transit_speed: "${transit_speed}",
                          joint_speed: "${joint_speed}", ports: {target: /lost_target, part_tag: /lost_part}}
+                # in the cup again: nothing is left on the brush (when this was the last attempt,
+                # the part goes to the reject bin and nobody must be asked to clear the brush)
+                - SetBlackboard: {name: found_again, key: /lost, value: false}
                 - Fail: {name: brush_again, reason: "part re-picked from the brush: brushing this side again"}
