@@ -7,6 +7,11 @@ part rests in the pick-up tray upside down (part z axis pointing down).
     .venv/bin/python bench/flip.py                 # 40 trials, merges flip_* keys into simcell.json
     .venv/bin/python bench/flip.py --trials 100 --seed 3
 
+The flipper is the one of the cell config (`--cell`, default cells/sim.yaml: its world scene's
+`flipper` entry), `--cell none` for the station's defaults. Besides the flip rate:
+`flip_clear_of_chute_rate`, the share of drops after which the whole part (its centre of mass
+half an insole, 125 mm, or more beyond the upper chute's end) rests where the camera sees it.
+
 Writes `flip_success_rate` (and details) into bench/results/simcell.json, keeping other keys.
 """
 from __future__ import annotations
@@ -126,6 +131,11 @@ def run(trials: int, seed: int, prm: st.FlipperParams | None = None) -> dict:
     ok = sum(r["success"] for r in res)
     rest = [r["rest_time_s"] for r in res if r["rest_time_s"] is not None]
     prm = prm or st.FlipperParams()
+    # station frame: the upper chute covers x from its top end (-upper_length cos) to the lip (0);
+    # the tray runs from under it towards -x to the end stop
+    chute_end = -prm.upper_length * math.cos(math.radians(prm.upper_angle_deg))
+    stop = prm.mouth_gap - prm.lower_length * math.cos(math.radians(prm.lower_angle_deg)) - prm.tray_length
+    xs = [r["final_position"][0] for r in res if r["success"]]
     return {
         "flip_success_rate": ok / trials,
         "flip_trials": trials,
@@ -134,6 +144,9 @@ def run(trials: int, seed: int, prm: st.FlipperParams | None = None) -> dict:
         "flip_flipped_rate": sum(r["flipped"] for r in res) / trials,
         "flip_through_wall_rate": sum(r["through_wall"] for r in res) / trials,
         "flip_time_to_rest_mean_s": float(np.mean(rest)) if rest else None,
+        "flip_clear_of_chute_rate": sum(r["success"] and r["final_position"][0] < chute_end - 0.125
+                                        for r in res) / trials,
+        "flip_rest_from_end_stop_median_m": float(np.median(np.asarray(xs) - stop)) if xs else None,
         "flip_params": {k: getattr(prm, k) for k in prm.__dataclass_fields__},
         "flip_wall_s": wall,
         "flip_success_rate_toe_first": _rate([r for r in res if not r["heel_first"]]),
@@ -147,10 +160,19 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=40)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--cell", default=str(ROOT / "cells" / "sim.yaml"),
+                    help="cell config whose flipper to drop into ('none': the station's defaults)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "simcell.json"),
                     help="figures file to merge the flip_* keys into (other keys are kept)")
     a = ap.parse_args(argv)
-    figs = run(a.trials, a.seed)
+    prm = None
+    if a.cell != "none":
+        import yaml
+        from sim_drivers.scene import FlipperCfg
+        entry = yaml.safe_load(Path(a.cell).read_text())["world"]["scene"]["stations"]["flipper"]
+        prm = FlipperCfg(**entry).params()
+    figs = run(a.trials, a.seed, prm)
+    figs["flip_cell"] = a.cell
     figs["flip_command"] = "nice -n 10 .venv/bin/python bench/flip.py " + " ".join(argv or sys.argv[1:])
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -161,6 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     (out.parent / "flip.json").write_text(json.dumps(figs, indent=1))
     print(f"flip_success_rate = {figs['flip_success_rate']:.3f} over {a.trials} drops "
           f"(in tray {figs['flip_in_tray_rate']:.2f}, flipped {figs['flip_flipped_rate']:.2f}, "
+          f"whole part clear of the upper chute {figs['flip_clear_of_chute_rate']:.2f}, "
           f"rest after {figs['flip_time_to_rest_mean_s']} s; wall {figs['flip_wall_s']:.1f} s) -> {out}")
     return 0
 

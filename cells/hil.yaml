@@ -99,6 +99,8 @@ world:
         - 180
         lip_height_mm: 280
         wall_height_mm: 360
+        tray_length_mm: 400
+        tray_friction: 0.3
       destination_bin:
         position:
         - -0.28
@@ -147,16 +149,16 @@ stations:
     - 180
   flipper_exit:
     position:
-    - 0.062
+    - 0.108
     - 0.36
     - 0.02
     size:
-    - 0.144
+    - 0.265
     - 0.13
     - 0.05
   flipper_wait:
     position:
-    - 0.062
+    - 0.108
     - 0.17
     - 0.33
     rpy_deg:

@@ -45,8 +45,13 @@ world:
       origin_bin:      {position: [0.36, -0.18, 0.0], inner_mm: [300, 280], wall_height_mm: 100}
       brush:           {position: [0.42, 0.16, 0.0], area_mm: [300, 200]}
       # 40 mm lower than the default station so the arm can come over it from above (flips 10/10
-      # in bench/flip.py trials with these heights)
-      flipper:         {position: [-0.3031, 0.36, 0.0], rpy_deg: [0, 0, 180], lip_height_mm: 280, wall_height_mm: 360}
+      # in bench/flip.py trials with these heights). The tray 100 mm longer than the default and
+      # its mat smoother (0.3): a flipped part slides on to the end stop and rests clear of the
+      # upper chute (98 of 100 drops whole part clear, against 0 of 40 with the 300 mm / 0.6 tray,
+      # where its end stayed under the chute, out of the camera's sight, and the cup was put on
+      # the visible end, 50-150 mm from its centre of mass)
+      flipper:         {position: [-0.3031, 0.36, 0.0], rpy_deg: [0, 0, 180], lip_height_mm: 280, wall_height_mm: 360,
+                        tray_length_mm: 400, tray_friction: 0.3}
       # destination at -142 deg of base rotation: behind the robot (beyond the VS060's +-170 deg
       # base range) a place needs an over-the-top swing
       destination_bin: {position: [-0.28, -0.22, 0.0], inner_mm: [280, 280], wall_height_mm: 100}
@@ -56,11 +61,11 @@ stations:
   origin_bin:       {position: [0.36, -0.18, 0.0], size: [0.30, 0.28, 0.10]}
   brush:            {position: [0.42, 0.16, 0.06], size: [0.30, 0.20, 0.05]}   # tips at z 0.06
   flipper_entrance: {position: [-0.0953, 0.36, 0.51], rpy_deg: [180, 0, 180]}   # 30 mm above the station's drop point: clears the chute walls
-  flipper_exit:     {position: [0.062, 0.36, 0.02], size: [0.144, 0.13, 0.05]}   # the open end of the tray (not under the upper chute)
+  flipper_exit:     {position: [0.108, 0.36, 0.02], size: [0.265, 0.13, 0.05]}   # the open end of the tray up to its end stop: where a flipped part rests, clear of the upper chute
   # where the arm waits while a part slides through the flipper: high and on the robot's side of the
   # exit tray, reached by moving away from the chute (the planner does not know the sliding part),
   # and placed so that neither the cup nor the arm hides the tray from the camera
-  flipper_wait:     {position: [0.062, 0.17, 0.33], rpy_deg: [180, 0, 0]}
+  flipper_wait:     {position: [0.108, 0.17, 0.33], rpy_deg: [180, 0, 0]}
   destination_bin:  {position: [-0.28, -0.22, 0.0], size: [0.28, 0.28, 0.10]}
   reject_bin:       {position: [0.04, -0.42, 0.0], size: [0.22, 0.18, 0.08]}
   home:             {position: [0.30, 0.00, 0.35], rpy_deg: [180, 0, 0]}

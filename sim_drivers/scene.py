@@ -68,6 +68,7 @@ class FlipperCfg(StationPose):
     mouth_gap_mm: float = Field(st.FlipperParams.mouth_gap * 1e3, gt=10)
     wall_height_mm: float = Field(st.FlipperParams.wall_height * 1e3, gt=10)
     lower_angle_deg: float = Field(st.FlipperParams.lower_angle_deg, ge=0, lt=60)
+    tray_length_mm: float = Field(st.FlipperParams.tray_length * 1e3, gt=150, le=800)
     friction: float = Field(st.FlipperParams.friction, ge=0)
     tray_friction: float = Field(st.FlipperParams.tray_friction, ge=0)
 
@@ -75,7 +76,7 @@ class FlipperCfg(StationPose):
         return st.FlipperParams(upper_angle_deg=self.upper_angle_deg, lip_height=self.lip_height_mm / 1e3,
                                 mouth_gap=self.mouth_gap_mm / 1e3, wall_height=self.wall_height_mm / 1e3,
                                 lower_angle_deg=self.lower_angle_deg, friction=self.friction,
-                                tray_friction=self.tray_friction)
+                                tray_length=self.tray_length_mm / 1e3, tray_friction=self.tray_friction)
 
 
 class ShadowBoxCfg(StationPose):
