@@ -245,6 +245,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--decaking", action="store_true",
                     help="time the decaking job of `cell demo` instead of the scripted sequence")
     ap.add_argument("--parts", type=int, default=3, help="--decaking: insoles in the pile")
+    ap.add_argument("--job-seed", type=int, default=None,
+                    help="--decaking: the pile's seed (default: the cell's, 1); a run with it is "
+                    "recorded under realtime_factor_by_seed, the headline is left as it was")
     ap.add_argument("--split", action="store_true",
                     help="--decaking: also time every world controller/monitor and the tree tick "
                     "(adds ~2 %% CPU of timer calls: the headline factor is from a run without it)")
@@ -384,7 +387,7 @@ def decaking_job(args: argparse.Namespace, argv: list[str] | None) -> int:
     load0 = os.getloadavg()
     p.stepSimulation, p.getCameraImage, cell.runner.run_tree = step, render, run_tree
     try:
-        rep = run_demo(args.parts, 20.0, None, ROOT / "runs" / "bench_simcell_decaking",
+        rep = run_demo(args.parts, 20.0, args.job_seed, ROOT / "runs" / "bench_simcell_decaking",
                        rerun=False, quiet=True)
     finally:
         p.stepSimulation, p.getCameraImage, cell.runner.run_tree = step0, render0, run_tree0
@@ -418,6 +421,16 @@ def decaking_job(args: argparse.Namespace, argv: list[str] | None) -> int:
         print(f"wrote the split to {RESULTS.relative_to(ROOT)} (headline factor left as it was)")
         return 0
     cmd = "nice -n 15 .venv/bin/python bench/simcell.py " + " ".join(argv or sys.argv[1:])
+    if args.job_seed is not None:
+        data.setdefault("realtime_factor_by_seed", {})[str(args.job_seed)] = {
+            "realtime_factor": round(rtf, 3), "realtime_factor_cpu": round(rtf_cpu, 3),
+            "sim_s": round(sim, 1), "wall_s": round(wall, 1), "cpu_s": round(cpu, 1),
+            "physics_s": round(split["physics"], 2), "camera_render_s": round(split["render"], 2),
+            "parts_stowed": rep["parts_stowed"], "command": cmd,
+            "load": f"{load0[0]:.1f} -> {load1[0]:.1f}"}
+        RESULTS.write_text(json.dumps(data, indent=2) + "\n")
+        print(f"wrote realtime_factor_by_seed[{args.job_seed}] to {RESULTS.relative_to(ROOT)}")
+        return 0
     data.update({
         "realtime_factor": round(rtf, 3),
         "realtime_factor_cpu": round(rtf_cpu, 3),
