@@ -86,8 +86,11 @@ class LocalizeParamsModel(BehaviorParams):
                                              "pixels (+ a margin): the camera matches less, the cell "
                                              "computes less; off: the whole frame (maskrcnn always "
                                              "gets the whole frame: it sees grey around the region)")
-    processing_time: float = param(0.35, unit="s", ge=0, le=5,
-                                   doc="modelled perception compute time (simulation only)")
+    processing_time: float = param(0.15, unit="s", ge=0, le=5,
+                                   doc="modelled perception compute time (simulation only; "
+                                       "journaled compute_s with the area of interest, 2 cores at "
+                                       "load 2-3: origin bin median 0.075 s, p95 0.133 s; tray "
+                                       "<= 0.053 s; whole frames took 0.1-0.7 s, hence 0.35 s before)")
     cup_radius: float = param(0.025, unit="m", gt=0, le=0.1, doc="suction cup radius")
     min_area_factor: float = param(2.0, ge=1.0, le=50, doc="exposed area must exceed this many cups")
     avoid_radius: float = param(0.04, unit="m", ge=0, le=0.3,

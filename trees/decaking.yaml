@@ -82,7 +82,7 @@ root:
                                 seconds: 0.4
                                 child: {MoveTo: {name: near_exit, station: flipper_wait}}
                             - Localize: {name: relocalize, region: flipper_exit, segmenter: "${segmenter}",
-                                         settle_time: 0.3, wait_for_part: 4.0, retry_period: 0.2,
+                                         settle_time: 0.3, wait_for_part: 4.0, retry_period: 0.1,
                                          still_within: 0.005,
                                          ports: {target: /flipped_target, empty: /flipper_empty}}
                       - Pick: {name: pick_2, new_part: false, transit_speed: "${transit_speed}",
