@@ -25,6 +25,7 @@ from drivers.interfaces import Arm, DepthCamera, ForceTorque, Vacuum
 from drivers.types import CameraIntrinsics, ContactResult, DepthFrame, PixelBox, Pose
 from perception.localize import LocalizeParams, PartCandidate, Region, localize_parts, rejected_instances
 from planning.brush_paths import clip_to_area, rectangle_path, spiral_path
+from planning.errors import GoalInCollision
 from planning.cell_moves import INSOLE_HALF
 
 from .common import Failed, ProcessBehaviour, station_pose, station_region, tool_down
@@ -265,6 +266,7 @@ def _median_depth(depth: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
+BRUSH_HOVER_RAISE_M = 0.03   # Brush: approach this much higher when the planned one is too near
 AOI_MARGIN_PX = 12   # around the region's pixels: > the median (5), dilation (3) and gradient reach
 
 
@@ -608,11 +610,23 @@ class Brush(MovesMixin, ProcessBehaviour):
 
         if not sealed:
             raise Failed("nothing in the cup to brush")
-        yield from self.transit_to(arm, start)
+        raised = 0.0
+        try:
+            yield from self.transit_to(arm, start)
+        except GoalInCollision as e:
+            # a part held tilted or far off centre hangs low: the planner keeps its clearance
+            # margin to the bristles, so the approach ends higher and the guarded descent goes
+            # further (once: the part was rejected for a 2.5 mm shortfall)
+            if "brush" not in str(e.what):
+                raise
+            raised = BRUSH_HOVER_RAISE_M
+            self.emit("brush_approach_raised", part=tag, by_m=raised, reason=str(e)[:160])
+            start = start.translated(0.0, 0.0, raised)
+            yield from self.transit_to(arm, start)
         watch_seal()
         ft.tare()
         contact = yield from self.wait(arm.guarded_move((0, 0, -1), p.approach_speed,
-                                                        p.hover + 0.05, p.contact_force),
+                                                        p.hover + raised + 0.05, p.contact_force),
                                        watch=watch_seal)
         if not contact.contact:
             raise Failed("no contact with the brush within the descent limit")
