@@ -172,7 +172,9 @@ def main(argv: list[str] | None = None) -> int:
         entry = yaml.safe_load(Path(a.cell).read_text())["world"]["scene"]["stations"]["flipper"]
         prm = FlipperCfg(**entry).params()
     figs = run(a.trials, a.seed, prm)
-    figs["flip_cell"] = a.cell
+    cell = Path(a.cell).resolve() if a.cell != "none" else None
+    figs["flip_cell"] = ("none" if cell is None else
+                         str(cell.relative_to(ROOT)) if cell.is_relative_to(ROOT) else str(cell))
     figs["flip_command"] = "nice -n 10 .venv/bin/python bench/flip.py " + " ".join(argv or sys.argv[1:])
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
