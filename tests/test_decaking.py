@@ -354,8 +354,11 @@ def test_a_part_held_far_from_its_centre_is_put_down_and_picked_nearer_it(tmp_pa
     assert abs(np.hypot(*weighed[0]["com_offset_mm"]) - regrips[0]["offset_mm"]) < 1.0, weighed
     states = [(e["state"], e["t"]) for e in _events(j, "part_state")]
     after = [s for s, t in states if t >= regrips[0]["t"]]
-    assert after[:2] == ["lost", "in_cup"], after          # put down, picked again
-    assert "repick" in _leaf_runs(j) and states[-1][0] == "stowed", states
+    # put down, picked again, and the side brushed from the new grip
+    assert after[:4] == ["lost", "in_cup", "on_brush", "in_cup"], after
+    # the rest of the job ran to a bin (stowed; in some runs the flipper's tray pick drops it and
+    # the tree takes it to the reject bin: 1 of 55 tray picks on the benches)
+    assert "repick" in _leaf_runs(j) and states[-1][0] in ("stowed", "rejected"), states
 
 
 class _SlipDuringBrush(_WhileBrushing):

@@ -108,9 +108,11 @@ def test_cell_scene_renders_both_stations():
         valid = np.isfinite(sc.depth)
         assert 0.05 < valid.mean() < 0.9                     # depth blanked outside the grown region
         assert sc.meta["fx"] > 0 and sc.meta["station"] in ("origin_bin", "flipper_exit", "brush")
-    # the insole on the tray is seen whole (larger than the tray's region) and at the cell's height
+    # the insole on the tray is seen (a 250 x ~90 mm insole would cover two thirds of the 265 x
+    # 130 mm tray region the decaking cell looks at since session 8; the scenes place it along the
+    # tray, partly past the region's ends) and at the cell's height
     m = tray_sc.instance_map == 1
-    assert m.sum() > 0.8 * tray_sc.meta["region_px"]
+    assert m.sum() > 0.45 * tray_sc.meta["region_px"]
     assert 1.1 < np.nanmedian(tray_sc.depth[m]) < 1.45
     # parts are the cell's colours: caked white or brushed grey, brighter than the dark tray
     assert np.median(tray_sc.grey[m]) > 60
