@@ -25,8 +25,8 @@ from drivers.interfaces import Arm, DepthCamera, ForceTorque, Vacuum
 from drivers.types import CameraIntrinsics, ContactResult, DepthFrame, PixelBox, Pose
 from perception.localize import LocalizeParams, PartCandidate, Region, localize_parts, rejected_instances
 from planning.brush_paths import clip_to_area, rectangle_path, spiral_path
-from planning.errors import GoalInCollision
 from planning.cell_moves import INSOLE_HALF
+from planning.errors import GoalInCollision
 
 from .common import Failed, ProcessBehaviour, station_pose, station_region, tool_down
 from .motion import MotionParams, MovesMixin
