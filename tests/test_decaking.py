@@ -433,3 +433,36 @@ def test_same_seed_same_journal(tmp_path: Path) -> None:
     assert len(outs[0]["status"]) > 50
     assert outs[0]["status"] == outs[1]["status"]
     assert outs[0]["events"] == outs[1]["events"]
+
+
+@pytest.mark.slow
+def test_brush_approach_too_near_the_bristles_is_made_higher(tmp_path: Path, monkeypatch) -> None:
+    """The planner finds the held part's approach to the brush inside its clearance margin (a part
+    held low): Brush approaches 30 mm higher once, descends further, and brushes the side."""
+    from behaviors import decaking
+    from behaviors.motion import MovesMixin
+    from planning.errors import GoalInCollision
+
+    targets = []
+    real = MovesMixin.transit_to
+
+    def transit_to(self, arm, target, approach=0.0, watch=None):
+        if isinstance(self, decaking.Brush):
+            targets.append(np.asarray(target.position, float))
+            if len(targets) == 1:
+                raise GoalInCollision("brush vs held part part-1", 0.0025, 0.01,
+                                      where="approach line at the brush")
+        return (yield from real(self, arm, target, approach, watch))
+
+    monkeypatch.setattr(MovesMixin, "transit_to", transit_to)
+    cell = derived_cell(1, tmp_path)
+    run_tree(TREE, cell, cycles=1, params={"brush_time_s": 2.0}, journal_path=tmp_path / "j.sqlite",
+             params_from_cli=False, max_sim_s=120)
+    j = tmp_path / "j.sqlite"
+    raised = _events(j, "brush_approach_raised")
+    assert len(raised) == 1 and raised[0]["by_m"] == pytest.approx(decaking.BRUSH_HOVER_RAISE_M)
+    assert len(targets) >= 2
+    assert targets[1][2] - targets[0][2] == pytest.approx(decaking.BRUSH_HOVER_RAISE_M, abs=1e-9)
+    assert np.allclose(targets[1][:2], targets[0][:2])
+    states = [e["state"] for e in _events(j, "part_state")]
+    assert states[:3] == ["in_cup", "on_brush", "in_cup"], states      # the side was brushed
