@@ -139,6 +139,12 @@ class Localize(ProcessBehaviour):
              "avoid": Port.input(list, "pick points that failed recently (skipped)", required=False)}
     devices = {"camera": DepthCamera}
 
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        # open3d (point cleaning, normals) loads with the tree: imported at the first capture it
+        # stalled the first cycle ~0.4 s, on a real cell in the middle of production
+        import open3d  # noqa: F401
+
     def _segmenter(self):
         if self.params.segmenter == "maskrcnn":
             from perception.segmenter import MaskRCNNSegmenter
