@@ -73,6 +73,11 @@ class LocalizeParamsModel(BehaviorParams):
     wait_for_part: float = param(0.0, unit="s", ge=0, le=30,
                                  doc="keep capturing until a pickable part appears (0: one capture)")
     retry_period: float = param(0.5, unit="s", gt=0, le=5, doc="time between captures when waiting")
+    bright_part_grey: int = param(0, ge=0, le=255,
+                                  doc="classical: grey level from which a pixel counts as part "
+                                      "whatever its height (the flipper's dark tray: a flipped insole "
+                                      "lies flat, 2-9 mm above it, within the depth noise; 0: depth "
+                                      "only)")
     still_within: float = param(0.0, unit="m", ge=0, le=0.05,
                                 doc="pick only a part seen at the same place (centroid within this) "
                                     "in two captures in a row, within wait_for_part: a part still "
@@ -221,7 +226,8 @@ class Localize(ProcessBehaviour):
         if p.segmenter == "maskrcnn":
             instances = self._network_instances(seg, frame, grey, region, roi)
         else:
-            instances = seg.segment(grey, depth, focal_px=frame.intrinsics.fx)
+            instances = seg.segment(grey, depth, focal_px=frame.intrinsics.fx,
+                                    bright_min=p.bright_part_grey or None)
         lp = LocalizeParams(cup_radius_m=p.cup_radius, min_area_factor=p.min_area_factor)
         self._dropped: list[dict] = []   # instances too thinly seen to be candidates (journaled)
         candidates = localize_parts(frame, [i.mask for i in instances], [i.label for i in instances],

@@ -83,10 +83,13 @@ class ClassicalSegmenter:
         return 1.0 / np.maximum(coef[0] * uu + coef[1] * vv + coef[2], 1e-6)
 
     # --- segmentation -----------------------------------------------------------------------------
-    def segment(self, grey: np.ndarray, depth: np.ndarray,
-                focal_px: float | None = None) -> list[Instance]:
+    def segment(self, grey: np.ndarray, depth: np.ndarray, focal_px: float | None = None,
+                bright_min: int | None = None) -> list[Instance]:
         """Instances of the image. `focal_px`: the camera's focal length in pixels, for the
-        crease test's slopes (unknown: ~1.2 x the image width, which a crop would get wrong)."""
+        crease test's slopes (unknown: ~1.2 x the image width, which a crop would get wrong).
+        `bright_min`: pixels at least this bright are foreground too, however little they stand
+        above the floor (a pale part lying flat on a dark mat is 2-9 mm above it, within a
+        stereo camera's noise at 1.3 m: depth alone found it in two small pieces)."""
         check_inputs(grey, depth)
         p = self.params
         floor = self.fit_floor(depth)
@@ -95,6 +98,9 @@ class ClassicalSegmenter:
         valid = np.isfinite(depth)
         d = np.where(valid, depth, floor)
         foreground = valid & (floor - d > p.min_height_m)
+        if bright_min:
+            g = grey if grey.ndim == 2 else cv2.cvtColor(grey, cv2.COLOR_RGB2GRAY)
+            foreground |= valid & (cv2.GaussianBlur(g, (5, 5), 0) >= bright_min)
 
         # depth-step edges on a median-filtered depth (a stereo camera's per-pixel noise at 1-1.5 m is
         # a few mm, as large as the rim of an overlapping part): max difference to the 4 neighbours

@@ -90,3 +90,15 @@ def test_localize_orders_by_area_and_flags_outside_bin():
     assert by_x[0].pickable and not by_x[1].pickable
     assert "outside the bin walls" in by_x[1].reasons
     assert not cands[-1].pickable  # unpickable ones sort last
+
+
+def test_a_pale_part_flat_on_a_dark_mat_is_found_by_its_brightness():
+    """A part 2 mm thick on a flat floor, depth noise 2 mm: depth alone finds scraps of it;
+    with `bright_min` (the part is pale, the mat dark) it is one instance covering the part."""
+    grey, depth, vis = scene([(-0.1, -0.04, 0.1, 0.04, 0.002)], noise=0.002, seed=3)
+    grey = np.where(vis[0], 205, 66).astype(np.uint8)
+    seg = ClassicalSegmenter()
+    by_depth = best_ious(seg.segment(grey, depth), vis)[0]
+    found = seg.segment(grey, depth, bright_min=120)
+    assert by_depth < 0.5
+    assert len(found) == 1 and best_ious(found, vis)[0] > 0.85

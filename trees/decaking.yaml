@@ -81,7 +81,7 @@ root:
                             - delay:
                                 seconds: 0.4
                                 child: {MoveTo: {name: near_exit, station: flipper_wait}}
-                            - Localize: {name: relocalize, region: flipper_exit, segmenter: "${segmenter}",
+                            - Localize: {name: relocalize, region: flipper_exit, segmenter: "${segmenter}", bright_part_grey: 120,
                                          settle_time: 0.3, wait_for_part: 4.0, retry_period: 0.1,
                                          still_within: 0.005,
                                          ports: {target: /flipped_target, empty: /flipper_empty}}
@@ -153,7 +153,7 @@ root:
                                 children:
                                   - Park: {name: clear_view_of_left_part, station: park,
                                            transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
-                                  - Localize: {name: look_for_left_part, region: flipper_exit, segmenter: "${segmenter}",
+                                  - Localize: {name: look_for_left_part, region: flipper_exit, segmenter: "${segmenter}", bright_part_grey: 120,
                                                ports: {target: /tray_target, empty: /tray_empty}}
                                   - Pick: {name: pick_left_part, new_part: false, transit_speed: "${transit_speed}",
                                            joint_speed: "${joint_speed}",
@@ -198,7 +198,7 @@ root:
                                 children:
                                   - Park: {name: clear_view_of_tray, station: park,
                                            transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
-                                  - Localize: {name: look_in_tray, region: flipper_exit, segmenter: "${segmenter}",
+                                  - Localize: {name: look_in_tray, region: flipper_exit, segmenter: "${segmenter}", bright_part_grey: 120,
                                                ports: {target: /tray_target, empty: /tray_empty}}
                                   - Pick: {name: pick_from_tray, new_part: false, transit_speed: "${transit_speed}",
                                            joint_speed: "${joint_speed}",
