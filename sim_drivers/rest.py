@@ -37,6 +37,11 @@ class RestCfg(BaseModel):
     max_move_mm: float = Field(6.0, gt=0, le=20)
     max_turn_deg: float = Field(3.0, gt=0, le=20)
     check_hz: float = Field(10.0, gt=0, le=250, description="how often the parts are looked at")
+    freeze_in: list[str] = Field(
+        default_factory=lambda: ["destination_bin", "reject_bin"],
+        description="stations whose parts are done: a part that comes to rest in one becomes a "
+                    "fixed body (a part put down on it later lands on a rigid pile; the suction "
+                    "cup sealing on it makes it a free body again)")
 
 
 def _turn_deg(q0: tuple, q1: tuple) -> float:
@@ -60,8 +65,11 @@ class RestDetector:
 
     FLOOR_MM, FLOOR_DEG = 0.5, 0.5
 
-    def __init__(self, client: int, cfg: RestCfg, physics_hz: float, bodies, held) -> None:
+    def __init__(self, client: int, cfg: RestCfg, physics_hz: float, bodies, held,
+                 sink=None, freeze=None) -> None:
         self.client, self.cfg = client, cfg
+        # sink(position) -> True inside a `freeze_in` station; freeze(body) makes it a fixed body
+        self._sink, self._freeze = sink, freeze
         self.every = max(1, int(round(physics_hz / cfg.check_hz)))
         self.dt_check = self.every / physics_hz
         self.samples = max(2, int(round(cfg.window_s / self.dt_check)) + 1)
@@ -69,6 +77,7 @@ class RestDetector:
         self._sub = 0
         self._history: dict[int, deque] = {}
         self.slept = 0          # how many times a part was sent to sleep (for benches and tests)
+        self.frozen = 0         # how many resting parts were made fixed (`freeze_in`)
 
     def _resting(self, hist: deque) -> bool:
         pos, orn = hist[-1]
@@ -88,7 +97,7 @@ class RestDetector:
         if self._sub % self.every:
             return
         cid, held = self.client, self._held()
-        resting = []
+        resting, sunk = [], []
         for body in self._bodies():
             if body in held:
                 self._history.pop(body, None)
@@ -98,6 +107,11 @@ class RestDetector:
             hist.append((pos, orn))
             if len(hist) < self.samples:
                 continue
+            if self._sink is not None and self._sink(pos):
+                # done with: resting (awake or asleep) -> a fixed body from now on
+                if self._resting(hist):
+                    sunk.append(body)
+                continue
             lin, ang = p.getBaseVelocity(body, physicsClientId=cid)
             if (any(lin) or any(ang)) and self._resting(hist):
                 resting.append(body)   # awake (bullet zeroes a sleeping body's velocity)
@@ -105,3 +119,7 @@ class RestDetector:
             p.changeDynamics(body, -1, activationState=p.ACTIVATION_STATE_SLEEP,
                              physicsClientId=cid)
         self.slept += len(resting)
+        for body in sunk:
+            self._history.pop(body, None)
+            self._freeze(body)
+        self.frozen += len(sunk)

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, Sequence
 
 import numpy as np
 import pybullet as p
@@ -203,7 +203,7 @@ PART_RGBA = (0.3, 0.3, 0.32, 1.0)         # printed PA12: dark grey
 
 def part_body(client: int, model: Any, pose: Pose, mass: float | None = None,
               rgba=PART_RGBA, friction: float = 0.5, margin: float | None = None,
-              visual: Any = None, sleeping: bool = True) -> int:
+              visual: Any = None, sleeping: bool = True, com_frame: bool = False) -> int:
     """A pybullet body for a PartModel: compound of its convex pieces, visual mesh, COM/inertia.
 
     `margin` (m) is the collision margin of the convex pieces: pybullet gives a mesh hull a
@@ -216,7 +216,8 @@ def part_body(client: int, model: Any, pose: Pose, mass: float | None = None,
     the grasp never completed). `visual`: a trimesh (part frame, metres) shown instead of the
     model's mesh, e.g. the mesh with a tactile pattern cut into it. `sleeping`: let the body sleep
     once settled (a settled decaking pile costs ~100x less asleep); the sort-and-pack layout
-    keeps its parts awake."""
+    keeps its parts awake. `com_frame`: a fixed body (mass 0) keeps the part's centre of mass as
+    its base frame, as a free one has it (a frozen part, `Scene.freeze`)."""
     if len(model.collision_paths) > 16:
         # createCollisionShapeArray silently keeps only the first 16 children
         raise ValueError(f"{model.name}: {len(model.collision_paths)} collision pieces, pybullet "
@@ -244,7 +245,7 @@ def part_body(client: int, model: Any, pose: Pose, mass: float | None = None,
                                  baseOrientation=pose.quaternion, physicsClientId=client)
     else:
         body = p.createMultiBody(m, col, vis, basePosition=pose.position, baseOrientation=pose.quaternion,
-                                 baseInertialFramePosition=model.com if m > 0 else (0, 0, 0),
+                                 baseInertialFramePosition=model.com if m > 0 or com_frame else (0, 0, 0),
                                  physicsClientId=client)
     if m > 0 and not sleeping:
         p.changeDynamics(body, -1, lateralFriction=friction, spinningFriction=0.001,
@@ -317,6 +318,7 @@ class ScenePart:
     powder: pw.PowderLayer | None
     _client: int = 0
     history: list = field(default_factory=list)   # (time, station) when the location changes
+    frozen: bool = False       # a fixed body now (came to rest in a `rest.freeze_in` station)
 
     def pose(self) -> Pose:
         """Ground-truth pose of the part frame in the world (simulator only)."""
@@ -411,6 +413,66 @@ class Scene:
     def powder_report(self) -> dict[str, dict]:
         return {pid: part.powder.report() for pid, part in self.parts.items() if part.powder}
 
+    # --- parts that are done: fixed bodies (`rest.freeze_in`) ---
+    def in_sink(self, pos: Sequence[float]) -> bool:
+        """Is a centre of mass inside a `rest.freeze_in` station (its region, 5 cm above the rim)?"""
+        for reg in self._sink_regions:
+            if reg.contains(pos, margin=0.005):
+                return True
+        return False
+
+    @property
+    def _sink_regions(self) -> list[st.Region]:
+        regs = getattr(self, "_sinks", None)
+        if regs is None:
+            regs = self._sinks = []
+            for name in self.cfg.rest.freeze_in:
+                info = self.stations.get(name)
+                reg = info.regions.get("area") if info is not None else None
+                if reg is not None:
+                    regs.append(st.Region(reg.lo, (reg.hi[0], reg.hi[1], reg.hi[2] + 0.05)))
+        return regs
+
+    def freeze(self, body: int) -> None:
+        """Make a part that came to rest in an output bin a fixed body, where it lies.
+
+        Why: every part put down in the destination bin wakes the parts under it, and an awake
+        pile of insoles (16 convex pieces each) costs 5-8 ms a physics step against 0.2 ms: on
+        the 10-part job the stowed pile was awake for ~20 s of wall time (docs/simcell.md,
+        session 9). A part is done once it is stowed: its neighbours' jitter under the next
+        one is not worth simulating, so the next part lands on a rigid pile. The suction cup
+        sealing on a frozen part makes it a free body again (`thaw`)."""
+        part = self.part_by_body(body)
+        if part is None or part.frozen:
+            return
+        self._rebuild(part, 0.0)
+        part.frozen = True
+
+    def thaw(self, body: int) -> int:
+        """A frozen part becomes a free body again (same pose, mass with its powder); returns
+        its body id (the same id when it was not frozen)."""
+        part = self.part_by_body(body)
+        if part is None or not part.frozen:
+            return body
+        part.frozen = False
+        self._rebuild(part, part.mass())
+        return part.body
+
+    def _rebuild(self, part: ScenePart, mass: float) -> None:
+        cid = self.client
+        pose = part.pose()
+        rgba = p.getVisualShapeData(part.body, physicsClientId=cid)[0][7]
+        p.removeBody(part.body, physicsClientId=cid)
+        body = part_body(cid, part.model, pose, mass=mass, rgba=rgba, margin=self.cfg.margin_m(),
+                         com_frame=True)
+        if mass == 0.0:   # as the stations: asleep, never woken (world.sleep_static_bodies)
+            for state in (p.ACTIVATION_STATE_ENABLE_SLEEPING, p.ACTIVATION_STATE_DISABLE_WAKEUP,
+                          p.ACTIVATION_STATE_SLEEP):
+                p.changeDynamics(body, -1, activationState=state, physicsClientId=cid)
+        part.body = body
+        if hasattr(self.world, "bodies"):
+            self.world.bodies[part.id] = body
+
     # --- fault hook: `world.faults["flipper_jam"]` (cell.faults) ---
     def _jam_step(self, world: Any, dt: float) -> None:
         """While the fault is set, a free part entering the flipper's entrance is held there (a
@@ -492,6 +554,8 @@ class Scene:
 
     def _sync_mass(self, part: ScenePart, force: bool = False) -> None:
         """Keep the body's pybullet mass equal to part + remaining powder (0.1 g resolution)."""
+        if part.frozen:
+            return
         m = part.mass()
         if force or abs(self._mass_synced.get(part.id, 0.0) - m) > 1e-4:
             scale = m / part.model.mass_kg
@@ -573,9 +637,13 @@ def build_scene(world: Any, scene_cfg: dict) -> Scene:
     if "flipper" in scene.stations and hasattr(world, "faults"):
         world.add_controller(scene._jam_step)
     if cfg.rest.enabled and cfg.layout == "decaking" and hasattr(world, "add_monitor"):
-        bodies = [pt.body for pt in scene.parts.values()]
+        parts = list(scene.parts.values())
+        sinks = bool(cfg.rest.freeze_in)
         scene.rest = RestDetector(world.client, cfg.rest, 1.0 / world.dt_phys,
-                                  lambda: bodies, lambda: getattr(world, "attached", {}))
+                                  lambda: [pt.body for pt in parts if not pt.frozen],
+                                  lambda: getattr(world, "attached", {}),
+                                  sink=scene.in_sink if sinks else None,
+                                  freeze=scene.freeze if sinks else None)
         world.add_monitor(scene.rest)
     return scene
 

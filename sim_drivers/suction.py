@@ -193,8 +193,15 @@ class SuctionCup:
         # a leaking seal holds nothing: the vacuum left in the hose does not act on the part
         F = self.holding_force() if self.sealed else 0.0
         if self.held is None:
-            if (self.relay and self.sealed and self.seal_body is not None
-                    and p.getDynamicsInfo(self.seal_body, -1, physicsClientId=world.client)[0] > 0):
+            if self.relay and self.sealed and self.seal_body is not None:
+                if p.getDynamicsInfo(self.seal_body, -1, physicsClientId=world.client)[0] <= 0:
+                    # a fixed body: a station (sealed on, nothing to lift) or a part frozen in an
+                    # output bin (sim_drivers/rest.py `freeze_in`), which is a free body again
+                    thaw = getattr(getattr(world, "scene", None), "thaw", None)
+                    body = thaw(self.seal_body) if thaw is not None else self.seal_body
+                    if body == self.seal_body:
+                        return
+                    self.seal_body = body
                 weight = world.body_mass(self.seal_body) * abs(world.config.gravity)
                 if F > 1.2 * weight:
                     self._attach(self.seal_body)

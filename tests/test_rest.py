@@ -161,3 +161,57 @@ def test_a_closed_world_puts_the_process_wide_threshold_back():
         assert _woken_by_a_neighbour(w.client, w.substep)
     finally:
         w.close()
+
+
+def test_parts_at_rest_in_an_output_bin_become_fixed_and_a_part_put_on_them_lands_on_top():
+    """`freeze_in`: stowed parts that came to rest are fixed bodies where they lay; a part put
+    down on the pile rests on it (not through it) without moving it; thawing (the cup sealing on
+    one) gives a free body again at the same place, with its mass."""
+    w = FakeWorld(seed=3)   # the origin bin stands in for an output bin here
+    sc = build_scene(w, {"parts": {"insole": 3}, "stations": ONLY_BIN,
+                         "rest": {"freeze_in": ["origin_bin"]}})
+    try:
+        parts = list(sc.parts.values())
+        for pt in parts:
+            pt.wake()
+        w.run(0.3)
+        assert not any(pt.frozen for pt in parts)          # one second of rest first
+        w.run(2.0)
+        assert all(pt.frozen for pt in parts) and sc.rest.frozen == 3
+        assert all(p.getDynamicsInfo(pt.body, -1, physicsClientId=w.client)[0] == 0.0 for pt in parts)
+        assert set(w.bodies[pt.id] for pt in parts) == set(pt.body for pt in parts)
+        frozen_at = [pt.pose().position for pt in parts]
+        top = max(p.getAABB(pt.body, physicsClientId=w.client)[1][2] for pt in parts)
+        reg = sc.stations["origin_bin"].regions["area"]
+        cx, cy = (reg.lo[0] + reg.hi[0]) / 2, (reg.lo[1] + reg.hi[1]) / 2
+        box = p.createMultiBody(0.2, p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.04, 0.04, 0.01],
+                                                            physicsClientId=w.client),
+                                basePosition=[cx, cy, top + 0.05], physicsClientId=w.client)
+        w.run(1.0)
+        z = p.getBasePositionAndOrientation(box, physicsClientId=w.client)[0][2]
+        assert z > top - 0.02                                # on the pile, not in it
+        assert np.allclose([pt.pose().position for pt in parts], frozen_at, atol=1e-9)
+        # thaw: a free body again, where it was, with the part's mass and powder
+        pt = parts[0]
+        old = pt.body
+        new = sc.thaw(old)
+        assert not pt.frozen and pt.body == new and w.bodies[pt.id] == new
+        assert p.getDynamicsInfo(new, -1, physicsClientId=w.client)[0] == pytest.approx(pt.mass())
+        assert np.allclose(pt.pose().position, frozen_at[0], atol=1e-6)
+        assert sc.thaw(new) == new                           # not frozen: nothing to do
+    finally:
+        w.close()
+
+
+def test_parts_at_rest_outside_the_output_bins_only_sleep():
+    w = FakeWorld(seed=3)   # the decaking default: the destination and reject bins only
+    sc = build_scene(w, {"parts": {"insole": 3}, "stations": ONLY_BIN})
+    try:
+        for pt in sc.parts.values():
+            pt.wake()
+        w.run(3.0)
+        assert sc.rest.frozen == 0 and sc.rest.slept >= 3
+        assert not any(pt.frozen for pt in sc.parts.values())
+        assert not any(_awake(w.client, pt.body) for pt in sc.parts.values())
+    finally:
+        w.close()
