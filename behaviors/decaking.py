@@ -527,6 +527,10 @@ class BrushParams(MotionParams):
     area_margin: float = param(0.01, unit="m", ge=0, le=0.1, doc="keep the path this far inside")
     level_part: bool = param(True, doc="turn the tool so the held part's face (Pick's `held_level`) is "
                                        "level on the bristles, not the tool axis vertical")
+    along_brush: bool = param(True, doc="turn the tool about its axis so the held part's long axis (tool "
+                                        "X: Pick takes a part along it) lies along the brush's longer "
+                                        "side, not across it: the part stays over the bristles and "
+                                        "clear of what is beside the brush (the origin bin)")
     max_level_deg: float = param(12.0, unit="deg", ge=0, le=30,
                                  doc="largest tool tilt from vertical used to level the part")
     max_peel_moment: float = param(0.0, unit="N m", ge=0, le=5,
@@ -599,6 +603,8 @@ class Brush(MovesMixin, ProcessBehaviour):
         centre = ((area.lo[0] + area.hi[0]) / 2, (area.lo[1] + area.hi[1]) / 2)
         top = area.lo[2]  # the station's position is the bristle tips; its size the space above
         yaw = arm.state().tcp_pose.rpy()[2]
+        if p.along_brush:
+            yaw = yaw_along_longer_side(area, yaw)
         start = tool_down((centre[0], centre[1], top + p.hover), yaw)
         if p.level_part:
             start = levelled(start, self.read("held_level"), np.radians(p.max_level_deg))
@@ -806,6 +812,15 @@ def contact_lever_arm(samples: list, min_force: float = 1.0) -> float | None:
     if abs(w[2]) < min_force:
         return None
     return float(np.hypot(w[3], w[4]) / abs(w[2]))
+
+
+def yaw_along_longer_side(area: Region, current_yaw: float) -> float:
+    """The tool yaw that puts tool X along the longer side of a station's region (world X or Y,
+    either way round), the one nearest `current_yaw` (the wrist turns at most 90 deg)."""
+    along_x = (area.hi[0] - area.lo[0]) >= (area.hi[1] - area.lo[1])
+    base = 0.0 if along_x else np.pi / 2
+    options = [base + k * np.pi for k in (-2, -1, 0, 1, 2)]
+    return float(min(options, key=lambda a: abs(np.angle(np.exp(1j * (a - current_yaw))))))
 
 
 def levelled(pose: Pose, level_in_tool: list | None, max_tilt: float) -> Pose:

@@ -375,8 +375,6 @@ def cells_for(name: str, cell_size: float = 0.012) -> SurfaceCells:
     key = f"{name}@{cell_size}"
     if key in _CELLS:
         return _CELLS[key]
-    import trimesh
-
     import workpieces
 
     model = workpieces.get(name)
@@ -384,6 +382,8 @@ def cells_for(name: str, cell_size: float = 0.012) -> SurfaceCells:
     if path.exists():
         cells = SurfaceCells.from_npz(path)
     else:
+        import trimesh   # only to make the cells (trimesh takes ~0.3 s to import)
+
         mesh = trimesh.load(model.mesh_path, force="mesh")
         cells = surface_cells(mesh.vertices, mesh.faces, cell_size,
                               ray_hits=_bullet_ray_hits(model.mesh_path))

@@ -79,13 +79,14 @@ def get(name: str) -> PartModel:
     """
     if name in _MEMO:
         return _MEMO[name]
-    from workpieces.shapes import BUILDERS
-
-    if name not in BUILDERS:
-        raise KeyError(f"unknown workpiece {name!r}; known: {', '.join(sorted(BUILDERS))}")
     d = cache_dir()
     meta_path = d / f"{name}.json"
-    if not meta_path.exists():
+    # the builders (and trimesh, ~0.3 s to import) only when the files are not cached yet
+    if not (name.isidentifier() and meta_path.exists()):
+        from workpieces.shapes import BUILDERS
+
+        if name not in BUILDERS:
+            raise KeyError(f"unknown workpiece {name!r}; known: {', '.join(sorted(BUILDERS))}")
         with _locked(d / ".lock"):
             if not meta_path.exists():
                 _generate(name, d, meta_path)
