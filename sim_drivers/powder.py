@@ -74,7 +74,10 @@ class SurfaceCells:
 
     @property
     def top(self) -> np.ndarray:
-        return self.normals[:, 2] >= 0.0
+        top = self.__dict__.get("_top")
+        if top is None:   # the cells never change: computed once (apply_preston asks at 50 Hz)
+            top = self.__dict__["_top"] = self.normals[:, 2] >= 0.0
+        return top
 
     def to_npz(self, path: Path) -> None:
         np.savez(path, centroids=self.centroids, normals=self.normals, areas=self.areas,

@@ -544,8 +544,13 @@ class Scene:
             if idx.size == 0:
                 continue
             rel = pts[idx] - np.asarray(pos)
-            vel = np.asarray(lin)[None] + np.cross(np.asarray(ang)[None], rel)
-            speed = np.linalg.norm(vel[:, :2], axis=1)     # sliding on the horizontal bed
+            # v = lin + ang x rel, horizontal part only (sliding on the horizontal bed): the
+            # products np.cross forms, written out (np.cross costs ~30 us on these arrays)
+            (wx, wy, wz), (vx0, vy0, _) = ang, lin
+            rx, ry, rz = rel[:, 0], rel[:, 1], rel[:, 2]
+            vx = vx0 + (wy * rz - wz * ry)
+            vy = vy0 + (wz * rx - wx * rz)
+            speed = np.sqrt(vx * vx + vy * vy)
             removed = part.powder.apply_preston(idx, pr, speed, dt, k)
             if removed > 0:
                 total += removed

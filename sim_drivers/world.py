@@ -73,6 +73,9 @@ class SimWorld:
         self.io_outputs: dict[str, bool] = {}
         self._controllers: list[Controller] = []
         self._monitors: list[Controller] = []
+        # what substep runs: snapshots taken when the lists change (a callback may remove itself)
+        self._run_controllers: tuple[Controller, ...] = ()
+        self._run_monitors: tuple[Controller, ...] = ()
         self._closed = False
         self._servo_args: tuple[list, list, list] | None = None
         self._sent_targets: bytes | None = None  # the last servo setpoint sent (set_joint_targets)
@@ -237,16 +240,19 @@ class SimWorld:
     def add_controller(self, fn: Controller) -> None:
         """fn(world, dt_phys) runs before every physics sub-step."""
         self._controllers.append(fn)
+        self._run_controllers = tuple(self._controllers)
 
     def add_monitor(self, fn: Controller) -> None:
         """fn(world, dt_phys) runs after every physics sub-step (sensor sampling, safety)."""
         self._monitors.append(fn)
+        self._run_monitors = tuple(self._monitors)
 
     def remove_controller(self, fn: Controller) -> None:
         if fn in self._controllers:
             self._controllers.remove(fn)
         if fn in self._monitors:
             self._monitors.remove(fn)
+        self._run_controllers, self._run_monitors = tuple(self._controllers), tuple(self._monitors)
 
     def step(self, dt: float) -> None:
         """Advance by dt (s): as many physics sub-steps as keep world.time on the clock."""
@@ -258,12 +264,12 @@ class SimWorld:
 
     def substep(self) -> None:
         dt = self.dt_phys
-        for fn in list(self._controllers):
+        for fn in self._run_controllers:
             fn(self, dt)
         p.stepSimulation(physicsClientId=self.client)
         self.substeps += 1
         self.time = self.substeps * dt
-        for fn in list(self._monitors):
+        for fn in self._run_monitors:
             fn(self, dt)
 
     # --- queries ------------------------------------------------------------------------------
@@ -291,6 +297,12 @@ class SimWorld:
         its contacts with the tool do not count, its contacts with the rest of the world do."""
         cid, arm = self.client, self.arm_body
         arm_contacts = p.getContactPoints(bodyA=arm, physicsClientId=cid)
+        if not self.attached and not self.finger_links:   # the same sum, without the sets
+            total = 0.0
+            for c in arm_contacts:
+                if c[2] != arm:
+                    total += c[9]
+            return total
         held = set(self.attached)
         if self.finger_links:
             touching: dict[int, set[int]] = {}

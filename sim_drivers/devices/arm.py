@@ -230,13 +230,14 @@ class CartesianMixin:
         e = arm.kin.pose_error(tcp, T)
         total = J.T @ solve(J @ J.T + _DAMP6, e)
         scale = 1.0
-        lim = arm.vmax * dt
-        over = float((np.abs(total) / lim).max())
+        # the speed-limit ratio and the limit test on Python floats: the same IEEE divisions and
+        # comparisons as the numpy forms, without ~1.5 us per numpy call on 6-vectors
+        over = max(abs(t) / (v * dt) for t, v in zip(total.tolist(), arm._vmax_l))
         if over > 1.0:
             scale = 1.0 / over
             total *= scale
         q_new = arm.q_cmd + total
-        if (q_new < arm.lower).any() or (q_new > arm.upper).any():
+        if any(q < lo or q > hi for q, lo, hi in zip(q_new.tolist(), arm._lower_l, arm._upper_l)):
             raise InvalidCommand("Cartesian motion runs into a joint limit")
         arm.qd_cmd = total / dt
         arm.q_cmd = q_new
@@ -458,6 +459,8 @@ class SimArm(Arm):
         self.limits = w.config.limits
         self.lower, self.upper = self.spec.lower, self.spec.upper
         self.vmax = self.spec.max_velocity
+        self._lower_l, self._upper_l = list(map(float, self.lower)), list(map(float, self.upper))
+        self._vmax_l = list(map(float, self.vmax))
         self.amax = self.spec.max_acceleration * self.limits.joint_accel_scale
         self.sensor = wrist_sensor(w)
         self.rng = w.child_rng(f"arm:{name}")
