@@ -160,11 +160,13 @@ def test_part_lost_while_brushing_is_found_and_picked_again(tmp_path: Path) -> N
     assert "repick" in _leaf_runs(j)
 
 
-class _DropTwiceWhileBrushing:
-    """The seal leaks for 0.3 s, 0.6 s into each of the first two brushing contacts: the part falls
-    on the bristles twice and is picked again twice (brush_side's two attempts are spent)."""
+class _DropWhileBrushing:
+    """The seal leaks for 0.3 s, 0.6 s into each of the first `times` brushing contacts: the part
+    falls on the bristles and is picked again that often (brush_side's attempts, 3 by default,
+    are spent after 3)."""
 
-    def __init__(self):
+    def __init__(self, times: int = 3):
+        self.times = times
         self.drops, self.started, self.fired = 0, None, None
 
     def __call__(self, run) -> None:
@@ -183,7 +185,7 @@ class _DropTwiceWhileBrushing:
             return
         if self.started is None:
             self.started = now
-        if self.drops < 2 and now - self.started > 0.6:
+        if self.drops < self.times and now - self.started > 0.6:
             self.drops += 1
             self.fired = now
             world.faults["seal_loss"] = True
@@ -191,16 +193,16 @@ class _DropTwiceWhileBrushing:
 
 @pytest.mark.slow
 def test_part_picked_off_the_brush_on_the_last_attempt_is_rejected_without_asking(tmp_path: Path) -> None:
-    """Lost twice on the brush and picked again twice: the side's attempts are spent, so the part
-    goes to the reject bin from the cup; the brush is empty, so nobody is asked to clear it."""
+    """Lost on the brush and picked again on each of the side's 3 attempts: they are spent, so the
+    part goes to the reject bin from the cup; the brush is empty, so nobody is asked to clear it."""
     cell = derived_cell(1, tmp_path)
-    hook = _DropTwiceWhileBrushing()
+    hook = _DropWhileBrushing(3)
     run_tree(TREE, cell, cycles=1, params={"brush_time_s": 3.0, "operator_timeout_s": 2.0},
              journal_path=tmp_path / "j.sqlite", tick_hooks=[hook], params_from_cli=False,
              max_sim_s=150)
     j = tmp_path / "j.sqlite"
     states = [(e["part"], e["state"], e.get("by")) for e in _events(j, "part_state")]
-    assert hook.drops == 2 and [s_ for _, s_, _ in states].count("lost") == 2, states
+    assert hook.drops == 3 and [s_ for _, s_, _ in states].count("lost") == 3, states
     assert states[-1][1] == "rejected" and states[-1][2] is None, states       # by the tree
     assert not [e for e in _events(j, "operator_request") if e.get("clear_station") == "brush"]
 

@@ -9,11 +9,12 @@ params:
   transit_speed: {type: float, default: 1.0, doc: "linear TCP speed between stations (m/s)"}
   joint_speed: {type: float, default: 2.0, doc: "joint speed between stations (rad/s)"}
   segmenter: {type: str, default: classical, doc: "classical | maskrcnn"}
+  attempts: {type: int, default: 3, doc: "brushings of this side, counting the ones after a part lost on the brush was picked again"}
   max_held_offset_m: {type: float, default: 0.0, doc: "put a part held further than this from its centre of mass down on the brush, to be picked again nearer it (m; 0: never)"}
 root:
   retry:
     name: brush_attempts
-    attempts: 2
+    attempts: "${attempts}"
     child:
       selector:
         name: brush_or_recover

@@ -17,6 +17,7 @@ params:
   pick_attempts: {type: int, default: 3, doc: "localize+pick attempts per part"}
   max_failed_cycles: {type: int, default: 3, doc: "failed parts in a row before the cell asks the operator"}
   operator_timeout_s: {type: float, default: 300.0, doc: "an unanswered operator pause aborts the run after this long (s)"}
+  brush_attempts: {type: int, default: 3, doc: "brushings per side, counting the ones after a part lost on the brush was picked again (then it goes to the reject bin)"}
   max_held_offset_m: {type: float, default: 0.0, doc: "a part held further than this from its centre of mass is put down on the brush and picked again nearer it (m; 0, the default: never; 0.12 measured no better, docs/STATUS.md #4)"}
 blackboard:
   /prelocalized: false
@@ -60,7 +61,7 @@ root:
                 file: brush_side.yaml
                 name: brush_1
                 params: {side: 1, brush_time_s: "${brush_time_s}", normal_force_n: "${normal_force_n}",
-                         max_held_offset_m: "${max_held_offset_m}",
+                         max_held_offset_m: "${max_held_offset_m}", attempts: "${brush_attempts}",
                          brush_speed: "${brush_speed}", transit_speed: "${transit_speed}",
                          joint_speed: "${joint_speed}", segmenter: "${segmenter}"}
             - DropInFlipper: {name: flip, transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
@@ -97,7 +98,7 @@ root:
                       file: brush_side.yaml
                       name: brush_2
                       params: {side: 2, brush_time_s: "${brush_time_s}", normal_force_n: "${normal_force_n}",
-                               max_held_offset_m: "${max_held_offset_m}",
+                               max_held_offset_m: "${max_held_offset_m}", attempts: "${brush_attempts}",
                                brush_speed: "${brush_speed}", transit_speed: "${transit_speed}",
                                joint_speed: "${joint_speed}", segmenter: "${segmenter}"}
                   - force_success:
