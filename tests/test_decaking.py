@@ -468,3 +468,51 @@ def test_brush_approach_too_near_the_bristles_is_made_higher(tmp_path: Path, mon
     assert np.allclose(targets[1][:2], targets[0][:2])
     states = [e["state"] for e in _events(j, "part_state")]
     assert states[:3] == ["in_cup", "on_brush", "in_cup"], states      # the side was brushed
+
+
+class _WorldProbe:
+    """Device wrapper (arm): while brushing, where the tool's X axis points (Pick takes a part
+    along it); when the cell closes, which parts lie in the destination bin and whether they are
+    fixed bodies."""
+
+    def __init__(self):
+        self.brush_x: list[tuple[float, float]] = []
+        self.stowed: dict[str, bool] = {}
+
+    def __call__(self, name, dev):
+        if getattr(dev, "kind", "") != "arm":
+            return dev
+        arm = getattr(dev, "_inner", dev)
+        inner_close, probe = dev.close, self
+
+        def close() -> None:
+            scene = arm.world.scene
+            probe.stowed = {pid: pt.frozen for pid, pt in scene.parts.items()
+                            if scene.locate(pt) == "destination_bin"}
+            inner_close()
+        dev.close = close
+        self.arm = arm
+        return dev
+
+    def tick(self, run) -> None:
+        arm = getattr(self, "arm", None)
+        if arm is not None and type(getattr(arm, "motion", None)).__name__ == "ForcePathMotion":
+            x = arm.kin.fk(arm.q_cmd)[:3, 0]
+            self.brush_x.append((float(x[0]), float(x[1])))
+
+
+@pytest.mark.slow
+def test_parts_brushed_along_the_brush_and_fixed_once_stowed(tmp_path: Path) -> None:
+    """Brush (`along_brush`) lays the held part along the brush's 300 mm side (world X here), and
+    the stowed parts that came to rest are fixed bodies (rest.freeze_in) when the run ends."""
+    cell = derived_cell(2, tmp_path)
+    probe = _WorldProbe()
+    res = run_tree(TREE, cell, params={"brush_time_s": 2.0}, journal_path=tmp_path / "j.sqlite",
+                   tick_hooks=[probe.tick], device_wrappers=[probe], params_from_cli=False,
+                   max_sim_s=300)
+    assert "empty" in str(res.exit_reason), res.exit_reason
+    assert probe.brush_x
+    # tool X within the levelling tilt (<= 12 deg) of the brush's long side, either way round
+    angles = [abs(np.degrees(np.arctan2(y, x))) for x, y in probe.brush_x]
+    assert max(min(a, 180.0 - a) for a in angles) < 15.0, max(angles)
+    assert len(probe.stowed) == 2 and all(probe.stowed.values()), probe.stowed
