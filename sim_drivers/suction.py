@@ -3,8 +3,9 @@
 Per physics step (a world controller):
 1. Seal check: rays along the cup axis from just inside the lip over the cup footprint
    (centre + rings, area-weighted). The cup seals on a body when
-   - the rays covering at least `min_coverage` of the footprint hit that same body,
-   - every hit normal is within `normal_tolerance_deg` of the cup axis,
+   - the rays covering at least `min_coverage` of the footprint hit that same body with a
+     surface normal within `normal_tolerance_deg` of the cup axis (a hit on a steeper facet is
+     a leak at that point; the aligned share also scales the seal quality),
    - the hit points deviate from their best-fit plane by at most `flatness_mm` (lip compliance)
      and that plane is within `normal_tolerance_deg` of the cup face,
    - the surface is within `attach_distance_mm` of the lip (the cup is pressed on it).
@@ -104,6 +105,18 @@ class SuctionCup:
             s2 = (starts[again] + (back - 2e-4) * n).tolist()
             for i, h in zip(again, p.rayTestBatch(s2, ends[again].tolist(), physicsClientId=w.client)):
                 hits[i] = h
+        still = [i for i in again if hits[i][0] == w.arm_body]
+        if still:
+            # the centre ray starts inside the cup's own shape and meets it again from the lip:
+            # take the nearest hit that is not the arm (pybullet's reportHitNumber lists a ray's
+            # hits in no set order, so the first three are compared); without this the centre's
+            # 6 % of the footprint counted as a miss on every pick
+            s3, e3 = starts[still].tolist(), ends[still].tolist()
+            later = [p.rayTestBatch(s3, e3, reportHitNumber=k, physicsClientId=w.client) for k in (0, 1, 2)]
+            for j, i in enumerate(still):
+                found = [c[j] for c in later if c[j][0] >= 0 and c[j][0] != w.arm_body]
+                if found:
+                    hits[i] = min(found, key=lambda h: h[2])
         weights = self._w
         bodies = np.fromiter((h[0] for h in hits), dtype=int, count=len(hits))
         valid = (bodies >= 0) & (bodies != w.arm_body)
@@ -135,12 +148,19 @@ class SuctionCup:
         else:
             resid, tilt = float("inf"), 90.0
         diag["flatness_mm"], diag["tilt_deg"] = resid * 1000, tilt
-        ok = (coverage >= self.cfg.min_coverage and bool(np.all(align >= cos_tol))
+        # a hit whose surface normal is off the cup axis is a leak there (the lip on a hull
+        # facet's edge or a rolled rim), not a veto of the whole seal: the collision hulls are
+        # faceted, and one or two outer-ring rays on a facet 40-70 deg off the axis (all hits
+        # within 0.5-2 mm of one plane) refused seals on insoles that a bellows lip covers. The
+        # aligned share of the footprint must reach min_coverage; it also scales the quality.
+        aligned = float(weights[idx][align >= cos_tol].sum() / self._w_total)
+        diag["aligned_coverage"] = aligned
+        ok = (aligned >= self.cfg.min_coverage
               and resid * 1000 <= self.cfg.flatness_mm and tilt <= self.cfg.normal_tolerance_deg
               and float(local[:, 2].max()) * 1000 <= self.cfg.attach_distance_mm)
         if not ok:
             return None, 0.0, diag
-        quality = max(0.0, 1.0 - 0.4 * resid * 1000 / self.cfg.flatness_mm)
+        quality = max(0.0, 1.0 - 0.4 * resid * 1000 / self.cfg.flatness_mm) * (aligned / coverage)
         scene = getattr(w, "scene", None)
         factor = getattr(scene, "seal_factor", None)  # e.g. a loose powder layer leaks
         if callable(factor):

@@ -312,3 +312,38 @@ def test_io_read_write_and_names(gripper_cell):
     assert not io.read("part_present")  # the input filter delays it
     clock.wait_tick(0.02)
     assert io.read("part_present")
+
+
+@pytest.mark.parametrize("steep, seals", [(2, True), (10, False)])
+def test_suction_steep_facets_leak_where_they_are(suction, monkeypatch, steep, seals):
+    """Pressed on a flat box, with the surface normal under `steep` of the outer-ring rays turned
+    60 deg off the cup axis (a faceted hull's edge or a rolled rim under the lip, the hit points
+    still on the plane): two such points leak there and the rest of the lip seals, a little
+    weaker; ten (two thirds of the ring, 20 % of the footprint) leave too little to seal. The
+    centre ray, which starts inside the cup's own shape, counts: the flat box is fully covered."""
+    clock, arm, world, vac, ft = suction
+    body(world, p.GEOM_BOX, 0, [0.35, 0.05, 0.01], halfExtents=[0.05, 0.05, 0.01])
+    ticks(clock, 5)
+    press_on(clock, arm, 0.35, 0.05, threshold=4.0)
+    cup = vac.cup
+    _, q_flat, flat = cup.check_seal()
+    assert flat["coverage"] == pytest.approx(1.0) and flat["aligned_coverage"] == pytest.approx(1.0)
+    outer = [i for i, (x, y, _) in enumerate(cup._rays) if math.hypot(x, y) > 0.9 * cup.radius]
+    tilted = (0.0, math.sin(math.radians(60)), math.cos(math.radians(60)))
+    ray_batch = p.rayTestBatch
+
+    def faceted(*a, **k):
+        hits = list(ray_batch(*a, **k))
+        if len(hits) != len(cup._rays) or k.get("reportHitNumber", -1) >= 0:
+            return hits          # the re-casts of the centre ray
+        for i in outer[:steep]:
+            h = hits[i]
+            hits[i] = (h[0], h[1], h[2], h[3], tilted)
+        return hits
+    monkeypatch.setattr(p, "rayTestBatch", faceted)
+    body_id, quality, diag = cup.check_seal()
+    assert diag["min_alignment_deg"] == pytest.approx(60.0, abs=1.0)
+    assert diag["aligned_coverage"] < diag["coverage"] == pytest.approx(1.0)
+    assert (body_id is not None) is seals, diag
+    if seals:
+        assert 0 < quality < q_flat
