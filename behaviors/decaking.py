@@ -523,12 +523,9 @@ class BrushParams(MotionParams):
     hover: float = param(0.03, unit="m", gt=0, le=0.4,
                          doc="start of the descent above the bristles (the planner keeps the held part 10 mm clear)")
     contact_force: float = param(3.0, unit="N", gt=0.5, le=60, doc="force that means 'on the brush'")
-    approach_speed: float = param(0.05, unit="m/s", gt=0, le=0.3,
-                                  doc="descent speed onto the brush. At 0.15 m/s a part held off "
-                                      "its centre met the bristles with 37-43 N of equivalent load "
-                                      "on a cup holding 25 N and came off (3 of 4 losses on the "
-                                      "brush in three 10-part piles were within 0.12 s of the "
-                                      "contact); at 0.05 m/s the same contact peaked at 23.5 N")
+    # 0.15 m/s loaded a weakly held part's cup with 37-43 N at contact against its 25 N hold;
+    # 0.05 m/s 23.5 N (docs/STATUS.md #4, session 9)
+    approach_speed: float = param(0.05, unit="m/s", gt=0, le=0.3, doc="descent speed onto the brush")
     area_margin: float = param(0.01, unit="m", ge=0, le=0.1, doc="keep the path this far inside")
     level_part: bool = param(True, doc="turn the tool so the held part's face (Pick's `held_level`) is "
                                        "level on the bristles, not the tool axis vertical")
