@@ -72,7 +72,10 @@ class ProcessBehaviour(CellBehaviour):
     # --- helpers used inside process() --------------------------------------------------------
     def wait(self, job: Job, watch: Callable[[], None] | None = None) -> Generator[None, None, Any]:
         """Yield until `job` finishes; return its result; raise its error if it failed.
-        `watch` runs every tick while waiting and may raise Failed (e.g. a lost seal)."""
+        `watch` runs every tick while waiting and may raise Failed (e.g. a lost seal); it runs
+        once more when the job fails, so that its diagnosis wins over the job's own error (the
+        safety layer stops the arm on a vacuum loss before the behaviour's next tick: the move
+        then ends 'cancelled', while the watch says the part fell off the cup)."""
         self.track(job)
         while job.poll() is JobState.RUNNING:
             if watch is not None:
@@ -80,6 +83,8 @@ class ProcessBehaviour(CellBehaviour):
             yield
         if job.state is JobState.SUCCEEDED:
             return job.result
+        if watch is not None:
+            watch()
         raise job.error or DriverError(f"{job.description} ended {job.state.value}")
 
     def sleep(self, seconds: float) -> Generator[None, None, None]:

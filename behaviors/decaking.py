@@ -631,8 +631,11 @@ class Brush(MovesMixin, ProcessBehaviour):
         if not sealed:
             raise Failed("nothing in the cup to brush")
         raised = 0.0
+        # a part that falls off the cup on the way (lifting out of the pile) lies wherever it
+        # fell, not on the brush: reported lost there, nothing held, for the tree's next cycle
+        in_transit = self.seal_watch(vac, arm, tag, "on the way to the brush")
         try:
-            yield from self.transit_to(arm, start)
+            yield from self.transit_to(arm, start, watch=in_transit)
         except GoalInCollision as e:
             # a part held tilted or far off centre hangs low: the planner keeps its clearance
             # margin to the bristles, so the approach ends higher and the guarded descent goes
@@ -642,7 +645,7 @@ class Brush(MovesMixin, ProcessBehaviour):
             raised = BRUSH_HOVER_RAISE_M
             self.emit("brush_approach_raised", part=tag, by_m=raised, reason=str(e)[:160])
             start = start.translated(0.0, 0.0, raised)
-            yield from self.transit_to(arm, start)
+            yield from self.transit_to(arm, start, watch=in_transit)
         watch_seal()
         ft.tare()
         contact = yield from self.wait(arm.guarded_move((0, 0, -1), p.approach_speed,

@@ -77,6 +77,9 @@ planning:
   # planned moves up to 0.97 m/s at the TCP: the cell's limit is 1 m/s (safety.max_tcp_speed), and the
   # timed trajectory is the executed one (the sim arm tracks it; the safety layer still refuses > 1 m/s)
   max_tcp_speed: 0.97
+  # lift-over transits through 0.22 m first: the empty cup clears the bins' walls there, and the
+  # move from the destination bin to the next pick took 2.74-2.82 s through 0.35 m, 2.42-2.50 s
+  via_heights_m: [0.22, 0.28, 0.35, 0.5]
 
 safety:
   workspace_min: [-0.35, -0.65, -0.02]

@@ -207,6 +207,52 @@ def test_part_picked_off_the_brush_on_the_last_attempt_is_rejected_without_askin
     assert not [e for e in _events(j, "operator_request") if e.get("clear_station") == "brush"]
 
 
+class _DropOnTheWayToTheBrush:
+    """0.1 s into Brush's first planned move (lifting the part out of the pile), the seal leaks
+    for 0.3 s: the part falls back into the origin bin."""
+
+    def __init__(self):
+        self.started = self.fired = None
+
+    def __call__(self, run) -> None:
+        vac = run.context.devices["vacuum"]
+        world = getattr(getattr(vac, "_inner", vac), "world")
+        arm = run.context.devices["arm"]
+        motion = type(getattr(getattr(arm, "_inner", arm), "motion", None)).__name__
+        in_brush = any(getattr(n, "cell_type", "") == "Brush" for n in run._running)
+        now = run.clock.now()
+        if self.fired is not None:
+            if now - self.fired > 0.3:
+                world.faults.pop("seal_loss", None)
+            return
+        if in_brush and motion == "TrajectoryMotion":
+            self.started = self.started if self.started is not None else now
+            if now - self.started > 0.1:
+                self.fired = now
+                world.faults["seal_loss"] = True
+
+
+@pytest.mark.slow
+def test_part_dropped_on_the_way_to_the_brush_is_reported_there_and_picked_again(tmp_path: Path) -> None:
+    """The safety layer stops the arm on the vacuum loss before Brush's next tick: the move ends
+    'cancelled', yet the journal says where the part was lost (on the way to the brush, below the
+    cup), nothing is held, no reject is tried with an empty cup, and the next cycle finds the part
+    again in the bin and stows it."""
+    cell = derived_cell(1, tmp_path)
+    hook = _DropOnTheWayToTheBrush()
+    run_tree(TREE, cell, cycles=2, params={"brush_time_s": 2.0}, journal_path=tmp_path / "j.sqlite",
+             tick_hooks=[hook], params_from_cli=False, max_sim_s=150)
+    assert hook.fired is not None
+    j = tmp_path / "j.sqlite"
+    reasons = [e["reason"] for e in _events(j, "failure")]
+    assert any("part lost from the cup on the way to the brush" in r for r in reasons), reasons
+    assert not any("on the way to reject_bin" in r for r in reasons), reasons
+    states = [(e["state"], e.get("place", "")) for e in _events(j, "part_state")]
+    lost = [pl for s_, pl in states if s_ == "lost"]
+    assert lost and lost[0].startswith("below"), states
+    assert states[-1][0] == "stowed", states
+
+
 class _DropAndNoSealAfter(_DropDuringBrush):
     """The part falls onto the bristles 1 s into the first brushing contact and the cup seals on
     nothing after that (the leak stays): the re-picks from the brush fail."""
