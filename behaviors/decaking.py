@@ -330,6 +330,10 @@ class PickParams(MotionParams):
                                  "the F/T torque of the lifted part gives its centre of mass (0: off)")
     weigh_time: float = param(0.15, unit="s", ge=0, le=2,
                               doc="hold still after the lift to read the part's torque on the F/T")
+    lift_vertical: bool = param(True, doc="lift the sealed part straight up, not back along the pick "
+                                          "normal (a part sloping down towards a bin wall was driven "
+                                          "into the wall's foot by a lift along its normal: 120 N on "
+                                          "the cup, dropped over the wall)")
 
 
 @behavior("Pick")
@@ -489,7 +493,9 @@ class Pick(MovesMixin, ProcessBehaviour):
                 arm.stop()
                 raise Failed("collision while lifting (force jump)", part=tag)
 
-        yield from self.guarded_lift(arm, n, watch=watch_lift)
+        # (off the contact in one direction: the surface faces up, so straight up leaves it too)
+        lift = np.array([0.0, 0.0, 1.0]) if p.lift_vertical else n
+        yield from self.guarded_lift(arm, lift, watch=watch_lift)
         self._touching = None
         self.write("held_com", None)
         if p.part_mass > 0 and p.weigh_time > 0:
