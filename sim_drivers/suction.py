@@ -8,7 +8,8 @@ Per physics step (a world controller):
      a leak at that point; the aligned share also scales the seal quality),
    - the hit points deviate from their best-fit plane by at most `flatness_mm` (lip compliance)
      and that plane is within `normal_tolerance_deg` of the cup face,
-   - the surface is within `attach_distance_mm` of the lip (the cup is pressed on it).
+   - that plane is within `attach_distance_mm` of the lip where it comes nearest (the lip
+     touches it; the bellows turns the lip onto the plane, within the tolerance).
    A tilted, curved, too small or too distant surface leaks.
 2. Vacuum level: first order toward `supply_kpa * quality` when sealed (quality drops with
    flatness residual), toward `open_leak_kpa` when leaking, toward 0 when the relay is off;
@@ -49,6 +50,7 @@ class SuctionCup:
         self.cfg = tool.vacuum
         self.radius = tool.cup_diameter_mm / 2000.0
         self.area = math.pi * self.radius ** 2
+        self._tan_tol = math.tan(math.radians(self.cfg.normal_tolerance_deg))
         self.relay = False  # effective relay state
         self._pending: deque[tuple[float, bool]] = deque()
         self.level = 0.0  # kPa below ambient (true)
@@ -94,7 +96,9 @@ class SuctionCup:
         T = w.link_pose(w.tool_link)  # the cup lip, bellows compression included
         R, o = T[:3, :3], T[:3, 3]
         n = R[:, 2]
-        reach = self.cfg.attach_distance_mm / 1000.0 + self.cfg.flatness_mm / 1000.0
+        # far enough for the far side of a plane tilted by the tolerance (the near side touching)
+        reach = (self.cfg.attach_distance_mm / 1000.0 + self.cfg.flatness_mm / 1000.0
+                 + self.radius * self._tan_tol)
         back = 0.003  # start inside the cup: rays ignore the shape they start in
         starts = o + self._xy @ R.T - back * n
         ends = starts + (back + reach) * n
@@ -136,18 +140,22 @@ class SuctionCup:
         diag["min_alignment_deg"] = float(math.degrees(math.acos(min(1.0, max(-1.0, align.min())))))
         local = (pts - o) @ R  # cup coordinates; z = distance from the lip along the axis
         diag["distance_mm"] = float(local[:, 2].mean() * 1000)
+        near = float("inf")   # the plane's distance from the lip where it comes nearest
         if len(local) >= 3:  # best-fit plane z = a x + b y + c (normal equations, 3x3)
             A = np.column_stack([local[:, 0], local[:, 1], np.ones(len(local))])
             AtA = A.T @ A
             if abs(np.linalg.det(AtA)) > 1e-18:
                 coef = np.linalg.solve(AtA, A.T @ local[:, 2])
                 resid = float(np.max(np.abs(A @ coef - local[:, 2])))
-                tilt = math.degrees(math.atan(math.hypot(coef[0], coef[1])))
+                slope = math.hypot(coef[0], coef[1])
+                tilt = math.degrees(math.atan(slope))
+                near = float(coef[2]) - self.radius * slope
             else:  # all hits on a line: no support for a seal
                 resid, tilt = float("inf"), 90.0
         else:
             resid, tilt = float("inf"), 90.0
         diag["flatness_mm"], diag["tilt_deg"] = resid * 1000, tilt
+        diag["near_mm"] = near * 1000
         # a hit whose surface normal is off the cup axis is a leak there (the lip on a hull
         # facet's edge or a rolled rim), not a veto of the whole seal: the collision hulls are
         # faceted, and one or two outer-ring rays on a facet 40-70 deg off the axis (all hits
@@ -155,9 +163,13 @@ class SuctionCup:
         # aligned share of the footprint must reach min_coverage; it also scales the quality.
         aligned = float(weights[idx][align >= cos_tol].sum() / self._w_total)
         diag["aligned_coverage"] = aligned
+        # the lip must touch the plane where it is nearest; the bellows then turns the lip onto a
+        # plane up to normal_tolerance_deg off the cup face. (The test was the farthest hit: on a
+        # plane 7 deg off, pressed 4 mm, the lip's far side stayed 7 mm off and a pick with full
+        # coverage and 0.3 mm flatness did not seal; the tolerance allowed ~4 deg in effect.)
         ok = (aligned >= self.cfg.min_coverage
               and resid * 1000 <= self.cfg.flatness_mm and tilt <= self.cfg.normal_tolerance_deg
-              and float(local[:, 2].max()) * 1000 <= self.cfg.attach_distance_mm)
+              and near * 1000 <= self.cfg.attach_distance_mm)
         if not ok:
             return None, 0.0, diag
         quality = max(0.0, 1.0 - 0.4 * resid * 1000 / self.cfg.flatness_mm) * (aligned / coverage)

@@ -347,3 +347,20 @@ def test_suction_steep_facets_leak_where_they_are(suction, monkeypatch, steep, s
     assert (body_id is not None) is seals, diag
     if seals:
         assert 0 < quality < q_flat
+
+
+def test_suction_seals_on_a_plane_tilted_within_its_tolerance(suction):
+    """A bellows lip that touches a plane 8 deg off the cup face (the test cell's tolerance is 15)
+    turns onto it and seals: its far side starts 5.6 mm off on the 40 mm cup, beyond the 2.5 mm
+    attach distance, which the lip meets only where the plane is nearest. (The seal test used
+    the farthest hit: such a pick in the decaking cell, full coverage and 0.3 mm flat, leaked.)"""
+    clock, arm, world, vac, ft = suction
+    body(world, p.GEOM_BOX, 0, [0.35, 0.05, 0.02], rpy=(math.radians(8), 0, 0),
+         halfExtents=[0.05, 0.05, 0.01])
+    ticks(clock, 5)
+    press_on(clock, arm, 0.35, 0.05, threshold=4.0)
+    vac.set_vacuum(True)
+    ticks(clock, 30)
+    _, _, diag = vac.cup.check_seal()
+    assert diag["tilt_deg"] == pytest.approx(8.0, abs=1.0) and diag["coverage"] == pytest.approx(1.0)
+    assert vac.state().seal_ok, diag
