@@ -141,6 +141,7 @@ class Localize(ProcessBehaviour):
     ports = {"target": Port.output(PartCandidate, "best pickable part"),
              "candidates": Port.output(list, "all candidates, pickable first"),
              "empty": Port.output(bool, "True when the region holds no part at all"),
+             "pickable": Port.output(int, "how many pickable parts the last capture showed"),
              "avoid": Port.input(list, "pick points that failed recently (skipped)", required=False)}
     devices = {"camera": DepthCamera}
 
@@ -178,6 +179,7 @@ class Localize(ProcessBehaviour):
                                    p.max_spot_failures)
             self.write("candidates", candidates)
             self.write("empty", n_instances == 0)
+            self.write("pickable", len(pickable))
             self.emit("localized", region=p.region, instances=n_instances, pickable=len(pickable),
                       compute_s=round(compute, 4),
                       best=pickable[0].to_dict() if pickable else None,
@@ -950,7 +952,8 @@ class DropInFlipper(MovesMixin, ProcessBehaviour):
 
 class PlaceParams(MotionParams):
     station: str = param("destination_bin", doc="bin to place the part in")
-    final_state: Literal["stowed", "rejected"] = param("stowed", doc="part state after placing")
+    final_state: Literal["stowed", "rejected", "in_bin"] = param(
+        "stowed", doc="part state after placing (in_bin: put back among the parts still to be cleaned)")
     drop_height: float = param(0.03, unit="m", ge=0, le=0.3,
                                doc="release this far above the pile / bin floor")
     approach_speed: float = param(0.25, unit="m/s", gt=0, le=0.5, doc="guarded descent speed")

@@ -25,8 +25,9 @@ HELD = ("in_cup", "on_brush")
 # state -> states it may go to
 MOVES: dict[str, set[str]] = {
     "in_bin": {"in_cup"},
-    "in_cup": {"in_cup", "on_brush", "lost", "dropped", "in_flipper", "stowed", "rejected"},
-    "on_brush": {"on_brush", "in_cup", "lost", "dropped", "in_flipper", "stowed", "rejected"},
+    # in_bin from the cup: put back into the origin bin (a second part found on the brush)
+    "in_cup": {"in_cup", "on_brush", "lost", "dropped", "in_flipper", "stowed", "rejected", "in_bin"},
+    "on_brush": {"on_brush", "in_cup", "lost", "dropped", "in_flipper", "stowed", "rejected", "in_bin"},
     "lost": {"in_cup", "lost", "dropped"},
     "dropped": {"in_cup", "lost", "dropped"},   # fell from the cup (Pick lift): place = below where
     "in_flipper": {"in_cup", "lost"},
@@ -38,6 +39,7 @@ MOVES: dict[str, set[str]] = {
 OPERATOR_MOVES: dict[str, set[str]] = {s: {"rejected"} for s in ("lost", "dropped", "in_flipper")}
 # where a final or flagged state must be in the simulator (scene.locate names)
 TRUTH_PLACES = {"stowed": {"destination_bin"}, "rejected": {"reject_bin"}, "in_cup": {"held"},
+                "in_bin": {"origin_bin"},
                 "on_brush": {"held", "brush"},
                 "in_flipper": {"flipper", "flipper_exit", "flipper:entrance", "flipper:chute"}}
 

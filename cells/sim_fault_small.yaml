@@ -184,6 +184,11 @@ stations:
 planning:
   enabled: true
   max_tcp_speed: 0.97
+  via_heights_m:
+  - 0.22
+  - 0.28
+  - 0.35
+  - 0.5
 safety:
   workspace_min:
   - -0.35

@@ -6,6 +6,7 @@ import sqlite3
 from pathlib import Path
 
 import numpy as np
+import pybullet as p
 import pytest
 
 from cell.demo import TREE, derived_cell, run_demo
@@ -251,6 +252,45 @@ def test_part_dropped_on_the_way_to_the_brush_is_reported_there_and_picked_again
     lost = [pl for s_, pl in states if s_ == "lost"]
     assert lost and lost[0].startswith("below"), states
     assert states[-1][0] == "stowed", states
+
+
+class _DropWithASecondPart(_DropDuringBrush):
+    """As _DropDuringBrush, and at the same moment the other insole of the pile lands on the brush
+    beside it (a second part carried out of the pile with the first)."""
+
+    def fire(self, world) -> None:
+        super().fire(world)
+        sc = world.scene
+        held = world.suction_cup.held
+        other = next(pt for pt in sc.parts.values() if pt.body != held)
+        self.other = other.id
+        x, y, z = sc.stations["brush"].pose.position
+        pos, orn = p.getBasePositionAndOrientation(held, physicsClientId=world.client)
+        p.resetBasePositionAndOrientation(other.body, (x, y - 0.045, pos[2] + 0.03), orn,
+                                          physicsClientId=world.client)
+        other.wake()
+
+
+@pytest.mark.slow
+def test_a_second_part_on_the_brush_goes_back_to_the_bin_and_both_are_finished(tmp_path: Path) -> None:
+    """After a part came off the cup, the brush holds two parts: the one picked again is put back
+    into the origin bin (journaled in_bin), the other is picked off the brush as a new part and
+    brushed (nothing is brushed on top of a part), and the next cycle finds the first in the bin:
+    both end stowed, and the journal agrees with the simulator."""
+    cell = derived_cell(2, tmp_path)
+    hook = _DropWithASecondPart()
+    run_tree(TREE, cell, cycles=2, params={"brush_time_s": 2.0}, journal_path=tmp_path / "j.sqlite",
+             tick_hooks=[hook], params_from_cli=False, max_sim_s=240)
+    assert hook.fired is not None
+    j = tmp_path / "j.sqlite"
+    states = [(e["part"], e["state"], e.get("place")) for e in _events(j, "part_state")]
+    back = [s_ for s_ in states if s_[1] == "in_bin"]
+    assert len(back) == 1 and back[0][2] == "origin_bin", states
+    assert "back_to_origin_bin" in _leaf_runs(j)
+    acc = _events(j, "accounting")[-1]
+    assert acc["stowed"] == 2 and not acc["violations"] and not acc["misplaced"] and not acc["lost"], acc
+    assert set(acc["truth"].values()) == {"destination_bin"}, acc
+
 
 
 class _DropAndNoSealAfter(_DropDuringBrush):

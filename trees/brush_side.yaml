@@ -40,10 +40,44 @@ root:
                          joint_speed: "${joint_speed}"}
                 - Localize: {name: find_lost_part, region: brush, segmenter: "${segmenter}", settle_time: 0.5,
                              wait_for_part: 2.0, depth_median_px: 3,
-                             ports: {target: /lost_target, empty: /brush_empty}}
+                             ports: {target: /lost_target, empty: /brush_empty, pickable: /brush_pickable}}
                 - Pick: {name: repick, new_part: false, transit_speed: "${transit_speed}",
                          joint_speed: "${joint_speed}", ports: {target: /lost_target, part_tag: /lost_part}}
                 # in the cup again: nothing is left on the brush (when this was the last attempt,
                 # the part goes to the reject bin and nobody must be asked to clear the brush)
                 - SetBlackboard: {name: found_again, key: /lost, value: false}
+                # two pickable parts on the brush: a second insole came out of the pile with the
+                # first (they interlock) and must not be brushed under it. The one in the cup goes
+                # back into the origin bin (picked again later as a new part) and the other is
+                # picked off the brush as a new part (which of the two is which, no sensor says)
+                - selector:
+                    name: one_part_or_take_the_other
+                    memory: true
+                    children:
+                      - CheckBlackboard: {name: one_part_on_brush, key: /brush_pickable, op: "<=", value: 1}
+                      - sequence:
+                          name: put_back_and_take_the_other
+                          children:
+                            - Place: {name: back_to_origin_bin, station: origin_bin, final_state: in_bin,
+                                      transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
+                            - SetBlackboard: {name: other_is_a_new_part, key: /lost_part, value: null}
+                            - SetBlackboard: {name: other_on_brush, key: /lost, value: true}
+                            - Park: {name: clear_view_of_the_other, station: park,
+                                     transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
+                            - selector:
+                                name: find_the_other_or_none
+                                children:
+                                  - Localize: {name: find_the_other, region: brush, segmenter: "${segmenter}",
+                                               settle_time: 0.5, wait_for_part: 2.0, depth_median_px: 3,
+                                               ports: {target: /lost_target, empty: /brush_empty}}
+                                  # nothing there after all (one part seen as two): nothing to clear
+                                  - sequence:
+                                      name: no_other_part
+                                      children:
+                                        - CheckBlackboard: {name: brush_is_empty, key: /brush_empty, op: "true"}
+                                        - SetBlackboard: {name: nothing_left_on_brush, key: /lost, value: false}
+                                        - Fail: {name: no_second_part, reason: "no second part on the brush after all: the part put back is picked again as a new part"}
+                            - Pick: {name: pick_the_other, new_part: false, transit_speed: "${transit_speed}",
+                                     joint_speed: "${joint_speed}", ports: {target: /lost_target, part_tag: /lost_part}}
+                            - SetBlackboard: {name: brush_cleared_of_both, key: /lost, value: false}
                 - Fail: {name: brush_again, reason: "part re-picked from the brush: brushing this side again"}
