@@ -1,6 +1,6 @@
 """Part accounting: where every part is, from the `part_state` events the behaviours emit.
 
-States (behaviors/decaking.py): in_bin (before its first pick), in_cup, on_brush, lost (with the
+States (behaviors/decaking.py): in_bin (before its first pick, or put back into the origin bin), in_cup, on_brush, lost (with the
 place it was lost at), dropped (fell from the cup while lifting), in_flipper, stowed, rejected. The invariant "every part is somewhere known"
 is checked on every event: the event names a part, a known state and a place; the move is one a
 part can make (a part in the flipper or on the floor cannot be stowed without being picked

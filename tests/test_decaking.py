@@ -208,6 +208,16 @@ def test_part_picked_off_the_brush_on_the_last_attempt_is_rejected_without_askin
     assert not [e for e in _events(j, "operator_request") if e.get("clear_station") == "brush"]
 
 
+def _two_cycles_with(hook, parts: int, tmp_path: Path) -> Path:
+    """Two cycles of the decaking tree (2 s of brushing a side) on a `parts`-insole pile with a
+    fault-making tick hook; asserts the hook fired; returns the journal."""
+    run_tree(TREE, derived_cell(parts, tmp_path), cycles=2, params={"brush_time_s": 2.0},
+             journal_path=tmp_path / "j.sqlite", tick_hooks=[hook], params_from_cli=False,
+             max_sim_s=240)
+    assert hook.fired is not None
+    return tmp_path / "j.sqlite"
+
+
 class _DropOnTheWayToTheBrush:
     """0.1 s into Brush's first planned move (lifting the part out of the pile), the seal leaks
     for 0.3 s: the part falls back into the origin bin."""
@@ -239,12 +249,7 @@ def test_part_dropped_on_the_way_to_the_brush_is_reported_there_and_picked_again
     'cancelled', yet the journal says where the part was lost (on the way to the brush, below the
     cup), nothing is held, no reject is tried with an empty cup, and the next cycle finds the part
     again in the bin and stows it."""
-    cell = derived_cell(1, tmp_path)
-    hook = _DropOnTheWayToTheBrush()
-    run_tree(TREE, cell, cycles=2, params={"brush_time_s": 2.0}, journal_path=tmp_path / "j.sqlite",
-             tick_hooks=[hook], params_from_cli=False, max_sim_s=150)
-    assert hook.fired is not None
-    j = tmp_path / "j.sqlite"
+    j = _two_cycles_with(_DropOnTheWayToTheBrush(), 1, tmp_path)
     reasons = [e["reason"] for e in _events(j, "failure")]
     assert any("part lost from the cup on the way to the brush" in r for r in reasons), reasons
     assert not any("on the way to reject_bin" in r for r in reasons), reasons
@@ -277,12 +282,7 @@ def test_a_second_part_on_the_brush_goes_back_to_the_bin_and_both_are_finished(t
     into the origin bin (journaled in_bin), the other is picked off the brush as a new part and
     brushed (nothing is brushed on top of a part), and the next cycle finds the first in the bin:
     both end stowed, and the journal agrees with the simulator."""
-    cell = derived_cell(2, tmp_path)
-    hook = _DropWithASecondPart()
-    run_tree(TREE, cell, cycles=2, params={"brush_time_s": 2.0}, journal_path=tmp_path / "j.sqlite",
-             tick_hooks=[hook], params_from_cli=False, max_sim_s=240)
-    assert hook.fired is not None
-    j = tmp_path / "j.sqlite"
+    j = _two_cycles_with(_DropWithASecondPart(), 2, tmp_path)
     states = [(e["part"], e["state"], e.get("place")) for e in _events(j, "part_state")]
     back = [s_ for s_ in states if s_[1] == "in_bin"]
     assert len(back) == 1 and back[0][2] == "origin_bin", states
