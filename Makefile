@@ -7,13 +7,15 @@ APT_PKGS := libusb-1.0-0 libgl1 libgomp1
 
 .PHONY: demo test bench sysdeps venv clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	@$(MAKE) --no-print-directory sysdeps
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	# torch/torchvision from this machine's disk (pip, not uv/poetry: see README)
 	$(BIN)/pip install -q torch==2.14.1 torchvision==0.29.1
-	$(BIN)/pip install -q -e '.[all]'
+	# constraints.txt: the versions the last green CI ran (a new release of a dependency must not
+	# change a seeded run or break the build unseen); refresh it on purpose, see README
+	$(BIN)/pip install -q -c constraints.txt -e '.[all]'
 	touch $(STAMP)
 
 venv: $(STAMP)

@@ -152,3 +152,21 @@ def test_collision_geometry_covers_the_part_in_pybullet(name):
         assert on_col[on_mesh].mean() > 0.97
     finally:
         p.disconnect(cid)
+
+
+def test_the_cache_is_keyed_by_the_generator_libraries(monkeypatch) -> None:
+    """Files generated with other versions of the geometry libraries are not reused (a manifold3d
+    release rounded the insole differently in the 7th digit: enough to change a seeded run)."""
+    import workpieces as wp
+
+    real = wp.cache_dir()
+    version = wp.metadata.version
+    wp._source_hash.cache_clear()
+    monkeypatch.setattr(wp.metadata, "version",
+                        lambda lib: "0.0.1" if lib == "manifold3d" else version(lib))
+    try:
+        assert wp.cache_dir() != real
+    finally:
+        monkeypatch.undo()
+        wp._source_hash.cache_clear()
+    assert wp.cache_dir() == real

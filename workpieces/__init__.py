@@ -14,7 +14,9 @@ file lock serialises generation and files are written atomically.
 from __future__ import annotations
 
 import fcntl
+import functools
 import hashlib
+from importlib import metadata
 import json
 import os
 import tempfile
@@ -38,11 +40,23 @@ def names() -> list[str]:
     return sorted(BUILDERS)
 
 
+# the libraries whose results the generated files are: a new release may round differently (a
+# manifold3d 4.0 insole differed from the 3.5 one in the 7th digit, and that was enough to change a
+# seeded run: session 11), so a cache made with other versions is not reused
+_GENERATOR_LIBS = ("manifold3d", "trimesh", "numpy", "scipy", "pybullet")
+
+
+@functools.lru_cache(maxsize=1)
 def _source_hash() -> str:
     h = hashlib.sha1()
     here = Path(__file__).parent
     for f in ("shapes.py", "model.py", "__init__.py", "decompose.py"):
         h.update((here / f).read_bytes())
+    for lib in _GENERATOR_LIBS:
+        try:
+            h.update(f"{lib}=={metadata.version(lib)}".encode())
+        except metadata.PackageNotFoundError:
+            h.update(f"{lib} missing".encode())
     return h.hexdigest()[:12]
 
 
