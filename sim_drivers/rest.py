@@ -17,6 +17,16 @@ accelerates, one reaching the tray stops within 0.1 s. Bullet decides the rest: 
 same simulation island as a moving body (touching it, or with overlapping bounding boxes: the
 arm, a held part, a part still sliding) is kept awake, and any contact with an active body wakes
 it again, as at the start of a run when the cup touches the settled pile.
+
+Parts at rest in a `hold_in` station (the origin bin) go further: they become fixed bodies until
+the tool or what it holds comes near them (`Scene.wake_near`). Why: Bullet wakes a whole island,
+so each pick woke the whole pile of insoles, and an awake pile of 10 (16 convex pieces each)
+costs ~4 ms a physics step against ~0.2 ms (docs/simcell.md, sessions 10 and 11); the pile's
+parts that the tool does not come near only lay still under the pick, and now they lie still as
+fixed bodies. What the tool comes within `wake_margin_mm` of (pybullet's closest points, looked
+at 50 times a second; Bullet itself wakes whatever overlaps a moving body's bounding box grown by
+20 mm, and an insole's box is most of the bin) is a free body again, and so is every part resting
+on it, at once: the cup touches and lifts free parts, and a part left lying on a lifted one falls.
 """
 from __future__ import annotations
 
@@ -42,6 +52,17 @@ class RestCfg(BaseModel):
         description="stations whose parts are done: a part that comes to rest in one becomes a "
                     "fixed body (a part put down on it later lands on a rigid pile; the suction "
                     "cup sealing on it makes it a free body again)")
+    hold_in: list[str] = Field(
+        default_factory=lambda: ["origin_bin"],
+        description="stations whose parts at rest become fixed bodies until the tool or a part "
+                    "it holds comes within wake_margin_mm of them: then they, and the parts "
+                    "resting on them, are free bodies again")
+    wake_margin_mm: float = Field(
+        15.0, ge=0, le=300,
+        description="how near the tool or a part it holds wakes a pinned part (closest points; "
+                    "between two checks at 50 Hz a lifted part moves 2-5 mm, the tool 20 mm at 1 m/s "
+                    "in transits above the pile)")
+    wake_check_hz: float = Field(50.0, gt=0, le=250, description="how often the tool is looked at")
 
 
 def _turn_deg(q0: tuple, q1: tuple) -> float:
@@ -66,10 +87,15 @@ class RestDetector:
     FLOOR_MM, FLOOR_DEG = 0.5, 0.5
 
     def __init__(self, client: int, cfg: RestCfg, physics_hz: float, bodies, held,
-                 sink=None, freeze=None) -> None:
+                 sink=None, freeze=None, hold=None, pin=None, wake=None, near=None) -> None:
         self.client, self.cfg = client, cfg
         # sink(position) -> True inside a `freeze_in` station; freeze(body) makes it a fixed body
         self._sink, self._freeze = sink, freeze
+        # hold(position) -> True inside a `hold_in` station; pin(body) makes it a fixed body that
+        # the tool wakes; wake() frees the pinned parts near the tool; near(body) -> True when a
+        # free part is near the tool (not pinned then: it would be woken again at once)
+        self._hold, self._pin, self._wake, self._near = hold, pin, wake, near
+        self.every_wake = max(1, int(round(physics_hz / cfg.wake_check_hz)))
         self.every = max(1, int(round(physics_hz / cfg.check_hz)))
         self.dt_check = self.every / physics_hz
         self.samples = max(2, int(round(cfg.window_s / self.dt_check)) + 1)
@@ -78,6 +104,7 @@ class RestDetector:
         self._history: dict[int, deque] = {}
         self.slept = 0          # how many times a part was sent to sleep (for benches and tests)
         self.frozen = 0         # how many resting parts were made fixed (`freeze_in`)
+        self.pinned = 0         # how many resting parts were made fixed until woken (`hold_in`)
 
     def _resting(self, hist: deque) -> bool:
         pos, orn = hist[-1]
@@ -94,10 +121,12 @@ class RestDetector:
 
     def __call__(self, world: Any, dt: float) -> None:
         self._sub += 1
+        if self._wake is not None and self._sub % self.every_wake == 0:
+            self._wake()
         if self._sub % self.every:
             return
         cid, held = self.client, self._held()
-        resting, sunk = [], []
+        resting, sunk, pinned = [], [], []
         for body in self._bodies():
             if body in held:
                 self._history.pop(body, None)
@@ -112,6 +141,11 @@ class RestDetector:
                 if self._resting(hist):
                     sunk.append(body)
                 continue
+            if self._hold is not None and self._hold(pos) and self._resting(hist):
+                if not self._near(body):
+                    pinned.append(body)
+                    continue
+                # near the tool: it only sleeps, as anywhere else
             lin, ang = p.getBaseVelocity(body, physicsClientId=cid)
             if (any(lin) or any(ang)) and self._resting(hist):
                 resting.append(body)   # awake (bullet zeroes a sleeping body's velocity)
@@ -123,3 +157,7 @@ class RestDetector:
             self._history.pop(body, None)
             self._freeze(body)
         self.frozen += len(sunk)
+        for body in pinned:
+            self._history.pop(body, None)
+            self._pin(body)
+        self.pinned += len(pinned)

@@ -310,6 +310,11 @@ def _exact_compound(client: int, paths: list, offset: np.ndarray) -> tuple[int, 
                                        physicsClientId=client), all(b is not None for b in boxes)
 
 
+def _overlap(lo, hi, lo2, hi2, margin: float = 0.0) -> bool:
+    """Do two bounding boxes (lo, hi) overlap, the first grown by margin (m)?"""
+    return all(a - margin <= d and c <= b + margin for a, b, c, d in zip(lo, hi, lo2, hi2))
+
+
 @dataclass
 class ScenePart:
     id: str
@@ -355,6 +360,9 @@ class Scene:
         self._mass_synced: dict[str, float] = {}
         self.labels: list[dict] = []             # sort and pack: the label entries written
         self.rest: RestDetector | None = None     # sends resting parts to sleep (decaking)
+        # parts pinned in a `rest.hold_in` station: id -> bounding box (lo, hi; fixed: it stays)
+        self._pinned: dict[str, tuple] = {}
+        self.woken = 0                            # pinned parts freed by the tool coming near
 
     # --- queries ---
     def part_by_body(self, body: int) -> ScenePart | None:
@@ -425,12 +433,17 @@ class Scene:
     def _sink_regions(self) -> list[st.Region]:
         regs = getattr(self, "_sinks", None)
         if regs is None:
-            regs = self._sinks = []
-            for name in self.cfg.rest.freeze_in:
-                info = self.stations.get(name)
-                reg = info.regions.get("area") if info is not None else None
-                if reg is not None:
-                    regs.append(st.Region(reg.lo, (reg.hi[0], reg.hi[1], reg.hi[2] + 0.05)))
+            regs = self._sinks = self._station_regions(self.cfg.rest.freeze_in)
+        return regs
+
+    def _station_regions(self, names: Sequence[str]) -> list[st.Region]:
+        """The named stations' areas, up to 5 cm above the rim (where a part lying in them is)."""
+        regs = []
+        for name in names:
+            info = self.stations.get(name)
+            reg = info.regions.get("area") if info is not None else None
+            if reg is not None:
+                regs.append(st.Region(reg.lo, (reg.hi[0], reg.hi[1], reg.hi[2] + 0.05)))
         return regs
 
     def freeze(self, body: int) -> None:
@@ -455,8 +468,105 @@ class Scene:
         if part is None or not part.frozen:
             return body
         part.frozen = False
+        self._pinned.pop(part.id, None)
         self._rebuild(part, part.mass())
         return part.body
+
+    # --- parts lying still in the origin bin: fixed until the tool comes near (`rest.hold_in`) ---
+    @property
+    def _hold_regions(self) -> list[st.Region]:
+        regs = getattr(self, "_holds", None)
+        if regs is None:
+            regs = self._holds = self._station_regions(self.cfg.rest.hold_in)
+        return regs
+
+    def in_hold(self, pos: Sequence[float]) -> bool:
+        """Is a centre of mass inside a `rest.hold_in` station (its region, 5 cm above the rim)?"""
+        for reg in self._hold_regions:
+            if reg.contains(pos, margin=0.005):
+                return True
+        return False
+
+    def pin(self, body: int) -> None:
+        """A part at rest in the origin bin becomes a fixed body until the tool comes near it
+        (`wake_near`) or the cup seals on it (`thaw`). Why: sim_drivers/rest.py."""
+        part = self.part_by_body(body)
+        if part is None or part.frozen:
+            return
+        self.freeze(body)
+        lo, hi = p.getAABB(part.body, -1, physicsClientId=self.client)
+        self._pinned[part.id] = (lo, hi)
+
+    def movers(self) -> list[tuple[int, int, Sequence[float], Sequence[float]]]:
+        """What wakes a pinned part, as (body, link, aabb lo, aabb hi): the tool's links (from
+        the last wrist link on) and the bodies the tool holds (link -1)."""
+        w, cid = self.world, self.client
+        out = []
+        arm = getattr(w, "arm_body", None)
+        if arm is not None:
+            links = getattr(self, "_tool_links", None)
+            if links is None:
+                first = max(getattr(w, "arm_joints", [0]))
+                links = self._tool_links = list(range(first, p.getNumJoints(arm, physicsClientId=cid)))
+            for link in links:
+                out.append((arm, link, *p.getAABB(arm, link, physicsClientId=cid)))
+        for body in getattr(w, "attached", {}):
+            out.append((body, -1, *p.getAABB(body, -1, physicsClientId=cid)))
+        return out
+
+    def _movers_near_holds(self) -> list:
+        """`movers` whose bounding box comes within the wake margin of a `hold_in` station (most
+        of the time none: the tool is at the brush)."""
+        m = self.cfg.rest.wake_margin_mm / 1e3
+        return [mv for mv in self.movers()
+                if any(_overlap(mv[2], mv[3], r.lo, r.hi, m) for r in self._hold_regions)]
+
+    def _near(self, movers: list, body: int, lo, hi) -> bool:
+        m, cid = self.cfg.rest.wake_margin_mm / 1e3, self.client
+        for mb, link, mlo, mhi in movers:
+            if mb != body and _overlap(mlo, mhi, lo, hi, m) and p.getClosestPoints(
+                    mb, body, m, linkIndexA=link, physicsClientId=cid):
+                return True
+        return False
+
+    def wake_near(self) -> None:
+        """Free the pinned parts that the tool (`movers`) comes within `rest.wake_margin_mm` of,
+        with the parts resting on them. Bounding boxes first, then pybullet's closest points: an
+        insole's box is most of the bin."""
+        if not self._pinned:
+            return
+        movers = self._movers_near_holds()
+        if not movers:
+            return
+        for pid, (lo, hi) in list(self._pinned.items()):
+            if pid in self._pinned and self._near(movers, self.parts[pid].body, lo, hi):
+                self._wake_pinned(self.parts[pid])
+
+    def near_tool(self, body: int) -> bool:
+        """Is a free part within the wake margin of the tool or what it holds? (The rest
+        detector does not pin such a part: it would be woken again at once.)"""
+        movers = self._movers_near_holds()
+        return bool(movers) and self._near(movers, body,
+                                           *p.getAABB(body, -1, physicsClientId=self.client))
+
+    def _wake_pinned(self, part: ScenePart) -> None:
+        """Thaw a pinned part and, before it can move, every pinned part resting on it (a contact
+        normal pointing up from it), and so on up the pile."""
+        todo = [part]
+        while todo:
+            below = todo.pop()
+            if below.id not in self._pinned:
+                continue
+            lo, hi = self._pinned[below.id]
+            self.thaw(below.body)
+            self.woken += 1
+            for pid, (lo2, hi2) in list(self._pinned.items()):
+                if not _overlap(lo, hi, lo2, hi2, 0.003):
+                    continue
+                other = self.parts[pid]
+                pts = p.getClosestPoints(other.body, below.body, 0.003, physicsClientId=self.client)
+                if any(c[7][2] > 0.3 for c in pts):   # normal on `below`, towards `other`: up
+                    todo.append(other)
 
     def _rebuild(self, part: ScenePart, mass: float) -> None:
         cid = self.client
@@ -644,11 +754,16 @@ def build_scene(world: Any, scene_cfg: dict) -> Scene:
     if cfg.rest.enabled and cfg.layout == "decaking" and hasattr(world, "add_monitor"):
         parts = list(scene.parts.values())
         sinks = bool(cfg.rest.freeze_in)
+        holds = bool(cfg.rest.hold_in)
         scene.rest = RestDetector(world.client, cfg.rest, 1.0 / world.dt_phys,
                                   lambda: [pt.body for pt in parts if not pt.frozen],
                                   lambda: getattr(world, "attached", {}),
                                   sink=scene.in_sink if sinks else None,
-                                  freeze=scene.freeze if sinks else None)
+                                  freeze=scene.freeze if sinks else None,
+                                  hold=scene.in_hold if holds else None,
+                                  pin=scene.pin if holds else None,
+                                  wake=scene.wake_near if holds else None,
+                                  near=scene.near_tool if holds else None)
         world.add_monitor(scene.rest)
     return scene
 

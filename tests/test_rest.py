@@ -204,8 +204,8 @@ def test_parts_at_rest_in_an_output_bin_become_fixed_and_a_part_put_on_them_land
 
 
 def test_parts_at_rest_outside_the_output_bins_only_sleep():
-    w = FakeWorld(seed=3)   # the decaking default: the destination and reject bins only
-    sc = build_scene(w, {"parts": {"insole": 3}, "stations": ONLY_BIN})
+    w = FakeWorld(seed=3)   # neither an output bin nor a `hold_in` station: they only sleep
+    sc = build_scene(w, {"parts": {"insole": 3}, "stations": ONLY_BIN, "rest": {"hold_in": []}})
     try:
         for pt in sc.parts.values():
             pt.wake()
@@ -215,3 +215,100 @@ def test_parts_at_rest_outside_the_output_bins_only_sleep():
         assert not any(_awake(w.client, pt.body) for pt in sc.parts.values())
     finally:
         w.close()
+
+
+def _pinned_pile(seed: int = 3, n: int = 3):
+    """Insoles settled in the origin bin (the decaking default `hold_in: [origin_bin]`), given a
+    second and a half to be pinned."""
+    w = FakeWorld(seed=seed)
+    sc = build_scene(w, {"parts": {"insole": n}, "stations": ONLY_BIN})
+    for pt in sc.parts.values():
+        pt.wake()
+    w.run(1.5)
+    for _ in range(20):         # a part still settling is pinned once it has rested a second
+        if all(pt.frozen for pt in sc.parts.values()):
+            break
+        w.run(0.2)
+    return w, sc
+
+
+def _box(w: FakeWorld, at, half=(0.03, 0.03, 0.01), mass=0.2) -> int:
+    shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(half), physicsClientId=w.client)
+    return p.createMultiBody(mass, shape, basePosition=list(at), physicsClientId=w.client)
+
+
+def test_parts_at_rest_in_the_origin_bin_are_pinned_until_something_held_comes_near():
+    """`hold_in`: the pile's parts become fixed bodies once they rest; a held body (what the tool
+    holds counts as the tool) far from a part leaves it fixed, one within the wake margin frees
+    it, where it lay, with its mass, and it is not pinned again while the tool stays near."""
+    w, sc = _pinned_pile()
+    try:
+        parts = list(sc.parts.values())
+        assert all(pt.frozen for pt in parts) and sc.rest.pinned == 3 and sc.woken == 0
+        assert w.time < 2.0                      # at rest within a second of being woken
+        assert all(p.getDynamicsInfo(pt.body, -1, physicsClientId=w.client)[0] == 0.0 for pt in parts)
+        reg = sc.stations["origin_bin"].regions["area"]
+        far = _box(w, (reg.hi[0] + 0.5, reg.hi[1] + 0.5, 0.5), mass=0.0)
+        w.attached[far] = -1
+        w.run(0.5)
+        assert all(pt.frozen for pt in parts) and sc.woken == 0
+        del w.attached[far]
+        # above the highest part, within the margin of its bounding box
+        top = max(parts, key=lambda pt: p.getAABB(pt.body, physicsClientId=w.client)[1][2])
+        lo, hi = p.getAABB(top.body, physicsClientId=w.client)
+        at = top.pose().position
+        x, y, z = (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2] + 0.03
+        over = _box(w, (x, y, z), mass=0.0)
+        while not p.getClosestPoints(over, top.body, 0.008, physicsClientId=w.client):
+            z -= 0.002          # down to 8 mm above the part (the margin is 15 mm)
+            p.resetBasePositionAndOrientation(over, (x, y, z), (0, 0, 0, 1), physicsClientId=w.client)
+        w.run(0.1)
+        assert top.frozen                        # not held: a body passing by wakes nothing
+        w.attached[over] = -1
+        w.run(0.1)
+        assert not top.frozen and sc.woken >= 1
+        assert p.getDynamicsInfo(top.body, -1, physicsClientId=w.client)[0] == pytest.approx(top.mass())
+        w.run(2.0)   # resting under the held body: it sleeps, it is not pinned again
+        assert not top.frozen
+        assert np.linalg.norm(np.subtract(top.pose().position, at)) < 0.01
+        del w.attached[over]
+        w.run(1.5)   # the tool gone: pinned again
+        assert top.frozen
+    finally:
+        w.close()
+
+
+def test_waking_a_pinned_part_frees_the_parts_lying_on_it_and_they_fall_when_it_goes():
+    """The pile's bottom part woken (as when the cup seals on it): every part resting on it is
+    free too, so that taking it away lets them fall instead of floating where they were."""
+    w, sc = _pinned_pile(seed=3, n=4)
+    try:
+        parts = list(sc.parts.values())
+        assert all(pt.frozen for pt in parts)
+        z = {pt.id: pt.pose().position[2] for pt in parts}
+        # the lowest part that has another part resting on it
+        def on(top, below):
+            pts = p.getClosestPoints(top.body, below.body, 0.003, physicsClientId=w.client)
+            return any(c[7][2] > 0.3 for c in pts)
+        carriers = [b for b in sorted(parts, key=lambda pt: z[pt.id])
+                    if any(on(t, b) for t in parts if t is not b)]
+        assert carriers, "this pile has no part lying on another"
+        below = carriers[0]
+        riders = [t for t in parts if t is not below and on(t, below)]
+        sc._wake_pinned(below)
+        assert not below.frozen and all(not t.frozen for t in riders)
+        # take the carrier away: what lay on it comes down
+        p.resetBasePositionAndOrientation(below.body, [0, 0, -5], [0, 0, 0, 1],
+                                          physicsClientId=w.client)
+        p.changeDynamics(below.body, -1, mass=0, physicsClientId=w.client)
+        w.run(0.4)
+        assert any(t.pose().position[2] < z[t.id] - 0.002 for t in riders)
+    finally:
+        w.close()
+
+
+def test_hold_in_is_validated():
+    with pytest.raises(ValidationError):
+        SceneConfig.model_validate({"rest": {"wake_margin_mm": -1}})
+    with pytest.raises(ValidationError):
+        SceneConfig.model_validate({"rest": {"hold_in": "origin_bin", "wake_check_hz": 0}})
