@@ -91,6 +91,7 @@ class ResumeWorld:
             station = scene.stations.get("destination_bin" if st["state"] == "stowed" else "reject_bin")
             if part is None or station is None:
                 continue
+            scene.thaw(part.body)    # a fixed body (pinned in the pile, frozen in a bin): free it
             reg = station.regions["area"]
             i = k[st["state"]]
             k[st["state"]] += 1

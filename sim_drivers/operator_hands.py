@@ -80,6 +80,7 @@ def lay_in_bin(world: Any, pid: str, bin_name: str = REJECT_BIN, clearance: floa
     scene = world.scene
     cid = world.client
     part = scene.parts[pid]
+    scene.thaw(part.body)        # a fixed body (pinned in the pile, frozen in a bin): free it
     reg = scene.stations[bin_name].regions["area"]
     lo, hi = np.asarray(reg.lo, float), np.asarray(reg.hi, float)
     top = float(lo[2])

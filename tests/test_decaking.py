@@ -271,6 +271,7 @@ class _DropWithASecondPart(_DropDuringBrush):
         self.other = other.id
         x, y, z = sc.stations["brush"].pose.position
         pos, orn = p.getBasePositionAndOrientation(held, physicsClientId=world.client)
+        sc.thaw(other.body)          # pinned in the pile (`rest.hold_in`): a free body first
         p.resetBasePositionAndOrientation(other.body, (x, y - 0.045, pos[2] + 0.03), orn,
                                           physicsClientId=world.client)
         other.wake()
