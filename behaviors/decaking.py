@@ -83,6 +83,17 @@ class LocalizeParamsModel(BehaviorParams):
                                     "in two captures in a row, within wait_for_part: a part still "
                                     "sliding into the flipper's tray is not picked mid-slide (0: "
                                     "the first capture that shows a pickable part)")
+    still_grey: int = param(30, ge=1, le=255,
+                            doc="still_within: a part also counts as still when the region's grey "
+                                "image stayed within this many levels between the two captures (on "
+                                "all but still_pixels of its pixels): a part lying still that the "
+                                "segmenter cuts differently each time (one instance, then two) is not "
+                                "waited for (the tray, measured: still p99 7 levels, a sliding or "
+                                "arriving insole moves 15-70 % of the pixels by > 30; depth is no use "
+                                "here: its noise is ~1.8 mm, the insole lies 2-9 mm above the tray)")
+    still_pixels: float = param(0.01, ge=0, le=0.5,
+                                doc="still_within: the share of the region's pixels that may have "
+                                    "changed by more than still_grey")
     depth_median_px: Literal[0, 3, 5] = param(0, doc="median filter (pixels, 0: none) on the depth "
                                                       "the segmenter sees (not the part's points): a part "
                                                       "lying on the bristles stands only a few mm above "
@@ -166,10 +177,17 @@ class Localize(ProcessBehaviour):
         deadline = self.now + p.wait_for_part
         box = self._area_of_interest(region)
         seen_before = None   # the best pickable part of the previous capture (still_within)
+        grey_before = None   # the previous capture's grey image (still_within)
+        region_px = None
         while True:
             camera = self.device("camera")
             job = camera.capture() if box is None else camera.capture(roi=box)
             frame: DepthFrame = yield from self.wait(job)
+            grey_now = None
+            if p.still_within > 0:
+                grey_now = _grey(frame.image)
+                if region_px is None or region_px.shape != grey_now.shape:
+                    region_px = roi_mask(frame, region, margin=0.01)
             started = time.perf_counter()
             candidates, n_instances = self.analyse(frame, region)
             compute = time.perf_counter() - started
@@ -184,12 +202,15 @@ class Localize(ProcessBehaviour):
                       compute_s=round(compute, 4),
                       best=pickable[0].to_dict() if pickable else None,
                       rejected=rejected_instances(candidates, self._dropped))
-            if pickable and p.still_within > 0 and self.now + p.retry_period <= deadline and (
-                    seen_before is None or np.linalg.norm(np.asarray(pickable[0].centroid)
-                                                          - seen_before) > p.still_within):
+            if pickable and p.still_within > 0 and self.now + p.retry_period <= deadline and not (
+                    (seen_before is not None and np.linalg.norm(np.asarray(pickable[0].centroid)
+                                                                - seen_before) <= p.still_within)
+                    or image_still(grey_before, grey_now, region_px, p.still_grey, p.still_pixels)):
                 seen_before = np.asarray(pickable[0].centroid, float)   # moving, or seen once
+                grey_before = grey_now
                 yield from self.sleep(p.retry_period)
                 continue
+            grey_before = grey_now
             if pickable:
                 self.write("target", pickable[0])
                 return Status.SUCCESS
@@ -223,7 +244,7 @@ class Localize(ProcessBehaviour):
         # from the frame as captured (smoothed, a re-picked part on the brush did not seal)
         seen = _median_depth(frame.depth, p.depth_median_px) if p.depth_median_px else frame.depth
         depth = np.where(roi, seen, np.nan).astype(np.float32)
-        grey = frame.image if frame.image.ndim == 2 else cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
+        grey = _grey(frame.image)
         seg = self._segmenter()
         if p.segmenter == "maskrcnn":
             instances = self._network_instances(seg, frame, grey, region, roi)
@@ -282,6 +303,24 @@ def _median_depth(depth: np.ndarray, k: int) -> np.ndarray:
 
 BRUSH_HOVER_RAISE_M = 0.03   # Brush: approach this much higher when the planned one is too near
 AOI_MARGIN_PX = 12   # around the region's pixels: > the median (5), dilation (3) and gradient reach
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+
+
+def image_still(before: np.ndarray | None, now: np.ndarray | None, mask: np.ndarray | None,
+                tol: int, max_share: float) -> bool:
+    """Did the grey image inside `mask` stay put between two captures: at most `max_share` of its
+    pixels changed by more than `tol` levels? (Whatever lies there lies still, however a
+    segmenter cuts it.)"""
+    if before is None or now is None or mask is None or before.shape != now.shape:
+        return False
+    n = int(np.count_nonzero(mask))
+    if n == 0:
+        return False
+    moved = np.count_nonzero(np.abs(now[mask].astype(np.int16) - before[mask].astype(np.int16)) > tol)
+    return moved <= max_share * n
 
 
 def roi_mask(frame: DepthFrame, region: Region, margin: float = 0.0) -> np.ndarray:

@@ -294,6 +294,39 @@ def test_a_second_part_on_the_brush_goes_back_to_the_bin_and_both_are_finished(t
 
 
 
+class _DropOnASecondPart(_DropDuringBrush):
+    """As _DropDuringBrush, and at the same moment the other insole of the pile lands on the
+    brush right under the held one, which falls onto it: the first look at the brush sees one
+    pickable part (the other lies under it)."""
+
+    def fire(self, world) -> None:
+        super().fire(world)
+        sc = world.scene
+        held = world.suction_cup.held
+        other = next(pt for pt in sc.parts.values() if pt.body != held)
+        self.other = other.id
+        pos, orn = p.getBasePositionAndOrientation(held, physicsClientId=world.client)
+        sc.thaw(other.body)          # pinned in the pile (`rest.hold_in`): a free body first
+        p.resetBasePositionAndOrientation(other.body, (pos[0] + 0.02, pos[1] + 0.01, pos[2] - 0.012),
+                                          orn, physicsClientId=world.client)
+        other.wake()
+
+
+@pytest.mark.slow
+def test_a_second_part_under_the_first_on_the_brush_is_seen_after_the_repick(tmp_path: Path) -> None:
+    """The part dropped on the brush lies on another insole: it is picked again, and the look at
+    the brush from the park pose that follows sees the other one, so nothing is brushed over a
+    part: the part in the cup goes back into the origin bin and the other is taken off the brush."""
+    j = _two_cycles_with(_DropOnASecondPart(), 2, tmp_path)
+    leaves = _leaf_runs(j)
+    assert "look_at_brush_again" in leaves
+    states = [(e["part"], e["state"], e.get("place")) for e in _events(j, "part_state")]
+    assert any(s_[1] == "in_bin" and s_[2] == "origin_bin" for s_ in states), states
+    assert "pick_the_other" in leaves
+    acc = _events(j, "accounting")[-1]
+    assert acc["stowed"] == 2 and not acc["violations"] and not acc["misplaced"] and not acc["lost"], acc
+
+
 class _DropAndNoSealAfter(_DropDuringBrush):
     """The part falls onto the bristles 1 s into the first brushing contact and the cup seals on
     nothing after that (the leak stays): the re-picks from the brush fail."""

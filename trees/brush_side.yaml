@@ -50,11 +50,25 @@ root:
                 # first (they interlock) and must not be brushed under it. The one in the cup goes
                 # back into the origin bin (picked again later as a new part) and the other is
                 # picked off the brush as a new part (which of the two is which, no sensor says)
+                # A second part the first look did not count (under the first, or seen but not
+                # pickable) shows once the first is in the cup: look again with the part held over
+                # the origin bin, out of the brush's view (not from the park pose: there the held
+                # part is too near the arm's own links for the planner to start from)
                 - selector:
                     name: one_part_or_take_the_other
                     memory: true
                     children:
-                      - CheckBlackboard: {name: one_part_on_brush, key: /brush_pickable, op: "<=", value: 1}
+                      - sequence:
+                          name: one_part_on_brush
+                          children:
+                            - CheckBlackboard: {name: one_pickable_part, key: /brush_pickable, op: "<=", value: 1}
+                            - MoveTo: {name: clear_view_after_repick, station: origin_bin, height: 0.3}
+                            - force_success:
+                                child:
+                                  Localize: {name: look_at_brush_again, region: brush, segmenter: "${segmenter}",
+                                             settle_time: 0.3, depth_median_px: 3,
+                                             ports: {target: /other_target, empty: /brush_empty}}
+                            - CheckBlackboard: {name: brush_left_empty, key: /brush_empty, op: "true"}
                       - sequence:
                           name: put_back_and_take_the_other
                           children:
