@@ -269,12 +269,16 @@ class _DropWithASecondPart(_DropDuringBrush):
         held = world.suction_cup.held
         other = next(pt for pt in sc.parts.values() if pt.body != held)
         self.other = other.id
-        x, y, z = sc.stations["brush"].pose.position
         pos, orn = p.getBasePositionAndOrientation(held, physicsClientId=world.client)
         sc.thaw(other.body)          # pinned in the pile (`rest.hold_in`): a free body first
-        p.resetBasePositionAndOrientation(other.body, (x, y - 0.045, pos[2] + 0.03), orn,
+        p.resetBasePositionAndOrientation(other.body, self.where(sc, pos), orn,
                                           physicsClientId=world.client)
         other.wake()
+
+    def where(self, scene, held_at) -> tuple[float, float, float]:
+        """Where the other insole goes: on the brush beside the held one, 3 cm higher."""
+        x, y, _ = scene.stations["brush"].pose.position
+        return (x, y - 0.045, held_at[2] + 0.03)
 
 
 @pytest.mark.slow
@@ -294,22 +298,13 @@ def test_a_second_part_on_the_brush_goes_back_to_the_bin_and_both_are_finished(t
 
 
 
-class _DropOnASecondPart(_DropDuringBrush):
+class _DropOnASecondPart(_DropWithASecondPart):
     """As _DropDuringBrush, and at the same moment the other insole of the pile lands on the
     brush right under the held one, which falls onto it: the first look at the brush sees one
     pickable part (the other lies under it)."""
 
-    def fire(self, world) -> None:
-        super().fire(world)
-        sc = world.scene
-        held = world.suction_cup.held
-        other = next(pt for pt in sc.parts.values() if pt.body != held)
-        self.other = other.id
-        pos, orn = p.getBasePositionAndOrientation(held, physicsClientId=world.client)
-        sc.thaw(other.body)          # pinned in the pile (`rest.hold_in`): a free body first
-        p.resetBasePositionAndOrientation(other.body, (pos[0] + 0.02, pos[1] + 0.01, pos[2] - 0.012),
-                                          orn, physicsClientId=world.client)
-        other.wake()
+    def where(self, scene, held_at) -> tuple[float, float, float]:
+        return (held_at[0] + 0.02, held_at[1] + 0.01, held_at[2] - 0.012)
 
 
 @pytest.mark.slow
