@@ -384,6 +384,8 @@ def decaking_job(args: argparse.Namespace, argv: list[str] | None) -> int:
             orig = getattr(cls, attr)
             setattr(cls, attr, timed(name, orig))
             undo.append((cls, attr, orig))
+    from bench.host_probe import probe   # the host's speed in these minutes
+    probe0 = probe()
     load0 = os.getloadavg()
     p.stepSimulation, p.getCameraImage, cell.runner.run_tree = step, render, run_tree
     try:
@@ -395,6 +397,7 @@ def decaking_job(args: argparse.Namespace, argv: list[str] | None) -> int:
             setattr(cls, attr, orig)
     cpu = cpu_box[0]
     load1 = os.getloadavg()
+    probe1 = probe()
     sim, wall = float(rep["sim_time_s"]), float(rep["wall_time_s"])
     rtf, rtf_cpu = sim / wall, sim / cpu
     other = cpu - split["physics"] - split["render"]
@@ -404,6 +407,8 @@ def decaking_job(args: argparse.Namespace, argv: list[str] | None) -> int:
     print(f"  CPU: physics {split['physics']:.1f} s ({split['physics_steps']} steps, "
           f"{1e3 * split['physics'] / max(split['physics_steps'], 1):.3f} ms/step), camera "
           f"{split['render']:.1f} s ({split['renders']} renders), the rest {other:.1f} s")
+    print(f"  host probe (bench/host_probe.py, lower is faster): physics {probe0['physics_ms']} -> "
+          f"{probe1['physics_ms']} ms, python {probe0['python_ms']} -> {probe1['python_ms']} ms")
     if detail:
         print("  CPU by part (--split; the camera monitor includes the renders, the tick includes "
               "Localize's perception):")
@@ -427,7 +432,8 @@ def decaking_job(args: argparse.Namespace, argv: list[str] | None) -> int:
             "sim_s": round(sim, 1), "wall_s": round(wall, 1), "cpu_s": round(cpu, 1),
             "physics_s": round(split["physics"], 2), "camera_render_s": round(split["render"], 2),
             "parts_stowed": rep["parts_stowed"], "command": cmd,
-            "load": f"{load0[0]:.1f} -> {load1[0]:.1f}"}
+            "load": f"{load0[0]:.1f} -> {load1[0]:.1f}",
+            "host_probe": {"before": probe0, "after": probe1}}
         RESULTS.write_text(json.dumps(data, indent=2) + "\n")
         print(f"wrote realtime_factor_by_seed[{args.job_seed}] to {RESULTS.relative_to(ROOT)}")
         return 0
@@ -444,6 +450,9 @@ def decaking_job(args: argparse.Namespace, argv: list[str] | None) -> int:
                                         "camera_render": round(split["render"], 2),
                                         "rest": round(other, 2)},
         "realtime_factor_physics_steps": split["physics_steps"],
+        "realtime_factor_host_probe": {"before": probe0, "after": probe1,
+                                       "note": "bench/host_probe.py: ms for a fixed physics and Python "
+                                               "workload in the same minutes (lower is faster)"},
     })
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(data, indent=2) + "\n")
