@@ -424,26 +424,20 @@ class Scene:
     # --- parts that are done: fixed bodies (`rest.freeze_in`) ---
     def in_sink(self, pos: Sequence[float]) -> bool:
         """Is a centre of mass inside a `rest.freeze_in` station (its region, 5 cm above the rim)?"""
-        for reg in self._sink_regions:
-            if reg.contains(pos, margin=0.005):
-                return True
-        return False
+        return any(reg.contains(pos, margin=0.005) for reg in self._rest_regions("freeze_in"))
 
-    @property
-    def _sink_regions(self) -> list[st.Region]:
-        regs = getattr(self, "_sinks", None)
+    def _rest_regions(self, key: str) -> list[st.Region]:
+        """The areas of the stations that `rest.<key>` names, up to 5 cm above the rim (where a
+        part lying in them is); built once, on first use (the stations exist by then)."""
+        cache = self.__dict__.setdefault("_rest_regions_cache", {})
+        regs = cache.get(key)
         if regs is None:
-            regs = self._sinks = self._station_regions(self.cfg.rest.freeze_in)
-        return regs
-
-    def _station_regions(self, names: Sequence[str]) -> list[st.Region]:
-        """The named stations' areas, up to 5 cm above the rim (where a part lying in them is)."""
-        regs = []
-        for name in names:
-            info = self.stations.get(name)
-            reg = info.regions.get("area") if info is not None else None
-            if reg is not None:
-                regs.append(st.Region(reg.lo, (reg.hi[0], reg.hi[1], reg.hi[2] + 0.05)))
+            regs = cache[key] = []
+            for name in getattr(self.cfg.rest, key):
+                info = self.stations.get(name)
+                reg = info.regions.get("area") if info is not None else None
+                if reg is not None:
+                    regs.append(st.Region(reg.lo, (reg.hi[0], reg.hi[1], reg.hi[2] + 0.05)))
         return regs
 
     def freeze(self, body: int) -> None:
@@ -473,19 +467,9 @@ class Scene:
         return part.body
 
     # --- parts lying still in the origin bin: fixed until the tool comes near (`rest.hold_in`) ---
-    @property
-    def _hold_regions(self) -> list[st.Region]:
-        regs = getattr(self, "_holds", None)
-        if regs is None:
-            regs = self._holds = self._station_regions(self.cfg.rest.hold_in)
-        return regs
-
     def in_hold(self, pos: Sequence[float]) -> bool:
         """Is a centre of mass inside a `rest.hold_in` station (its region, 5 cm above the rim)?"""
-        for reg in self._hold_regions:
-            if reg.contains(pos, margin=0.005):
-                return True
-        return False
+        return any(reg.contains(pos, margin=0.005) for reg in self._rest_regions("hold_in"))
 
     def pin(self, body: int) -> None:
         """A part at rest in the origin bin becomes a fixed body until the tool comes near it
@@ -519,7 +503,7 @@ class Scene:
         of the time none: the tool is at the brush)."""
         m = self.cfg.rest.wake_margin_mm / 1e3
         return [mv for mv in self.movers()
-                if any(_overlap(mv[2], mv[3], r.lo, r.hi, m) for r in self._hold_regions)]
+                if any(_overlap(mv[2], mv[3], r.lo, r.hi, m) for r in self._rest_regions("hold_in"))]
 
     def _near(self, movers: list, body: int, lo, hi) -> bool:
         m, cid = self.cfg.rest.wake_margin_mm / 1e3, self.client
