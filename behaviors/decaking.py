@@ -110,6 +110,11 @@ class LocalizeParamsModel(BehaviorParams):
                                        "<= 0.053 s; whole frames took 0.1-0.7 s, hence 0.35 s before)")
     cup_radius: float = param(0.025, unit="m", gt=0, le=0.1, doc="suction cup radius")
     min_area_factor: float = param(2.0, ge=1.0, le=50, doc="exposed area must exceed this many cups")
+    part_area: float = param(0.0, unit="cm2", ge=0, le=10000,
+                             doc="the area a whole part covers seen from above (0: no check); a seen "
+                                 "part more than 1.15 x larger is touching parts seen as one, its pick "
+                                 "point may lie where they meet: it is picked after every other "
+                                 "pickable part (journal: oversize)")
     avoid_radius: float = param(0.04, unit="m", ge=0, le=0.3,
                                 doc="skip candidates this close to a pick point that just failed")
     max_spot_failures: int = param(3, ge=1, le=20,
@@ -251,7 +256,8 @@ class Localize(ProcessBehaviour):
         else:
             instances = seg.segment(grey, depth, focal_px=frame.intrinsics.fx,
                                     bright_min=p.bright_part_grey or None)
-        lp = LocalizeParams(cup_radius_m=p.cup_radius, min_area_factor=p.min_area_factor)
+        lp = LocalizeParams(cup_radius_m=p.cup_radius, min_area_factor=p.min_area_factor,
+                            max_part_area_m2=p.part_area * 1e-4)
         self._dropped: list[dict] = []   # instances too thinly seen to be candidates (journaled)
         candidates = localize_parts(frame, [i.mask for i in instances], [i.label for i in instances],
                                     [i.score for i in instances], bin_region=region,

@@ -60,6 +60,13 @@ class LocalizeParams:
     # (2 of 78 higher: drawn on a raised patch).
     min_step_m: float = 0.003
     step_ring_px: tuple[int, int] = (2, 8)  # surroundings: this ring of pixels outside the mask
+    # the area (m2) a whole part covers seen from above (0: unknown, no check). An instance whose
+    # exposed area is more than `oversize_factor` times it is two or more touching parts seen as
+    # one: the segmenter merged them, its pick point may lie where they meet (the demo pile: two
+    # insoles as one 208 cm2 instance, the cup came down on both and did not seal, session 12).
+    # Such an instance stays pickable but comes after every other pickable one.
+    max_part_area_m2: float = 0.0
+    oversize_factor: float = 1.15
 
 
 @dataclass
@@ -78,6 +85,8 @@ class PartCandidate:
     # the whole visible part's best-fit plane normal (world, up): how the part lies, as opposed
     # to `normal`, the pick patch's own slope (Pick keeps it in the tool frame, Brush levels by it)
     part_normal: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+    # larger than one part can be (LocalizeParams.max_part_area_m2): touching parts seen as one
+    oversize: bool = False
 
     @property
     def pick_pose(self) -> Pose:
@@ -99,7 +108,7 @@ class PartCandidate:
                 "part_normal": np.asarray(self.part_normal).round(3).tolist(),
                 "exposed_area_cm2": round(self.exposed_area_m2 * 1e4, 1), "n_points": self.n_points,
                 "label": self.label, "score": round(self.score, 3), "pickable": self.pickable,
-                "reasons": self.reasons}
+                "reasons": self.reasons} | ({"oversize": True} if self.oversize else {})
 
 
 def _clean_points(points: np.ndarray, params: LocalizeParams):
@@ -124,7 +133,8 @@ def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str]
                    scores: list[float] | None = None, bin_region: Region | None = None,
                    floor_z: float | None = None, params: LocalizeParams | None = None,
                    dropped: list[dict] | None = None) -> list[PartCandidate]:
-    """Candidates for every mask, pickable ones first, each group by exposed area (largest first).
+    """Candidates for every mask, pickable ones first, each group by exposed area (largest first);
+    among the pickable ones, instances larger than one part (`params.max_part_area_m2`) come last.
 
     An instance with too few valid depth points to say anything is not a candidate; when `dropped`
     is a list, one `{"index", "label", "score", "reasons"}` record per such instance is appended
@@ -178,9 +188,11 @@ def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str]
                            f">= {params.min_step_m * 1000:.1f} mm above them): no part there")
         whole = _plane_normal(pts)
         whole = whole if whole[2] > 0 else -whole
+        oversize = 0 < params.max_part_area_m2 * params.oversize_factor < area
         out.append(PartCandidate(i, centroid, n, pick, area, len(pts), labels[i], float(scores[i]),
-                                 not reasons, reasons, major_axis=axis, part_normal=whole))
-    out.sort(key=lambda c: (not c.pickable, -c.exposed_area_m2))
+                                 not reasons, reasons, major_axis=axis, part_normal=whole,
+                                 oversize=oversize))
+    out.sort(key=lambda c: (not c.pickable, c.oversize, -c.exposed_area_m2))
     return out
 
 

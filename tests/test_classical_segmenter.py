@@ -102,3 +102,27 @@ def test_a_pale_part_flat_on_a_dark_mat_is_found_by_its_brightness():
     found = seg.segment(grey, depth, bright_min=120)
     assert by_depth < 0.5
     assert len(found) == 1 and best_ious(found, vis)[0] > 0.85
+
+
+def test_an_instance_larger_than_one_part_is_picked_after_the_others():
+    # slabs of 0.2 x 0.18 m (360 cm2) and 0.1 x 0.1 m (100 cm2); the parts are known to cover at
+    # most 200 cm2 each, so the big one is touching parts seen as one (its pick point may lie on
+    # the seam): still pickable, but after the small one despite its larger area
+    grey, depth, truth = scene([(-0.2, -0.1, -0.1, 0.0, 0.01), (0.0, -0.1, 0.2, 0.08, 0.01)])
+    frame = DepthFrame(grey, depth, K, CAM)
+    inst = ClassicalSegmenter().segment(grey, depth)
+    region = Region((-0.25, -0.15, -0.01), (0.25, 0.15, 0.2))
+    masks = [i.mask for i in inst]
+    plain = localize_parts(frame, masks, bin_region=region, floor_z=0.0)
+    assert plain[0].exposed_area_m2 > 0.03 and not any(c.oversize for c in plain)
+    from perception.localize import LocalizeParams
+
+    cands = localize_parts(frame, masks, bin_region=region, floor_z=0.0,
+                           params=LocalizeParams(max_part_area_m2=0.02))
+    assert [c.pickable for c in cands] == [True, True]
+    assert [c.oversize for c in cands] == [False, True]
+    assert cands[0].exposed_area_m2 < 0.012 and cands[1].to_dict()["oversize"] is True
+    # within oversize_factor of the part's area: one part
+    cands = localize_parts(frame, masks, bin_region=region, floor_z=0.0,
+                           params=LocalizeParams(max_part_area_m2=0.033))
+    assert not any(c.oversize for c in cands)

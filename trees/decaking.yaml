@@ -14,6 +14,7 @@ params:
   transit_speed: {type: float, default: 1.0, doc: "linear TCP speed between stations (m/s)"}
   joint_speed: {type: float, default: 2.0, doc: "joint speed between stations (rad/s)"}
   segmenter: {type: str, default: classical, doc: "classical | maskrcnn"}
+  part_area_cm2: {type: float, default: 163.0, doc: "the area a whole part covers seen from above (cm2; the insole: 163, its mesh's projection); a part seen larger than 1.15 x this in the origin bin is touching parts seen as one and is picked last (0: no check)"}
   pick_attempts: {type: int, default: 3, doc: "localize+pick attempts per part"}
   max_failed_cycles: {type: int, default: 3, doc: "failed parts in a row before the cell asks the operator"}
   operator_timeout_s: {type: float, default: 300.0, doc: "an unanswered operator pause aborts the run after this long (s)"}
@@ -54,7 +55,7 @@ root:
                                 children:
                                   - Park: {name: clear_view, station: park, transit_speed: "${transit_speed}",
                                            joint_speed: "${joint_speed}"}
-                                  - Localize: {name: localize, region: origin_bin, segmenter: "${segmenter}",
+                                  - Localize: {name: localize, region: origin_bin, segmenter: "${segmenter}", part_area: "${part_area_cm2}",
                                                ports: {empty: /bin_empty, avoid: /failed_picks}}
                       - Pick: {name: pick, transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
             - include:
@@ -106,7 +107,7 @@ root:
                         sequence:
                           name: look_ahead
                           children:
-                            - Localize: {name: localize_next, region: origin_bin, segmenter: "${segmenter}",
+                            - Localize: {name: localize_next, region: origin_bin, segmenter: "${segmenter}", part_area: "${part_area_cm2}",
                                          ports: {empty: /bin_empty}}
                             - SetBlackboard: {name: mark_prelocalized, key: /prelocalized, value: true}
             - Place: {name: stow, station: destination_bin, transit_speed: "${transit_speed}",
@@ -187,7 +188,7 @@ root:
                                 children:
                                   - Park: {name: clear_view_again, station: park,
                                            transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
-                                  - Localize: {name: confirm_empty, region: origin_bin, segmenter: "${segmenter}",
+                                  - Localize: {name: confirm_empty, region: origin_bin, segmenter: "${segmenter}", part_area: "${part_area_cm2}",
                                                settle_time: 0.5, ports: {empty: /bin_empty, avoid: /failed_picks}}
                         - CheckBlackboard: {name: still_empty, key: /bin_empty, op: "true"}
                         # a part dropped back into the flipper's tray is half-cleaned: reject it
