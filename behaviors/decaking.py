@@ -114,7 +114,9 @@ class LocalizeParamsModel(BehaviorParams):
                              doc="the area a whole part covers seen from above (0: no check); a seen "
                                  "part more than 1.15 x larger is touching parts seen as one, its pick "
                                  "point may lie where they meet: it is picked after every other "
-                                 "pickable part (journal: oversize)")
+                                 "pickable part (journal: oversize); classical: an instance above 0.6 "
+                                 "x this that two planes explain is cut in two (parts lying on each "
+                                 "other at different tilts)")
     avoid_radius: float = param(0.04, unit="m", ge=0, le=0.3,
                                 doc="skip candidates this close to a pick point that just failed")
     max_spot_failures: int = param(3, ge=1, le=20,
@@ -255,7 +257,8 @@ class Localize(ProcessBehaviour):
             instances = self._network_instances(seg, frame, grey, region, roi)
         else:
             instances = seg.segment(grey, depth, focal_px=frame.intrinsics.fx,
-                                    bright_min=p.bright_part_grey or None)
+                                    bright_min=p.bright_part_grey or None,
+                                    part_area_m2=p.part_area * 1e-4 or None)
         lp = LocalizeParams(cup_radius_m=p.cup_radius, min_area_factor=p.min_area_factor,
                             max_part_area_m2=p.part_area * 1e-4)
         self._dropped: list[dict] = []   # instances too thinly seen to be candidates (journaled)

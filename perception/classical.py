@@ -8,7 +8,10 @@ clear of the floor is foreground, and the foreground is cut into instances along
 2. grey-level edges (two touching parts at the same height still show a seam),
 3. narrow necks between blobs (watershed on the distance transform),
 
-then small fragments are dropped and cut pixels are given back to the nearest instance.
+then small fragments are dropped and cut pixels are given back to the nearest instance. Given the
+area one part covers (`part_area_m2`), an instance larger than `plane_split_share` of it is tested
+for two planes (RANSAC in inverse depth): two parts lying one on the other at different tilts meet
+where their depths agree, with no rim between them, and one plane does not explain both.
 
 Limitations (stated, measured in bench/perception.py against the Mask R-CNN): parts stacked flat on
 top of each other with no visible rim merge; a strongly curved part can be split in two.
@@ -39,6 +42,14 @@ class ClassicalParams:
     seed: int = 0
     normal_step_deg: float = 25.0  # a surface crease this sharp (two tilted parts meeting) is an edge
     merge_area_px: int = 900  # fragments smaller than this join the neighbour they continue smoothly
+    # two-plane split (segment(part_area_m2=...)): instances above this share of a part's area
+    # are tested; each plane must keep >= plane_split_px pixels, plane_fit_share of them within
+    # plane_tolerance_m of it (an insole's surface lies within ~2.2 mm rms of its plane)
+    plane_split_share: float = 0.6
+    plane_tolerance_m: float = 0.003
+    plane_split_px: int = 600
+    plane_fit_share: float = 0.8
+    plane_ransac_iters: int = 150
 
 
 class ClassicalSegmenter:
@@ -84,12 +95,14 @@ class ClassicalSegmenter:
 
     # --- segmentation -----------------------------------------------------------------------------
     def segment(self, grey: np.ndarray, depth: np.ndarray, focal_px: float | None = None,
-                bright_min: int | None = None) -> list[Instance]:
+                bright_min: int | None = None, part_area_m2: float | None = None) -> list[Instance]:
         """Instances of the image. `focal_px`: the camera's focal length in pixels, for the
         crease test's slopes (unknown: ~1.2 x the image width, which a crop would get wrong).
         `bright_min`: pixels at least this bright are foreground too, however little they stand
         above the floor (a pale part lying flat on a dark mat is 2-9 mm above it, within a
-        stereo camera's noise at 1.3 m: depth alone found it in two small pieces)."""
+        stereo camera's noise at 1.3 m: depth alone found it in two small pieces).
+        `part_area_m2`: the area one whole part covers seen from above; instances larger than
+        `plane_split_share` of it that two planes explain and one does not are cut in two."""
         check_inputs(grey, depth)
         p = self.params
         floor = self.fit_floor(depth)
@@ -124,6 +137,10 @@ class ClassicalSegmenter:
         # give cut pixels back to the nearest instance (within the foreground only)
         labels = self._grow(labels, foreground)
         labels = self._merge_fragments(labels, d)
+        if part_area_m2:
+            labels = self._split_two_planes(labels, np.where(valid, d, np.nan),
+                                            p.plane_split_share * part_area_m2,
+                                            focal_px or 1.2 * d.shape[1])
         instances = []
         for lab in range(1, labels.max() + 1):
             mask = labels == lab
@@ -221,6 +238,94 @@ class ClassicalSegmenter:
             if not changed:
                 break
         return out
+
+    def _split_two_planes(self, labels: np.ndarray, d: np.ndarray, min_area_m2: float,
+                          focal_px: float) -> np.ndarray:
+        """Cut each instance of at least `min_area_m2` (projected, (z/f)^2 per pixel) in two
+        where two planes explain it: the first plane's RANSAC fit leaves at least
+        `plane_split_px` pixels off it, a second plane fits those, every pixel goes to the
+        nearer plane, and each side (its largest connected piece) keeps `plane_split_px` pixels,
+        `plane_fit_share` of them within `plane_tolerance_m` of its plane. Pixels of a side off
+        its largest piece go back to the nearest instance (`_grow`)."""
+        p = self.params
+        out = labels.copy()
+        next_label = int(labels.max()) + 1
+        rng = np.random.default_rng(p.seed)
+        for lab in range(1, int(labels.max()) + 1):
+            mask = labels == lab
+            z = d[mask]
+            z = z[np.isfinite(z)]
+            if len(z) < 2 * p.plane_split_px or float(np.sum((z / focal_px) ** 2)) < min_area_m2:
+                continue
+            sides = self._two_planes(mask, d, rng)
+            if sides is None:
+                continue
+            out[mask] = 0
+            out[sides[0]] = lab
+            out[sides[1]] = next_label
+            next_label += 1
+            out = np.where(mask & (out == 0), self._grow(out, mask), out)
+        return out
+
+    def _two_planes(self, mask: np.ndarray, d: np.ndarray,
+                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray] | None:
+        p = self.params
+        v, u = np.nonzero(mask & np.isfinite(d) & (d > 0))
+        z = d[v, u].astype(float)
+        A = np.stack([u.astype(float), v.astype(float), np.ones(len(u))], axis=1)
+        tol = p.plane_tolerance_m
+
+        def residual(coef, rows):
+            return np.abs(1.0 / np.maximum(A[rows] @ coef, 1e-6) - z[rows])
+
+        def ransac(rows):
+            rows = np.flatnonzero(rows)
+            if len(rows) < 3:
+                return None
+            best, best_n = None, -1
+            for _ in range(p.plane_ransac_iters):
+                pick = rng.choice(rows, 3, replace=False)
+                try:
+                    coef = np.linalg.solve(A[pick], 1.0 / z[pick])
+                except np.linalg.LinAlgError:
+                    continue
+                n = int((residual(coef, rows) < tol).sum())
+                if n > best_n:
+                    best, best_n = coef, n
+            if best is None:
+                return None
+            inliers = rows[residual(best, rows) < tol]
+            coef, *_ = np.linalg.lstsq(A[inliers], 1.0 / z[inliers], rcond=None)
+            return coef
+
+        everything = np.ones(len(z), bool)
+        first = ransac(everything)
+        if first is None:
+            return None
+        r1 = residual(first, everything)
+        off = r1 >= tol
+        if off.sum() < p.plane_split_px:
+            return None     # one plane explains it
+        second = ransac(off)
+        if second is None:
+            return None
+        r2 = residual(second, everything)
+        sides = []
+        for side, r in ((r1 <= r2, r1), (r2 < r1, r2)):
+            if side.sum() < p.plane_split_px or (r[side] < tol).mean() < p.plane_fit_share:
+                return None
+            m = np.zeros(mask.shape, np.uint8)
+            m[v[side], u[side]] = 1
+            m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+            n, lab = cv2.connectedComponents(m, connectivity=4)
+            if n < 2:
+                return None
+            sizes = np.bincount(lab.ravel())[1:]
+            k = int(np.argmax(sizes))
+            if sizes[k] < p.plane_split_px:
+                return None
+            sides.append(lab == k + 1)
+        return sides[0], sides[1]
 
     @staticmethod
     def _grow(labels: np.ndarray, allowed: np.ndarray, iterations: int = 6) -> np.ndarray:

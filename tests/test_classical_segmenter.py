@@ -126,3 +126,31 @@ def test_an_instance_larger_than_one_part_is_picked_after_the_others():
     cands = localize_parts(frame, masks, bin_region=region, floor_z=0.0,
                            params=LocalizeParams(max_part_area_m2=0.033))
     assert not any(c.oversize for c in cands)
+
+
+def test_two_parts_meeting_at_different_tilts_without_a_rim_are_cut_in_two_given_the_part_area():
+    # a flat slab and a tilted one (13 deg) whose surfaces meet at x = 0.02 at the same height:
+    # no depth step, no crease above the 25 deg threshold, the same grey: one instance, unless
+    # the segmenter knows a part covers at most ~200 cm2 and tests two planes
+    h, w = K.height, K.width
+    uu, vv = np.meshgrid(np.arange(w), np.arange(h))
+    x0, y0 = (uu - K.cx) / K.fx, -(vv - K.cy) / K.fy        # ray slopes (camera 1 m above z = 0)
+    top = np.zeros((h, w))
+    flat = (x0 > -0.14) & (x0 < 0.02) & (np.abs(y0) < 0.07)
+    top[flat] = 0.012
+    # the tilted slab: z = 0.012 + 0.23 (x - 0.02); along a ray x = x0 (1 - z), solved for z
+    zt = (0.012 + 0.23 * (x0 - 0.02)) / (1 + 0.23 * x0)
+    tilted = (x0 >= 0.02) & (x0 < 0.14) & (np.abs(y0) < 0.07)
+    top[tilted] = zt[tilted]
+    rng = np.random.default_rng(1)
+    depth = (1.0 - top + rng.normal(0, 0.0005, (h, w))).astype(np.float32)
+    grey = np.where(top > 0, 170, 90).astype(np.uint8)
+    seg = ClassicalSegmenter()
+    assert len(seg.segment(grey, depth, focal_px=K.fx)) == 1
+    inst = seg.segment(grey, depth, focal_px=K.fx, part_area_m2=0.02)
+    assert len(inst) == 2
+    assert min(best_ious(inst, [flat, tilted])) > 0.85
+    # one flat slab of the same size is not cut
+    one = np.where(flat | tilted, 0.012, 0.0)
+    depth1 = (1.0 - one + rng.normal(0, 0.0005, (h, w))).astype(np.float32)
+    assert len(seg.segment(grey, depth1, focal_px=K.fx, part_area_m2=0.02)) == 1
