@@ -1,0 +1,168 @@
+"""The classical segmenter on the decaking cell's own captures, against the simulator's truth.
+
+Runs the demo job (`cell demo`) on each pile of `--seeds` (a fresh process per seed, like
+bench/decaking_seeds.py), keeps every capture Localize analyses in the origin bin (its area of
+interest: grey, depth, the region's pixels) with the camera's per-object truth (a simulator-only
+buffer that behaviours never read), then segments every capture again with each variant of the
+classical segmenter and counts, against the truth:
+
+- instances; *merged*: two or more parts each make >= 20 % of the instance (how a pick point ends
+  up on two parts), and of those the ones larger than 1.15 x one part (what Localize's
+  `part_area` check can tell);
+- parts (>= 300 pixels visible in the region); *split*: two or more instances each hold >= 20 % of
+  the part's visible pixels; *found*: an instance with IoU >= 0.5.
+
+Variants: `classical` (no part area: the segmenter as it was until session 12) and
+`classical+part_area` (the tree's `part_area_cm2`, 163 cm2 for the insole: the two-plane split).
+Figures to bench/results/segmenter_cell.json.
+
+Run: .venv/bin/python bench/segmenter_cell.py --seeds 1 2 3 4 5 6 --parts 10
+     (--reuse evaluates the captures already in --frames without running the piles again)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+PART_AREA_CM2 = 163.0   # trees/decaking.yaml part_area_cm2 (the insole seen from above)
+MIN_VISIBLE_PX = 300
+SHARE = 0.2
+
+
+def _capture_seed(parts: int, seed: int, frames: str) -> int:
+    """One pile in this process: run the demo with Localize's analysis hooked to save captures."""
+    import behaviors.decaking as D
+    from cell.demo import run_demo
+
+    out = Path(frames)
+    out.mkdir(parents=True, exist_ok=True)
+    saved = [0]
+    analyse = D.Localize.analyse
+
+    def hooked(self, frame, region):
+        result = analyse(self, frame, region)
+        if self.params.region == "origin_bin" and self.params.segmenter == "classical":
+            truth = self.device("camera").ground_truth(frame)
+            f = frame.cropped(frame.roi) if frame.roi is not None else frame
+            body = truth["body_mask"]
+            if frame.roi is not None:
+                r = frame.roi
+                body = body[r.v0:r.v1, r.u0:r.u1]
+            roi = D.roi_mask(f, region, margin=0.01)
+            parts_px = [int(b) for b in truth["part_ids"]]
+            np.savez_compressed(out / f"s{seed}_{saved[0]:03d}.npz", grey=D._grey(f.image),
+                                depth=f.depth.astype(np.float32), roi=roi,
+                                body=body.astype(np.int32), parts=np.asarray(parts_px, np.int32),
+                                fx=np.float64(f.intrinsics.fx),
+                                median_px=np.int32(self.params.depth_median_px),
+                                t=np.float64(self.now))
+            saved[0] += 1
+        return result
+
+    D.Localize.analyse = hooked
+    try:
+        run_demo(parts, 20.0, seed, out / f"run_{seed}", rerun=False, quiet=True)
+    finally:
+        D.Localize.analyse = analyse
+    return saved[0]
+
+
+def _in_fresh_process(parts: int, seed: int, frames: Path) -> int:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as ex:
+        return ex.submit(_capture_seed, parts, seed, str(frames)).result()
+
+
+def evaluate(paths: list[Path], part_area_m2: float | None) -> dict:
+    """Merges, splits and found parts of the classical segmenter over the captures."""
+    import behaviors.decaking as D
+    from perception.classical import ClassicalSegmenter
+
+    seg = ClassicalSegmenter()
+    tot = {"captures": 0, "instances": 0, "merged": 0, "merged_larger_than_a_part": 0,
+           "parts": 0, "parts_split": 0, "parts_found": 0, "seconds": 0.0}
+    for path in paths:
+        c = np.load(path)
+        depth = c["depth"]
+        if int(c["median_px"]):
+            depth = D._median_depth(depth, int(c["median_px"]))
+        roi, body, fx = c["roi"], c["body"], float(c["fx"])
+        depth = np.where(roi, depth, np.nan).astype(np.float32)
+        t0 = time.perf_counter()
+        inst = seg.segment(c["grey"], depth, focal_px=fx, part_area_m2=part_area_m2)
+        tot["seconds"] += time.perf_counter() - t0
+        parts = [b for b in np.unique(body[roi]) if b in set(c["parts"].tolist())
+                 and int(((body == b) & roi).sum()) >= MIN_VISIBLE_PX]
+        tot["captures"] += 1
+        tot["instances"] += len(inst)
+        tot["parts"] += len(parts)
+        for i in inst:
+            n = int(i.mask.sum())
+            if sum(int((i.mask & (body == b)).sum()) >= SHARE * n for b in parts) >= 2:
+                tot["merged"] += 1
+                area = float(np.nansum((np.where(i.mask, depth, np.nan) / fx) ** 2))
+                tot["merged_larger_than_a_part"] += area > 1.15 * PART_AREA_CM2 * 1e-4
+        for b in parts:
+            vis = (body == b) & roi
+            n = int(vis.sum())
+            tot["parts_split"] += sum(int((i.mask & vis).sum()) >= SHARE * n for i in inst) >= 2
+            tot["parts_found"] += any((i.mask & vis).sum() / max((i.mask | vis).sum(), 1) >= 0.5
+                                      for i in inst)
+    tot["seconds_per_capture"] = round(tot.pop("seconds") / max(tot["captures"], 1), 4)
+    return tot
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6])
+    ap.add_argument("--parts", type=int, default=10)
+    ap.add_argument("--frames", default=str(ROOT / "runs" / "segmenter_cell"),
+                    help="where the captures go (one .npz each)")
+    ap.add_argument("--reuse", action="store_true", help="evaluate the captures already there")
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "segmenter_cell.json"))
+    args = ap.parse_args(argv)
+    frames = Path(args.frames)
+    started = time.time()
+    if not args.reuse:
+        for f in frames.glob("s*_*.npz"):
+            f.unlink()
+        for k, seed in enumerate(args.seeds, 1):
+            n = _in_fresh_process(args.parts, seed, frames)
+            print(f"[{k}/{len(args.seeds)}] seed {seed}: {n} origin-bin captures "
+                  f"({time.time() - started:.0f} s)", flush=True)
+    paths = sorted(p for seed in args.seeds for p in frames.glob(f"s{seed}_*.npz"))
+    if not paths:
+        print(f"no captures in {frames} for seeds {args.seeds}", file=sys.stderr)
+        return 1
+    variants = {"classical": None, "classical+part_area": PART_AREA_CM2 * 1e-4}
+    result = {"seeds": args.seeds, "parts_per_pile": args.parts, "captures": len(paths),
+              "variants": {}}
+    for name, area in variants.items():
+        r = evaluate(paths, area)
+        result["variants"][name] = r
+        print(f"{name:22s} " + ", ".join(f"{k} {v}" for k, v in r.items()), flush=True)
+    result["definitions"] = (f"parts: >= {MIN_VISIBLE_PX} px visible in the region; merged: "
+                             f">= 2 parts each >= {SHARE:.0%} of an instance; split: >= 2 instances "
+                             f"each >= {SHARE:.0%} of a part's visible pixels; found: IoU >= 0.5; "
+                             f"larger than a part: > 1.15 x {PART_AREA_CM2:.0f} cm2")
+    result["command"] = "python bench/segmenter_cell.py " + " ".join(argv if argv is not None
+                                                                       else sys.argv[1:])
+    result["wall_s"] = round(time.time() - started, 1)
+    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
