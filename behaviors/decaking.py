@@ -380,6 +380,16 @@ class PickParams(MotionParams):
                                  "the F/T torque of the lifted part gives its centre of mass (0: off)")
     weigh_time: float = param(0.15, unit="s", ge=0, le=2,
                               doc="hold still after the lift to read the part's torque on the F/T")
+    max_weight_factor: float = param(1.6, ge=0, le=20,
+                                     doc="a lifted load weighing more than this many part_mass is more "
+                                         "than one part (others lying on the picked one came up with "
+                                         "it): it is put back where it came from and the pick fails "
+                                         "(0: no check)")
+    tare_settle: float = param(0.1, unit="s", ge=0, le=2,
+                               doc="stand still this long above the pick point before taring the F/T: "
+                                   "its last samples are the tare, and tared right at the end of the "
+                                   "approach they held the move's deceleration (an insole then "
+                                   "weighed -110 to -12 g against its 47 g, session 12)")
     lift_vertical: bool = param(True, doc="lift the sealed part straight up, not back along the pick "
                                           "normal (a part sloping down towards a bin wall was driven "
                                           "into the wall's foot by a lift along its normal: 120 N on "
@@ -489,6 +499,8 @@ class Pick(MovesMixin, ProcessBehaviour):
         pick_pose = target.pick_pose
         above = Pose(tuple(np.asarray(target.pick_point) + n * p.approach_height), pick_pose.quaternion)
         yield from self.transit_to(arm, above)
+        if p.tare_settle > 0:
+            yield from self.sleep(p.tare_settle)
         ft.tare()
         vac.set_vacuum(True)  # suction on during the descent: the seal forms as the lip lands
         contact: ContactResult = yield from self.wait(
@@ -526,7 +538,9 @@ class Pick(MovesMixin, ProcessBehaviour):
         # how the part lies relative to the cup: the cup came in along the pick patch's normal,
         # which is not the part's (a curved insole, or one leaning in the pile); kept in the tool
         # frame of the seal so Brush can present the part's face level to the bristles
-        sealed_at = arm.state().tcp_pose.as_matrix()[:3, :3]
+        sealed_pose = arm.state().tcp_pose
+        self._sealed_z = float(sealed_pose.position[2])     # _put_back lowers the load to here
+        sealed_at = sealed_pose.as_matrix()[:3, :3]
         level = sealed_at.T @ np.asarray(target.part_normal, float)
         self.write("held_level", (level / np.linalg.norm(level)).tolist())
         self.emit("part_state", part=tag, state="in_cup", place="cup")
@@ -551,13 +565,39 @@ class Pick(MovesMixin, ProcessBehaviour):
         if p.part_mass > 0 and p.weigh_time > 0:
             yield from self.sleep(p.weigh_time)
             watch_lift()
-            com = com_from_torque(ft.samples_since(self.now - p.weigh_time * 0.8), p.part_mass)
+            samples = ft.samples_since(self.now - p.weigh_time * 0.8)
+            load = hanging_load(samples)
+            if p.max_weight_factor > 0 and load is not None and load > p.max_weight_factor * p.part_mass:
+                yield from self._put_back(arm, vac, tag, load)
+            com = com_from_torque(samples, p.part_mass)
             self.write("held_com", None if com is None else [float(com[0]), float(com[1]), 0.0])
             if com is not None:
-                self.emit("part_weighed", part=tag, com_offset_mm=np.round(com * 1000, 1).tolist())
+                self.emit("part_weighed", part=tag, com_offset_mm=np.round(com * 1000, 1).tolist(),
+                          load_g=None if load is None else round(load * 1000, 1))
         # no separate climb to transit height: the next move starts with its own straight,
         # collision-checked lift (one planned trajectory instead of two moves)
         return Status.SUCCESS
+
+    def _put_back(self, arm: Arm, vac: Vacuum, tag, load: float):
+        """More than one part came up (the F/T weighs the load hanging from the cup): lower it
+        straight back onto where it came from, let go, leave upwards, and fail the pick (its spot
+        goes on the avoid list, so Localize tries another part first)."""
+        p = self.params
+        self.emit("more_than_one_part", part=tag, load_g=round(load * 1000, 1),
+                  part_mass_g=round(p.part_mass * 1000, 1))
+        # down by what the lift raised it (+ 5 mm: the parts on top rest again before the cup
+        # reaches the seal height), guarded: what it meets on the way stops it
+        down = max(0.005, float(arm.state().tcp_pose.position[2]) - self._sealed_z + 0.005)
+        yield from self.wait(arm.guarded_move((0.0, 0.0, -1.0), p.approach_speed, down,
+                                              p.contact_force))
+        vac.set_vacuum(False)
+        yield from self.sleep(0.3)     # the vacuum falls and the lip lets go
+        self.write("held", None)
+        self.write("held_com", None)
+        self.emit("part_state", part=tag, state="in_bin", place="origin_bin")
+        yield from self.guarded_lift(arm, np.array([0.0, 0.0, 1.0]))
+        raise Failed(f"more than one part came up: the cup's load weighed {load * 1000:.0f} g, "
+                     f"a part {p.part_mass * 1000:.0f} g; put back", part=tag)
 
 
 # --- Brush --------------------------------------------------------------------------------------
@@ -569,6 +609,11 @@ class BrushParams(MotionParams):
         "spiral+rectangle", doc="cleaning path (thesis Fig 3.8)")
     time_limit: float = param(20.0, unit="s", gt=0, le=300, doc="brushing time for this side")
     normal_force: float = param(6.0, unit="N", gt=0.5, le=100, doc="regulated brushing force")
+    tare_settle: float = param(0.1, unit="s", ge=0, le=2,
+                               doc="stand still this long over the brush before the F/T is tared and "
+                                   "the descent starts (whose first sample is the force loop's zero): "
+                                   "tared at the end of the move its deceleration read as 0.7 N of "
+                                   "load, and the cell brushed at ~5.3 N for 6 (session 12)")
     brush_speed: float = param(0.08, unit="m/s", gt=0, le=0.5, doc="sliding speed along the path")
     max_radius: float = param(0.04, unit="m", gt=0, le=0.2, doc="spiral's outer radius")
     pitch: float = param(0.01, unit="m", gt=0, le=0.1, doc="spiral's radial step per turn")
@@ -703,6 +748,9 @@ class Brush(MovesMixin, ProcessBehaviour):
             start = start.translated(0.0, 0.0, raised)
             yield from self.transit_to(arm, start, watch=in_transit)
         watch_seal()
+        if p.tare_settle > 0:
+            yield from self.sleep(p.tare_settle)
+            watch_seal()
         ft.tare()
         contact = yield from self.wait(arm.guarded_move((0, 0, -1), p.approach_speed,
                                                         p.hover + raised + 0.05, p.contact_force),
@@ -842,14 +890,26 @@ def _tilt_towards_vertical(n: np.ndarray, share: float) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+def hanging_load(samples: list, max_side_force: float = 1.0) -> float | None:
+    """Mass (kg) hanging from the tool, from F/T samples tared with the cup empty in the same
+    orientation: the axial force / g. None when a side force above `max_side_force` N says the
+    load does not hang freely (something still touches it)."""
+    if not samples:
+        return None
+    w = np.mean([s.as_array() for s in samples], axis=0)
+    if np.hypot(w[0], w[1]) > max_side_force:
+        return None
+    return float(w[2] / 9.81)
+
+
 def com_from_torque(samples: list, mass: float, max_offset: float = 0.2,
                     max_side_force: float = 1.0) -> np.ndarray | None:
     """Centre of mass (x, y in the tool frame, m) of a part hanging from the tool, from F/T samples
     tared with the cup empty in the same orientation: its weight m g along the tool axis at (x, y)
     puts tau_x = y m g, tau_y = -x m g on the sensor. The expected mass is used, not the axial
-    reading (in the simulated cell the bellows carries part of a held insole's weight past the
-    wrist joint, so F_z reads 8-27 g of its ~47 g, while the torque matches its weight at its true
-    centre of mass, measured against the simulator's truth). None when the reading says the part
+    reading (until session 12 Pick tared the F/T at the end of its approach move, whose
+    deceleration then read as load: F_z gave 8-27 g for a 47 g insole; see `hanging_load`). None
+    when the reading says the part
     is not hanging freely: a side force above `max_side_force` N or an offset beyond `max_offset`
     (something still touches it)."""
     if not samples or mass <= 0:
