@@ -514,6 +514,52 @@ def test_part_shifted_in_the_cup_is_weighed_and_put_back_on_the_brush(tmp_path: 
     assert not [k for k, v in truth.items() if v in ("table", "floor", "elsewhere")], truth
 
 
+
+class _HeavyFirstLift:
+    """While the first Pick holds its part, the part weighs three parts (as if two insoles lay
+    on it and came up with it); its own mass again once the cup lets go."""
+
+    def __init__(self):
+        self.fired = self.body = self.mass = None
+
+    def __call__(self, run) -> None:
+        vac = run.context.devices["vacuum"]
+        cup = getattr(getattr(vac, "_inner", vac), "cup")
+        world = getattr(getattr(vac, "_inner", vac), "world")
+        in_pick = any(getattr(n, "cell_type", "") == "Pick" for n in run._running)
+        if self.body is not None:
+            if cup.held != self.body:
+                p.changeDynamics(self.body, -1, mass=self.mass, physicsClientId=world.client)
+                self.body = None
+            return
+        if self.fired is None and in_pick and cup.held is not None:
+            self.fired, self.body = run.clock.now(), cup.held
+            self.mass = p.getDynamicsInfo(self.body, -1, physicsClientId=world.client)[0]
+            p.changeDynamics(self.body, -1, mass=3 * self.mass, physicsClientId=world.client)
+
+
+@pytest.mark.slow
+def test_a_load_heavier_than_one_part_is_put_back_and_picked_again(tmp_path: Path) -> None:
+    """Pick weighs what came up with the cup (the F/T tared standing still above the part): three
+    parts' weight is put back where it was lifted from, the pick fails and is retried, and the
+    part is then stowed; nothing ends on the table."""
+    hook = _HeavyFirstLift()
+    run_tree(TREE, derived_cell(1, tmp_path), cycles=1, params={"brush_time_s": 2.0},
+             journal_path=tmp_path / "j.sqlite", tick_hooks=[hook], params_from_cli=False,
+             max_sim_s=120)
+    assert hook.fired is not None
+    j = tmp_path / "j.sqlite"
+    heavy = _events(j, "more_than_one_part")
+    assert len(heavy) == 1 and 120 < heavy[0]["load_g"] < 170, heavy
+    states = [(e["part"], e["state"]) for e in _events(j, "part_state")]
+    assert states[:2] == [("part-1", "in_cup"), ("part-1", "in_bin")], states
+    assert states[-1][1] == "stowed", states
+    weighed = _events(j, "part_weighed")
+    assert weighed and 35 < weighed[0]["load_g"] < 60, weighed      # the part alone
+    truth = _events(j, "accounting")[-1]["truth"]
+    assert list(truth.values()) == ["destination_bin"], truth
+
+
 _RUN_ONE = """
 import sys, sqlite3, json
 from pathlib import Path
