@@ -380,11 +380,14 @@ class PickParams(MotionParams):
                                  "the F/T torque of the lifted part gives its centre of mass (0: off)")
     weigh_time: float = param(0.15, unit="s", ge=0, le=2,
                               doc="hold still after the lift to read the part's torque on the F/T")
-    max_weight_factor: float = param(1.6, ge=0, le=20,
+    max_weight_factor: float = param(1.8, ge=0, le=20,
                                      doc="a lifted load weighing more than this many part_mass is more "
                                          "than one part (others lying on the picked one came up with "
                                          "it): it is put back where it came from and the pick fails "
-                                         "(0: no check)")
+                                         "(0: no check). Measured on 130 single insoles: 30-65 g of "
+                                         "47; another part half resting on the lifted one: 78 g (it "
+                                         "slides off: 1.6 put that back and cost a pile its last "
+                                         "part); three parts 120-149 g")
     tare_settle: float = param(0.1, unit="s", ge=0, le=2,
                                doc="stand still this long above the pick point before taring the F/T: "
                                    "its last samples are the tare, and tared right at the end of the "
