@@ -597,7 +597,9 @@ class Pick(MovesMixin, ProcessBehaviour):
         yield from self.sleep(0.3)     # the vacuum falls and the lip lets go
         self.write("held", None)
         self.write("held_com", None)
-        self.emit("part_state", part=tag, state="in_bin", place="origin_bin")
+        # back where it was: among the parts to be cleaned, or in the flipper's tray (a re-pick)
+        state, place = ("in_bin", "origin_bin") if p.new_part else ("in_flipper", "flipper_exit")
+        self.emit("part_state", part=tag, state=state, place=place)
         yield from self.guarded_lift(arm, np.array([0.0, 0.0, 1.0]))
         raise Failed(f"more than one part came up: the cup's load weighed {load * 1000:.0f} g, "
                      f"a part {p.part_mass * 1000:.0f} g; put back", part=tag)
@@ -912,9 +914,8 @@ def com_from_torque(samples: list, mass: float, max_offset: float = 0.2,
     puts tau_x = y m g, tau_y = -x m g on the sensor. The expected mass is used, not the axial
     reading (until session 12 Pick tared the F/T at the end of its approach move, whose
     deceleration then read as load: F_z gave 8-27 g for a 47 g insole; see `hanging_load`). None
-    when the reading says the part
-    is not hanging freely: a side force above `max_side_force` N or an offset beyond `max_offset`
-    (something still touches it)."""
+    when the reading says the part is not hanging freely: a side force above `max_side_force` N
+    or an offset beyond `max_offset` (something still touches it)."""
     if not samples or mass <= 0:
         return None
     w = np.mean([s.as_array() for s in samples], axis=0)
