@@ -205,14 +205,21 @@ class Localize(ProcessBehaviour):
             self.write("candidates", candidates)
             self.write("empty", n_instances == 0)
             self.write("pickable", len(pickable))
+            # still_within: is the best part lying still (the journal says by what it was told)?
+            still = None
+            if pickable and p.still_within > 0:
+                if seen_before is not None and np.linalg.norm(
+                        np.asarray(pickable[0].centroid) - seen_before) <= p.still_within:
+                    still = "centroid"
+                elif image_still(grey_before, grey_now, region_px, p.still_grey, p.still_pixels):
+                    still = "grey image"
             self.emit("localized", region=p.region, instances=n_instances, pickable=len(pickable),
                       compute_s=round(compute, 4),
                       best=pickable[0].to_dict() if pickable else None,
-                      rejected=rejected_instances(candidates, self._dropped))
-            if pickable and p.still_within > 0 and self.now + p.retry_period <= deadline and not (
-                    (seen_before is not None and np.linalg.norm(np.asarray(pickable[0].centroid)
-                                                                - seen_before) <= p.still_within)
-                    or image_still(grey_before, grey_now, region_px, p.still_grey, p.still_pixels)):
+                      rejected=rejected_instances(candidates, self._dropped),
+                      **({"still": still} if p.still_within > 0 else {}))
+            if pickable and p.still_within > 0 and self.now + p.retry_period <= deadline \
+                    and still is None:
                 seen_before = np.asarray(pickable[0].centroid, float)   # moving, or seen once
                 grey_before = grey_now
                 yield from self.sleep(p.retry_period)

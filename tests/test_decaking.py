@@ -39,14 +39,18 @@ def test_two_parts_end_stowed(tmp_path: Path) -> None:
     for i, e in enumerate(events):
         if e["state"] in ("lost", "dropped"):
             assert any(x["part"] == e["part"] and x["state"] == "in_cup" for x in events[i + 1:]), events
-    # the tray is picked only where two captures in a row saw the part (still_within 5 mm)
+    # the tray is picked only where two captures in a row saw the part lying still: its centroid
+    # within 5 mm (still_within), or the tray's grey image unchanged (a still part that the
+    # segmenter cuts differently each time, session 11); the last capture says which
     seen = [e for e in _events(Path(rep["journal"]), "localized")
             if e["node"].endswith("/relocalize") and e["pickable"]]
     picks = [e for e in _events(Path(rep["journal"]), "planned") if e["node"].endswith("/pick_2")]
     assert picks and len(seen) >= 2 * len(picks), (len(seen), len(picks))
     for pk in picks:
         a, b = [e for e in seen if e["t"] <= pk["t"]][-2:]
-        assert np.linalg.norm(np.subtract(a["best"]["centroid"], b["best"]["centroid"])) <= 0.005
+        assert b["still"] in ("centroid", "grey image"), b
+        if b["still"] == "centroid":
+            assert np.linalg.norm(np.subtract(a["best"]["centroid"], b["best"]["centroid"])) <= 0.005
 
 
 class _HaltDuringBrush:
