@@ -103,8 +103,8 @@ world:
         tray_friction: 0.3
       destination_bin:
         position:
-        - -0.28
-        - -0.22
+        - 0.04
+        - -0.42
         - 0.0
         inner_mm:
         - 280
@@ -112,8 +112,8 @@ world:
         wall_height_mm: 100
       reject_bin:
         position:
-        - 0.04
-        - -0.42
+        - -0.28
+        - -0.22
         - 0.0
         inner_mm:
         - 220
@@ -167,8 +167,8 @@ stations:
     - 0
   destination_bin:
     position:
-    - -0.28
-    - -0.22
+    - 0.04
+    - -0.42
     - 0.0
     size:
     - 0.28
@@ -176,8 +176,8 @@ stations:
     - 0.1
   reject_bin:
     position:
-    - 0.04
-    - -0.42
+    - -0.28
+    - -0.22
     - 0.0
     size:
     - 0.22

@@ -13,7 +13,7 @@ world:
   arm:
     model: vs060
     base: {position: [0.0, 0.0, 0.0], rpy_deg: [0, 0, 0]}
-    home_deg: [120, -10, 110, 0, 80, 0]   # parked over the destination side, clear of the camera's view of the bin
+    home_deg: [120, -10, 110, 0, 80, 0]   # parked over the flipper side, clear of the camera's view of the bin
     tool:
       type: suction
       cup_diameter_mm: 50        # bellows cup sized for a 250 mm insole held while brushing
@@ -52,10 +52,14 @@ world:
       # the visible end, 50-150 mm from its centre of mass)
       flipper:         {position: [-0.3031, 0.36, 0.0], rpy_deg: [0, 0, 180], lip_height_mm: 280, wall_height_mm: 360,
                         tray_length_mm: 400, tray_friction: 0.3}
-      # destination at -142 deg of base rotation: behind the robot (beyond the VS060's +-170 deg
-      # base range) a place needs an over-the-top swing
-      destination_bin: {position: [-0.28, -0.22, 0.0], inner_mm: [280, 280], wall_height_mm: 100}
-      reject_bin:      {position: [0.04, -0.42, 0.0], inner_mm: [220, 180], wall_height_mm: 80}
+      # destination beside the origin bin, at -85 deg of base rotation (session 13; it was at
+      # -142 deg, where the reject bin is now): a stow swings 106 deg from the brush instead of
+      # 163, the next pick 58 instead of 115 (`python bench/planning.py --set blend_stops=false`:
+      # the planned stow 2.57 -> 2.00 s, the next pick 3.20 -> 2.41 s); behind the robot (beyond
+      # the VS060's +-170 deg base range) a place needs an over-the-top swing, which the rare
+      # reject can afford
+      destination_bin: {position: [0.04, -0.42, 0.0], inner_mm: [280, 280], wall_height_mm: 100}
+      reject_bin:      {position: [-0.28, -0.22, 0.0], inner_mm: [220, 180], wall_height_mm: 80}
 
 stations:
   origin_bin:       {position: [0.36, -0.18, 0.0], size: [0.30, 0.28, 0.10]}
@@ -66,8 +70,8 @@ stations:
   # exit tray, reached by moving away from the chute (the planner does not know the sliding part),
   # and placed so that neither the cup nor the arm hides the tray from the camera
   flipper_wait:     {position: [0.108, 0.17, 0.33], rpy_deg: [180, 0, 0]}
-  destination_bin:  {position: [-0.28, -0.22, 0.0], size: [0.28, 0.28, 0.10]}
-  reject_bin:       {position: [0.04, -0.42, 0.0], size: [0.22, 0.18, 0.08]}
+  destination_bin:  {position: [0.04, -0.42, 0.0], size: [0.28, 0.28, 0.10]}
+  reject_bin:       {position: [-0.28, -0.22, 0.0], size: [0.22, 0.18, 0.08]}
   home:             {position: [0.30, 0.00, 0.35], rpy_deg: [180, 0, 0]}
   park:             {position: [-0.12, -0.05, 0.40], rpy_deg: [180, 0, 0]}   # clear of the camera view of the bin and of the flipper
 

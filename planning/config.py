@@ -33,6 +33,12 @@ class PlanningConfig(BaseModel):
                                               "neither data sheet gives one")
     timing_dt_s: float = Field(0.008, gt=0, le=0.05, description="trajectory sample period")
     blend: bool = True
+    blend_stops: bool = Field(True, description="also time each move with a stop at every corner "
+                                                "(the top of a lift, a via height, above an "
+                                                "approach) and round the stops where the turn "
+                                                "keeps the TCP cap and clears every body "
+                                                "(planning/timing.py blend_corners); the faster "
+                                                "timing is executed")
     max_tcp_speed: float | None = Field(None, gt=0, le=5.0,
                                         description="m/s TCP speed cap (default: the cell's "
                                                     "safety.max_tcp_speed, 90 % of it)")

@@ -547,17 +547,39 @@ class Planner:
             # two ways to keep the TCP under its cap: slow only the pieces where it is fast
             # (each piece boundary is passed at zero acceleration, which costs time on long
             # free moves), or slow whole segments; the faster one that stays clear is executed
+            # (and with blend_stops two ways through the corners: the corner rule's
+            # through-velocities, or a stop at each that blend_corners rounds where it fits)
             dense, ks = self._speed_pieces(path)
-            options = []
-            for way in ((dense, ks), (path, None)) if len(dense) != len(path) else ((path, None),):
-                try:
-                    options.append(self._capped(way[0], blend=True, speed_scale=way[1]))
-                except LimitViolation:
-                    continue  # the blend could not be brought under the cap: try the next way
-            for timed in sorted(options, key=lambda t: t.duration):
-                if not timed.blended or self._samples_clear(timed.positions, start_contact):
-                    return timed
+            ways = ((dense, ks), (path, None)) if len(dense) != len(path) else ((path, None),)
+            best = None
+            for corners in ("pass", "rest") if self.cfg.blend_stops else ("pass",):
+                options = []
+                for way in ways:
+                    try:
+                        options.append(self._capped(way[0], blend=True, speed_scale=way[1],
+                                                    corners=corners))
+                    except LimitViolation:
+                        continue  # the blend could not be brought under the cap: the next way
+                for timed in sorted(options, key=lambda t: t.duration):
+                    if not timed.blended or self._samples_clear(timed.positions, start_contact):
+                        if best is None or timed.duration < best.duration:
+                            best = timed
+                        break
+            if best is not None:
+                return best
         return self._capped(path, blend=False)
+
+    def _corner_fits(self, P: np.ndarray, V: np.ndarray, A: np.ndarray) -> bool:
+        """A blended corner (timing.blend_corners) under the TCP speed cap and clear of every
+        body at the full margin from where it leaves the path (not from a retreat line's start
+        near the support, which is checked at the line margin; ruckig keeps the joint limits)."""
+        if self.model.check(P[0]) is not None:
+            return False
+        if self.max_tcp_speed is not None:
+            probe = TimedPath(np.zeros(len(P)), P, V, A, blended=True)
+            if float(np.max(self.tcp_speed(probe))) > self.max_tcp_speed:
+                return False
+        return self._samples_clear(P)
 
     def _tcp_gain(self, Q: np.ndarray, U: np.ndarray) -> np.ndarray:
         """TCP speed (m/s) per unit joint-space speed along direction U[i] at configuration Q[i]."""
@@ -595,8 +617,8 @@ class Planner:
                 ks.append(min(1.0, cap / max(g * top, 1e-9)))
         return np.array(out), np.array(ks)
 
-    def _capped(self, path: np.ndarray, blend: bool, speed_scale: np.ndarray | None = None
-                ) -> TimedPath:
+    def _capped(self, path: np.ndarray, blend: bool, speed_scale: np.ndarray | None = None,
+                corners: str = "pass") -> TimedPath:
         n = max(1, len(path) - 1)
         k = np.ones(n)
         ks = np.ones(n) if speed_scale is None else np.asarray(speed_scale, float).copy()
@@ -604,7 +626,8 @@ class Planner:
         for _ in range(10):
             timed = time_parametrize(path, self.vmax, self.amax, self.jmax, self.cfg.timing_dt_s,
                                      blend=blend, validate=None, lower=self.lower,
-                                     upper=self.upper, scale=k, speed_scale=ks)
+                                     upper=self.upper, scale=k, speed_scale=ks, corners=corners,
+                                     corner_fits=self._corner_fits if corners == "rest" else None)
             if self.max_tcp_speed is None:
                 return timed
             speed = self.tcp_speed(timed)

@@ -55,11 +55,12 @@ class TimedPath:
         return JointTrajectory(self.times.copy(), self.positions.copy(), self.velocities.copy())
 
 
-def _profile(q0, v0, q1, v1, vmax, amax, jmax, lower, upper, phase: bool) -> ruckig.Trajectory:
+def _profile(q0, v0, q1, v1, vmax, amax, jmax, lower, upper, phase: bool,
+             a0=None) -> ruckig.Trajectory:
     dof = len(q0)
     inp = ruckig.InputParameter(dof)
     inp.current_position, inp.current_velocity = list(q0), list(v0)
-    inp.current_acceleration = [0.0] * dof
+    inp.current_acceleration = [0.0] * dof if a0 is None else list(a0)
     inp.target_position, inp.target_velocity = list(q1), list(v1)
     inp.target_acceleration = [0.0] * dof
     inp.max_velocity, inp.max_acceleration, inp.max_jerk = list(vmax), list(amax), list(jmax)
@@ -67,17 +68,22 @@ def _profile(q0, v0, q1, v1, vmax, amax, jmax, lower, upper, phase: bool) -> ruc
         inp.min_position, inp.max_position = list(lower), list(upper)
     inp.synchronization = ruckig.Synchronization.Phase if phase else ruckig.Synchronization.Time
     traj = ruckig.Trajectory(dof)
-    result = ruckig.Ruckig(dof).calculate(inp, traj)
+    try:
+        result = ruckig.Ruckig(dof).calculate(inp, traj)
+    except ruckig.RuckigError as e:   # an input it refuses (a state beyond the limits)
+        raise LimitViolation(f"ruckig refused a segment: {str(e).strip()}") from None
     if result not in (ruckig.Result.Working, ruckig.Result.Finished):
         raise LimitViolation(f"ruckig could not time a segment ({result})")
     return traj
 
 
-def _sample(segments: list[ruckig.Trajectory], dt: float) -> tuple[np.ndarray, ...]:
+def _sample(segments: list, dt: float) -> tuple[np.ndarray, ...]:
+    """Samples of consecutive profiles; an entry is a ruckig trajectory, or (trajectory, end
+    time, path segment index) for one left early (a blended corner) or added by a blend."""
     T, P, V, A, S = [], [], [], [], []
     t0 = 0.0
-    for k, traj in enumerate(segments):
-        d = traj.duration
+    for k, item in enumerate(segments):
+        traj, d, index = (item, item.duration, k) if isinstance(item, ruckig.Trajectory) else item
         n = max(1, int(math.ceil(d / dt)))
         ts = np.linspace(0.0, d, n + 1)[(1 if k else 0):]  # segment starts = previous end
         for t in ts:
@@ -86,7 +92,7 @@ def _sample(segments: list[ruckig.Trajectory], dt: float) -> tuple[np.ndarray, .
             P.append(pos)
             V.append(vel)
             A.append(acc)
-            S.append(k)
+            S.append(index)
         t0 += d
     return np.array(T), np.array(P), np.array(V), np.array(A), np.array(S)
 
@@ -179,11 +185,16 @@ def time_parametrize(waypoints: np.ndarray, vmax: np.ndarray, amax: np.ndarray, 
                      validate: Callable[[np.ndarray], bool] | None = None,
                      lower: np.ndarray | None = None, upper: np.ndarray | None = None,
                      scale: Sequence[float] | None = None,
-                     speed_scale: Sequence[float] | None = None) -> TimedPath:
+                     speed_scale: Sequence[float] | None = None,
+                     corners: str = "pass",
+                     corner_fits: Callable[[np.ndarray, np.ndarray, np.ndarray], bool] | None = None
+                     ) -> TimedPath:
     """Jerk-limited timing of a piecewise-linear joint path; samples every `dt` s. `scale` (one
     factor <= 1 per segment) slows single segments: limits v*k, a*k^2, j*k^3 there (a slowed
     copy of the same motion). `speed_scale` (one factor per segment) lowers only the velocity
-    limit there, for a speed cap that should not also make the arm sluggish to accelerate."""
+    limit there, for a speed cap that should not also make the arm sluggish to accelerate.
+    `corners`: "pass" gives real corners the corner rule's through-velocities; "rest" stops there,
+    and with `corner_fits` blends each stop where the blend fits (blend_corners)."""
     W = np.asarray(waypoints, float)
     if len(W) < 2:
         W = np.vstack([W, W])
@@ -201,7 +212,8 @@ def time_parametrize(waypoints: np.ndarray, vmax: np.ndarray, amax: np.ndarray, 
     zero = np.zeros(W.shape[1])
     rest = [_profile(W[i], zero, W[i + 1], zero, *lim[i], lower, upper, True) for i in range(n)]
     if blend and len(W) > 2:
-        corner = via_velocities(W, [t.duration for t in rest], vmax)
+        corner = (via_velocities(W, [t.duration for t in rest], vmax) if corners == "pass"
+                  else np.zeros_like(W))
         straight = along_path_speeds(W, np.array([l[0] for l in lim]), np.array([l[1] for l in lim]),
                                      np.array([l[2] for l in lim]))
         on_line = np.any(straight != 0.0, axis=1)
@@ -217,9 +229,75 @@ def time_parametrize(waypoints: np.ndarray, vmax: np.ndarray, amax: np.ndarray, 
                         for i in range(n)]
             except LimitViolation:
                 continue
+            if corners == "rest" and corner_fits is not None:
+                segs = blend_corners(W, segs, V, lim, lower, upper, corner_fits, dt)
             out = _sample(segs, dt)
             if validate is None or validate(out[1]):
                 return TimedPath(*out[:4], blended=True, segment=out[4])
             break  # the validator refused the blended motion: stop at the vertices
     out = _sample(rest, dt)
     return TimedPath(*out[:4], blended=False, segment=out[4])
+
+
+def _sampled(traj: ruckig.Trajectory, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    n = max(1, int(math.ceil(traj.duration / dt)))
+    rows = [traj.at_time(float(t)) for t in np.linspace(0.0, traj.duration, n + 1)]
+    return tuple(np.array([r[k] for r in rows]) for k in range(3))
+
+
+def blend_corners(W: np.ndarray, segs: list[ruckig.Trajectory], V: np.ndarray, lim: list,
+                  lower, upper, fits: Callable[[np.ndarray, np.ndarray, np.ndarray], bool],
+                  dt: float, lead_times: Sequence[float] = (0.3, 0.24, 0.18, 0.12, 0.06),
+                  speed_shares: Sequence[float] = (0.8, 0.6, 0.4, 0.25, 0.1)) -> list:
+    """Round the corners a timed path stops at (through-velocity zero: the top of a lift, a via
+    height, the top of an approach line), like a robot controller's blend radius: the arm leaves
+    the segment into the corner `lead` s before its end and, in one ruckig profile from that
+    state (position, velocity, acceleration: every limit holds), turns onto the next segment,
+    joining it as far past the corner as it left before it, moving along it at a share of the
+    speed it had; from there a straight profile finishes that segment as before. The candidates
+    (lead x speed share) that save time are offered, fastest first, to `fits(P, V, A)` (the
+    cell's TCP speed cap and a collision check: the turn leaves the checked path, inside the
+    corner); the first that fits is kept, else the corner stays a stop. Returns the entries for
+    `_sample`."""
+    out: list = [[segs[0], segs[0].duration, 0]]
+    for i in range(1, len(W) - 1):
+        nxt = segs[i]
+        if np.any(V[i] != 0.0):
+            out.append([nxt, nxt.duration, i])
+            continue
+        prev, T, _ = out[-1]
+        d = W[i + 1] - W[i]
+        L = float(np.linalg.norm(d))
+        candidates = []
+        for lead in lead_times:
+            if L < 1e-6 or lead >= 0.8 * T:
+                continue
+            q, v, a = (np.asarray(x, float) for x in prev.at_time(T - lead))
+            c = min(float(np.linalg.norm(W[i] - q)), 0.5 * L)
+            if c < 1e-4:
+                continue
+            u = d / L
+            mid = W[i] + u * c
+            # the turn spans both segments: the lower of their (capped) limits
+            both = tuple(np.minimum(x, y) for x, y in zip(lim[i - 1], lim[i]))
+            top = min(float(np.linalg.norm(v)), float(np.min(both[0] / np.maximum(np.abs(u), 1e-12))))
+            for share in speed_shares:
+                try:
+                    turn = _profile(q, v, mid, u * top * share, *both, lower, upper, False, a0=a)
+                    rest = _profile(mid, u * top * share, W[i + 1], V[i + 1], *lim[i], lower,
+                                    upper, True)
+                except LimitViolation:
+                    continue
+                gain = lead + nxt.duration - turn.duration - rest.duration
+                if gain > 0.005:
+                    candidates.append((gain, lead, turn, rest))
+        blended = False
+        for gain, lead, turn, rest in sorted(candidates, key=lambda x: -x[0])[:6]:
+            if all(fits(*_sampled(x, dt)) for x in (turn, rest)):
+                out[-1][1] = T - lead
+                out += [[turn, turn.duration, i], [rest, rest.duration, i]]
+                blended = True
+                break
+        if not blended:
+            out.append([nxt, nxt.duration, i])
+    return [tuple(x) for x in out]

@@ -318,7 +318,11 @@ def test_a_second_part_under_the_first_on_the_brush_is_seen_after_the_repick(tmp
     part: the part in the cup goes back into the origin bin and the other is taken off the brush."""
     j = _two_cycles_with(_DropOnASecondPart(), 2, tmp_path)
     leaves = _leaf_runs(j)
-    assert "look_at_brush_again" in leaves
+    # the look itself may see the two parts as none pickable (one lies on the other): it ran,
+    # and what follows must take them both off the brush
+    db = sqlite3.connect(j)
+    assert db.execute("SELECT COUNT(*) FROM node_status WHERE path LIKE '%/look_at_brush_again'"
+                      " AND new='RUNNING'").fetchone()[0] >= 1
     states = [(e["part"], e["state"], e.get("place")) for e in _events(j, "part_state")]
     assert any(s_[1] == "in_bin" and s_[2] == "origin_bin" for s_ in states), states
     assert "pick_the_other" in leaves

@@ -171,6 +171,83 @@ def test_rest_to_rest_timing_stays_on_the_segments(planner):
     assert blended.blended and blended.duration < timed.duration
 
 
+def test_rounded_corners_keep_the_limits_and_save_time(planner):
+    """A lift (shoulder and elbow), a swing (base) and a descent: stopped at both corners, then
+    rounded (blend_corners): every sample within the joint limits, the ends exact and at rest,
+    faster; a turn that does not fit (collision, TCP cap) keeps its stop."""
+    W = np.array([[0, 0, 0, 0, 0, 0], [0, -0.3, 0.4, 0, 0, 0], [1.5, -0.3, 0.4, 0, 0, 0],
+                  [1.5, 0, 0, 0, 0, 0]], float)
+    kw = dict(blend=True, lower=planner.lower, upper=planner.upper, corners="rest")
+    stopped = time_parametrize(W, planner.vmax, planner.amax, planner.jmax, **kw)
+    offered = []
+
+    def fits(P, V, A):
+        offered.append(len(P))
+        return True
+    rounded = time_parametrize(W, planner.vmax, planner.amax, planner.jmax, corner_fits=fits, **kw)
+    refused = time_parametrize(W, planner.vmax, planner.amax, planner.jmax,
+                               corner_fits=lambda P, V, A: False, **kw)
+    for timed in (stopped, rounded, refused):
+        _limits_ok(planner, timed)
+        assert np.allclose(timed.positions[0], W[0]) and np.allclose(timed.positions[-1], W[-1])
+        assert np.allclose(timed.velocities[-1], 0.0, atol=1e-6)
+    assert offered
+    assert rounded.duration < stopped.duration - 0.2, (rounded.duration, stopped.duration)
+    assert refused.duration == pytest.approx(stopped.duration)
+    # the stopped timing passes both corners at rest, the rounded one never stops on the way
+    def slowest_between_ramps(timed):
+        speed = np.max(np.abs(timed.velocities), axis=1)
+        moving = np.flatnonzero(speed > 0.3)
+        return float(np.min(speed[moving[0]:moving[-1] + 1]))
+    assert slowest_between_ramps(stopped) < 1e-9
+    assert slowest_between_ramps(rounded) > 0.05
+    # inside the corner: never further from the polyline than the corner cut
+    assert max(_off_path(q, W) for q in rounded.positions) < 0.35
+
+
+def _off_path(q, W):
+    """Joint-space distance of q from the polyline W."""
+    W = np.asarray(W, float)
+    a, d = W[:-1], np.diff(W, axis=0)
+    s = np.clip(np.einsum("ij,ij->i", q - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-18), 0, 1)
+    return float(np.min(np.linalg.norm(a + s[:, None] * d - q, axis=1)))
+
+
+def test_rounded_planned_moves_are_clear_and_not_slower(cell, model):
+    """The cell's moves planned with and without rounded corners: the rounded ones are clear at
+    a quarter of the resolution, within the limits and the TCP cap, and none is slower."""
+    plain = Planner(model, PlanningConfig(margin_m=MARGIN, time_limit_s=5.0, blend_stops=False),
+                    max_tcp_speed=cell.safety.max_tcp_speed)
+    rounded = Planner(model, PlanningConfig(margin_m=MARGIN, time_limit_s=5.0, blend_stops=True),
+                      max_tcp_speed=cell.safety.max_tcp_speed)
+    q = np.asarray(model.home, float)
+    total = {"plain": 0.0, "rounded": 0.0}
+    try:
+        for mv in decaking_moves(cell.stations)[:7]:
+            if mv.holding:
+                model.attach_box("part", INSOLE_HALF)
+            else:
+                model.detach()
+            a = plain.plan_move(q, mv.goal, retreat=mv.retreat, approach=mv.approach)
+            hit = model.check(a.path[0])   # a part just picked lies on its support (plan_move)
+            touching = {frozenset((hit.a, hit.b))} if hit is not None and "held part" in str(hit) else None
+            b = rounded.time(a.path, touching)
+            # the turns leave the checked path: re-check them (the rest is the plain path, whose
+            # ends may lie within the line margin of a station)
+            off = np.array([_off_path(q, a.timed.positions) > 1e-4 for q in b.positions])
+            for i in np.flatnonzero(off[1:] | off[:-1]):
+                _fine_clear(model, b.positions[i:i + 2])
+            _limits_ok(rounded, b)
+            assert float(np.max(rounded.tcp_speed(b))) <= rounded.max_tcp_speed + 1e-6
+            assert b.duration <= a.timed.duration + 1e-6, mv.name
+            total["plain"] += a.timed.duration
+            total["rounded"] += b.duration
+            q = a.timed.positions[-1]
+    finally:
+        model.detach()
+    assert total["rounded"] < total["plain"] - 0.3, total
+
+
 def test_planner_service_from_cell_config(cell):
     """`planning:` absent or disabled -> no service (straight moves stay); a bad key -> a clear
     message naming the key; enabled -> plans on its worker thread."""
