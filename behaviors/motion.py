@@ -29,6 +29,9 @@ from planning.errors import StartInCollision
 from .common import Failed, ProcessBehaviour, station_pose, tool_down
 
 
+START_LIFTS = 3   # guarded lifts out of a start the planner refuses (3 cm each) before a move fails
+
+
 class MotionParams(BehaviorParams):
     transit_z: float = param(0.35, unit="m", ge=0.05, le=1.5,
                              doc="height (world z) at which the tool crosses between stations")
@@ -124,7 +127,7 @@ class MovesMixin:
             retreat = 0.0
         descent = float(min(0.06, max(0.0, lift - final.position[2])))
         held = self._held_tag()
-        for attempt in (0, 1):
+        for attempt in range(START_LIFTS + 1):
             fut = svc.submit(state.joint_positions, final.as_matrix(), held=held, approach=descent,
                              retreat=retreat, goal_is_pose=True)
             # on a simulated clock, wait for the plan without letting simulated time run on: how
@@ -136,10 +139,13 @@ class MovesMixin:
                 move = fut.result()  # typed PlanningError -> FAILURE with the reason
                 break
             except StartInCollision as e:
-                # within the margin but not touching (a held part still in the flipper's mouth
-                # after a failed release, high above the transit height, so no retreat line):
-                # leave straight up under the force guard, once, and plan from there
-                if attempt or e.distance <= 0 or held is None:
+                # within the margin (a held part still in the flipper's mouth after a failed
+                # release, high above the transit height, so no retreat line), or the held part's
+                # box inside a neighbouring bin's wall (the model centres a 250 mm box on the cup;
+                # a part lifted beside the origin bin's wall next to the destination bin, 30 mm
+                # away): leave straight up under the force guard (what really touches stops it)
+                # and plan from there, up to START_LIFTS times
+                if attempt == START_LIFTS or held is None or (e.distance <= 0 and "held part" not in e.what):
                     raise
                 self.emit("start_too_close", what=e.what, clearance_mm=round(e.distance * 1000, 1))
                 yield from self.guarded_lift(arm, np.array([0.0, 0.0, 1.0]), watch=watch)

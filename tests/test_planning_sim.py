@@ -106,3 +106,60 @@ def test_decaking_transit_uses_the_planner_when_enabled(setup):
     end = arm.state().tcp_pose.position
     assert np.allclose(end, (rb[0], rb[1], rb[2] + 0.06), atol=0.005)
     assert world.contact_force() < 1.0
+
+
+def test_a_held_part_over_the_next_bins_wall_is_lifted_out_before_the_move(setup):
+    """A part picked in the origin bin's corner next to the destination bin, lying diagonally:
+    the planner's box for it (centred on the cup) reaches into the destination bin's wall, so
+    the planner refuses the start; transit_to leaves straight up under the force guard (3 cm at
+    a time) and plans from there, instead of failing the move."""
+    import py_trees
+    from py_trees.common import Status
+
+    from behaviors.common import ProcessBehaviour, tool_down
+    from behaviors.motion import MotionParams, MovesMixin
+    from cell.context import RunContext
+
+    cell, clock, arm, world, _ = setup
+
+    class Carry(MovesMixin, ProcessBehaviour):
+        Params = MotionParams
+        devices = {"arm": object}
+        ports = {}
+        held = None
+
+        def _held_tag(self):
+            return self.held
+
+        def process(self):
+            for target, held in self.targets:
+                self.held = held
+                yield from self.transit_to(self.device("arm"), target)
+            return Status.SUCCESS
+
+    py_trees.blackboard.Blackboard.clear()
+    config = cell.model_copy(update={"planning": {"margin_m": 0.01}})
+    ctx = RunContext({"arm": arm}, clock, stations={k: v.model_dump() for k, v in cell.stations.items()},
+                     config=config, seed=1)
+    node = Carry("Carry", MotionParams(), ctx)
+    br = cell.stations["brush"].position
+    corner = tool_down((0.299, -0.229, 0.046), np.radians(45.0))   # as in a 10-part run
+    node.targets = [(corner, None), (tool_down((br[0], br[1], br[2] + 0.10)), "part-1")]
+    try:
+        t0 = clock.now()
+        status = Status.RUNNING
+        while status == Status.RUNNING and clock.now() - t0 < 30.0:
+            node.tick_once()
+            status = node.status
+            clock.wait_tick(0.02)
+        svc = ctx.services["planner"]
+        svc._set_held("part-1")
+        refused = svc.model.check(np.asarray(arm.state().joint_positions))
+    finally:
+        ctx.services["planner"].close()
+    assert status == Status.SUCCESS, node.failure_reason
+    lifts = [d for k, d in ctx.events if k == "start_too_close"]
+    assert lifts and "destination_bin" in lifts[0]["what"], ctx.events
+    assert refused is None          # at the brush now, clear
+    end = arm.state().tcp_pose.position
+    assert np.allclose(end, (br[0], br[1], br[2] + 0.10), atol=0.005)
