@@ -443,6 +443,43 @@ class Pick(MovesMixin, ProcessBehaviour):
         self.write("failed_picks", [])
         return result
 
+    def _descent_target(self, arm: Arm, target: PartCandidate):
+        """(target, approach normal) of the first clear descent: the pick point, then the part's
+        other flat patches further from the walls (Localize's `alternatives`), each approached
+        along its normal within max_tilt_deg; the first refusal's reason when none is clear."""
+        options = [target] + [dataclasses.replace(target, pick_point=np.asarray(pt, float),
+                                                  normal=np.asarray(nn, float))
+                              for pt, nn in (target.alternatives or [])]
+        refused: Failed | None = None
+        for k, option in enumerate(options):
+            option = self._within_tilt(option)
+            try:
+                chosen, n = yield from self._clear_descent(arm, option, np.asarray(option.normal, float))
+            except Failed as e:
+                refused = refused or e
+                continue
+            if k:
+                moved = np.linalg.norm(np.asarray(option.pick_point) - np.asarray(target.pick_point))
+                self.emit("pick_point_moved", part=self.read("part_tag"), alternative=k,
+                          moved_mm=round(float(moved) * 1000, 1), why=str(refused)[:200])
+            return chosen, n
+        raise refused
+
+    def _within_tilt(self, target: PartCandidate) -> PartCandidate:
+        """The target with its normal turned to at most max_tilt_deg from vertical: a steep patch
+        (a part leaning in the tray) is approached tilted only so far (the bellows lip takes the
+        rest, within the cup's normal tolerance); the arm may not reach the full tilt next to a
+        station."""
+        p = self.params
+        n = np.asarray(target.normal, float) / np.linalg.norm(target.normal)
+        tilt = float(np.arccos(np.clip(n[2], -1.0, 1.0)))
+        if tilt > np.radians(p.max_tilt_deg):
+            side = n - n[2] * np.array([0.0, 0.0, 1.0])
+            side /= np.linalg.norm(side)
+            a = np.radians(p.max_tilt_deg)
+            n = np.array([0.0, 0.0, np.cos(a)]) + side * np.sin(a)
+        return dataclasses.replace(target, normal=n)
+
     def _clear_descent(self, arm: Arm, target: PartCandidate, n: np.ndarray):
         """The approach direction for the guarded descent. The planner checks the move to the
         point above the part, not the descent itself; with the cup tilted towards a bin wall the
@@ -494,18 +531,7 @@ class Pick(MovesMixin, ProcessBehaviour):
             # the cup holds something already (a release that did not happen: stuck relay); a
             # second part cannot be picked, and the first must not be carried into the bin
             raise Failed("the cup is already sealed on something: it must be emptied before a pick")
-        n = np.asarray(target.normal, float) / np.linalg.norm(target.normal)
-        tilt = float(np.arccos(np.clip(n[2], -1.0, 1.0)))
-        if tilt > np.radians(p.max_tilt_deg):
-            # a steep patch (a part leaning in the tray): approach tilted only so far (the bellows
-            # lip takes the rest, within the cup's normal tolerance); the arm may not reach the
-            # full tilt next to a station
-            side = n - n[2] * np.array([0.0, 0.0, 1.0])
-            side /= np.linalg.norm(side)
-            a = np.radians(p.max_tilt_deg)
-            n = np.array([0.0, 0.0, np.cos(a)]) + side * np.sin(a)
-            target = dataclasses.replace(target, normal=n)
-        target, n = yield from self._clear_descent(arm, target, n)
+        target, n = yield from self._descent_target(arm, target)
         pick_pose = target.pick_pose
         above = Pose(tuple(np.asarray(target.pick_point) + n * p.approach_height), pick_pose.quaternion)
         yield from self.transit_to(arm, above)

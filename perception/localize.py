@@ -67,6 +67,8 @@ class LocalizeParams:
     # Such an instance stays pickable but comes after every other pickable one.
     max_part_area_m2: float = 0.0
     oversize_factor: float = 1.15
+    # flat patches offered besides the pick point, each further from the region's walls
+    max_alternatives: int = 3
 
 
 @dataclass
@@ -87,6 +89,9 @@ class PartCandidate:
     part_normal: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
     # larger than one part can be (LocalizeParams.max_part_area_m2): touching parts seen as one
     oversize: bool = False
+    # other flat patches (point, normal), each further from the region's side walls than the
+    # pick point, flattest first: Pick tries them when the descent to the pick point meets a wall
+    alternatives: list = field(default_factory=list)
 
     @property
     def pick_pose(self) -> Pose:
@@ -108,7 +113,8 @@ class PartCandidate:
                 "part_normal": np.asarray(self.part_normal).round(3).tolist(),
                 "exposed_area_cm2": round(self.exposed_area_m2 * 1e4, 1), "n_points": self.n_points,
                 "label": self.label, "score": round(self.score, 3), "pickable": self.pickable,
-                "reasons": self.reasons} | ({"oversize": True} if self.oversize else {})
+                "reasons": self.reasons} | ({"oversize": True} if self.oversize else {}) | (
+                    {"alternatives": len(self.alternatives)} if self.alternatives else {})
 
 
 def _clean_points(points: np.ndarray, params: LocalizeParams):
@@ -165,11 +171,21 @@ def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str]
         cam = np.asarray(frame.camera_pose.position)
         rng_m = float(np.median(np.linalg.norm(pts - cam, axis=1)))
         px_area = (rng_m / frame.intrinsics.fx) * (rng_m / frame.intrinsics.fy)
-        pick, flat_rms = _best_patch(pts, centroid, params, axis, px_area, keep_in=bin_region)
-        patch = np.linalg.norm(pts[:, :2] - pick[:2], axis=1) < params.cup_radius_m
-        if patch.sum() >= 10:
+        found = _patches(pts, centroid, params, axis, px_area, keep_in=bin_region)
+        pick, flat_rms = (found[0][0], found[0][1]) if found else (centroid, np.inf)
+
+        def patch_normal(point: np.ndarray, default: np.ndarray) -> np.ndarray:
+            patch = np.linalg.norm(pts[:, :2] - point[:2], axis=1) < params.cup_radius_m
+            if patch.sum() < 10:
+                return default
             pn = _plane_normal(pts[patch])
-            n = pn if pn @ np.array([0, 0, 1.0]) > 0 else -pn
+            return pn if pn @ np.array([0, 0, 1.0]) > 0 else -pn
+        n = patch_normal(pick, n)
+        # other flat patches further from the walls, for a pick whose descent meets a wall (the
+        # F/T sensor above the cup meets the top of a 100 mm bin wall on a part lying on the
+        # floor against it: the descent 35 mm from the wall missed by 1-3 mm, session 13)
+        alternatives = [(point, patch_normal(point, n))
+                        for point in further_from_walls(found, bin_region, params)]
         area = pixel_area_m2(frame, mask) / max(float(n[2]), 0.2)
         if bin_region is not None and not bin_region.contains(centroid, params.wall_margin_m):
             reasons.append("outside the bin walls")
@@ -191,7 +207,7 @@ def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str]
         oversize = 0 < params.max_part_area_m2 * params.oversize_factor < area
         out.append(PartCandidate(i, centroid, n, pick, area, len(pts), labels[i], float(scores[i]),
                                  not reasons, reasons, major_axis=axis, part_normal=whole,
-                                 oversize=oversize))
+                                 oversize=oversize, alternatives=alternatives))
     out.sort(key=lambda c: (not c.pickable, c.oversize, -c.exposed_area_m2))
     return out
 
@@ -305,14 +321,45 @@ def _non_flatness(pts: np.ndarray, centre_xy: np.ndarray, r: float) -> float:
 def _best_patch(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
                 axis: np.ndarray | None = None, pixel_area: float | None = None,
                 keep_in: Region | None = None) -> tuple[np.ndarray, float]:
-    """The cup position near the centroid whose footprint lies fully on the part and is flattest.
+    """The flattest valid patch (see `_patches`), or the centroid and inf when none is valid."""
+    found = _patches(pts, centroid, params, axis, pixel_area, keep_in)
+    if not found:
+        return centroid, np.inf
+    point, flat, _ = found[0]
+    return point, flat
+
+
+def _wall_distance(xy: np.ndarray, region: Region) -> float:
+    """Distance (m) from xy to the nearest side wall of the region."""
+    lo, hi = np.asarray(region.lo[:2], float), np.asarray(region.hi[:2], float)
+    return float(min(np.min(np.asarray(xy[:2]) - lo), np.min(hi - np.asarray(xy[:2]))))
+
+
+def further_from_walls(found: list[tuple[np.ndarray, float, float]], region: Region | None,
+                       params: LocalizeParams, step_m: float = 0.005) -> list[np.ndarray]:
+    """Of the valid patches (`_patches`, best first), up to `params.max_alternatives` flat ones
+    lying at least `step_m` further from the region's nearest side wall than the best one, in
+    their order."""
+    if region is None or len(found) < 2:
+        return []
+    at = _wall_distance(found[0][0], region)
+    out = [point for point, flat, _ in found[1:]
+           if flat <= params.flatness_tol_m and _wall_distance(point, region) > at + step_m]
+    return out[:params.max_alternatives]
+
+
+def _patches(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
+             axis: np.ndarray | None = None, pixel_area: float | None = None,
+             keep_in: Region | None = None) -> list[tuple[np.ndarray, float, float]]:
+    """Cup positions near the centroid whose footprint lies fully on the part, flattest first.
 
     Candidates run along the part's long axis (an insole is flat and wide at the forefoot, narrow at
     the arch) and a little across it; a candidate counts only if the points inside the cup's disc
     cover it (point count against the count the camera's pixel footprint predicts) and reach all 8
     sectors of its rim. Among those, the flattest wins, with a small preference for staying near the
     centroid (less peeling moment on the cup while brushing). With `keep_in`, only candidates
-    at least `wall_clearance_m` inside its side walls."""
+    at least `wall_clearance_m` inside its side walls. Returns every valid candidate as (point,
+    non-flatness, score), best score first."""
     r = params.cup_radius_m
     if keep_in is not None:
         inner_lo = np.asarray(keep_in.lo[:2], float) + params.wall_clearance_m
@@ -321,7 +368,7 @@ def _best_patch(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
     a = np.asarray(axis[:2] if axis is not None else (1.0, 0.0), float)
     a = a / max(np.linalg.norm(a), 1e-9)
     b = np.array([-a[1], a[0]])
-    best, best_score, best_flat = centroid, np.inf, np.inf
+    found = []
     for along in np.linspace(-3 * r, 3 * r, 13):
         for across in (-0.4 * r, 0.0, 0.4 * r):
             c = centroid[:2] + along * a + across * b
@@ -340,7 +387,5 @@ def _best_patch(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
                 continue
             flat = _non_flatness(pts[dist < 1.1 * r], c, r)
             score = flat + params.centre_preference * np.hypot(along, across)
-            if score < best_score:
-                best_score, best_flat = score, flat
-                best = np.array([c[0], c[1], float(np.median(pts[inside, 2]))])
-    return best, best_flat
+            found.append((np.array([c[0], c[1], float(np.median(pts[inside, 2]))]), flat, score))
+    return sorted(found, key=lambda f: f[2])

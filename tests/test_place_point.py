@@ -3,6 +3,7 @@ wherever the cup holds it (behaviors/decaking.py)."""
 import itertools
 
 import numpy as np
+import pytest
 
 from behaviors.decaking import place_point
 from perception.localize import Region
@@ -65,6 +66,83 @@ def test_pick_point_keeps_clear_of_the_region_walls():
     assert kept[1] <= region.hi[1] - prm.wall_clearance_m + 1e-9
     assert kept[0] >= region.lo[0] + prm.wall_clearance_m - 1e-9
     assert free[1] > region.hi[1] - prm.wall_clearance_m or free[0] < region.lo[0] + prm.wall_clearance_m
+
+
+def test_other_patches_further_from_the_wall_are_offered():
+    """A flat part on the floor along a bin wall: besides the best patch (kept wall_clearance_m
+    inside), Localize offers flat patches further from the wall, nearest first to the best, for a
+    pick whose descent brings the F/T sensor onto the wall's top."""
+    from perception.localize import LocalizeParams, _patches, _wall_distance, further_from_walls
+    prm = LocalizeParams()
+    rng = np.random.default_rng(1)
+    region = Region(np.array([0.21, -0.32, 0.0]), np.array([0.51, -0.04, 0.1]))
+    x = rng.uniform(0.22, 0.47, 20000)          # an insole 250 x 92 mm, 6 mm from the -y wall
+    y = rng.uniform(-0.314, -0.222, 20000)
+    pts = np.c_[x, y, np.full_like(x, 0.005)]
+    found = _patches(pts, pts.mean(axis=0), prm, np.array([1.0, 0, 0]), keep_in=region)
+    assert found
+    others = further_from_walls(found, region, prm)
+    assert 1 <= len(others) <= prm.max_alternatives
+    best = _wall_distance(found[0][0], region)
+    assert all(_wall_distance(o, region) > best + 0.005 - 1e-9 for o in others)
+    assert further_from_walls(found, None, prm) == []
+    assert further_from_walls(found[:1], region, prm) == []
+
+
+def test_pick_tries_the_other_patches_when_the_descent_meets_a_wall():
+    """Pick._descent_target: the pick point's descent is refused (the F/T sensor on the bin
+    wall's top), so the first alternative whose descent is clear is taken and journaled; with no
+    clear alternative the first refusal is the reason."""
+    from behaviors.common import Failed
+    from behaviors.decaking import Pick
+    from perception.localize import PartCandidate
+
+    def cand(alternatives):
+        p = np.array([0.30, -0.285, 0.005])
+        return PartCandidate(0, p + [0.05, 0, 0], np.array([0, 0, 1.0]), p, 0.016, 900, "part",
+                             0.9, True, [], alternatives=alternatives)
+
+    class Probe:
+        _within_tilt = Pick._within_tilt
+        _descent_target = Pick._descent_target
+        params = Pick.Params()
+
+        def __init__(self, clear_from_y):
+            self.clear_from_y, self.events, self.tried = clear_from_y, [], []
+
+        def read(self, key):
+            return None
+
+        def emit(self, kind, **data):
+            self.events.append((kind, data))
+
+        def _clear_descent(self, arm, target, n):
+            self.tried.append(float(target.pick_point[1]))
+            if target.pick_point[1] < self.clear_from_y:
+                raise Failed("no clear descent to the pick point: origin_bin vs ft_sensor (+1.2 mm)")
+            return target, n
+            yield
+
+    def run(probe, target):
+        gen = probe._descent_target(None, target)
+        try:
+            while True:
+                next(gen)
+        except StopIteration as done:
+            return done.value
+
+    up = np.array([0.0, 0.0, 1.0])
+    others = [(np.array([0.30, -0.282, 0.005]), up), (np.array([0.30, -0.27, 0.005]), up)]
+    probe = Probe(clear_from_y=-0.275)
+    chosen, n = run(probe, cand(others))
+    assert chosen.pick_point[1] == pytest.approx(-0.27) and probe.tried == [-0.285, -0.282, -0.27]
+    assert probe.events[0][0] == "pick_point_moved" and probe.events[0][1]["alternative"] == 2
+    assert "ft_sensor" in probe.events[0][1]["why"]
+    with pytest.raises(Failed, match="ft_sensor"):
+        run(Probe(clear_from_y=0.0), cand(others))
+    probe = Probe(clear_from_y=-1.0)           # the pick point itself is clear: no move, no event
+    chosen, _ = run(probe, cand(others))
+    assert chosen.pick_point[1] == pytest.approx(-0.285) and not probe.events
 
 
 def test_avoid_list_retries_the_last_part_instead_of_giving_up():
