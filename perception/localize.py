@@ -184,8 +184,15 @@ def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str]
         # other flat patches further from the walls, for a pick whose descent meets a wall (the
         # F/T sensor above the cup meets the top of a 100 mm bin wall on a part lying on the
         # floor against it: the descent 35 mm from the wall missed by 1-3 mm, session 13)
+        # (also across the part further than the pick point's own candidates go: a part lying
+        # along the wall is moved off it across its long axis)
+        wide = found[:1] + sorted(found[1:] + (_patches(pts, centroid, params, axis, px_area,
+                                                        keep_in=bin_region,
+                                                        across_r=(-1.2, -0.8, 0.8, 1.2))
+                                               if found and bin_region is not None else []),
+                                  key=lambda f: f[2])
         alternatives = [(point, patch_normal(point, n))
-                        for point in further_from_walls(found, bin_region, params)]
+                        for point in further_from_walls(wide, bin_region, params)]
         area = pixel_area_m2(frame, mask) / max(float(n[2]), 0.2)
         if bin_region is not None and not bin_region.contains(centroid, params.wall_margin_m):
             reasons.append("outside the bin walls")
@@ -350,7 +357,8 @@ def further_from_walls(found: list[tuple[np.ndarray, float, float]], region: Reg
 
 def _patches(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
              axis: np.ndarray | None = None, pixel_area: float | None = None,
-             keep_in: Region | None = None) -> list[tuple[np.ndarray, float, float]]:
+             keep_in: Region | None = None, across_r: tuple[float, ...] = (-0.4, 0.0, 0.4)
+             ) -> list[tuple[np.ndarray, float, float]]:
     """Cup positions near the centroid whose footprint lies fully on the part, flattest first.
 
     Candidates run along the part's long axis (an insole is flat and wide at the forefoot, narrow at
@@ -370,7 +378,7 @@ def _patches(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
     b = np.array([-a[1], a[0]])
     found = []
     for along in np.linspace(-3 * r, 3 * r, 13):
-        for across in (-0.4 * r, 0.0, 0.4 * r):
+        for across in (k * r for k in across_r):
             c = centroid[:2] + along * a + across * b
             if keep_in is not None and (np.any(c < inner_lo) or np.any(c > inner_hi)):
                 continue

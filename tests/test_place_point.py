@@ -82,6 +82,11 @@ def test_other_patches_further_from_the_wall_are_offered():
     found = _patches(pts, pts.mean(axis=0), prm, np.array([1.0, 0, 0]), keep_in=region)
     assert found
     others = further_from_walls(found, region, prm)
+    # the pick point's own candidates lie within 6 mm of the part's axis; further across it
+    wide = found[:1] + _patches(pts, pts.mean(axis=0), prm, np.array([1.0, 0, 0]), keep_in=region,
+                                across_r=(-1.2, 1.2))
+    assert max(_wall_distance(o, region) for o in further_from_walls(wide, region, prm)) > \
+        max(_wall_distance(o, region) for o in others) + 0.005
     assert 1 <= len(others) <= prm.max_alternatives
     best = _wall_distance(found[0][0], region)
     assert all(_wall_distance(o, region) > best + 0.005 - 1e-9 for o in others)
