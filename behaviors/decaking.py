@@ -400,6 +400,10 @@ class PickParams(MotionParams):
                                    "its last samples are the tare, and tared right at the end of the "
                                    "approach they held the move's deceleration (an insole then "
                                    "weighed -110 to -12 g against its 47 g, session 12)")
+    descent_lean_deg: float = param(5.0, unit="deg", ge=0, le=10,
+                                    doc="when no descent turned towards vertical is clear of the "
+                                        "stations, try leaning this far from vertical, eight ways "
+                                        "round (0: never)")
     lift_vertical: bool = param(True, doc="lift the sealed part straight up, not back along the pick "
                                           "normal (a part sloping down towards a bin wall was driven "
                                           "into the wall's foot by a lift along its normal: 120 N on "
@@ -494,9 +498,19 @@ class Pick(MovesMixin, ProcessBehaviour):
             return target, n
         q = arm.state().joint_positions
         reasons = []
-        for share in (0.0, 0.5, 1.0):
-            nk = _tilt_towards_vertical(n, share) if share else n
-            tk = dataclasses.replace(target, normal=nk) if share else target
+        # then, the vertical refused, leaning a few degrees each way round: the F/T sensor ~0.1 m
+        # above the lip moves ~9 mm at 5 deg while the rim drops only 2.2 mm (a thin part on the
+        # floor against a 100 mm wall; leaning 12-15 deg put the rim on the floor, session 12)
+        lean = np.radians(p.descent_lean_deg)
+        leans = [np.array([np.sin(lean) * np.cos(a), np.sin(lean) * np.sin(a), np.cos(lean)])
+                 for a in np.radians(np.arange(0, 360, 45))] if lean > 0 else []
+        shares = [0.0] if n[2] > 1.0 - 1e-9 else [0.0, 0.5, 1.0]
+        for k, share in enumerate(shares + [None] * len(leans)):
+            if share is None:
+                nk = leans[k - len(shares)]
+            else:
+                nk = _tilt_towards_vertical(n, share) if share else n
+            tk = dataclasses.replace(target, normal=nk) if share != 0.0 else target
             pose = tk.pick_pose.as_matrix()
             start, end, deep = pose.copy(), pose.copy(), pose.copy()
             start[:3, 3] = np.asarray(target.pick_point) + nk * p.approach_height
@@ -511,14 +525,14 @@ class Pick(MovesMixin, ProcessBehaviour):
                 yield   # on hardware the tree keeps ticking while the planner checks
             why = fut.result()
             if why is None:
-                if share:
-                    self.emit("approach_turned", part=self.read("part_tag"), towards_vertical=share,
+                if share != 0.0:
+                    self.emit("approach_turned", part=self.read("part_tag"),
+                              towards_vertical=share if share is not None else 1.0,
+                              leaned=share is None,
                               tilt_deg=round(float(np.degrees(np.arccos(np.clip(nk[2], -1, 1)))), 1),
                               why=reasons[0][:200])
                 return tk, nk
             reasons.append(why)
-            if nk[2] > 1.0 - 1e-9:
-                break
         raise Failed(f"no clear descent to the pick point: {reasons[0]}")
 
     def _pick(self):

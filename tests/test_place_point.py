@@ -150,6 +150,70 @@ def test_pick_tries_the_other_patches_when_the_descent_meets_a_wall():
     assert chosen.pick_point[1] == pytest.approx(-0.285) and not probe.events
 
 
+def test_a_descent_refused_upright_leans_a_few_degrees_away_from_the_wall():
+    """Pick._clear_descent: the upright descent to a part on the floor against the bin's -y wall
+    brings the F/T sensor within the line margin of the wall's top; leaning 5 deg (eight ways)
+    is tried next, and the first clear one, away from the wall, is taken and journaled."""
+    from concurrent.futures import Future
+    from types import SimpleNamespace
+
+    from behaviors.common import Failed
+    from behaviors.decaking import Pick
+    from perception.localize import PartCandidate
+
+    class Svc:
+        def __init__(self, clear):
+            self.clear, self.normals = clear, []
+
+        def line_clear(self, q, start, end, T_deep=None, what=""):
+            normal = -np.asarray(start)[:3, 2]          # the tool's +z points into the surface
+            self.normals.append(normal)
+            f = Future()
+            f.set_result(None if self.clear(normal) else "origin_bin vs ft_sensor (+1.2 mm)")
+            return f
+
+    class Probe:
+        _clear_descent = Pick._clear_descent
+        params = Pick.Params()
+
+        def __init__(self, svc):
+            self.svc, self.events = svc, []
+            self.context = SimpleNamespace(clock=SimpleNamespace(simulated=True))
+
+        def _planner(self):
+            return self.svc
+
+        def read(self, key):
+            return None
+
+        def emit(self, kind, **data):
+            self.events.append((kind, data))
+
+    def run(probe, target):
+        gen = probe._clear_descent(SimpleNamespace(state=lambda: SimpleNamespace(joint_positions=[0] * 6)),
+                                   target, np.asarray(target.normal, float))
+        try:
+            while True:
+                next(gen)
+        except StopIteration as done:
+            return done.value
+
+    pt = np.array([0.288, -0.284, 0.004])
+    target = PartCandidate(0, pt, np.array([0, 0, 1.0]), pt, 0.007, 1700, "part", 0.95, True, [])
+    away = Probe(Svc(lambda n: n[1] > 0.05))          # only leaning towards +y (off the wall) clears
+    chosen, n = run(away, target)
+    assert n[1] > 0.05 and np.degrees(np.arccos(n[2])) == pytest.approx(5.0, abs=0.01)
+    assert len(away.svc.normals) >= 2 and away.svc.normals[0][2] == pytest.approx(1.0)
+    assert away.events[0][0] == "approach_turned" and away.events[0][1]["leaned"]
+    never = Probe(Svc(lambda n: False))
+    with pytest.raises(Failed, match="ft_sensor"):
+        run(never, target)
+    assert len(never.svc.normals) == 1 + 8            # upright, then eight ways round
+    upright = Probe(Svc(lambda n: True))
+    chosen, n = run(upright, target)
+    assert n[2] == pytest.approx(1.0) and not upright.events
+
+
 def test_avoid_list_retries_the_last_part_instead_of_giving_up():
     from behaviors.decaking import apply_avoid
     from perception.localize import PartCandidate
