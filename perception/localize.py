@@ -172,6 +172,15 @@ def localize_parts(frame: DepthFrame, masks: list[np.ndarray], labels: list[str]
         rng_m = float(np.median(np.linalg.norm(pts - cam, axis=1)))
         px_area = (rng_m / frame.intrinsics.fx) * (rng_m / frame.intrinsics.fy)
         found = _patches(pts, centroid, params, axis, px_area, keep_in=bin_region)
+        seen_area = pixel_area_m2(frame, mask) / max(float(n[2]), 0.2)
+        if 0 < params.max_part_area_m2 * params.oversize_factor < seen_area:
+            # touching or overlapping parts seen as one: its centroid lies where they meet (a
+            # cup there did not seal, five times on one pile's last two insoles, session 13), so
+            # the flat patch furthest along the instance from it, on one of the parts
+            far = [f for f in _patches(pts, centroid, params, axis, px_area, keep_in=bin_region,
+                                       along_r=6.0) if f[1] <= params.flatness_tol_m]
+            far.sort(key=lambda f: -float(np.linalg.norm(f[0][:2] - centroid[:2])))
+            found = far + [f for f in found if f[1] > params.flatness_tol_m] if far else found
         pick, flat_rms = (found[0][0], found[0][1]) if found else (centroid, np.inf)
 
         def patch_normal(point: np.ndarray, default: np.ndarray) -> np.ndarray:
@@ -357,8 +366,8 @@ def further_from_walls(found: list[tuple[np.ndarray, float, float]], region: Reg
 
 def _patches(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
              axis: np.ndarray | None = None, pixel_area: float | None = None,
-             keep_in: Region | None = None, across_r: tuple[float, ...] = (-0.4, 0.0, 0.4)
-             ) -> list[tuple[np.ndarray, float, float]]:
+             keep_in: Region | None = None, across_r: tuple[float, ...] = (-0.4, 0.0, 0.4),
+             along_r: float = 3.0) -> list[tuple[np.ndarray, float, float]]:
     """Cup positions near the centroid whose footprint lies fully on the part, flattest first.
 
     Candidates run along the part's long axis (an insole is flat and wide at the forefoot, narrow at
@@ -377,7 +386,7 @@ def _patches(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
     a = a / max(np.linalg.norm(a), 1e-9)
     b = np.array([-a[1], a[0]])
     found = []
-    for along in np.linspace(-3 * r, 3 * r, 13):
+    for along in np.linspace(-along_r * r, along_r * r, int(round(4 * along_r)) + 1):
         for across in (k * r for k in across_r):
             c = centroid[:2] + along * a + across * b
             if keep_in is not None and (np.any(c < inner_lo) or np.any(c > inner_hi)):

@@ -154,3 +154,22 @@ def test_two_parts_meeting_at_different_tilts_without_a_rim_are_cut_in_two_given
     one = np.where(flat | tilted, 0.012, 0.0)
     depth1 = (1.0 - one + rng.normal(0, 0.0005, (h, w))).astype(np.float32)
     assert len(seg.segment(grey, depth1, focal_px=K.fx, part_area_m2=0.02)) == 1
+
+
+def test_an_oversize_instance_is_picked_at_an_end_not_where_the_parts_meet():
+    """Two insole-sized slabs end to end at one height are one instance (no rim between them):
+    with the part's area known, the pick point is the flat patch furthest along the instance
+    from its centroid (on one of the parts), not at the centroid, where the parts meet."""
+    from perception.localize import LocalizeParams
+
+    grey, depth, _ = scene([(-0.2, -0.04, 0.0, 0.04, 0.01), (0.0, -0.04, 0.2, 0.04, 0.01)])
+    frame = DepthFrame(grey, depth, K, CAM)
+    inst = ClassicalSegmenter().segment(grey, depth)
+    assert len(inst) == 1
+    region = Region((-0.25, -0.15, -0.01), (0.25, 0.15, 0.2))
+    plain = localize_parts(frame, [inst[0].mask], bin_region=region, floor_z=0.0)[0]
+    known = localize_parts(frame, [inst[0].mask], bin_region=region, floor_z=0.0,
+                           params=LocalizeParams(max_part_area_m2=0.016))[0]
+    assert known.oversize and known.pickable
+    assert abs(plain.pick_point[0] - plain.centroid[0]) < 0.05          # near the seam
+    assert abs(known.pick_point[0] - known.centroid[0]) > 0.07          # on one of the two parts
