@@ -491,7 +491,8 @@ class Pick(MovesMixin, ProcessBehaviour):
         cup that leaks: seen as a 950 N protective stop). So the line down to where the cup's lip
         presses is checked against the stations first, and the approach turned towards vertical
         (half way, then straight down: the bellows takes up to ~20 deg of surface slope) until it
-        is clear; if none is, the pick point fails here, before anything moves."""
+        is clear, then leaning `descent_lean_deg` off vertical eight ways round; if none is, the
+        pick point fails here, before anything moves."""
         p = self.params
         svc = self._planner() if hasattr(self, "_planner") else None
         if svc is None:

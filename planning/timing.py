@@ -20,6 +20,10 @@ no intermediate waypoints, so we do that part ourselves:
    short rest-to-rest piece has a low mean speed, and that mean was all a vertex could pass at.
    A blended profile leaves the straight segments, so the caller's `validate` (a dense collision
    check) must accept it, else that move falls back to stopping at vertices.
+3. `corners="rest"` with `corner_fits`: the corners are stopped at, and `blend_corners` rounds
+   each stop where the caller's check accepts the turn (the planner times a move both ways and
+   executes the faster): the corner rule of 2. passes the corners of a lift -> swing -> descent
+   move nearly at rest, because the joints that lift are not the ones that swing.
 """
 from __future__ import annotations
 
