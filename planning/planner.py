@@ -619,21 +619,30 @@ class Planner:
 
     def _capped(self, path: np.ndarray, blend: bool, speed_scale: np.ndarray | None = None,
                 corners: str = "pass") -> TimedPath:
+        """Timing under the TCP speed cap (see `time`). With corners="rest" the cap is found
+        with the stops in place, then the stops are rounded once (blend_corners): each turn is
+        checked against the cap and for collisions itself, and the rest of the motion is the
+        capped one, so the collision-checked search for turns is not repeated per re-timing."""
         n = max(1, len(path) - 1)
         k = np.ones(n)
         ks = np.ones(n) if speed_scale is None else np.asarray(speed_scale, float).copy()
+
+        def timing(fits=None) -> TimedPath:
+            return time_parametrize(path, self.vmax, self.amax, self.jmax, self.cfg.timing_dt_s,
+                                    blend=blend, validate=None, lower=self.lower,
+                                    upper=self.upper, scale=k, speed_scale=ks, corners=corners,
+                                    corner_fits=fits)
+
+        rounded = corners == "rest"
         peak = 0.0
         for _ in range(10):
-            timed = time_parametrize(path, self.vmax, self.amax, self.jmax, self.cfg.timing_dt_s,
-                                     blend=blend, validate=None, lower=self.lower,
-                                     upper=self.upper, scale=k, speed_scale=ks, corners=corners,
-                                     corner_fits=self._corner_fits if corners == "rest" else None)
+            timed = timing()
             if self.max_tcp_speed is None:
-                return timed
+                return timing(self._corner_fits) if rounded else timed
             speed = self.tcp_speed(timed)
             peak = float(np.max(speed))
             if peak <= self.max_tcp_speed:
-                return timed
+                return timing(self._corner_fits) if rounded else timed
             seg = timed.segment
             kept = [0] + [i for i in range(1, len(path))
                           if np.max(np.abs(path[i] - path[i - 1])) > 1e-9]
