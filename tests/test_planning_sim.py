@@ -56,15 +56,38 @@ def test_sim_arm_executes_planned_moves_without_touching_stations(setup):
     assert worst_track < 0.05
 
 
+def _planning_context(cell, arm, clock):
+    """A run context on the sim arm with `planning:` on (the decaking transits plan)."""
+    import py_trees
+
+    from cell.context import RunContext
+
+    py_trees.blackboard.Blackboard.clear()
+    config = cell.model_copy(update={"planning": {"margin_m": 0.01}})
+    return RunContext({"arm": arm}, clock, stations={k: v.model_dump() for k, v in cell.stations.items()},
+                      config=config, seed=1)
+
+
+def _tick_until_done(node, clock, limit_s: float = 30.0):
+    """Tick a behaviour on the simulated clock until it stops running (or `limit_s` passes)."""
+    from py_trees.common import Status
+
+    t0 = clock.now()
+    status = Status.RUNNING
+    while status == Status.RUNNING and clock.now() - t0 < limit_s:
+        node.tick_once()
+        status = node.status
+        clock.wait_tick(0.02)
+    return status
+
+
 def test_decaking_transit_uses_the_planner_when_enabled(setup):
     """MovesMixin.transit_to with `planning:` in the cell config: one planned trajectory per
     transit on sim.arm (no straight joint move), ending on the target."""
-    import py_trees
     from py_trees.common import Status
 
     from behaviors.common import ProcessBehaviour, tool_down
     from behaviors.motion import MotionParams, MovesMixin
-    from cell.context import RunContext
 
     cell, clock, arm, world, _ = setup
 
@@ -78,10 +101,7 @@ def test_decaking_transit_uses_the_planner_when_enabled(setup):
                 yield from self.transit_to(self.device("arm"), target)
             return Status.SUCCESS
 
-    py_trees.blackboard.Blackboard.clear()
-    config = cell.model_copy(update={"planning": {"margin_m": 0.01}})
-    ctx = RunContext({"arm": arm}, clock, stations={k: v.model_dump() for k, v in cell.stations.items()},
-                     config=config, seed=1)
+    ctx = _planning_context(cell, arm, clock)
     calls = []
     straight = arm.move_joints
     arm.move_joints = lambda *a, **k: calls.append("move_joints") or straight(*a, **k)
@@ -90,12 +110,7 @@ def test_decaking_transit_uses_the_planner_when_enabled(setup):
     rb = cell.stations["reject_bin"].position
     node.targets = [tool_down((br[0], br[1], br[2] + 0.10)), tool_down((rb[0], rb[1], rb[2] + 0.06))]
     try:
-        t0 = clock.now()
-        status = Status.RUNNING
-        while status == Status.RUNNING and clock.now() - t0 < 30.0:
-            node.tick_once()
-            status = node.status
-            clock.wait_tick(0.02)
+        status = _tick_until_done(node, clock)
     finally:
         arm.move_joints = straight
         ctx.services["planner"].close()
@@ -113,12 +128,10 @@ def test_a_held_part_over_the_next_bins_wall_is_lifted_out_before_the_move(setup
     the planner's box for it (centred on the cup) reaches into the destination bin's wall, so
     the planner refuses the start; transit_to leaves straight up under the force guard (3 cm at
     a time) and plans from there, instead of failing the move."""
-    import py_trees
     from py_trees.common import Status
 
     from behaviors.common import ProcessBehaviour, tool_down
     from behaviors.motion import MotionParams, MovesMixin
-    from cell.context import RunContext
 
     cell, clock, arm, world, _ = setup
 
@@ -137,21 +150,13 @@ def test_a_held_part_over_the_next_bins_wall_is_lifted_out_before_the_move(setup
                 yield from self.transit_to(self.device("arm"), target)
             return Status.SUCCESS
 
-    py_trees.blackboard.Blackboard.clear()
-    config = cell.model_copy(update={"planning": {"margin_m": 0.01}})
-    ctx = RunContext({"arm": arm}, clock, stations={k: v.model_dump() for k, v in cell.stations.items()},
-                     config=config, seed=1)
+    ctx = _planning_context(cell, arm, clock)
     node = Carry("Carry", MotionParams(), ctx)
     br = cell.stations["brush"].position
     corner = tool_down((0.299, -0.229, 0.046), np.radians(45.0))   # as in a 10-part run
     node.targets = [(corner, None), (tool_down((br[0], br[1], br[2] + 0.10)), "part-1")]
     try:
-        t0 = clock.now()
-        status = Status.RUNNING
-        while status == Status.RUNNING and clock.now() - t0 < 30.0:
-            node.tick_once()
-            status = node.status
-            clock.wait_tick(0.02)
+        status = _tick_until_done(node, clock)
         svc = ctx.services["planner"]
         svc._set_held("part-1")
         refused = svc.model.check(np.asarray(arm.state().joint_positions))
