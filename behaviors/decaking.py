@@ -110,6 +110,11 @@ class LocalizeParamsModel(BehaviorParams):
                                        "<= 0.053 s; whole frames took 0.1-0.7 s, hence 0.35 s before)")
     cup_radius: float = param(0.025, unit="m", gt=0, le=0.1, doc="suction cup radius")
     min_area_factor: float = param(2.0, ge=1.0, le=50, doc="exposed area must exceed this many cups")
+    wall_clearance: float = param(0.035, unit="m", ge=0, le=0.1,
+                                  doc="the pick point stays this far inside the region's side walls "
+                                      "(a bin, the exit tray: the cup's straight descent must clear "
+                                      "them); 0 for a region without walls (the brush: a part lying "
+                                      "near its edge, 31 mm in, had no pick point)")
     part_area: float = param(0.0, unit="cm2", ge=0, le=10000,
                              doc="the area a whole part covers seen from above (0: no check); a seen "
                                  "part more than 1.15 x larger is touching parts seen as one, its pick "
@@ -267,7 +272,7 @@ class Localize(ProcessBehaviour):
                                     bright_min=p.bright_part_grey or None,
                                     part_area_m2=p.part_area * 1e-4 or None)
         lp = LocalizeParams(cup_radius_m=p.cup_radius, min_area_factor=p.min_area_factor,
-                            max_part_area_m2=p.part_area * 1e-4)
+                            max_part_area_m2=p.part_area * 1e-4, wall_clearance_m=p.wall_clearance)
         self._dropped: list[dict] = []   # instances too thinly seen to be candidates (journaled)
         candidates = localize_parts(frame, [i.mask for i in instances], [i.label for i in instances],
                                     [i.score for i in instances], bin_region=region,

@@ -38,7 +38,7 @@ root:
                 - CheckBlackboard: {name: was_lost, key: /lost, op: "true"}
                 - Park: {name: clear_view_of_brush, station: park, transit_speed: "${transit_speed}",
                          joint_speed: "${joint_speed}"}
-                - Localize: {name: find_lost_part, region: brush, segmenter: "${segmenter}", settle_time: 0.5,
+                - Localize: {name: find_lost_part, region: brush, wall_clearance: 0.0, segmenter: "${segmenter}", settle_time: 0.5,
                              wait_for_part: 2.0, depth_median_px: 3,
                              ports: {target: /lost_target, empty: /brush_empty, pickable: /brush_pickable}}
                 - Pick: {name: repick, new_part: false, transit_speed: "${transit_speed}",
@@ -65,7 +65,7 @@ root:
                             - MoveTo: {name: clear_view_after_repick, station: origin_bin, height: 0.3}
                             - force_success:
                                 child:
-                                  Localize: {name: look_at_brush_again, region: brush, segmenter: "${segmenter}",
+                                  Localize: {name: look_at_brush_again, region: brush, wall_clearance: 0.0, segmenter: "${segmenter}",
                                              settle_time: 0.3, depth_median_px: 3,
                                              ports: {target: /other_target, empty: /brush_empty}}
                             - CheckBlackboard: {name: brush_left_empty, key: /brush_empty, op: "true"}
@@ -81,7 +81,7 @@ root:
                             - selector:
                                 name: find_the_other_or_none
                                 children:
-                                  - Localize: {name: find_the_other, region: brush, segmenter: "${segmenter}",
+                                  - Localize: {name: find_the_other, region: brush, wall_clearance: 0.0, segmenter: "${segmenter}",
                                                settle_time: 0.5, wait_for_part: 2.0, depth_median_px: 3,
                                                ports: {target: /lost_target, empty: /brush_empty}}
                                   # nothing there after all (one part seen as two): nothing to clear
