@@ -66,7 +66,8 @@ def main() -> int:
     args = ap.parse_args()
     torch.set_num_threads(1)  # faster than 2 on the oversubscribed shared cores
     for name, d in TEST_SETS.items():
-        if not (d / "annotations.json").exists():
+        # (the in-cell comparison needs no test set: the cell's own camera is the data)
+        if not args.only_localize and not (d / "annotations.json").exists():
             print(f"missing test set {d}: see docs/perception.md to generate it")
             return 2
     res = REPO / "bench/results/perception.json"
