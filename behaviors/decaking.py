@@ -400,6 +400,14 @@ class PickParams(MotionParams):
                                          "47; another part half resting on the lifted one: 78 g (it "
                                          "slides off: 1.6 put that back and cost a pile its last "
                                          "part); three parts 120-149 g")
+    far_load_factor: float = param(1.5, ge=0, le=20,
+                                   doc="a load heavier than this many part_mass whose centre of mass "
+                                       "(from the torque and part_mass) also lies further than "
+                                       "far_com_offset from the cup is more than one part too: put "
+                                       "back (single insoles weigh up to 1.38 parts; 0: no check)")
+    far_com_offset: float = param(0.11, unit="m", ge=0, le=1,
+                                  doc="see far_load_factor: about a part's half length (the insole: "
+                                      "125 mm)")
     tare_settle: float = param(0.1, unit="s", ge=0, le=2,
                                doc="stand still this long above the pick point before taring the F/T: "
                                    "its last samples are the tare, and tared right at the end of the "
@@ -623,9 +631,9 @@ class Pick(MovesMixin, ProcessBehaviour):
             watch_lift()
             samples = ft.samples_since(self.now - p.weigh_time * 0.8)
             load = hanging_load(samples)
-            if p.max_weight_factor > 0 and load is not None and load > p.max_weight_factor * p.part_mass:
-                yield from self._put_back(arm, vac, tag, load)
             com = com_from_torque(samples, p.part_mass)
+            if more_than_one_part(load, com, p):
+                yield from self._put_back(arm, vac, tag, load)
             self.write("held_com", None if com is None else [float(com[0]), float(com[1]), 0.0])
             if com is not None:
                 self.emit("part_weighed", part=tag, com_offset_mm=np.round(com * 1000, 1).tolist(),
@@ -958,6 +966,21 @@ def hanging_load(samples: list, max_side_force: float = 1.0) -> float | None:
     if np.hypot(w[0], w[1]) > max_side_force:
         return None
     return float(w[2] / 9.81)
+
+
+def more_than_one_part(load: float | None, com: np.ndarray | None, p: "PickParams") -> bool:
+    """Does the weighed load say more than one part came up? Heavier than `max_weight_factor`
+    parts; or heavier than `far_load_factor` parts (single insoles weigh up to 1.38) with the
+    centre of mass, read from the torque with one part's mass, further than `far_com_offset` from
+    the cup: the torque of two parts read as one's puts it beyond the part's own half length (a
+    second insole lying on the picked one, 83 g at "136 mm", fell off on the way to the brush,
+    session 13)."""
+    if load is None or p.part_mass <= 0:
+        return False
+    if p.max_weight_factor > 0 and load > p.max_weight_factor * p.part_mass:
+        return True
+    return bool(p.far_load_factor > 0 and com is not None and load > p.far_load_factor * p.part_mass
+                and float(np.hypot(com[0], com[1])) > p.far_com_offset)
 
 
 def com_from_torque(samples: list, mass: float, max_offset: float = 0.2,

@@ -214,6 +214,21 @@ def test_a_descent_refused_upright_leans_a_few_degrees_away_from_the_wall():
     assert n[2] == pytest.approx(1.0) and not upright.events
 
 
+def test_more_than_one_part_by_weight_or_by_weight_and_reach():
+    """Pick's weighing: above 1.8 parts is more than one part; above 1.5 parts only when the centre
+    of mass read with one part's mass lies beyond a part's half length (the 83 g load at 136 mm
+    of session 13); single insoles (30-65 g, their centre within the part) are never put back."""
+    from behaviors.decaking import Pick, more_than_one_part
+    prm = Pick.Params()
+    near, far = np.array([0.03, -0.02]), np.array([-0.136, -0.026])
+    assert more_than_one_part(0.0883, near, prm)                   # 1.88 parts, wherever
+    assert more_than_one_part(0.0832, far, prm)                    # 1.77 parts, 138 mm out
+    assert not more_than_one_part(0.0832, near, prm)               # 1.77 parts, near the cup
+    assert not more_than_one_part(0.065, far, prm)                 # a single insole held at its tip
+    assert not more_than_one_part(0.065, None, prm) and not more_than_one_part(None, far, prm)
+    assert not more_than_one_part(0.0832, far, Pick.Params(far_load_factor=0.0))
+
+
 def test_avoid_list_retries_the_last_part_instead_of_giving_up():
     from behaviors.decaking import apply_avoid
     from perception.localize import PartCandidate
