@@ -286,7 +286,9 @@ def test_state_during_a_stream_comes_from_the_slvmove_replies(fmt):
         r.emu._execute = lambda cid, cmd, param: (calls.append(cmd.lower()),
                                                   real(cid, cmd, param))[1]
         q0 = np.array(r.denso.state().joint_positions)
-        traj = JointTrajectory(np.array([0.0, 0.5]), np.vstack([q0, q0 + 0.1]))
+        # 1 s of stream (was 0.5 s: 4 samples instead of >= 5 when the 2 cores were shared with
+        # two benches during a CI run)
+        traj = JointTrajectory(np.array([0.0, 1.0]), np.vstack([q0, q0 + 0.1]))
         job = r.denso.execute_trajectory(traj)
         time.sleep(0.1)
         t_end = time.monotonic() + 0.1
