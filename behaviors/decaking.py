@@ -99,10 +99,11 @@ class LocalizeParamsModel(BehaviorParams):
                                                       "lying on the bristles stands only a few mm above "
                                                       "them, within the depth noise (raw: 3 of 6 parts "
                                                       "released on the brush pickable, 3x3: 6 of 6)")
-    area_of_interest: bool = param(True, doc="classical: capture and analyse only the region's "
-                                             "pixels (+ a margin): the camera matches less, the cell "
-                                             "computes less; off: the whole frame (maskrcnn always "
-                                             "gets the whole frame: it sees grey around the region)")
+    area_of_interest: bool = param(True, doc="capture only the pixels the analysis looks at: the "
+                                             "camera matches less, the cell computes less (classical: "
+                                             "the region's pixels + a margin; maskrcnn: the largest "
+                                             "window the network is run on around the region, which "
+                                             "holds the grey around it); off: the whole frame")
     processing_time: float = param(0.15, unit="s", ge=0, le=5,
                                    doc="modelled perception compute time (simulation only; "
                                        "journaled compute_s with the area of interest, 2 cores at "
@@ -243,12 +244,21 @@ class Localize(ProcessBehaviour):
         raise Failed(f"no pickable part in {p.region} ({n_instances} seen: {'; '.join(reasons)})")
 
     def _area_of_interest(self, region: Region) -> PixelBox | None:
-        """The pixels the classical analysis looks at (the region's floor rectangle as seen, grown by
-        AOI_MARGIN_PX for the filters), or None for the whole frame."""
-        if not self.params.area_of_interest or self.params.segmenter != "classical":
+        """The pixels the analysis looks at, or None for the whole frame. Classical: the region's
+        floor rectangle as seen, grown by AOI_MARGIN_PX for the filters. Maskrcnn: the largest
+        window the network can be run on around the region grown by `network_pad`
+        (perception/window.py `capture_box`: the network also sees the grey around the bin)."""
+        p = self.params
+        if not p.area_of_interest:
             return None
         camera = self.device("camera")
         k = camera.intrinsics
+        if p.segmenter == "maskrcnn":
+            from perception.window import capture_box
+            cfg = self._segmenter().config
+            y0, y1, x0, x1 = capture_box(k, camera.pose, region.lo, region.hi, grow=p.network_pad,
+                                         px_per_m=cfg.px_per_m, net_hw=(cfg.min_size, cfg.max_size))
+            return PixelBox(x0, y0, x1, y1).clipped(k.width, k.height)
         mask = region_mask(k, camera.pose, region, margin=0.01)
         return PixelBox.around(mask, margin=AOI_MARGIN_PX)
 
@@ -256,7 +266,9 @@ class Localize(ProcessBehaviour):
         p = self.params
         if frame.roi is not None and p.segmenter == "classical":
             # the camera matched only its area of interest: the rest of the frame is empty, so
-            # the analysis runs on that box alone (the same pixels, a fraction of the work)
+            # the analysis runs on that box alone (the same pixels, a fraction of the work; the
+            # network keeps the whole frame: it decides by the share of pixels with depth
+            # whether it was given a region to cut its window around, Predictor.predict)
             frame = frame.cropped(frame.roi)
         roi = roi_mask(frame, region, margin=0.01)
         # the segmenter may see a smoothed depth; the part's points (pick point, normals) come

@@ -98,6 +98,11 @@ class MaskRCNNSegmenter:
             self._predictor = Predictor.load(self.model_path, device=self.device)
         return self._predictor
 
+    @property
+    def config(self):
+        """The network's `ModelConfig` (input size, pixel scale, classes); loads the model."""
+        return self._load().cfg
+
     def segment(self, grey: np.ndarray, depth: np.ndarray, fx: float | None = None) -> list[Instance]:
         """Instances, highest score first. `fx` (px, e.g. `frame.intrinsics.fx`) overrides the
         constructor's: a caller with a `DepthFrame` should pass it, since without it the network

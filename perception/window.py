@@ -74,3 +74,24 @@ def centroid_inside(mask: np.ndarray, region: np.ndarray) -> bool:
         return False
     y, x = int(round(ys.mean())), int(round(xs.mean()))
     return bool(region[min(max(y, 0), region.shape[0] - 1), min(max(x, 0), region.shape[1] - 1)])
+
+
+def capture_box(intrinsics, camera_pose, lo, hi, grow: float, px_per_m: float,
+                net_hw: tuple[int, int] = (NET_H, NET_W), margin: int = 16,
+                shape=None) -> tuple[int, int, int, int]:
+    """(y0, y1, x0, x1): the pixels a camera must match (its area of interest) so that the
+    network's window around the region (`window`, as `Predictor.predict` cuts it) lies inside,
+    whatever the scene.
+
+    The window's size follows the median depth of the region's pixels, which is not known
+    before the capture: the nearest corner of the region's box (its top, nearest the camera)
+    gives the largest window any scene in it can ask for; `margin` pixels around cover a window
+    centred a few pixels off (a bounding box shrunk by pixels without depth)."""
+    h, w = shape if shape is not None else (intrinsics.height, intrinsics.width)
+    grown = region_pixels(intrinsics, camera_pose, lo, hi, grow=grow, shape=(h, w))
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                        for z in (lo[2], hi[2])], float)
+    cam_inv = camera_pose.inverse().as_matrix()
+    nearest = float(np.min(corners @ cam_inv[:3, :3].T[:, 2] + cam_inv[2, 3]))
+    y0, y1, x0, x1 = window(grown, px_per_m * nearest / intrinsics.fx, net_hw=net_hw)
+    return max(0, y0 - margin), min(h, y1 + margin), max(0, x0 - margin), min(w, x1 + margin)

@@ -95,3 +95,53 @@ def test_safety_judges_an_area_of_interest_frame_on_its_area():
         assert (job.poll() is JobState.SUCCEEDED) is ok, job.error
         if not ok:
             assert "empty frame" in str(job.error)
+
+
+def _region(cfg, name):
+    st = cfg.stations[name]
+    pos, size = np.asarray(st.position, float), np.asarray(st.size, float)
+    return Region(tuple(pos - [size[0] / 2, size[1] / 2, 0]),
+                  tuple(pos + [size[0] / 2, size[1] / 2, size[2]]))
+
+
+def test_network_area_of_interest_holds_its_window_and_finds_the_whole_frames_parts(tmp_path: Path):
+    """With the network, the camera matches only the largest window the network is run on around
+    the region: every window `Predictor.predict` cuts from a whole frame lies inside it, and the
+    parts found are those of the whole frame."""
+    pytest.importorskip("torch")
+    from perception.window import region_pixels, window
+    cfg = load_cell_config(derived_cell(4, tmp_path))
+    devices, res = build_cell(cfg, SimClock(0.02), seed=3)
+    try:
+        cam = devices["camera"]
+        cam = getattr(cam, "_inner", cam)
+        world = cam.world
+        for _ in range(400):          # the pile settles
+            world.substep()
+        cam.options = cam.options.model_copy(update={"noise": False})
+        whole = _wait(world, cam.capture())
+        loc = _localize({"segmenter": "maskrcnn"})
+        loc.device = lambda name: cam
+        net = loc._segmenter().config
+        k = cam.intrinsics
+        for name in ("origin_bin", "flipper_exit", "brush"):
+            region = _region(cfg, name)
+            box = loc._area_of_interest(region)
+            assert box.width * box.height < 0.4 * k.width * k.height, name
+            grown = region_pixels(k, cam.pose, region.lo, region.hi, grow=loc.params.network_pad)
+            valid = grown & np.isfinite(whole.depth)
+            scale = net.px_per_m / (k.fx / float(np.median(whole.depth[valid])))
+            y0, y1, x0, x1 = window(valid, scale, net_hw=(net.min_size, net.max_size))
+            assert box.u0 <= x0 and x1 <= box.u1 and box.v0 <= y0 and y1 <= box.v1, (name, box)
+        region = _region(cfg, "origin_bin")
+        part = _wait(world, cam.capture(roi=loc._area_of_interest(region)))
+        found_whole, n_whole = loc.analyse(whole, region)
+        found_part, n_part = loc.analyse(part, region)
+        assert n_whole == n_part >= 3
+        assert len(found_whole) == len(found_part)
+        for a in found_whole:
+            b = min(found_part, key=lambda c: np.linalg.norm(c.centroid - a.centroid))
+            assert np.linalg.norm(a.centroid - b.centroid) < 0.002
+            assert a.pickable == b.pickable
+    finally:
+        close_cell(devices, res)
