@@ -26,10 +26,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parts", type=int, default=3)
     ap.add_argument("--brush-time", type=float, default=20.0)
     ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--segmenter", choices=("classical", "maskrcnn"), default="classical")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "decaking.json"))
     args = ap.parse_args(argv)
     rep = run_demo(args.parts, args.brush_time, args.seed, ROOT / "runs" / "bench_decaking",
-                   rerun=False, quiet=True)
+                   rerun=False, quiet=True, segmenter=args.segmenter)
     rep["command"] = "python bench/decaking.py " + " ".join(argv or sys.argv[1:])
     print(format_decaking(rep))
     Path(args.out).write_text(json.dumps(rep, indent=2, default=float))

@@ -44,16 +44,17 @@ def failure_reasons(journal: str, run_id: int) -> list[str]:
     return out
 
 
-def _one_seed(parts: int, brush_time: float, seed: int) -> dict:
-    return run_demo(parts, brush_time, seed, ROOT / "runs" / f"bench_seeds_{seed}", rerun=False, quiet=True)
+def _one_seed(parts: int, brush_time: float, seed: int, segmenter: str = "classical") -> dict:
+    return run_demo(parts, brush_time, seed, ROOT / "runs" / f"bench_seeds_{seed}", rerun=False,
+                    quiet=True, segmenter=segmenter)
 
 
-def _in_fresh_process(parts: int, brush_time: float, seed: int) -> dict:
+def _in_fresh_process(parts: int, brush_time: float, seed: int, segmenter: str = "classical") -> dict:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as ex:
-        return ex.submit(_one_seed, parts, brush_time, seed).result()
+        return ex.submit(_one_seed, parts, brush_time, seed, segmenter).result()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -61,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
     ap.add_argument("--parts", type=int, default=3)
     ap.add_argument("--brush-time", type=float, default=20.0)
+    ap.add_argument("--segmenter", choices=("classical", "maskrcnn"), default="classical",
+                    help="Localize's instance segmenter (the tree's segmenter parameter)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "decaking_seeds.json"))
     args = ap.parse_args(argv)
     states: collections.Counter = collections.Counter()
@@ -68,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     cycles, per_seed = [], []
     t0 = time.monotonic()
     for i, seed in enumerate(args.seeds):
-        rep = _in_fresh_process(args.parts, args.brush_time, seed)
+        rep = _in_fresh_process(args.parts, args.brush_time, seed, args.segmenter)
         # every part tag's final state (a part dropped and found again under a new tag once)
         finals = collections.Counter(rep["final_states"])
         # parts the job never picked are still in the origin bin
@@ -86,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     total = len(args.seeds) * args.parts
     out = {
         "seeds": args.seeds, "parts_per_seed": args.parts, "parts": total,
+        "segmenter": args.segmenter,
         "parts_stowed": states.get("stowed", 0),
         "stowed_rate": round(states.get("stowed", 0) / total, 3),
         "final_states": dict(states),
