@@ -77,6 +77,14 @@ class PartAccounting:
 
     # --- the invariant, on every event ---
     def observe(self, kind: str, data: dict) -> None:
+        if kind != "part_truth" and self.world is not None:
+            # the simulated cup attaches its body when the vacuum has built up, which can be a
+            # step after the seal check journaled "in_cup": ask again at every later event while
+            # the part is held (a load put straight back had no truth, and the same insole picked
+            # again under a new tag counted as a part left in the bin)
+            for tag, rec in self.parts.items():
+                if rec.get("state") in HELD and tag not in self.truth:
+                    self._record_truth(tag)
         if kind == "safety":
             self._vacuum_lost(data)
             return

@@ -93,3 +93,25 @@ def test_vacuum_lost_with_a_part_in_the_cup_journals_it_lost():
     assert violations(ctx) == []                     # the cup was empty: no "holds part-1 already"
     ctx.emit("safety", node="safety/stop", message="F/T reads 400 N above the contact force limit")
     assert len([d for k, d in ctx.events if k == "part_state" and d["state"] == "lost"]) == 1
+
+
+def test_truth_is_taken_when_the_cup_attaches_a_step_after_the_seal_check():
+    """The simulated cup attaches its body when the vacuum has built up: a load put straight back
+    (more than one part came up) still gets the simulator's truth, so the same insole picked
+    again under a new tag is the same part."""
+    from types import SimpleNamespace
+    acc, ctx = setup()
+    part = SimpleNamespace(id="insole_5", body=7)
+    scene = SimpleNamespace(part_by_body=lambda b: part if b == 7 else None)
+    acc.world = SimpleNamespace(scene=scene, attached={})
+    ctx.emit("part_state", node="n", part="part-5", state="in_cup", place="cup")
+    assert "part-5" not in acc.truth                # not attached yet
+    acc.world.attached[7] = 1
+    ctx.emit("more_than_one_part", node="n", part="part-5", load_g=88.5)
+    assert acc.truth["part-5"] == "insole_5"
+    truths = [d for k, d in ctx.events if k == "part_truth"]
+    assert [(d["part"], d["sim_part"]) for d in truths] == [("part-5", "insole_5")]
+    acc.world.attached.clear()
+    ctx.emit("part_state", node="n", part="part-5", state="in_bin", place="origin_bin")
+    ctx.emit("part_state", node="n", part="part-6", state="in_cup", place="cup")
+    assert "part-6" not in acc.truth and violations(ctx) == []
