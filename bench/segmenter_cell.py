@@ -1,4 +1,4 @@
-"""The classical segmenter on the decaking cell's own captures, against the simulator's truth.
+"""The segmenters on the decaking cell's own captures, against the simulator's truth.
 
 Runs the demo job (`cell demo`) on each pile of `--seeds` (a fresh process per seed, like
 bench/decaking_seeds.py), keeps every capture Localize analyses in the origin bin (its area of
@@ -12,8 +12,10 @@ classical segmenter and counts, against the truth:
 - parts (>= 300 pixels visible in the region); *split*: two or more instances each hold >= 20 % of
   the part's visible pixels; *found*: an instance with IoU >= 0.5.
 
-Variants: `classical` (no part area: the segmenter as it was until session 12) and
-`classical+part_area` (the tree's `part_area_cm2`, 163 cm2 for the insole: the two-plane split).
+Variants: `classical` (no part area: the segmenter as it was until session 12),
+`classical+part_area` (the tree's `part_area_cm2`, 163 cm2 for the insole: the two-plane split)
+and `maskrcnn` (the committed network as Localize runs it, on the same scene rendered as its own
+area of interest sees it: the window around the region, grey around the bin included).
 Figures to bench/results/segmenter_cell.json.
 
 Run: .venv/bin/python bench/segmenter_cell.py --seeds 1 2 3 4 5 6 --parts 10
@@ -65,6 +67,7 @@ def _capture_seed(parts: int, seed: int, frames: str) -> int:
                                 fx=np.float64(f.intrinsics.fx),
                                 median_px=np.int32(self.params.depth_median_px),
                                 t=np.float64(self.now))
+            _save_network_view(self, region, out / f"n{seed}_{saved[0]:03d}.npz")
             saved[0] += 1
         return result
 
@@ -76,6 +79,47 @@ def _capture_seed(parts: int, seed: int, frames: str) -> int:
     return saved[0]
 
 
+_NETWORK = []
+
+
+def _network():
+    """The committed network (models/maskrcnn_default.pt), loaded once per process."""
+    if not _NETWORK:
+        from perception.segmenter import MaskRCNNSegmenter
+        _NETWORK.append(MaskRCNNSegmenter())
+    return _NETWORK[0]
+
+
+def _save_network_view(loc, region, path: Path) -> None:
+    """The same scene as the network's Localize would capture it (its area of interest, the
+    window around the region grown by `network_pad`; perception/window.py `capture_box`), with
+    the camera's truth. Rendered now, on the camera's noise generator saved and restored, so the
+    run goes on exactly as without it."""
+    import behaviors.decaking as D
+    from perception.window import capture_box
+
+    cam = loc.device("camera")
+    cam = getattr(cam, "_inner", cam)
+    k = cam.intrinsics
+    net = _network().config
+    y0, y1, x0, x1 = capture_box(k, cam.pose, region.lo, region.hi, grow=0.05,
+                                 px_per_m=net.px_per_m, net_hw=(net.min_size, net.max_size))
+    from drivers.types import PixelBox
+    state = cam._rng.bit_generator.state
+    try:
+        frame = cam.render(roi=PixelBox(x0, y0, x1, y1))
+        body = cam.ground_truth(frame)["body_mask"]
+    finally:
+        cam._rng.bit_generator.state = state
+    parts_px = [int(b) for b in cam.ground_truth(frame)["part_ids"]]
+    np.savez_compressed(path, grey=D._grey(frame.image), depth=frame.depth.astype(np.float32),
+                        roi=D.roi_mask(frame, region, margin=0.01), body=body.astype(np.int32),
+                        parts=np.asarray(parts_px, np.int32),
+                        k=np.array([k.width, k.height, k.fx, k.fy, k.cx, k.cy], np.float64),
+                        pose=cam.pose.as_matrix(), lo=np.asarray(region.lo, float),
+                        hi=np.asarray(region.hi, float))
+
+
 def _in_fresh_process(parts: int, seed: int, frames: Path) -> int:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
@@ -84,14 +128,39 @@ def _in_fresh_process(parts: int, seed: int, frames: Path) -> int:
         return ex.submit(_capture_seed, parts, seed, str(frames)).result()
 
 
+def _score(tot: dict, masks: list, body: np.ndarray, roi: np.ndarray, parts_px: np.ndarray,
+           depth: np.ndarray, fx: float) -> None:
+    """Add one capture's instances (masks) to the counts, against the camera's truth."""
+    parts = [b for b in np.unique(body[roi]) if b in set(parts_px.tolist())
+             and int(((body == b) & roi).sum()) >= MIN_VISIBLE_PX]
+    tot["captures"] += 1
+    tot["instances"] += len(masks)
+    tot["parts"] += len(parts)
+    for m in masks:
+        n = int(m.sum())
+        if sum(int((m & (body == b)).sum()) >= SHARE * n for b in parts) >= 2:
+            tot["merged"] += 1
+            area = float(np.nansum((np.where(m, depth, np.nan) / fx) ** 2))
+            tot["merged_larger_than_a_part"] += area > 1.15 * PART_AREA_CM2 * 1e-4
+    for b in parts:
+        vis = (body == b) & roi
+        n = int(vis.sum())
+        tot["parts_split"] += sum(int((m & vis).sum()) >= SHARE * n for m in masks) >= 2
+        tot["parts_found"] += any((m & vis).sum() / max((m | vis).sum(), 1) >= 0.5 for m in masks)
+
+
+def _totals() -> dict:
+    return {"captures": 0, "instances": 0, "merged": 0, "merged_larger_than_a_part": 0,
+            "parts": 0, "parts_split": 0, "parts_found": 0, "seconds": 0.0}
+
+
 def evaluate(paths: list[Path], part_area_m2: float | None) -> dict:
     """Merges, splits and found parts of the classical segmenter over the captures."""
     import behaviors.decaking as D
     from perception.classical import ClassicalSegmenter
 
     seg = ClassicalSegmenter()
-    tot = {"captures": 0, "instances": 0, "merged": 0, "merged_larger_than_a_part": 0,
-           "parts": 0, "parts_split": 0, "parts_found": 0, "seconds": 0.0}
+    tot = _totals()
     for path in paths:
         c = np.load(path)
         depth = c["depth"]
@@ -102,23 +171,38 @@ def evaluate(paths: list[Path], part_area_m2: float | None) -> dict:
         t0 = time.perf_counter()
         inst = seg.segment(c["grey"], depth, focal_px=fx, part_area_m2=part_area_m2)
         tot["seconds"] += time.perf_counter() - t0
-        parts = [b for b in np.unique(body[roi]) if b in set(c["parts"].tolist())
-                 and int(((body == b) & roi).sum()) >= MIN_VISIBLE_PX]
-        tot["captures"] += 1
-        tot["instances"] += len(inst)
-        tot["parts"] += len(parts)
-        for i in inst:
-            n = int(i.mask.sum())
-            if sum(int((i.mask & (body == b)).sum()) >= SHARE * n for b in parts) >= 2:
-                tot["merged"] += 1
-                area = float(np.nansum((np.where(i.mask, depth, np.nan) / fx) ** 2))
-                tot["merged_larger_than_a_part"] += area > 1.15 * PART_AREA_CM2 * 1e-4
-        for b in parts:
-            vis = (body == b) & roi
-            n = int(vis.sum())
-            tot["parts_split"] += sum(int((i.mask & vis).sum()) >= SHARE * n for i in inst) >= 2
-            tot["parts_found"] += any((i.mask & vis).sum() / max((i.mask | vis).sum(), 1) >= 0.5
-                                      for i in inst)
+        _score(tot, [i.mask for i in inst], body, roi, c["parts"], depth, fx)
+    tot["seconds_per_capture"] = round(tot.pop("seconds") / max(tot["captures"], 1), 4)
+    return tot
+
+
+def evaluate_network(paths: list[Path]) -> dict:
+    """The same counts for the network, as Localize runs it (`_network_instances`: the window
+    around the region grown by network_pad, detections kept by centroid or share inside the
+    region and clipped to it), on the network's own view of each capture."""
+    from types import SimpleNamespace
+
+    import behaviors.decaking as D
+    from drivers.types import CameraIntrinsics, DepthFrame, Pose
+    from perception.localize import Region
+
+    loc = D.Localize.__new__(D.Localize)
+    loc.params = D.Localize.Params(segmenter="maskrcnn")
+    seg = _network()
+    tot = _totals()
+    for path in paths:
+        c = np.load(path)
+        w, h, fx, fy, cx, cy = c["k"].tolist()
+        frame = DepthFrame(image=c["grey"], depth=c["depth"],
+                           intrinsics=CameraIntrinsics(int(w), int(h), fx, fy, cx, cy),
+                           camera_pose=Pose.from_matrix(c["pose"]))
+        region = Region(tuple(c["lo"].tolist()), tuple(c["hi"].tolist()))
+        roi = c["roi"]
+        t0 = time.perf_counter()
+        inst = loc._network_instances(seg, frame, c["grey"], region, roi)
+        tot["seconds"] += time.perf_counter() - t0
+        _score(tot, [i.mask for i in inst], c["body"], roi, c["parts"],
+               np.where(roi, c["depth"], np.nan), fx)
     tot["seconds_per_capture"] = round(tot.pop("seconds") / max(tot["captures"], 1), 4)
     return tot
 
@@ -135,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     frames = Path(args.frames)
     started = time.time()
     if not args.reuse:
-        for f in frames.glob("s*_*.npz"):
+        for f in [*frames.glob("s*_*.npz"), *frames.glob("n*_*.npz")]:
             f.unlink()
         for k, seed in enumerate(args.seeds, 1):
             n = _in_fresh_process(args.parts, seed, frames)
@@ -152,6 +236,11 @@ def main(argv: list[str] | None = None) -> int:
         r = evaluate(paths, area)
         result["variants"][name] = r
         print(f"{name:22s} " + ", ".join(f"{k} {v}" for k, v in r.items()), flush=True)
+    views = sorted(p for seed in args.seeds for p in frames.glob(f"n{seed}_*.npz"))
+    if views:
+        r = evaluate_network(views)
+        result["variants"]["maskrcnn"] = r
+        print(f"{'maskrcnn':22s} " + ", ".join(f"{k} {v}" for k, v in r.items()), flush=True)
     result["definitions"] = (f"parts: >= {MIN_VISIBLE_PX} px visible in the region; merged: "
                              f">= 2 parts each >= {SHARE:.0%} of an instance; split: >= 2 instances "
                              f"each >= {SHARE:.0%} of a part's visible pixels; found: IoU >= 0.5; "
