@@ -26,7 +26,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parts", type=int, default=3)
     ap.add_argument("--brush-time", type=float, default=20.0)
     ap.add_argument("--seed", type=int, default=None)
-    ap.add_argument("--segmenter", choices=("classical", "maskrcnn"), default="classical")
+    ap.add_argument("--segmenter", choices=("maskrcnn", "classical"), default=None,
+                    help="Localize's instance segmenter (default: the tree's, maskrcnn)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "decaking.json"))
     args = ap.parse_args(argv)
     rep = run_demo(args.parts, args.brush_time, args.seed, ROOT / "runs" / "bench_decaking",

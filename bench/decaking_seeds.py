@@ -44,12 +44,12 @@ def failure_reasons(journal: str, run_id: int) -> list[str]:
     return out
 
 
-def _one_seed(parts: int, brush_time: float, seed: int, segmenter: str = "classical") -> dict:
+def _one_seed(parts: int, brush_time: float, seed: int, segmenter: str | None = None) -> dict:
     return run_demo(parts, brush_time, seed, ROOT / "runs" / f"bench_seeds_{seed}", rerun=False,
                     quiet=True, segmenter=segmenter)
 
 
-def _in_fresh_process(parts: int, brush_time: float, seed: int, segmenter: str = "classical") -> dict:
+def _in_fresh_process(parts: int, brush_time: float, seed: int, segmenter: str | None = None) -> dict:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -62,8 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
     ap.add_argument("--parts", type=int, default=3)
     ap.add_argument("--brush-time", type=float, default=20.0)
-    ap.add_argument("--segmenter", choices=("classical", "maskrcnn"), default="classical",
-                    help="Localize's instance segmenter (the tree's segmenter parameter)")
+    ap.add_argument("--segmenter", choices=("maskrcnn", "classical"), default=None,
+                    help="Localize's instance segmenter (the tree's segmenter parameter; default: "
+                         "the tree's, maskrcnn)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "decaking_seeds.json"))
     args = ap.parse_args(argv)
     states: collections.Counter = collections.Counter()
@@ -89,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     total = len(args.seeds) * args.parts
     out = {
         "seeds": args.seeds, "parts_per_seed": args.parts, "parts": total,
-        "segmenter": args.segmenter,
+        "segmenter": args.segmenter or "maskrcnn (the tree's default)",
         "parts_stowed": states.get("stowed", 0),
         "stowed_rate": round(states.get("stowed", 0) / total, 3),
         "final_states": dict(states),

@@ -87,8 +87,9 @@ def main() -> int:
     ap.add_argument("--operator", choices=("resume", "abort", "none"), default="resume",
                     help="scripted answer to the tree's operator pauses")
     ap.add_argument("--operator-delay-s", type=float, default=3.0)
-    ap.add_argument("--segmenter", choices=("classical", "maskrcnn"), default="classical",
-                    help="Localize's instance segmenter (the tree's segmenter parameter)")
+    ap.add_argument("--segmenter", choices=("maskrcnn", "classical"), default=None,
+                    help="Localize's instance segmenter (the tree's segmenter parameter; default: "
+                         "the tree's, maskrcnn)")
     ap.add_argument("--twins", action="store_true",
                     help="one fault-free run per round with the faulted runs' settings (same world): "
                          "a detection whose twin shows the same symptom is not counted as attributed")
@@ -106,7 +107,8 @@ def main() -> int:
         return 2
     stamp.write_text(json.dumps(settings, indent=1))
     tree, cell = "trees/decaking.yaml", small_cell(work)
-    common = {"params": {"brush_time_s": args.brush_time_s, "segmenter": args.segmenter},
+    common = {"params": {"brush_time_s": args.brush_time_s,
+                         **({"segmenter": args.segmenter} if args.segmenter else {})},
               "max_sim_s": args.max_sim_s,
               "operator": None if args.operator == "none" else args.operator,
               "operator_delay_s": args.operator_delay_s}

@@ -73,7 +73,9 @@ def _capture_seed(parts: int, seed: int, frames: str) -> int:
 
     D.Localize.analyse = hooked
     try:
-        run_demo(parts, 20.0, seed, out / f"run_{seed}", rerun=False, quiet=True)
+        # the piles run with the classical segmenter (its captures are its area of interest;
+        # the network's view of each is rendered beside it): the runs of the earlier sessions
+        run_demo(parts, 20.0, seed, out / f"run_{seed}", rerun=False, quiet=True, segmenter="classical")
     finally:
         D.Localize.analyse = analyse
     return saved[0]

@@ -201,14 +201,14 @@ def motion_limits() -> dict:
 def run_demo(parts: int = 3, brush_time_s: float = 20.0, seed: int | None = None,
              out_dir: Path = ROOT / "runs" / "demo", rerun: bool = True, quiet: bool = False,
              max_sim_s: float | None = None, operator: str | None = "resume",
-             operator_delay_s: float = 30.0, segmenter: str = "classical") -> dict:
+             operator_delay_s: float = 30.0, segmenter: str | None = None) -> dict:
     """Run the decaking tree on the simulated cell with `parts` insoles and report it.
 
     `operator`: a scripted operator (cell.operator.AutoOperator) answers the cell's requests
     `operator_delay_s` after each (it walks over), "resume" with the simulator's hands (a part
     left on the brush goes to the reject bin) or "abort"; None: nobody answers, a request ends
-    the run after 10 s. `segmenter`: Localize's instance segmenter, "classical" (the tree's
-    default) or "maskrcnn" (the committed network, models/maskrcnn_default.pt)."""
+    the run after 10 s. `segmenter`: Localize's instance segmenter, "maskrcnn" (the committed
+    network, models/maskrcnn_default.pt) or "classical"; None: the tree's default (maskrcnn)."""
     from cell.runner import run_tree
 
     out_dir = Path(out_dir)
@@ -240,7 +240,7 @@ def run_demo(parts: int = 3, brush_time_s: float = 20.0, seed: int | None = None
     timeout = 10.0 if auto is None else operator_delay_s + 10.0
     result = run_tree(TREE, cell, seed=seed, params={"brush_time_s": brush_time_s,
                                                      "operator_timeout_s": timeout,
-                                                     "segmenter": segmenter},
+                                                     **({"segmenter": segmenter} if segmenter else {})},
                       journal_path=journal, rerun_path=(out_dir / "decaking.rrd") if rerun else None,
                       on_run=on_run, log=say, params_from_cli=False,
                       max_sim_s=max_sim_s or 120.0 * parts + 60.0)
@@ -282,9 +282,10 @@ def add_subcommand(subparsers: Any) -> None:
                         "or nobody (a request ends the run after 10 s)")
     p.add_argument("--operator-delay", type=float, default=30.0,
                    help="simulated seconds the scripted operator takes to answer (default 30)")
-    p.add_argument("--segmenter", choices=("classical", "maskrcnn"), default="classical",
-                   help="Localize's instance segmenter: the classical depth-based one (default) or "
-                        "the committed network (models/maskrcnn_default.pt)")
+    p.add_argument("--segmenter", choices=("maskrcnn", "classical"), default=None,
+                   help="Localize's instance segmenter: the committed network "
+                        "(models/maskrcnn_default.pt; the tree's default) or the classical "
+                        "depth-based one")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_demo)
 

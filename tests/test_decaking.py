@@ -467,9 +467,12 @@ def test_a_part_held_far_from_its_centre_is_put_down_and_picked_nearer_it(tmp_pa
     """Brushing a part held far from its centre of mass would peel it off the cup at the first
     touch: Brush puts it down on the bristles instead (centre of mass over the brush), the
     lost-part branch picks it again at its seen centre, and the side is brushed; once per part.
-    The limit is lowered to 40 mm so that an ordinary pick (30-90 mm off centre) exceeds it."""
+    The limit is lowered to 40 mm so that an ordinary pick of the classical segmenter (30-90 mm
+    off centre: its pick patches come from fragments of the part) exceeds it; the network's
+    whole-part masks put the cup ~15 mm from this pile's lone insole's centre."""
     cell = derived_cell(1, tmp_path)
-    run_tree(TREE, cell, cycles=1, params={"brush_time_s": 2.0, "max_held_offset_m": 0.04},
+    run_tree(TREE, cell, cycles=1, params={"brush_time_s": 2.0, "max_held_offset_m": 0.04,
+                                           "segmenter": "classical"},
              journal_path=tmp_path / "j.sqlite", params_from_cli=False, max_sim_s=120)
     j = tmp_path / "j.sqlite"
     regrips = _events(j, "part_regrip")

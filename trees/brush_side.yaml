@@ -8,7 +8,7 @@ params:
   brush_speed: {type: float, default: 0.08, doc: "sliding speed along the cleaning path (m/s)"}
   transit_speed: {type: float, default: 1.0, doc: "linear TCP speed between stations (m/s)"}
   joint_speed: {type: float, default: 2.0, doc: "joint speed between stations (rad/s)"}
-  segmenter: {type: str, default: classical, doc: "classical | maskrcnn"}
+  segmenter: {type: str, default: maskrcnn, doc: "maskrcnn (the committed network, models/maskrcnn_default.pt) | classical (the depth-based segmenter)"}
   attempts: {type: int, default: 3, doc: "brushings of this side, counting the ones after a part lost on the brush was picked again"}
   max_held_offset_m: {type: float, default: 0.0, doc: "put a part held further than this from its centre of mass down on the brush, to be picked again nearer it (m; 0: never)"}
 root:

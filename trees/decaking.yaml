@@ -13,7 +13,7 @@ params:
   brush_speed: {type: float, default: 0.08, doc: "sliding speed along the cleaning path (m/s)"}
   transit_speed: {type: float, default: 1.0, doc: "linear TCP speed between stations (m/s)"}
   joint_speed: {type: float, default: 2.0, doc: "joint speed between stations (rad/s)"}
-  segmenter: {type: str, default: classical, doc: "classical | maskrcnn"}
+  segmenter: {type: str, default: maskrcnn, doc: "maskrcnn (the committed network, models/maskrcnn_default.pt) | classical (the depth-based segmenter)"}
   part_area_cm2: {type: float, default: 163.0, doc: "the area a whole part covers seen from above (cm2; the insole: 163, its mesh's projection); in the origin bin the classical segmenter cuts an instance above 0.6 x this in two where two planes explain it, and a part still seen larger than 1.15 x this is touching parts seen as one and is picked last (0: neither)"}
   pick_attempts: {type: int, default: 3, doc: "localize+pick attempts per part"}
   max_failed_cycles: {type: int, default: 3, doc: "failed parts in a row before the cell asks the operator"}
