@@ -178,7 +178,38 @@ def evaluate(paths: list[Path], part_area_m2: float | None) -> dict:
     return tot
 
 
-def evaluate_network(paths: list[Path]) -> dict:
+def draw_spanning(cases: list, path: Path, share: float) -> None:
+    """Six of the network's instances that lie on two parts (each >= `share` of the mask): the
+    mask in red on the grey image, the simulator's part outlines in cyan."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8))
+    step = max(1, len(cases) // 6)
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, (name, grey, mask, body, roi, parts, shares, score) in zip(axes.flat, cases[::step][:6]):
+        ys, xs = np.nonzero(roi)
+        rgb = np.dstack([grey] * 3).astype(float) / 255
+        rgb[mask] = 0.5 * rgb[mask] + 0.5 * np.array([1.0, 0.2, 0.2])
+        b = np.where(np.isin(body, parts), body, -1)
+        edge = np.zeros(body.shape, bool)
+        edge[:-1] |= b[:-1] != b[1:]
+        edge[:, :-1] |= b[:, :-1] != b[:, 1:]
+        rgb[edge] = (0.0, 1.0, 1.0)
+        ax.imshow(rgb[ys.min():ys.max() + 1, xs.min():xs.max() + 1])
+        ax.set_title(f"{name}: score {score:.2f}, on two parts "
+                     + " / ".join(f"{100 * x:.0f} %" for x in shares[:2]), fontsize=9)
+    fig.suptitle(f"{len(cases)} of the network's instances on the cell's captures lie on two parts "
+                 f"(each >= {share:.0%} of the mask; 6 shown; red: the mask as Localize keeps it, "
+                 "cyan: the simulator's part outlines)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=70)
+    plt.close(fig)
+
+
+def evaluate_network(paths: list[Path], figure: Path | None = None, figure_share: float = 0.35) -> dict:
     """The same counts for the network, as Localize runs it (`_network_instances`: the window
     around the region grown by network_pad, detections kept by centroid or share inside the
     region and clipped to it), on the network's own view of each capture."""
@@ -192,6 +223,7 @@ def evaluate_network(paths: list[Path]) -> dict:
     loc.params = D.Localize.Params(segmenter="maskrcnn")
     seg = _network()
     tot = _totals()
+    spanning: list = []
     for path in paths:
         c = np.load(path)
         w, h, fx, fy, cx, cy = c["k"].tolist()
@@ -205,7 +237,19 @@ def evaluate_network(paths: list[Path]) -> dict:
         tot["seconds"] += time.perf_counter() - t0
         _score(tot, [i.mask for i in inst], c["body"], roi, c["parts"],
                np.where(roi, c["depth"], np.nan), fx)
+        if figure is not None:
+            body = c["body"]
+            parts = [int(b) for b in np.unique(body[roi]) if b in set(c["parts"].tolist())
+                     and int(((body == b) & roi).sum()) >= MIN_VISIBLE_PX]
+            for i in inst:
+                shares = sorted((float((i.mask & (body == b)).sum()) / max(i.area, 1)
+                                 for b in parts), reverse=True)
+                if len(shares) > 1 and shares[1] >= figure_share:
+                    spanning.append((path.stem, c["grey"], i.mask, body, roi, parts, shares, i.score))
     tot["seconds_per_capture"] = round(tot.pop("seconds") / max(tot["captures"], 1), 4)
+    if figure is not None and spanning:
+        draw_spanning(spanning, figure, figure_share)
+        tot[f"spanning_two_parts_{round(figure_share * 100)}pct"] = len(spanning)
     return tot
 
 
@@ -217,6 +261,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="where the captures go (one .npz each)")
     ap.add_argument("--reuse", action="store_true", help="evaluate the captures already there")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "segmenter_cell.json"))
+    ap.add_argument("--figure", default=str(ROOT / "docs" / "figures" / "perception_cell_spanning.png"),
+                    help="picture of the network's instances that lie on two parts")
     args = ap.parse_args(argv)
     frames = Path(args.frames)
     started = time.time()
@@ -240,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:22s} " + ", ".join(f"{k} {v}" for k, v in r.items()), flush=True)
     views = sorted(p for seed in args.seeds for p in frames.glob(f"n{seed}_*.npz"))
     if views:
-        r = evaluate_network(views)
+        r = evaluate_network(views, figure=Path(args.figure))
         result["variants"]["maskrcnn"] = r
         print(f"{'maskrcnn':22s} " + ", ".join(f"{k} {v}" for k, v in r.items()), flush=True)
     result["definitions"] = (f"parts: >= {MIN_VISIBLE_PX} px visible in the region; merged: "

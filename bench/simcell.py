@@ -245,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--decaking", action="store_true",
                     help="time the decaking job of `cell demo` instead of the scripted sequence")
     ap.add_argument("--parts", type=int, default=3, help="--decaking: insoles in the pile")
+    ap.add_argument("--segmenter", choices=("maskrcnn", "classical"), default=None,
+                    help="--decaking: Localize's segmenter (default: the tree's, maskrcnn)")
     ap.add_argument("--job-seed", type=int, default=None,
                     help="--decaking: the pile's seed (default: the cell's, 1); a run with it is "
                     "recorded under realtime_factor_by_seed, the headline is left as it was")
@@ -390,7 +392,7 @@ def decaking_job(args: argparse.Namespace, argv: list[str] | None) -> int:
     p.stepSimulation, p.getCameraImage, cell.runner.run_tree = step, render, run_tree
     try:
         rep = run_demo(args.parts, 20.0, args.job_seed, ROOT / "runs" / "bench_simcell_decaking",
-                       rerun=False, quiet=True)
+                       rerun=False, quiet=True, segmenter=getattr(args, "segmenter", None))
     finally:
         p.stepSimulation, p.getCameraImage, cell.runner.run_tree = step0, render0, run_tree0
         for cls, attr, orig in undo:
@@ -437,7 +439,18 @@ def decaking_job(args: argparse.Namespace, argv: list[str] | None) -> int:
         RESULTS.write_text(json.dumps(data, indent=2) + "\n")
         print(f"wrote realtime_factor_by_seed[{args.job_seed}] to {RESULTS.relative_to(ROOT)}")
         return 0
+    if args.segmenter == "classical":   # beside the headline (the tree's default segmenter)
+        data["realtime_factor_classical"] = {
+            "realtime_factor": round(rtf, 3), "realtime_factor_cpu": round(rtf_cpu, 3),
+            "sim_s": round(sim, 1), "wall_s": round(wall, 1), "cpu_s": round(cpu, 1),
+            "parts_stowed": rep["parts_stowed"], "command": cmd,
+            "load": f"{load0[0]:.1f} -> {load1[0]:.1f}",
+            "host_probe": {"before": probe0, "after": probe1}}
+        RESULTS.write_text(json.dumps(data, indent=2) + "\n")
+        print(f"wrote realtime_factor_classical to {RESULTS.relative_to(ROOT)}")
+        return 0
     data.update({
+        "realtime_factor_segmenter": args.segmenter or "maskrcnn (the tree's default)",
         "realtime_factor": round(rtf, 3),
         "realtime_factor_cpu": round(rtf_cpu, 3),
         "realtime_factor_source": (f"decaking_job: {args.parts} parts ({rep['parts_stowed']} stowed), "
