@@ -264,11 +264,10 @@ class Localize(ProcessBehaviour):
 
     def analyse(self, frame: DepthFrame, region: Region) -> tuple[list[PartCandidate], int]:
         p = self.params
-        if frame.roi is not None and p.segmenter == "classical":
+        if frame.roi is not None:
             # the camera matched only its area of interest: the rest of the frame is empty, so
             # the analysis runs on that box alone (the same pixels, a fraction of the work; the
-            # network keeps the whole frame: it decides by the share of pixels with depth
-            # whether it was given a region to cut its window around, Predictor.predict)
+            # network's window lies inside it, `_area_of_interest`)
             frame = frame.cropped(frame.roi)
         roi = roi_mask(frame, region, margin=0.01)
         # the segmenter may see a smoothed depth; the part's points (pick point, normals) come
@@ -310,8 +309,11 @@ class Localize(ProcessBehaviour):
         p = self.params
         grown = region_pixels(frame.intrinsics, frame.camera_pose, region.lo, region.hi,
                               grow=p.network_pad, shape=frame.depth.shape)
+        # always a window around the grown region (in a frame cropped to the area of interest
+        # the region fills most of the image, which Predictor.predict would otherwise take as
+        # a whole scene)
         found = seg.segment(grey, np.where(grown, frame.depth, np.nan).astype(np.float32),
-                            fx=frame.intrinsics.fx)
+                            fx=frame.intrinsics.fx, around_valid=True)
         keep = {c.strip() for c in p.network_classes.split(",") if c.strip()}
         out = []
         for inst in found:

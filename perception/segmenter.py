@@ -103,7 +103,8 @@ class MaskRCNNSegmenter:
         """The network's `ModelConfig` (input size, pixel scale, classes); loads the model."""
         return self._load().cfg
 
-    def segment(self, grey: np.ndarray, depth: np.ndarray, fx: float | None = None) -> list[Instance]:
+    def segment(self, grey: np.ndarray, depth: np.ndarray, fx: float | None = None,
+                around_valid: bool | None = None) -> list[Instance]:
         """Instances, highest score first. `fx` (px, e.g. `frame.intrinsics.fx`) overrides the
         constructor's: a caller with a `DepthFrame` should pass it, since without it the network
         assumes the training camera and a camera of another pixel scale gets few detections."""
@@ -115,5 +116,6 @@ class MaskRCNNSegmenter:
         if self.labels is not None and not set(self.labels) <= set(pred.cfg.classes):
             raise ValueError(f"labels {sorted(set(self.labels) - set(pred.cfg.classes))} are not classes of "
                              f"{self.model_path} (it has {list(pred.cfg.classes)})")
-        out = pred.predict(grey, depth, score_threshold=self.score_threshold, fx=fx)
+        out = pred.predict(grey, depth, score_threshold=self.score_threshold, fx=fx,
+                           around_valid=around_valid)
         return out if self.labels is None else [i for i in out if i.label in self.labels]

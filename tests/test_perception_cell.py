@@ -58,8 +58,8 @@ class _FakeNet:
     def __init__(self, instances):
         self.instances, self.calls = instances, []
 
-    def segment(self, grey, depth, fx=None):
-        self.calls.append((np.isfinite(depth).copy(), fx))
+    def segment(self, grey, depth, fx=None, around_valid=None):
+        self.calls.append((np.isfinite(depth).copy(), fx, around_valid))
         return self.instances
 
 
@@ -85,7 +85,8 @@ def test_localize_network_instances_pad_centroid_clip_and_classes():
     out = loc._network_instances(net, frame, frame.image, region, roi)
     assert len(out) == 1 and out[0].label == "insole"
     assert np.all(out[0].mask <= roi) and out[0].area == int((big & roi).sum())   # clipped to the region
-    seen, fx = net.calls[0]
+    seen, fx, around_valid = net.calls[0]
+    assert around_valid is True          # a window around the region, in a cropped frame too
     assert fx == pytest.approx(754.7)
     assert seen.sum() > 1.5 * roi.sum() and np.all(seen[roi])    # the network saw the grown region
 

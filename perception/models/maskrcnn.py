@@ -196,13 +196,15 @@ class Predictor:
 
     @torch.no_grad()
     def predict(self, grey: np.ndarray, depth: np.ndarray, score_threshold: float = 0.5,
-                fx: float | None = None) -> list[Instance]:
+                fx: float | None = None, around_valid: bool | None = None) -> list[Instance]:
         """Segment one image. With the camera's `fx` (px), the image is rescaled so the parts have
         the pixel size the network was trained at (`ModelConfig.px_per_m`); without it, the training camera is assumed.
         If the caller blanked (NaN) the depth outside a region of interest, only a window around
         it is processed (perception/window.py: with `fx`, a window of the network's aspect at its
         pixel scale, grey kept in all of it; without, the region's bounding box). Masks come back
-        at full image size."""
+        at full image size. `around_valid`: cut the window around the pixels with depth (True)
+        or not (False) whatever their share; None: when they are under 60 % of the image (a
+        caller that crops the image to its area of interest says True)."""
         check_inputs(grey, depth)
         from perception.window import window
 
@@ -211,7 +213,8 @@ class Predictor:
         y0, y1, x0, x1 = 0, h, 0, w
         t = self.model.transform
         saved = (t.min_size, t.max_size)
-        roi = valid.any() and valid.mean() < 0.6   # an ROI was blanked around: crop to it
+        # an ROI was blanked around: crop to it
+        roi = bool(valid.any()) and (valid.mean() < 0.6 if around_valid is None else around_valid)
         scale = None
         if fx is not None and valid.any():
             scale = self.cfg.px_per_m / (float(fx) / float(np.median(depth[valid])))
