@@ -13,7 +13,8 @@ params:
   brush_speed: {type: float, default: 0.08, doc: "sliding speed along the cleaning path (m/s)"}
   transit_speed: {type: float, default: 1.0, doc: "linear TCP speed between stations (m/s)"}
   joint_speed: {type: float, default: 2.0, doc: "joint speed between stations (rad/s)"}
-  segmenter: {type: str, default: maskrcnn, doc: "maskrcnn (the committed network, models/maskrcnn_default.pt) | classical (the depth-based segmenter)"}
+  segmenter: {type: str, default: maskrcnn, doc: "maskrcnn (the committed network, models/maskrcnn_default.pt) | classical (the depth-based segmenter): the origin bin's pile and the brush"}
+  tray_segmenter: {type: str, default: classical, doc: "the segmenter of the flipper's exit tray (one flipped part on a dark tray): classical (its area of interest is a sixth of the network's window: a faster capture, and a fraction of the network's CPU) | maskrcnn"}
   part_area_cm2: {type: float, default: 163.0, doc: "the area a whole part covers seen from above (cm2; the insole: 163, its mesh's projection); in the origin bin the classical segmenter cuts an instance above 0.6 x this in two where two planes explain it, and a part still seen larger than 1.15 x this is touching parts seen as one and is picked last (0: neither)"}
   pick_attempts: {type: int, default: 3, doc: "localize+pick attempts per part"}
   max_failed_cycles: {type: int, default: 3, doc: "failed parts in a row before the cell asks the operator"}
@@ -83,7 +84,7 @@ root:
                             - delay:
                                 seconds: 0.4
                                 child: {MoveTo: {name: near_exit, station: flipper_wait}}
-                            - Localize: {name: relocalize, region: flipper_exit, segmenter: "${segmenter}", bright_part_grey: 120,
+                            - Localize: {name: relocalize, region: flipper_exit, segmenter: "${tray_segmenter}", bright_part_grey: 120,
                                          settle_time: 0.3, wait_for_part: 4.0, retry_period: 0.1,
                                          still_within: 0.005,
                                          ports: {target: /flipped_target, empty: /flipper_empty}}
@@ -155,7 +156,7 @@ root:
                                 children:
                                   - Park: {name: clear_view_of_left_part, station: park,
                                            transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
-                                  - Localize: {name: look_for_left_part, region: flipper_exit, segmenter: "${segmenter}", bright_part_grey: 120,
+                                  - Localize: {name: look_for_left_part, region: flipper_exit, segmenter: "${tray_segmenter}", bright_part_grey: 120,
                                                ports: {target: /tray_target, empty: /tray_empty}}
                                   - Pick: {name: pick_left_part, new_part: false, transit_speed: "${transit_speed}",
                                            joint_speed: "${joint_speed}",
@@ -200,7 +201,7 @@ root:
                                 children:
                                   - Park: {name: clear_view_of_tray, station: park,
                                            transit_speed: "${transit_speed}", joint_speed: "${joint_speed}"}
-                                  - Localize: {name: look_in_tray, region: flipper_exit, segmenter: "${segmenter}", bright_part_grey: 120,
+                                  - Localize: {name: look_in_tray, region: flipper_exit, segmenter: "${tray_segmenter}", bright_part_grey: 120,
                                                ports: {target: /tray_target, empty: /tray_empty}}
                                   - Pick: {name: pick_from_tray, new_part: false, transit_speed: "${transit_speed}",
                                            joint_speed: "${joint_speed}",
