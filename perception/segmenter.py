@@ -77,23 +77,30 @@ class MaskRCNNSegmenter:
 
     def __init__(self, model_path: str | Path = DEFAULT_MODEL, score_threshold: float = 0.5,
                  device: str | None = None, fx: float | None = None,
-                 labels: "tuple[str, ...] | list[str] | None" = None) -> None:
+                 labels: "tuple[str, ...] | list[str] | None" = None,
+                 threads: int | None = 1) -> None:
         """`fx`: the camera's focal length in pixels (DepthFrame.intrinsics.fx). Give it when the
         camera differs from the training camera (320 x 256, fx = 500 px, ~0.9 m): the image is
         then rescaled so parts have the pixel size the network learnt. Blank (NaN) the depth
         outside the bin to have only the bin processed. `labels`: keep only instances of these
         classes (a job that handles insoles only drops pump-class detections, which on the cell's
-        bin floor are false positives; see docs/perception.md)."""
+        bin floor are false positives; see docs/perception.md). `threads`: torch's CPU threads
+        for inference (None: torch's default, one per core); one by default, so the network
+        does not take a second core from the cell's own loop (in simulation, the physics)."""
         self.model_path = Path(model_path)
         self.score_threshold = float(score_threshold)
         self.device = device
         self.fx = fx
         self.labels = tuple(labels) if labels is not None else None
+        self.threads = threads
         self._predictor = None
 
     def _load(self):
         if self._predictor is None:
             from perception.models.maskrcnn import Predictor
+            if self.threads is not None:
+                import torch
+                torch.set_num_threads(int(self.threads))
 
             self._predictor = Predictor.load(self.model_path, device=self.device)
         return self._predictor
