@@ -127,7 +127,8 @@ def make_segmenter(model: str | None, classical: bool, score: float = 0.05,
         return ClassicalSegmenter()
     from perception.segmenter import MaskRCNNSegmenter
 
-    return MaskRCNNSegmenter(model, score_threshold=score, fx=fx)
+    # threads=None: keep the count `--threads` set (the segmenter's own default is one)
+    return MaskRCNNSegmenter(model, score_threshold=score, fx=fx, threads=None)
 
 
 def _run(args) -> int:
