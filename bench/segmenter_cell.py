@@ -98,16 +98,16 @@ def _save_network_view(loc, region, path: Path) -> None:
     the camera's truth. Rendered now, on the camera's noise generator saved and restored, so the
     run goes on exactly as without it."""
     import behaviors.decaking as D
+    from drivers.types import PixelBox
     from perception.window import capture_box
 
     cam = loc.device("camera")
     cam = getattr(cam, "_inner", cam)
     k = cam.intrinsics
     net = _network().config
-    y0, y1, x0, x1 = capture_box(k, cam.pose, region.lo, region.hi, grow=0.05,
+    y0, y1, x0, x1 = capture_box(k, cam.pose, region.lo, region.hi, grow=loc.params.network_pad,
                                  px_per_m=net.px_per_m, net_hw=(net.min_size, net.max_size))
-    from drivers.types import PixelBox
-    state = cam._rng.bit_generator.state
+    state = cam._rng.bit_generator.state   # the simulator's camera (a bench: its internals)
     try:
         frame = cam.render(roi=PixelBox(x0, y0, x1, y1))
         body = cam.ground_truth(frame)["body_mask"]
