@@ -174,6 +174,10 @@ class Localize(ProcessBehaviour):
         # open3d (point cleaning, normals) loads with the tree: imported at the first capture it
         # stalled the first cycle ~0.4 s, on a real cell in the middle of production
         import open3d  # noqa: F401
+        if self.params.segmenter == "maskrcnn":
+            # torch and torchvision likewise (2.6 s of CPU here); the model itself loads in 0.03 s
+            # at the first capture, through the run's service (which a fault campaign wraps)
+            import perception.models.maskrcnn  # noqa: F401
 
     def _segmenter(self):
         if self.params.segmenter == "maskrcnn":
