@@ -428,26 +428,22 @@ def decaking_job(args: argparse.Namespace, argv: list[str] | None) -> int:
         print(f"wrote the split to {RESULTS.relative_to(ROOT)} (headline factor left as it was)")
         return 0
     cmd = "nice -n 15 .venv/bin/python bench/simcell.py " + " ".join(argv or sys.argv[1:])
+    # a run of another pile or of the classical segmenter goes beside the headline, not over it
+    side = ({"realtime_factor": round(rtf, 3), "realtime_factor_cpu": round(rtf_cpu, 3),
+             "sim_s": round(sim, 1), "wall_s": round(wall, 1), "cpu_s": round(cpu, 1),
+             "physics_s": round(split["physics"], 2), "camera_render_s": round(split["render"], 2),
+             "parts_stowed": rep["parts_stowed"], "command": cmd,
+             "load": f"{load0[0]:.1f} -> {load1[0]:.1f}",
+             "host_probe": {"before": probe0, "after": probe1}})
     if args.job_seed is not None:
-        data.setdefault("realtime_factor_by_seed", {})[str(args.job_seed)] = {
-            "realtime_factor": round(rtf, 3), "realtime_factor_cpu": round(rtf_cpu, 3),
-            "sim_s": round(sim, 1), "wall_s": round(wall, 1), "cpu_s": round(cpu, 1),
-            "physics_s": round(split["physics"], 2), "camera_render_s": round(split["render"], 2),
-            "parts_stowed": rep["parts_stowed"], "command": cmd,
-            "load": f"{load0[0]:.1f} -> {load1[0]:.1f}",
-            "host_probe": {"before": probe0, "after": probe1}}
+        data.setdefault("realtime_factor_by_seed", {})[str(args.job_seed)] = side
+        where = f"realtime_factor_by_seed[{args.job_seed}]"
+    elif args.segmenter == "classical":
+        data["realtime_factor_classical"] = side
+        where = "realtime_factor_classical"
+    if args.job_seed is not None or args.segmenter == "classical":
         RESULTS.write_text(json.dumps(data, indent=2) + "\n")
-        print(f"wrote realtime_factor_by_seed[{args.job_seed}] to {RESULTS.relative_to(ROOT)}")
-        return 0
-    if args.segmenter == "classical":   # beside the headline (the tree's default segmenter)
-        data["realtime_factor_classical"] = {
-            "realtime_factor": round(rtf, 3), "realtime_factor_cpu": round(rtf_cpu, 3),
-            "sim_s": round(sim, 1), "wall_s": round(wall, 1), "cpu_s": round(cpu, 1),
-            "parts_stowed": rep["parts_stowed"], "command": cmd,
-            "load": f"{load0[0]:.1f} -> {load1[0]:.1f}",
-            "host_probe": {"before": probe0, "after": probe1}}
-        RESULTS.write_text(json.dumps(data, indent=2) + "\n")
-        print(f"wrote realtime_factor_classical to {RESULTS.relative_to(ROOT)}")
+        print(f"wrote {where} to {RESULTS.relative_to(ROOT)}")
         return 0
     data.update({
         "realtime_factor_segmenter": args.segmenter or "maskrcnn (the tree's default)",

@@ -34,15 +34,21 @@ def _wait(world, job):
     return job.result
 
 
-def test_area_of_interest_finds_the_parts_the_whole_frame_finds(tmp_path: Path):
+def _settled_pile(tmp_path: Path):
+    """The demo cell with 4 insoles, the pile settled: (config, devices, resources, camera)."""
     cfg = load_cell_config(derived_cell(4, tmp_path))
     devices, res = build_cell(cfg, SimClock(0.02), seed=3)
+    cam = devices["camera"]
+    cam = getattr(cam, "_inner", cam)
+    for _ in range(400):
+        cam.world.substep()
+    return cfg, devices, res, cam
+
+
+def test_area_of_interest_finds_the_parts_the_whole_frame_finds(tmp_path: Path):
+    cfg, devices, res, cam = _settled_pile(tmp_path)
     try:
-        cam = devices["camera"]
-        cam = getattr(cam, "_inner", cam)
         world = cam.world
-        for _ in range(400):          # the pile settles
-            world.substep()
         st = cfg.stations["origin_bin"]
         pos, size = np.asarray(st.position, float), np.asarray(st.size, float)
         region = Region(tuple(pos - [size[0] / 2, size[1] / 2, 0]),
@@ -110,14 +116,9 @@ def test_network_area_of_interest_holds_its_window_and_finds_the_whole_frames_pa
     parts found are those of the whole frame."""
     pytest.importorskip("torch")
     from perception.window import region_pixels, window
-    cfg = load_cell_config(derived_cell(4, tmp_path))
-    devices, res = build_cell(cfg, SimClock(0.02), seed=3)
+    cfg, devices, res, cam = _settled_pile(tmp_path)
     try:
-        cam = devices["camera"]
-        cam = getattr(cam, "_inner", cam)
         world = cam.world
-        for _ in range(400):          # the pile settles
-            world.substep()
         cam.options = cam.options.model_copy(update={"noise": False})
         whole = _wait(world, cam.capture())
         loc = _localize({"segmenter": "maskrcnn"})
