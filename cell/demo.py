@@ -182,8 +182,19 @@ def format_decaking(rep: dict) -> str:
         f"  simulated {f(rep['sim_time_s'])} s in {f(rep['wall_time_s'])} s wall: real-time factor "
         f"{f(rep['realtime_factor'], 2)}",
         "  motion limits: " + ", ".join(f"{k} {v}" for k, v in rep["motion_limits"].items()),
+        *(["  segmenters: " + ", ".join(f"{k} {v}" for k, v in rep["segmenters"].items())]
+          if rep.get("segmenters") else []),
     ]
     return "\n".join(lines)
+
+
+def segmenters_used(segmenter: str | None) -> dict[str, str]:
+    """Which instance segmenter Localize ran where: `segmenter` (None: the tree's default) on the
+    origin bin's pile and the brush, the tree's `tray_segmenter` on the flipper's exit tray."""
+    params = (yaml.safe_load(TREE.read_text()) or {}).get("params", {})
+    default = lambda name: str((params.get(name) or {}).get("default", "?"))  # noqa: E731
+    return {"origin_bin_and_brush": segmenter or default("segmenter"),
+            "flipper_exit": default("tray_segmenter")}
 
 
 def motion_limits() -> dict:
@@ -258,6 +269,7 @@ def run_demo(parts: int = 3, brush_time_s: float = 20.0, seed: int | None = None
         raise RuntimeError(f"the demo did not start: {result.exit_reason}")
     rep = decaking_report(journal, result.run_id, powder, wall, motion_limits())
     rep["exit_code"] = result.exit_code
+    rep["segmenters"] = segmenters_used(segmenter)
     from cell.report import build_report, plot_timeline
 
     db = sqlite3.connect(journal)

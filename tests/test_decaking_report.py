@@ -48,3 +48,13 @@ def test_rows_follow_the_part_each_cycle_finished_and_refound_parts_count_once(t
     text = format_decaking(rep)
     assert "part-1 (in the cycle of part-2): dropped, found again as part-3" in text
     assert "(none)" in text
+
+
+def test_the_report_says_which_segmenter_ran_where(tmp_path: Path):
+    from cell.demo import segmenters_used
+    db = tmp_path / "j.sqlite"
+    rep = decaking_report(db, _journal(db), {}, 1.0, {})
+    rep["segmenters"] = segmenters_used(None)
+    assert rep["segmenters"] == {"origin_bin_and_brush": "maskrcnn", "flipper_exit": "classical"}
+    assert "segmenters: origin_bin_and_brush maskrcnn, flipper_exit classical" in format_decaking(rep)
+    assert segmenters_used("classical")["origin_bin_and_brush"] == "classical"
