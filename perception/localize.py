@@ -49,6 +49,11 @@ class LocalizeParams:
     # (the seen centroid of a part half hidden in the pile is not its centre of mass): 2 of 15
     # parts fell out of the flipper (bench/decaking_seeds.py), none in the same bench at cdd1937
     centre_preference: float = 0.01
+    # m of non-flatness traded per rad of a patch's tilt from vertical beyond tilt_free_rad (8
+    # deg): both picks without a seal over six 10-part piles (session 14) came down on patches
+    # tilted 10-16 deg, where the approach is capped at 15 deg; with it, 0 of 60
+    tilt_preference: float = 0.006
+    tilt_free_rad: float = 0.14
     # the pick point stays this far from the region's side walls (bin, exit tray): the 50 mm
     # bellows cup plus 10 mm, so its straight descent clears the wall (a part lying against the
     # tray wall was picked 9 mm from it: the planner refused the approach, the part stayed)
@@ -374,7 +379,8 @@ def _patches(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
     the arch) and a little across it; a candidate counts only if the points inside the cup's disc
     cover it (point count against the count the camera's pixel footprint predicts) and reach all 8
     sectors of its rim. Among those, the flattest wins, with a small preference for staying near the
-    centroid (less peeling moment on the cup while brushing). With `keep_in`, only candidates
+    centroid (less peeling moment on the cup while brushing) and one against patches tilted more
+    than `tilt_free_rad` from vertical. With `keep_in`, only candidates
     at least `wall_clearance_m` inside its side walls. Returns every valid candidate as (point,
     non-flatness, score), best score first."""
     r = params.cup_radius_m
@@ -404,5 +410,9 @@ def _patches(pts: np.ndarray, centroid: np.ndarray, params: LocalizeParams,
                 continue
             flat = _non_flatness(pts[dist < 1.1 * r], c, r)
             score = flat + params.centre_preference * np.hypot(along, across)
+            if params.tilt_preference > 0:
+                pn = _plane_normal(pts[inside])
+                tilt = float(np.arccos(min(1.0, abs(pn[2]))))
+                score += params.tilt_preference * max(0.0, tilt - params.tilt_free_rad)
             found.append((np.array([c[0], c[1], float(np.median(pts[inside, 2]))]), flat, score))
     return sorted(found, key=lambda f: f[2])

@@ -243,3 +243,23 @@ def test_avoid_list_retries_the_last_part_instead_of_giving_up():
     assert apply_avoid([c], [[0.30, 0.0, 0.02]], 0.04, 3) == [c] and c.pickable   # no other: retry
     d = cand(0.30)
     assert apply_avoid([d], [[0.30, 0.0, 0.02]] * 3, 0.04, 3) == []        # failed 3 times: leave it
+
+
+def test_a_patch_tilted_past_the_free_tilt_loses_to_a_level_one_a_little_further_away():
+    """Both picks without a seal of session 14's six piles came down on patches tilted 10-16 deg
+    (the approach is capped at 15 deg): a level patch 30 mm from the centroid now wins over a
+    16 deg one at it, both flat; with no tilt term the nearer one won."""
+    from dataclasses import replace
+
+    from perception.localize import LocalizeParams, _patches
+    xs, ys = np.meshgrid(np.arange(-0.1, 0.1, 0.002), np.arange(-0.04, 0.04, 0.002))
+    x, y = xs.ravel(), ys.ravel()
+    z = np.where(x < 0, -x * np.tan(np.radians(16)), 0.0)     # x < 0 tilted 16 deg, else level
+    pts = np.stack([x, y, z], axis=1)
+    centroid = np.array([-0.015, 0.0, 0.0])
+    axis = np.array([1.0, 0.0, 0.0])
+    params = LocalizeParams()
+    best = _patches(pts, centroid, params, axis)[0][0]
+    assert best[0] >= 0.0149 and best[2] == 0.0, best          # the level side
+    no_tilt = _patches(pts, centroid, replace(params, tilt_preference=0.0), axis)[0][0]
+    assert no_tilt[0] <= -0.0149, no_tilt                      # the tilted side, nearer
